@@ -1,0 +1,107 @@
+"""Camera geometry in AI2-THOR's conventions, shared by the renderer and back-projection.
+
+Camera frame: x right, y up, z forward (Unity, left-handed). World frame: Unity world.
+The same functions serve rendered and real AI2-THOR frames.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hsgon_local.types import Intrinsics, Pose
+
+
+def camera_rotation(yaw_deg: float, horizon_deg: float) -> np.ndarray:
+    """3x3 rotation whose columns are the camera's right, up and forward axes in world coordinates."""
+    yaw, pitch = math.radians(yaw_deg), math.radians(horizon_deg)
+    sy, cy, sp, cp = math.sin(yaw), math.cos(yaw), math.sin(pitch), math.cos(pitch)
+    right = (cy, 0.0, -sy)
+    up = (sy * sp, cp, cy * sp)
+    forward = (sy * cp, -sp, cy * cp)
+    return np.array([right, up, forward]).T
+
+
+def camera_to_world(pose: Pose) -> np.ndarray:
+    """4x4 transform from camera coordinates (x right, y up, z forward) to world coordinates."""
+    transform = np.eye(4)
+    transform[:3, :3] = camera_rotation(pose.yaw, pose.horizon)
+    transform[:3, 3] = pose.camera_position
+    return transform
+
+
+def pixel_rays_camera(intrinsics: Intrinsics) -> np.ndarray:
+    """(H, W, 3) camera-frame ray directions through pixel centres, scaled so z = 1."""
+    us = (np.arange(intrinsics.width) + 0.5 - intrinsics.cx) / intrinsics.fx
+    vs = -(np.arange(intrinsics.height) + 0.5 - intrinsics.cy) / intrinsics.fy
+    rays = np.empty((intrinsics.height, intrinsics.width, 3))
+    rays[..., 0] = us[None, :]
+    rays[..., 1] = vs[:, None]
+    rays[..., 2] = 1.0
+    return rays
+
+
+def project_points(points: np.ndarray, pose: Pose, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points (N, 3) to pixel coordinates (N, 2) and their forward depth (N,)."""
+    transform = camera_to_world(pose)
+    cam = (np.asarray(points, dtype=float) - transform[:3, 3]) @ transform[:3, :3]
+    depth = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intrinsics.cx + intrinsics.fx * cam[:, 0] / depth
+        v = intrinsics.cy - intrinsics.fy * cam[:, 1] / depth
+    return np.stack([u, v], axis=1), depth
+
+
+def backproject(
+    depth: np.ndarray,
+    pose: Pose,
+    intrinsics: Intrinsics,
+    mask: np.ndarray | None = None,
+    max_depth: float | None = None,
+) -> np.ndarray:
+    """World points (N, 3) of the pixels in ``mask`` that hold a valid depth reading.
+
+    ``depth`` is the forward (z) distance in metres; zero, negative, non-finite or beyond
+    ``max_depth`` readings are invalid and dropped.
+    """
+    valid = np.isfinite(depth) & (depth > 0)
+    if max_depth is not None:
+        valid &= depth <= max_depth
+    if mask is not None:
+        valid &= mask
+    vs, us = np.nonzero(valid)
+    d = depth[vs, us].astype(float)
+    cam = np.stack(
+        [
+            (us + 0.5 - intrinsics.cx) / intrinsics.fx * d,
+            -(vs + 0.5 - intrinsics.cy) / intrinsics.fy * d,
+            d,
+        ],
+        axis=1,
+    )
+    transform = camera_to_world(pose)
+    return cam @ transform[:3, :3].T + transform[:3, 3]
+
+
+def box_mask(shape: tuple[int, int], box: tuple[int, int, int, int]) -> np.ndarray:
+    """A boolean (H, W) mask that is true inside the pixel box (x1, y1, x2, y2), clipped to the image."""
+    height, width = shape
+    x1, y1, x2, y2 = box
+    mask = np.zeros((height, width), dtype=bool)
+    mask[max(0, y1) : min(height, y2), max(0, x1) : min(width, x2)] = True
+    return mask
+
+
+def box_iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+    return box_intersection(a, b) / max(1e-9, _area(a) + _area(b) - box_intersection(a, b))
+
+
+def box_intersection(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    return float(max(0, w) * max(0, h))
+
+
+def _area(box: tuple[int, int, int, int]) -> float:
+    return float(max(0, box[2] - box[0]) * max(0, box[3] - box[1]))

@@ -1,0 +1,442 @@
+"""Scenes: the objects, the reachable grid and the start pose of one room, and their loaders.
+
+One documented JSON format (``ithor_offline_scenes/v1``, see the README) serves the real
+iTHOR file, our demo scenes and exports from a live AI2-THOR. Raw ai2thor ``event.metadata``
+dumps plus a reachable-point list load too. Every validation error names the file, the scene
+and the field.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hsgon_local.types import Pose
+
+SCENES_FORMAT = "ithor_offline_scenes/v1"
+SCENES_ENV_VAR = "HSGON_ITHOR_SCENES"
+SUSPECT_REACHABLE_BIT = 64
+DEMO_SCENES = "demo_scenes.json"
+
+
+class SceneError(ValueError):
+    """A scene file or scene that can't be used; the message names file, scene and field."""
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    id: str
+    type: str
+    position: tuple[float, float, float]
+    rotation: tuple[float, float, float]
+    aabb_center: tuple[float, float, float]
+    aabb_size: tuple[float, float, float]
+    oobb: tuple[tuple[float, float, float], ...] | None = None  # 8 corner points, where known
+    parent_receptacles: tuple[str, ...] = ()
+    receptacle: bool = False
+    pickupable: bool = False
+    moveable: bool = False
+    openable: bool = False
+    is_open: bool = False
+
+    @property
+    def aabb_min(self) -> np.ndarray:
+        return np.asarray(self.aabb_center) - np.asarray(self.aabb_size) / 2.0
+
+    @property
+    def aabb_max(self) -> np.ndarray:
+        return np.asarray(self.aabb_center) + np.asarray(self.aabb_size) / 2.0
+
+
+@dataclass
+class Scene:
+    name: str
+    room_type: str
+    objects: tuple[SceneObject, ...]
+    reachable: np.ndarray  # (N, 2) x, z of reachable grid points, largest connected component
+    grid_size: float
+    bounds_min: tuple[float, float, float]
+    bounds_max: tuple[float, float, float]
+    agent_start: Pose
+    notes: list[str] = field(default_factory=list)  # what the loader changed, in words
+    _by_id: dict[str, SceneObject] = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self._by_id = {obj.id: obj for obj in self.objects}
+
+    def object(self, object_id: str) -> SceneObject:
+        return self._by_id[object_id]
+
+    def has_object(self, object_id: str) -> bool:
+        return object_id in self._by_id
+
+    def objects_of_type(self, object_type: str) -> list[SceneObject]:
+        return [obj for obj in self.objects if obj.type == object_type]
+
+    @property
+    def types(self) -> list[str]:
+        return sorted({obj.type for obj in self.objects})
+
+
+class SceneSet(Mapping[str, Scene]):
+    """Scenes by name, in file order, remembering where they came from."""
+
+    def __init__(self, scenes: list[Scene], source: str) -> None:
+        self._scenes = {scene.name: scene for scene in scenes}
+        self.source = source
+
+    def __getitem__(self, name: str) -> Scene:
+        if name not in self._scenes:
+            close = [n for n in self._scenes if n.lower() == name.lower()]
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise SceneError(
+                f"unknown scene {name!r} in {self.source}.{hint} "
+                f"Known scenes: {', '.join(list(self._scenes)[:8])}{' ...' if len(self._scenes) > 8 else ''} "
+                "(`hsgon scenes list` shows them all)"
+            )
+        return self._scenes[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._scenes)
+
+    def __len__(self) -> int:
+        return len(self._scenes)
+
+
+# ---------------------------------------------------------------- loading
+
+
+def default_scenes_path() -> str | None:
+    """The scene file from ``HSGON_ITHOR_SCENES``, or None for the built-in demo scenes."""
+    return os.environ.get(SCENES_ENV_VAR) or None
+
+
+def load_scenes(path: str | os.PathLike[str] | None = None) -> SceneSet:
+    """Load a scene file (``.json`` or ``.json.gz``); None loads the built-in demo scenes."""
+    if path is None:
+        text = resources.files("hsgon_local.data").joinpath(DEMO_SCENES).read_text()
+        return parse_scene_file(json.loads(text), source=f"<built-in {DEMO_SCENES}>")
+    source = str(path)
+    data = _read_json(Path(path))
+    return parse_scene_file(data, source=source)
+
+
+def _read_json(path: Path) -> Any:
+    if not path.exists():
+        raise SceneError(f"{path}: no such scene file (set --scenes or {SCENES_ENV_VAR} to a scene file)")
+    try:
+        opener = gzip.open if path.suffix == ".gz" else open
+        with opener(path, "rt", encoding="utf-8") as handle:
+            return json.load(handle)
+    except (OSError, EOFError) as exc:
+        raise SceneError(f"{path}: can't read the file ({exc})") from exc
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from exc
+
+
+def parse_scene_file(data: Any, source: str) -> SceneSet:
+    if not isinstance(data, dict):
+        raise SceneError(f"{source}: expected a JSON object with 'format' and 'scenes'")
+    if data.get("format") != SCENES_FORMAT:
+        raise SceneError(f"{source}: field 'format' is {data.get('format')!r}, expected {SCENES_FORMAT!r}")
+    raw_scenes = data.get("scenes")
+    if not isinstance(raw_scenes, list) or not raw_scenes:
+        raise SceneError(f"{source}: field 'scenes' must be a non-empty list")
+    scenes: list[Scene] = []
+    seen: set[str] = set()
+    for index, raw in enumerate(raw_scenes):
+        scene = parse_scene(raw, source=source, index=index)
+        if scene.name in seen:
+            raise SceneError(f"{source}: scene {scene.name!r}: duplicate scene name")
+        seen.add(scene.name)
+        scenes.append(scene)
+    return SceneSet(scenes, source)
+
+
+class _Where:
+    """Builds error messages that name the file, the scene and the field."""
+
+    def __init__(self, source: str, scene: str) -> None:
+        self.source, self.scene = source, scene
+
+    def error(self, field_path: str, problem: str) -> SceneError:
+        return SceneError(f"{self.source}: scene {self.scene!r}: field {field_path!r}: {problem}")
+
+    def number(self, value: Any, field_path: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise self.error(field_path, f"expected a finite number, got {value!r}")
+        return float(value)
+
+    def vec3(self, value: Any, field_path: str) -> tuple[float, float, float]:
+        if isinstance(value, Mapping):
+            missing = [k for k in "xyz" if k not in value]
+            if missing:
+                raise self.error(field_path, f"missing {', '.join(missing)}")
+            return tuple(self.number(value[k], f"{field_path}.{k}") for k in "xyz")  # type: ignore[return-value]
+        if isinstance(value, (list, tuple)) and len(value) == 3:
+            return tuple(self.number(v, f"{field_path}[{i}]") for i, v in enumerate(value))  # type: ignore[return-value]
+        raise self.error(field_path, f"expected {{x, y, z}} or [x, y, z], got {value!r}")
+
+    def require(self, raw: Mapping[str, Any], key: str, field_path: str) -> Any:
+        if key not in raw or raw[key] is None:
+            raise self.error(field_path, "missing")
+        return raw[key]
+
+
+def parse_scene(raw: Any, source: str, index: int) -> Scene:
+    if not isinstance(raw, dict):
+        raise SceneError(f"{source}: scenes[{index}]: expected an object, got {type(raw).__name__}")
+    name = raw.get("scene")
+    if not isinstance(name, str) or not name:
+        raise SceneError(f"{source}: scenes[{index}]: field 'scene' (the scene name) is missing")
+    where = _Where(source, name)
+    objects = _parse_objects(where.require(raw, "objects", "objects"), where)
+    reachable, notes = _parse_reachable(raw, where)
+    bounds = where.require(raw, "scene_bounds", "scene_bounds")
+    bounds_min = where.vec3(where.require(bounds, "min", "scene_bounds.min"), "scene_bounds.min")
+    bounds_max = where.vec3(where.require(bounds, "max", "scene_bounds.max"), "scene_bounds.max")
+    start = _parse_start(where.require(raw, "agent_start", "agent_start"), where)
+    return Scene(
+        name=name,
+        room_type=str(raw.get("room_type", "Unknown")),
+        objects=objects,
+        reachable=reachable,
+        grid_size=where.number(raw.get("grid_size", 0.25), "grid_size"),
+        bounds_min=bounds_min,
+        bounds_max=bounds_max,
+        agent_start=start,
+        notes=notes,
+    )
+
+
+def _parse_start(raw: Any, where: _Where) -> Pose:
+    if not isinstance(raw, dict):
+        raise where.error("agent_start", "expected an object")
+    x, y, z = where.vec3(where.require(raw, "position", "agent_start.position"), "agent_start.position")
+    yaw = where.number(raw.get("rotation_y", 0.0), "agent_start.rotation_y")
+    horizon = where.number(raw.get("horizon", 0.0), "agent_start.horizon")
+    return Pose(x, y, z, yaw % 360.0, horizon)
+
+
+def _parse_objects(raw_objects: Any, where: _Where) -> tuple[SceneObject, ...]:
+    if not isinstance(raw_objects, list):
+        raise where.error("objects", "expected a list")
+    objects: list[SceneObject] = []
+    seen: set[str] = set()
+    for i, raw in enumerate(raw_objects):
+        obj = _parse_object(raw, where, i)
+        if obj.id in seen:
+            raise where.error(f"objects[{i}].id", f"duplicate object id {obj.id!r}")
+        seen.add(obj.id)
+        objects.append(obj)
+    return tuple(objects)
+
+
+def _parse_object(raw: Any, where: _Where, i: int) -> SceneObject:
+    at = f"objects[{i}]"
+    if not isinstance(raw, dict):
+        raise where.error(at, "expected an object")
+    object_id = raw.get("id")
+    if not isinstance(object_id, str) or not object_id:
+        raise where.error(f"{at}.id", "missing")
+    at = f"objects[{i}] ({object_id})"
+    object_type = raw.get("type")
+    if not isinstance(object_type, str) or not object_type:
+        raise where.error(f"{at}.type", "missing")
+    aabb = raw.get("aabb")
+    if not isinstance(aabb, dict):
+        raise where.error(f"{at}.aabb", "missing axis-aligned box")
+    center = where.vec3(where.require(aabb, "center", f"{at}.aabb.center"), f"{at}.aabb.center")
+    size = where.vec3(where.require(aabb, "size", f"{at}.aabb.size"), f"{at}.aabb.size")
+    if min(size) < 0:
+        raise where.error(f"{at}.aabb.size", f"negative size {size}")
+    oobb = raw.get("oobb")
+    corners = None
+    if oobb is not None:
+        if not isinstance(oobb, list) or len(oobb) != 8:
+            raise where.error(f"{at}.oobb", "expected 8 corner points or null")
+        corners = tuple(where.vec3(c, f"{at}.oobb[{k}]") for k, c in enumerate(oobb))
+    parents = raw.get("parent_receptacles") or []
+    if not isinstance(parents, list) or not all(isinstance(p, str) for p in parents):
+        raise where.error(f"{at}.parent_receptacles", "expected a list of object ids")
+    return SceneObject(
+        id=object_id,
+        type=object_type,
+        position=where.vec3(where.require(raw, "position", f"{at}.position"), f"{at}.position"),
+        rotation=where.vec3(raw.get("rotation", {"x": 0, "y": 0, "z": 0}), f"{at}.rotation"),
+        aabb_center=center,
+        aabb_size=size,
+        oobb=corners,
+        parent_receptacles=tuple(parents),
+        **{flag: bool(raw.get(flag, False)) for flag in _FLAGS},
+    )
+
+
+_FLAGS = ("receptacle", "pickupable", "moveable", "openable", "is_open")
+
+
+def _parse_reachable(raw: Mapping[str, Any], where: _Where) -> tuple[np.ndarray, list[str]]:
+    points = raw.get("reachable_positions")
+    if not isinstance(points, list) or not points:
+        raise where.error("reachable_positions", "empty or missing: the agent needs somewhere to stand")
+    array = []
+    for k, point in enumerate(points):
+        if not isinstance(point, (list, tuple)) or len(point) != 2:
+            raise where.error(f"reachable_positions[{k}]", f"expected [x, z], got {point!r}")
+        array.append((where.number(point[0], f"reachable_positions[{k}][0]"),
+                      where.number(point[1], f"reachable_positions[{k}][1]")))
+    notes: list[str] = []
+    reachable = np.asarray(array, dtype=float)
+    flags = raw.get("reachable_src")
+    if isinstance(flags, list) and len(flags) == len(reachable):
+        suspect = np.array([int(f) & SUSPECT_REACHABLE_BIT != 0 for f in flags])
+        if suspect.any():
+            notes.append(f"dropped {int(suspect.sum())} reachable point(s) marked suspect")
+            reachable = reachable[~suspect]
+    grid = float(raw.get("grid_size", 0.25))
+    reachable = np.unique(np.round(reachable / grid) * grid, axis=0)
+    component = largest_component(reachable, grid)
+    if len(component) < len(reachable):
+        notes.append(
+            f"kept the largest connected component of the reachable grid: {len(component)} of "
+            f"{len(reachable)} points ({len(reachable) - len(component)} unconnected point(s) dropped)"
+        )
+    if len(component) == 0:
+        raise where.error("reachable_positions", "no usable points left after dropping suspect ones")
+    return component, notes
+
+
+def largest_component(points: np.ndarray, grid: float) -> np.ndarray:
+    """The largest 4-connected component of grid points, sorted by (x, z)."""
+    keys = [(round(x / grid), round(z / grid)) for x, z in points]
+    remaining = set(keys)
+    best: list[tuple[int, int]] = []
+    while remaining:
+        seed = min(remaining)
+        stack, component = [seed], [seed]
+        remaining.discard(seed)
+        while stack:
+            i, j = stack.pop()
+            for neighbour in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+                if neighbour in remaining:
+                    remaining.discard(neighbour)
+                    stack.append(neighbour)
+                    component.append(neighbour)
+        if len(component) > len(best):
+            best = component
+    return np.array(sorted(best), dtype=float).reshape(-1, 2) * grid
+
+
+# ---------------------------------------------------------------- ai2thor metadata dumps
+
+
+def scene_from_ai2thor_metadata(
+    metadata: Mapping[str, Any],
+    reachable_positions: list[Any],
+    scene_name: str | None = None,
+    source: str = "<ai2thor metadata>",
+) -> Scene:
+    """Build a Scene from a raw ``event.metadata`` dict and a GetReachablePositions result."""
+    name = scene_name or str(metadata.get("sceneName") or "scene")
+    where = _Where(source, name)
+    raw_objects = metadata.get("objects")
+    if not isinstance(raw_objects, list):
+        raise where.error("objects", "missing from the metadata")
+    agent = metadata.get("agent") or {}
+    bounds = metadata.get("sceneBounds") or {}
+    corners = np.asarray(bounds.get("cornerPoints") or [], dtype=float)
+    if corners.shape != (8, 3):
+        raise where.error("sceneBounds.cornerPoints", "missing or not 8 points")
+    return parse_scene(
+        {
+            "scene": name,
+            "room_type": _room_type(name),
+            "objects": [_object_from_metadata(obj, where, i) for i, obj in enumerate(raw_objects)],
+            "reachable_positions": [_reachable_xz(p, where, k) for k, p in enumerate(reachable_positions)],
+            "scene_bounds": {"min": corners.min(axis=0).tolist(), "max": corners.max(axis=0).tolist()},
+            "agent_start": {
+                "position": agent.get("position"),
+                "rotation_y": (agent.get("rotation") or {}).get("y", 0.0),
+                "horizon": agent.get("cameraHorizon", 0.0),
+            },
+            "grid_size": 0.25,
+        },
+        source=source,
+        index=0,
+    )
+
+
+def _reachable_xz(point: Any, where: _Where, k: int) -> list[Any]:
+    if isinstance(point, Mapping):
+        return [point.get("x"), point.get("z")]
+    if isinstance(point, (list, tuple)) and len(point) in (2, 3):
+        return [point[0], point[-1]]
+    raise where.error(f"reachable_positions[{k}]", f"expected {{x, y, z}} or [x, z], got {point!r}")
+
+
+def _object_from_metadata(obj: Any, where: _Where, i: int) -> dict[str, Any]:
+    if not isinstance(obj, Mapping):
+        raise where.error(f"objects[{i}]", "expected an object")
+    aabb = obj.get("axisAlignedBoundingBox") or {}
+    oobb = obj.get("objectOrientedBoundingBox") or {}
+    return {
+        "id": obj.get("objectId"),
+        "type": obj.get("objectType"),
+        "position": obj.get("position"),
+        "rotation": obj.get("rotation") or {"x": 0, "y": 0, "z": 0},
+        "aabb": {"center": aabb.get("center"), "size": aabb.get("size")} if aabb else None,
+        "oobb": oobb.get("cornerPoints") if oobb else None,
+        "parent_receptacles": obj.get("parentReceptacles") or [],
+        "receptacle": obj.get("receptacle", False),
+        "pickupable": obj.get("pickupable", False),
+        "moveable": obj.get("moveable", False),
+        "openable": obj.get("openable", False),
+        "is_open": obj.get("isOpen", False),
+    }
+
+
+def _room_type(name: str) -> str:
+    digits = "".join(ch for ch in name if ch.isdigit())
+    number = int(digits) if digits else 0
+    return {0: "Kitchen", 2: "LivingRoom", 3: "Bedroom", 4: "Bathroom"}.get(number // 100, "Unknown")
+
+
+def scene_to_json(scene: Scene) -> dict[str, Any]:
+    """A Scene in the documented file format (the inverse of ``parse_scene``)."""
+
+    def xyz(v: tuple[float, float, float]) -> dict[str, float]:
+        return {"x": v[0], "y": v[1], "z": v[2]}
+
+    return {
+        "scene": scene.name,
+        "room_type": scene.room_type,
+        "scene_bounds": {"min": list(scene.bounds_min), "max": list(scene.bounds_max)},
+        "agent_start": {
+            "position": {"x": scene.agent_start.x, "y": scene.agent_start.y, "z": scene.agent_start.z},
+            "rotation_y": scene.agent_start.yaw,
+            "horizon": scene.agent_start.horizon,
+        },
+        "grid_size": scene.grid_size,
+        "reachable_positions": scene.reachable.tolist(),
+        "objects": [
+            {
+                "id": o.id,
+                "type": o.type,
+                "position": xyz(o.position),
+                "rotation": xyz(o.rotation),
+                "aabb": {"center": xyz(o.aabb_center), "size": xyz(o.aabb_size)},
+                "oobb": [list(c) for c in o.oobb] if o.oobb else None,
+                "parent_receptacles": list(o.parent_receptacles),
+                **{flag: getattr(o, flag) for flag in _FLAGS},
+            }
+            for o in scene.objects
+        ],
+    }
