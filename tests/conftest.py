@@ -1,0 +1,44 @@
+"""Shared fixtures. Real data lives beside the project (../shared) or where an env var says.
+
+Tests that need real data skip with a reason when it is absent, except under CI (CI=true),
+where missing data is a failure: CI must never pass by skipping the real-data tests.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared"))
+
+
+def require_path(env_var: str, default: Path, what: str) -> Path:
+    path = Path(os.environ.get(env_var) or default)
+    if not path.exists():
+        message = f"{what} not found at {path} (set {env_var})"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(message + " -- required under CI")
+        pytest.skip(message)
+    return path
+
+
+@pytest.fixture(scope="session")
+def ithor_path() -> Path:
+    return require_path(
+        "HSGON_ITHOR_SCENES", SHARED / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz", "iTHOR scene file"
+    )
+
+
+@pytest.fixture(scope="session")
+def ithor_scenes(ithor_path: Path):
+    from hsgon_local.scenes import load_scenes
+
+    return load_scenes(ithor_path)
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    return require_path("HSGON_SHARED", SHARED, "shared data folder")
