@@ -88,3 +88,10 @@ def usage_of(adapter: object) -> dict[str, float]:
     """
     pop = getattr(adapter, "pop_usage", None)
     return dict(pop()) if callable(pop) else {}
+
+
+class RankerError(RuntimeError):
+    """A model-backed ranker could not give a usable answer (timeout, empty or unknown list).
+
+    The agent catches it and falls back to the semantic ranker, recording why in the episode.
+    """

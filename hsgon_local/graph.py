@@ -1,0 +1,300 @@
+"""The hierarchical scene graph (room -> workspace -> object) of the paper's section 4.1.
+
+A local graph is built from one frame: detections and workspace segments are back-projected
+into world points, and each object is linked to the name-matching workspace whose image box
+overlaps it most. Local graphs merge into the global graph: a workspace within 0.5 m of a
+global one (or sharing much of its surface) is the same workspace; an object seen again is
+the same instance when its points overlap (ConceptGraphs-style) and, when both carry a visual
+embedding, the embeddings agree. Nothing here ever sees a simulator id.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hsgon_local.geometry import backproject, box_intersection, box_mask
+from hsgon_local.types import Box2D, Detection, Observation, Segment
+
+MAX_POINTS = 1500  # points kept per node: enough for overlap tests, bounded memory
+VOXEL = 0.05  # metres: the grid on which point overlap is measured
+WORKSPACE_MERGE_DISTANCE = 0.5  # the paper's threshold between workspace positions
+WORKSPACE_MERGE_OVERLAP = 0.3  # same-name workspaces sharing this much surface are one (long counters)
+OBJECT_MATCH_OVERLAP = 0.1
+OBJECT_MATCH_DISTANCE = 0.25
+OBJECT_MATCH_COSINE = 0.75
+
+
+def bound_points(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
+    """At most ``limit`` points, evenly spaced through the array (deterministic)."""
+    if len(points) <= limit:
+        return points
+    index = np.linspace(0, len(points) - 1, limit).round().astype(int)
+    return points[index]
+
+
+def voxel_keys(points: np.ndarray, voxel: float = VOXEL) -> set[tuple[int, int, int]]:
+    return set(map(tuple, np.floor(points / voxel).astype(np.int64).tolist()))
+
+
+def point_overlap(a: np.ndarray, b: np.ndarray, voxel: float = VOXEL) -> float:
+    """Share of the smaller cloud's voxels that the other cloud also occupies (0..1)."""
+    keys_a, keys_b = voxel_keys(a, voxel), voxel_keys(b, voxel)
+    if not keys_a or not keys_b:
+        return 0.0
+    return len(keys_a & keys_b) / min(len(keys_a), len(keys_b))
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.dot(a, b) / max(1e-12, float(np.linalg.norm(a) * np.linalg.norm(b))))
+
+
+# ---------------------------------------------------------------- nodes
+
+
+@dataclass
+class ObjectNode:
+    id: str
+    name: str
+    box: Box2D
+    points: np.ndarray
+    embedding: np.ndarray | None = None
+    workspace_id: str | None = None
+    views: int = 1
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        return tuple(float(v) for v in self.points.mean(axis=0))  # type: ignore[return-value]
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}({self.id})"
+
+
+@dataclass
+class WorkspaceNode:
+    id: str
+    name: str
+    box: Box2D
+    points: np.ndarray
+    embedding: np.ndarray | None = None
+    object_ids: list[str] = field(default_factory=list)
+    views: int = 1
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        return tuple(float(v) for v in self.points.mean(axis=0))  # type: ignore[return-value]
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}({self.id})"
+
+
+# ---------------------------------------------------------------- the local graph of one frame
+
+
+@dataclass
+class LocalObject:
+    name: str
+    box: Box2D
+    points: np.ndarray
+    workspace_name: str | None
+    embedding: np.ndarray | None = None
+
+
+@dataclass
+class LocalWorkspace:
+    name: str
+    box: Box2D
+    points: np.ndarray
+    embedding: np.ndarray | None = None
+
+
+@dataclass
+class LocalSceneGraph:
+    objects: list[LocalObject]
+    workspaces: list[LocalWorkspace]
+    edges: dict[int, int]  # local object index -> local workspace index
+
+
+def build_local_graph(
+    observation: Observation,
+    detections: Sequence[Detection],
+    workspace_names: Mapping[int, str],
+    segments: Sequence[Segment],
+    max_depth: float | None = None,
+    embeddings: Mapping[int, np.ndarray] | None = None,
+) -> LocalSceneGraph:
+    """Nodes and edges of one frame. Pixels without valid depth (or beyond ``max_depth``) are dropped,
+    and so is any node left with no points: the robot did not really perceive it."""
+    shape = observation.depth.shape
+    objects: list[LocalObject] = []
+    for index, detection in enumerate(detections):
+        mask = detection.mask if detection.mask is not None else box_mask(shape, detection.box)
+        points = backproject(observation.depth, observation.pose, observation.intrinsics, mask, max_depth)
+        if len(points) == 0:
+            continue
+        embedding = embeddings.get(index) if embeddings else None
+        objects.append(
+            LocalObject(detection.label, detection.box, bound_points(points), workspace_names.get(index), embedding)
+        )
+    workspaces: list[LocalWorkspace] = []
+    for segment in segments:
+        points = backproject(observation.depth, observation.pose, observation.intrinsics, segment.mask, max_depth)
+        if len(points):
+            workspaces.append(LocalWorkspace(segment.name, segment.box, bound_points(points)))
+    return LocalSceneGraph(objects, workspaces, link_objects_to_workspaces(objects, workspaces))
+
+
+def link_objects_to_workspaces(objects: Sequence[LocalObject], workspaces: Sequence[LocalWorkspace]) -> dict[int, int]:
+    """Each object -> the workspace of its inferred name whose box overlaps its box most.
+
+    When no same-name box overlaps (a thin surface seen edge-on), the nearest same-name
+    workspace within 1 m is taken instead, so a clearly named object is not orphaned.
+    """
+    edges: dict[int, int] = {}
+    for i, obj in enumerate(objects):
+        candidates = [j for j, ws in enumerate(workspaces) if ws.name == obj.workspace_name]
+        if not candidates:
+            continue
+        overlaps = [box_intersection(obj.box, workspaces[j].box) for j in candidates]
+        if max(overlaps) > 0:
+            edges[i] = candidates[int(np.argmax(overlaps))]
+            continue
+        centre = obj.points.mean(axis=0)
+        distances = [float(np.linalg.norm(workspaces[j].points.mean(axis=0) - centre)) for j in candidates]
+        if min(distances) <= 1.0:
+            edges[i] = candidates[int(np.argmin(distances))]
+    return edges
+
+
+# ---------------------------------------------------------------- the global graph
+
+
+@dataclass
+class MergeReport:
+    new_workspaces: list[str] = field(default_factory=list)
+    merged_workspaces: list[str] = field(default_factory=list)
+    new_objects: list[str] = field(default_factory=list)
+    matched_objects: list[str] = field(default_factory=list)
+
+
+class HierarchicalSceneGraph:
+    """The global graph. Ids are ``ws_k`` / ``obj_k`` in order of creation."""
+
+    def __init__(self, room: str = "room") -> None:
+        self.room = room
+        self.workspaces: dict[str, WorkspaceNode] = {}
+        self.objects: dict[str, ObjectNode] = {}
+        self._next_ws = 0
+        self._next_obj = 0
+
+    def merge(self, local: LocalSceneGraph) -> MergeReport:
+        report = MergeReport()
+        workspace_ids = [self._merge_workspace(ws, report) for ws in local.workspaces]
+        for i, obj in enumerate(local.objects):
+            workspace_id = workspace_ids[local.edges[i]] if i in local.edges else None
+            self._merge_object(obj, workspace_id, report)
+        return report
+
+    def _merge_workspace(self, local: LocalWorkspace, report: MergeReport) -> str:
+        match = self._matching_workspace(local)
+        if match is None:
+            node = WorkspaceNode(f"ws_{self._next_ws}", local.name, local.box, local.points, local.embedding)
+            self._next_ws += 1
+            self.workspaces[node.id] = node
+            report.new_workspaces.append(node.id)
+            return node.id
+        match.points = bound_points(np.concatenate([match.points, local.points]))
+        match.box, match.views = local.box, match.views + 1
+        report.merged_workspaces.append(match.id)
+        return match.id
+
+    def _matching_workspace(self, local: LocalWorkspace) -> WorkspaceNode | None:
+        centre = local.points.mean(axis=0)
+        best, best_distance = None, float("inf")
+        for node in self.workspaces.values():
+            distance = float(np.linalg.norm(np.asarray(node.position) - centre))
+            same_surface = node.name == local.name and point_overlap(node.points, local.points) >= WORKSPACE_MERGE_OVERLAP
+            if (distance < WORKSPACE_MERGE_DISTANCE or same_surface) and distance < best_distance:
+                best, best_distance = node, distance
+        return best
+
+    def _merge_object(self, local: LocalObject, workspace_id: str | None, report: MergeReport) -> None:
+        match = self._matching_object(local)
+        if match is None:
+            match = ObjectNode(f"obj_{self._next_obj}", local.name, local.box, local.points, local.embedding)
+            self._next_obj += 1
+            self.objects[match.id] = match
+            report.new_objects.append(match.id)
+        else:
+            match.points = bound_points(np.concatenate([match.points, local.points]))
+            match.box, match.views = local.box, match.views + 1
+            if local.embedding is not None:
+                match.embedding = local.embedding if match.embedding is None else (match.embedding + local.embedding) / 2
+            report.matched_objects.append(match.id)
+        if workspace_id is not None and workspace_id != match.workspace_id:
+            self._move_object(match, workspace_id)
+
+    def _matching_object(self, local: LocalObject) -> ObjectNode | None:
+        centre = local.points.mean(axis=0)
+        best, best_score = None, 0.0
+        for node in self.objects.values():
+            if node.name != local.name:
+                continue
+            overlap = point_overlap(node.points, local.points)
+            distance = float(np.linalg.norm(np.asarray(node.position) - centre))
+            if overlap < OBJECT_MATCH_OVERLAP and distance > OBJECT_MATCH_DISTANCE:
+                continue
+            score = overlap + max(0.0, 1.0 - distance / OBJECT_MATCH_DISTANCE)
+            if node.embedding is not None and local.embedding is not None:
+                similarity = cosine(node.embedding, local.embedding)
+                if similarity < OBJECT_MATCH_COSINE:
+                    continue
+                score += similarity
+            if score > best_score:
+                best, best_score = node, score
+        return best
+
+    def _move_object(self, node: ObjectNode, workspace_id: str) -> None:
+        if node.workspace_id is not None:
+            self.workspaces[node.workspace_id].object_ids.remove(node.id)
+        node.workspace_id = workspace_id
+        self.workspaces[workspace_id].object_ids.append(node.id)
+
+    # ------------------------------------------------------------ views and export
+
+    def objects_in(self, workspace_id: str) -> list[ObjectNode]:
+        return [self.objects[i] for i in self.workspaces[workspace_id].object_ids]
+
+    def to_paper_dict(self) -> dict[str, list[str]]:
+        """The paper's dictionary: ``{"countertop(ws_0)": ["bread(obj_1)", ...]}``."""
+        return {ws.key: [o.key for o in self.objects_in(ws.id)] for ws in self.workspaces.values()}
+
+    def workspace_key(self, workspace_id: str) -> str:
+        return self.workspaces[workspace_id].key
+
+    def to_json(self) -> dict[str, Any]:
+        def position(node: ObjectNode | WorkspaceNode) -> list[float]:
+            return [round(v, 4) for v in node.position]
+
+        return {
+            "room": self.room,
+            "workspaces": [
+                {"id": w.id, "name": w.name, "position": position(w), "points": len(w.points), "views": w.views,
+                 "objects": list(w.object_ids)}
+                for w in self.workspaces.values()
+            ],
+            "objects": [
+                {"id": o.id, "name": o.name, "position": position(o), "points": len(o.points), "views": o.views,
+                 "workspace": o.workspace_id}
+                for o in self.objects.values()
+            ],
+        }
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json(), indent=2, sort_keys=True)
