@@ -85,6 +85,26 @@ class Scene:
     def types(self) -> list[str]:
         return sorted({obj.type for obj in self.objects})
 
+    def furniture_parent(self, obj: SceneObject) -> SceneObject | None:
+        """The furniture-level receptacle holding ``obj``: the largest stationary (non-pickupable)
+        receptacle among its parents and theirs, the floor only when nothing else holds it."""
+        seen: set[str] = set()
+        frontier = list(obj.parent_receptacles)
+        stationary: list[SceneObject] = []
+        while frontier:
+            parent_id = frontier.pop()
+            if parent_id in seen or parent_id not in self._by_id:
+                continue
+            seen.add(parent_id)
+            parent = self._by_id[parent_id]
+            if not parent.pickupable:
+                stationary.append(parent)
+            frontier.extend(parent.parent_receptacles)
+        if not stationary:
+            return None
+        off_floor = [p for p in stationary if p.type != "Floor"] or stationary
+        return max(off_floor, key=lambda p: (float(np.prod(p.aabb_size)), p.id))
+
 
 class SceneSet(Mapping[str, Scene]):
     """Scenes by name, in file order, remembering where they came from."""

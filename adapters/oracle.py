@@ -1,0 +1,130 @@
+"""Oracle perception: the simulator's instance masks standing in for real models.
+
+They return only what a real model would (a label, a box, a mask, a workspace *name*), never
+a simulator id, so instance association, merging and edges run on geometry exactly as with
+real models. Optional seeded noise (missed detections, wrong workspace names) supports
+robustness studies.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Sequence
+
+import numpy as np
+
+from hsgon_local.types import Detection, GroundTruth, Observation, Segment
+from hsgon_local.vocabulary import THOR_TO_COCO, natural_name
+
+# Wrong answers the noisy LVLM picks from: common household workspaces.
+DISTRACTOR_WORKSPACES = ("countertop", "dining table", "desk", "bed", "shelf", "floor", "sink", "dresser")
+
+
+def _ground_truth(observation: Observation, adapter: str) -> GroundTruth:
+    if observation.ground_truth is None:
+        raise ValueError(
+            f"the oracle {adapter} needs the simulator's ground-truth channel; this observation has none "
+            "(real frames need --perception models)"
+        )
+    return observation.ground_truth
+
+
+def _box_of(mask: np.ndarray) -> tuple[int, int, int, int]:
+    rows, cols = np.any(mask, axis=1), np.any(mask, axis=0)
+    y1, y2 = np.argmax(rows), len(rows) - np.argmax(rows[::-1])
+    x1, x2 = np.argmax(cols), len(cols) - np.argmax(cols[::-1])
+    return (int(x1), int(y1), int(x2), int(y2))
+
+
+def _instances(ground_truth: GroundTruth, min_pixels: int) -> list[tuple[int, np.ndarray]]:
+    """(instance index, mask) of every instance owning at least ``min_pixels`` pixels, by index."""
+    mask = ground_truth.instance_mask
+    indices, counts = np.unique(mask[mask >= 0], return_counts=True)
+    return [(int(i), mask == i) for i, n in zip(indices, counts, strict=True) if n >= min_pixels]
+
+
+class OracleDetector:
+    """Detections of the instances whose type is in the vocabulary (default: the COCO-80 mapped types)."""
+
+    name = "oracle"
+
+    def __init__(
+        self,
+        vocabulary: dict[str, str] | None = None,
+        min_pixels: int = 30,
+        miss_rate: float = 0.0,
+        seed: int = 0,
+    ) -> None:
+        if not 0.0 <= miss_rate <= 1.0:
+            raise ValueError(f"miss_rate must be in [0, 1], got {miss_rate}")
+        self.vocabulary = dict(THOR_TO_COCO if vocabulary is None else vocabulary)
+        self.min_pixels, self.miss_rate = min_pixels, miss_rate
+        self._rng = random.Random(seed)
+
+    def detect(self, observation: Observation) -> list[Detection]:
+        truth = _ground_truth(observation, "detector")
+        detections = []
+        for index, mask in _instances(truth, self.min_pixels):
+            label = self.vocabulary.get(truth.object_types[index])
+            if label is None or (self.miss_rate and self._rng.random() < self.miss_rate):
+                continue
+            detections.append(Detection(label=label, box=_box_of(mask), score=1.0, mask=mask))
+        return detections
+
+
+class OracleWorkspaceLVLM:
+    """Answers with the natural name of the object's furniture-level parent receptacle."""
+
+    name = "oracle"
+
+    def __init__(self, wrong_rate: float = 0.0, seed: int = 0) -> None:
+        if not 0.0 <= wrong_rate <= 1.0:
+            raise ValueError(f"wrong_rate must be in [0, 1], got {wrong_rate}")
+        self.wrong_rate = wrong_rate
+        self._rng = random.Random(seed)
+
+    def infer(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
+        truth = _ground_truth(observation, "LVLM")
+        answers: dict[int, str] = {}
+        for i, detection in enumerate(detections):
+            index = self._instance_under(truth, detection)
+            parent = truth.parent_types[index] if index is not None else None
+            if parent is None:
+                continue
+            answer = natural_name(parent)
+            if self.wrong_rate and self._rng.random() < self.wrong_rate:
+                answer = self._rng.choice([w for w in DISTRACTOR_WORKSPACES if w != answer])
+            answers[i] = answer
+        return answers
+
+    @staticmethod
+    def _instance_under(truth: GroundTruth, detection: Detection) -> int | None:
+        """The instance that owns most of the detection's mask (or box): how a box maps to an object."""
+        if detection.mask is not None:
+            values = truth.instance_mask[detection.mask]
+        else:
+            x1, y1, x2, y2 = detection.box
+            values = truth.instance_mask[y1:y2, x1:x2].ravel()
+        values = values[values >= 0]
+        if len(values) == 0:
+            return None
+        return int(np.bincount(values).argmax())
+
+
+class OracleSegmenter:
+    """One segment per visible instance whose natural type name is one of the asked-for names."""
+
+    name = "oracle"
+
+    def __init__(self, min_pixels: int = 30) -> None:
+        self.min_pixels = min_pixels
+
+    def segment(self, observation: Observation, names: Sequence[str]) -> list[Segment]:
+        truth = _ground_truth(observation, "segmenter")
+        wanted = set(names)
+        segments = []
+        for index, mask in _instances(truth, self.min_pixels):
+            name = natural_name(truth.object_types[index])
+            if name in wanted:
+                segments.append(Segment(name=name, box=_box_of(mask), mask=mask))
+        return segments

@@ -1,0 +1,114 @@
+"""The offline environment: a scene, the box renderer and the reachable grid, no simulator.
+
+It keeps the agent on the reachable grid, renders what the camera sees and adds a
+ground-truth channel (instance mask, types, furniture-level parents) that only oracle
+adapters and the evaluator read.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+
+from hsgon_local.planner import ReachableGrid, cut_path, path_length
+from hsgon_local.render import Frame, Renderer
+from hsgon_local.scenes import Scene, SceneSet
+from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
+
+
+class OfflineEnvironment:
+    """Environment over a SceneSet. Frames are cached by pose: rendering is pure, so a pose seen
+    again (the start scan of every episode in a scene) costs nothing the second time."""
+
+    def __init__(self, scenes: SceneSet, intrinsics: Intrinsics | None = None, cache_frames: int = 512) -> None:
+        self.scenes = scenes
+        self.intrinsics = intrinsics or Intrinsics()
+        self._cache_size = cache_frames
+        self._scene: Scene | None = None
+        self._pose: Pose | None = None
+        self._walked = 0.0
+        self.frames_rendered = 0
+
+    # -------------------------------------------------------------- the scene
+
+    def reset(self, scene: str, pose: Pose | None = None) -> Observation:
+        if self._scene is None or self._scene.name != scene:
+            self._load(self.scenes[scene])
+        start = pose or self.scene.agent_start
+        self._pose = self._on_grid(start)
+        self._walked = 0.0
+        return self.observe()
+
+    def _load(self, scene: Scene) -> None:
+        self._scene = scene
+        self.grid = ReachableGrid(scene.reachable, scene.grid_size)
+        self.renderer = Renderer(scene, self.intrinsics)
+        self._frames: OrderedDict[tuple[float, ...], Frame] = OrderedDict()
+        parents = [scene.furniture_parent(obj) for obj in scene.objects]
+        self._truth_ids = [obj.id for obj in scene.objects]
+        self._truth_types = [obj.type for obj in scene.objects]
+        self._truth_parents = [p.type if p is not None else None for p in parents]
+
+    def _on_grid(self, pose: Pose) -> Pose:
+        x, z = self.grid.nearest(pose.x, pose.z)
+        return Pose(x, pose.y, z, pose.yaw % 360.0, pose.horizon)
+
+    @property
+    def scene(self) -> Scene:
+        if self._scene is None:
+            raise RuntimeError("call reset(scene) first")
+        return self._scene
+
+    @property
+    def pose(self) -> Pose:
+        if self._pose is None:
+            raise RuntimeError("call reset(scene) first")
+        return self._pose
+
+    @property
+    def distance_walked(self) -> float:
+        return self._walked
+
+    # -------------------------------------------------------------- sensing and moving
+
+    def observe(self) -> Observation:
+        frame = self._frame(self.pose)
+        truth = GroundTruth(frame.instance, self._truth_ids, self._truth_types, self._truth_parents)
+        return Observation(frame.rgb, frame.depth, self.pose, self.intrinsics, truth)
+
+    def _frame(self, pose: Pose) -> Frame:
+        key = (round(pose.x, 3), round(pose.z, 3), round(pose.yaw, 3), round(pose.horizon, 3), round(pose.y, 3))
+        frame = self._frames.get(key)
+        if frame is None:
+            frame = self.renderer.render(pose)
+            self.frames_rendered += 1
+            self._frames[key] = frame
+            if len(self._frames) > self._cache_size:
+                self._frames.popitem(last=False)
+        else:
+            self._frames.move_to_end(key)
+        return frame
+
+    def rotate(self, degrees: float) -> Observation:
+        self._pose = self.pose.with_yaw(self.pose.yaw + degrees)
+        return self.observe()
+
+    def look_at(self, x: float, z: float) -> Observation:
+        """Turn in place to face a world point (yaw rounded to a whole degree)."""
+        if math.hypot(x - self.pose.x, z - self.pose.z) > 1e-6:
+            yaw = round(math.degrees(math.atan2(x - self.pose.x, z - self.pose.z))) % 360
+            self._pose = self.pose.with_yaw(float(yaw))
+        return self.observe()
+
+    def follow_path(self, path: Sequence[tuple[float, float]], max_metres: float | None = None) -> float:
+        """Walk along a grid path (cut after ``max_metres``); returns the metres walked now."""
+        if not path:
+            return 0.0
+        if max_metres is not None:
+            path = cut_path(path, max_metres)
+        walked = path_length([self.pose.xz, *path[1:]]) if len(path) > 1 else 0.0
+        end = path[-1]
+        self._pose = self._on_grid(self.pose.moved_to(end[0], end[1]))
+        self._walked += walked
+        return walked

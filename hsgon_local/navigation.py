@@ -1,0 +1,208 @@
+"""The HSG-ON agent: observations in, actions out (habitat-style ``reset`` / ``act``).
+
+Each call to ``act`` folds the observation into the global hierarchical scene graph; while a
+360° scan is under way the answer is the next rotation, after it a ``NavigateTo`` the
+workspace the ranker likes best (or, with none left, towards the least-observed reachable
+area). The agent sees only what a robot would: frames, its pose, and the free-space map it
+plans on. It never reads the observation's ground-truth channel; its perception adapters
+may (the oracle ones do, as stand-ins for real models).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Hashable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hsgon_local.graph import HierarchicalSceneGraph, LocalSceneGraph, build_local_graph
+from hsgon_local.interfaces import Detector, Ranker, Segmenter, WorkspaceLVLM, usage_of
+from hsgon_local.planner import ReachableGrid
+from hsgon_local.timing import Timer
+from hsgon_local.types import Observation, Ranking
+
+
+@dataclass(frozen=True)
+class Rotate:
+    degrees: float
+
+
+@dataclass(frozen=True)
+class NavigateTo:
+    point: tuple[float, float]  # the approach point on the reachable grid
+    look_at: tuple[float, float]  # what to face on arrival
+    kind: str  # "workspace", "object" (non-hierarchical baseline) or "explore"
+    node_id: str | None = None
+    ranking: Ranking | None = None
+
+
+Action = Rotate | NavigateTo
+
+
+@dataclass
+class Perception:
+    """The three perception roles; any adapter satisfying the Protocols fits."""
+
+    detector: Detector
+    lvlm: WorkspaceLVLM
+    segmenter: Segmenter
+
+
+@dataclass
+class AgentConfig:
+    scan_step_deg: float = 30.0  # the 360° scan's yaw increment (the paper's value was lost)
+    depth_range: float | None = None  # the effective depth range: farther pixels are not perceived
+    arrive_tolerance: float = 0.3  # metres: closer than this to the approach point counts as arrived
+
+    def __post_init__(self) -> None:
+        if self.scan_step_deg <= 0 or 360.0 % self.scan_step_deg > 1e-9:
+            raise ValueError(f"scan_step_deg must divide 360, got {self.scan_step_deg}")
+
+    @property
+    def scan_views(self) -> int:
+        return round(360.0 / self.scan_step_deg)
+
+
+@dataclass
+class _CachedFrame:
+    local: LocalSceneGraph
+    counters: dict[str, dict[str, float]]
+
+
+@dataclass
+class PerceptionCache:
+    """Local graphs by camera pose, for deterministic perception only (oracle without noise).
+
+    A hit replays the query counters of the original computation, so results count the same
+    queries with or without the cache; only wall time changes.
+    """
+
+    frames: dict[Hashable, _CachedFrame] = field(default_factory=dict)
+    hits: int = 0
+
+
+class HSGONAgent:
+    def __init__(
+        self,
+        perception: Perception,
+        ranker: Ranker,
+        config: AgentConfig | None = None,
+        timer: Timer | None = None,
+        cache: PerceptionCache | None = None,
+    ) -> None:
+        self.perception, self.ranker = perception, ranker
+        self.config = config or AgentConfig()
+        self.timer = timer or Timer()
+        self.cache = cache
+        self.target = ""
+
+    def reset(self, target: str, grid: ReachableGrid, seed: int = 0) -> None:
+        if not target.strip():
+            raise ValueError("the target name is empty")
+        self.target, self.grid = target, grid
+        self.graph = HierarchicalSceneGraph()
+        self.visited: set[str] = set()
+        self.scan_positions: list[tuple[float, float]] = []
+        self._views_left = self.config.scan_views
+        self._goal: NavigateTo | None = None
+        reset = getattr(self.ranker, "reset", None)
+        if callable(reset):
+            reset(seed)
+
+    def act(self, observation: Observation) -> Action:
+        if self._goal is not None:
+            self._arrive(observation)
+        self.integrate(observation)
+        self._views_left -= 1
+        if self._views_left > 0:
+            return Rotate(self.config.scan_step_deg)
+        self._views_left = self.config.scan_views  # the next act() after a move starts a new scan
+        self._goal = self.decide(observation)
+        return self._goal
+
+    def _arrive(self, observation: Observation) -> None:
+        goal = self._goal
+        assert goal is not None
+        reached = math.dist(observation.pose.xz, goal.point) <= self.config.arrive_tolerance
+        if reached and goal.node_id is not None:
+            self.visited.add(goal.node_id)
+        self._goal = None
+
+    # -------------------------------------------------------------- perception
+
+    def integrate(self, observation: Observation) -> None:
+        """One frame into the global graph (detect, name workspaces, segment, build, merge)."""
+        pose = observation.pose
+        if not self.scan_positions or self.scan_positions[-1] != pose.xz:
+            self.scan_positions.append(pose.xz)
+        key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.config.depth_range)
+        cached = self.cache.frames.get(key) if self.cache is not None else None
+        if cached is not None:
+            self.cache.hits += 1  # type: ignore[union-attr]
+            self._replay_counters(cached.counters)
+            local = cached.local
+        else:
+            local, counters = self._perceive(observation)
+            if self.cache is not None:
+                self.cache.frames[key] = _CachedFrame(local, counters)
+        with self.timer.span("graph", "hsg"):
+            self.graph.merge(local)
+
+    def _perceive(self, observation: Observation) -> tuple[LocalSceneGraph, dict[str, dict[str, float]]]:
+        counters: dict[str, dict[str, float]] = {}
+        detector, lvlm, segmenter = self.perception.detector, self.perception.lvlm, self.perception.segmenter
+        with self.timer.span("detect", detector.name) as span:
+            detections = detector.detect(observation)
+            span.add(frames=1, detections=len(detections), **usage_of(detector))
+        counters["detect"] = dict(span.counters)
+        names: dict[int, str] = {}
+        if detections:
+            with self.timer.span("lvlm", lvlm.name) as span:
+                names = lvlm.infer(observation, detections)
+                span.add(objects=len(detections), **usage_of(lvlm))
+            counters["lvlm"] = dict(span.counters)
+        segments = []
+        if names:
+            with self.timer.span("segment", segmenter.name) as span:
+                segments = segmenter.segment(observation, sorted(set(names.values())))
+                span.add(queries=len(set(names.values())), segments=len(segments), **usage_of(segmenter))
+            counters["segment"] = dict(span.counters)
+        with self.timer.span("graph", "hsg"):
+            local = build_local_graph(observation, detections, names, segments, self.config.depth_range)
+        return local, counters
+
+    def _replay_counters(self, counters: dict[str, dict[str, float]]) -> None:
+        for stage, values in counters.items():
+            adapter = getattr(self.perception, {"detect": "detector", "lvlm": "lvlm", "segment": "segmenter"}[stage]).name
+            with self.timer.span(stage, adapter) as span:
+                span.add(cache_replays=1, **values)
+
+    # -------------------------------------------------------------- decisions
+
+    def decide(self, observation: Observation) -> NavigateTo:
+        """The next place to go: the best unvisited candidate, else an exploration move."""
+        set_pose = getattr(self.ranker, "set_agent_pose", None)
+        if callable(set_pose):
+            set_pose(observation.pose)
+        while True:
+            with self.timer.span("rank", self.ranker.name) as span:
+                ranking = self.ranker.rank(self.target, self.graph, self.visited)
+                span.add(decisions=1, **usage_of(self.ranker))
+            best = ranking.best
+            if best is None:
+                return self._explore(observation)
+            point = self.grid.nearest(best.position[0], best.position[2])
+            if math.dist(point, observation.pose.xz) > self.config.arrive_tolerance:
+                kind = "object" if best.node_id.startswith("obj_") else "workspace"
+                look_at = (best.position[0], best.position[2])
+                return NavigateTo(point, look_at, kind, best.node_id, ranking)
+            # Its approach point is where we stand and we have just scanned here: it is visited.
+            self.visited.add(best.node_id)
+
+    def _explore(self, observation: Observation) -> NavigateTo:
+        """Towards the least-observed reachable area: the grid point farthest from every scan position."""
+        scans = np.asarray(self.scan_positions)
+        gaps = np.min(np.linalg.norm(self.grid.points[:, None, :] - scans[None, :, :], axis=2), axis=1)
+        point = tuple(self.grid.points[int(np.argmax(gaps))])
+        return NavigateTo(point, point, "explore")  # type: ignore[arg-type]

@@ -1,0 +1,161 @@
+"""Choosing where to go next: HSG-ON's semantic score, its ablation and two sanity baselines.
+
+* ``SemanticRanker`` (paper 4.2.1, DESIGN.md section 4): S_i = w_ws * s(workspace_i)
+  + w_obj * mean_k s(object_k), s = cosine(name embedding, target embedding); S_i = w_ws * s(ws_i)
+  for an empty workspace.
+* ``NonHierarchicalRanker`` (the paper's ablation): the score of object j is the mean
+  similarity of the objects within 0.7 m of it (itself included); candidates are objects.
+* ``RandomRanker`` (seeded) and ``NearestRanker``: what any method must beat.
+* ``FallbackRanker``: runs a model-backed ranker and, when it raises ``RankerError``, the
+  semantic ranker instead, recording why.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Sequence
+
+import numpy as np
+
+from hsgon_local.graph import HierarchicalSceneGraph
+from hsgon_local.interfaces import Ranker, RankerError, TextEncoder
+from hsgon_local.types import Candidate, Pose, Ranking
+
+
+class SimilarityTable:
+    """Cosine similarity of names to a target, one encoder call per batch of unseen names."""
+
+    def __init__(self, encoder: TextEncoder) -> None:
+        self.encoder = encoder
+
+    def to_target(self, target: str, names: Sequence[str]) -> dict[str, float]:
+        unique = sorted(set(names))
+        if not unique:
+            return {}
+        vectors = self.encoder.encode([target, *unique])
+        return {name: float(np.dot(vectors[0], vectors[i + 1])) for i, name in enumerate(unique)}
+
+
+def _sorted(candidates: list[Candidate]) -> list[Candidate]:
+    # Highest score first; ties broken by id so the order never depends on dict order or luck.
+    return sorted(candidates, key=lambda c: (-c.score, _id_order(c.node_id)))
+
+
+def _id_order(node_id: str) -> tuple[str, int]:
+    prefix, _, number = node_id.rpartition("_")
+    return (prefix, int(number) if number.isdigit() else 0)
+
+
+class SemanticRanker:
+    name = "semantic"
+
+    def __init__(self, encoder: TextEncoder, workspace_weight: float = 1.0, object_weight: float = 1.0) -> None:
+        self.similarity = SimilarityTable(encoder)
+        self.workspace_weight, self.object_weight = workspace_weight, object_weight
+
+    def workspace_score(self, workspace_similarity: float, object_similarities: Sequence[float]) -> float:
+        score = self.workspace_weight * workspace_similarity
+        if object_similarities:
+            score += self.object_weight * float(np.mean(object_similarities))
+        return score
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        open_workspaces = [w for w in graph.workspaces.values() if w.id not in visited]
+        names = [w.name for w in open_workspaces] + [o.name for w in open_workspaces for o in graph.objects_in(w.id)]
+        sims = self.similarity.to_target(target, names)
+        candidates = [
+            Candidate(w.id, w.name, self.workspace_score(sims[w.name], [sims[o.name] for o in graph.objects_in(w.id)]),
+                      w.position)
+            for w in open_workspaces
+        ]
+        return Ranking(_sorted(candidates), ranker=self.name)
+
+
+class NonHierarchicalRanker:
+    name = "nonhier"
+
+    def __init__(self, encoder: TextEncoder, radius: float = 0.7) -> None:
+        self.similarity = SimilarityTable(encoder)
+        self.radius = radius
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        objects = list(graph.objects.values())
+        if not objects:
+            return Ranking([], ranker=self.name)
+        sims = self.similarity.to_target(target, [o.name for o in objects])
+        positions = np.array([o.position for o in objects])
+        values = np.array([sims[o.name] for o in objects])
+        candidates = []
+        for j, obj in enumerate(objects):
+            if obj.id in visited:
+                continue
+            near = np.linalg.norm(positions - positions[j], axis=1) <= self.radius
+            candidates.append(Candidate(obj.id, obj.name, float(values[near].mean()), obj.position))
+        return Ranking(_sorted(candidates), ranker=self.name)
+
+
+class RandomRanker:
+    """A random order of the unvisited workspaces, from a seed the agent resets per episode."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0) -> None:
+        self.reset(seed)
+
+    def reset(self, seed: int) -> None:
+        self._rng = random.Random(seed)
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        open_workspaces = [w for w in graph.workspaces.values() if w.id not in visited]
+        order = list(range(len(open_workspaces)))
+        self._rng.shuffle(order)
+        candidates = [
+            Candidate(open_workspaces[i].id, open_workspaces[i].name, 1.0 / (rank + 1), open_workspaces[i].position)
+            for rank, i in enumerate(order)
+        ]
+        return Ranking(candidates, ranker=self.name)
+
+
+class NearestRanker:
+    """The unvisited workspace nearest to the agent (straight line on the floor)."""
+
+    name = "nearest"
+
+    def __init__(self) -> None:
+        self._pose: Pose | None = None
+
+    def set_agent_pose(self, pose: Pose) -> None:
+        self._pose = pose
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        x, z = self._pose.xz if self._pose else (0.0, 0.0)
+        candidates = [
+            Candidate(w.id, w.name, -math.hypot(w.position[0] - x, w.position[2] - z), w.position)
+            for w in graph.workspaces.values()
+            if w.id not in visited
+        ]
+        return Ranking(_sorted(candidates), ranker=self.name)
+
+
+class FallbackRanker:
+    """A model-backed ranker with the semantic ranker behind it for when the model fails."""
+
+    def __init__(self, primary: Ranker, fallback: Ranker) -> None:
+        self.primary, self.fallback = primary, fallback
+        self.name = primary.name
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        if not any(w not in visited for w in graph.workspaces):
+            return Ranking([], ranker=self.name)  # nothing to ask the model about
+        try:
+            ranking = self.primary.rank(target, graph, visited)
+        except RankerError as exc:
+            ranking = self.fallback.rank(target, graph, visited)
+            ranking.fallback = f"{self.primary.name} failed ({exc}); used {self.fallback.name}"
+        return ranking
+
+    def __getattr__(self, attribute: str):  # pop_usage, reset, ... reach the model ranker
+        if attribute in ("primary", "fallback"):
+            raise AttributeError(attribute)
+        return getattr(self.primary, attribute)
