@@ -37,16 +37,22 @@ def bound_points(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
     return points[index]
 
 
-def voxel_keys(points: np.ndarray, voxel: float = VOXEL) -> set[tuple[int, int, int]]:
-    return set(map(tuple, np.floor(points / voxel).astype(np.int64).tolist()))
+def voxel_keys(points: np.ndarray, voxel: float = VOXEL) -> np.ndarray:
+    """Sorted unique int64 codes of the voxels the points occupy (21 bits per axis: +-52 km at 5 cm)."""
+    cells = np.floor(np.asarray(points) / voxel).astype(np.int64) + (1 << 20)
+    return np.unique((cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2])
+
+
+def voxel_overlap(keys_a: np.ndarray, keys_b: np.ndarray) -> float:
+    """Share of the smaller voxel set that the other also occupies (0..1)."""
+    if len(keys_a) == 0 or len(keys_b) == 0:
+        return 0.0
+    return len(np.intersect1d(keys_a, keys_b, assume_unique=True)) / min(len(keys_a), len(keys_b))
 
 
 def point_overlap(a: np.ndarray, b: np.ndarray, voxel: float = VOXEL) -> float:
     """Share of the smaller cloud's voxels that the other cloud also occupies (0..1)."""
-    keys_a, keys_b = voxel_keys(a, voxel), voxel_keys(b, voxel)
-    if not keys_a or not keys_b:
-        return 0.0
-    return len(keys_a & keys_b) / min(len(keys_a), len(keys_b))
+    return voxel_overlap(voxel_keys(a, voxel), voxel_keys(b, voxel))
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
@@ -54,6 +60,16 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------- nodes
+
+def _cached_geometry(node: ObjectNode | WorkspaceNode) -> tuple[tuple[float, float, float], np.ndarray]:
+    """Position and voxel codes of a node, recomputed only when its points array is replaced."""
+    cached = node.__dict__.get("_geometry")
+    if cached is None or cached[0] is not node.points:
+        position = tuple(float(v) for v in node.points.mean(axis=0))
+        cached = (node.points, position, voxel_keys(node.points))
+        node.__dict__["_geometry"] = cached
+    return cached[1], cached[2]
+
 
 
 @dataclass
@@ -68,7 +84,11 @@ class ObjectNode:
 
     @property
     def position(self) -> tuple[float, float, float]:
-        return tuple(float(v) for v in self.points.mean(axis=0))  # type: ignore[return-value]
+        return _cached_geometry(self)[0]
+
+    @property
+    def voxels(self) -> np.ndarray:
+        return _cached_geometry(self)[1]
 
     @property
     def key(self) -> str:
@@ -87,7 +107,11 @@ class WorkspaceNode:
 
     @property
     def position(self) -> tuple[float, float, float]:
-        return tuple(float(v) for v in self.points.mean(axis=0))  # type: ignore[return-value]
+        return _cached_geometry(self)[0]
+
+    @property
+    def voxels(self) -> np.ndarray:
+        return _cached_geometry(self)[1]
 
     @property
     def key(self) -> str:
@@ -215,11 +239,11 @@ class HierarchicalSceneGraph:
         return match.id
 
     def _matching_workspace(self, local: LocalWorkspace) -> WorkspaceNode | None:
-        centre = local.points.mean(axis=0)
+        centre, keys = local.points.mean(axis=0), voxel_keys(local.points)
         best, best_distance = None, float("inf")
         for node in self.workspaces.values():
             distance = float(np.linalg.norm(np.asarray(node.position) - centre))
-            same_surface = node.name == local.name and point_overlap(node.points, local.points) >= WORKSPACE_MERGE_OVERLAP
+            same_surface = node.name == local.name and voxel_overlap(node.voxels, keys) >= WORKSPACE_MERGE_OVERLAP
             if (distance < WORKSPACE_MERGE_DISTANCE or same_surface) and distance < best_distance:
                 best, best_distance = node, distance
         return best
@@ -241,12 +265,12 @@ class HierarchicalSceneGraph:
             self._move_object(match, workspace_id)
 
     def _matching_object(self, local: LocalObject) -> ObjectNode | None:
-        centre = local.points.mean(axis=0)
+        centre, keys = local.points.mean(axis=0), voxel_keys(local.points)
         best, best_score = None, 0.0
         for node in self.objects.values():
             if node.name != local.name:
                 continue
-            overlap = point_overlap(node.points, local.points)
+            overlap = voxel_overlap(node.voxels, keys)
             distance = float(np.linalg.norm(np.asarray(node.position) - centre))
             if overlap < OBJECT_MATCH_OVERLAP and distance > OBJECT_MATCH_DISTANCE:
                 continue

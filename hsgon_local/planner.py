@@ -54,7 +54,8 @@ class ReachableGrid:
     def nearest(self, x: float, z: float) -> tuple[float, float]:
         """The reachable grid point nearest (straight line) to a world point; ties go to the first in (x, z) order."""
         distances = np.hypot(self.points[:, 0] - x, self.points[:, 1] - z)
-        return tuple(self.points[int(np.argmin(distances))])  # type: ignore[return-value]
+        x_near, z_near = self.points[int(np.argmin(distances))]
+        return (float(x_near), float(z_near))
 
     def _snap(self, point: tuple[float, float], what: str) -> Cell:
         cell = self.cell_of(*point)
