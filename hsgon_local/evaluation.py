@@ -10,6 +10,7 @@ after 1.2 m and the effective depth range is 1.2 m. Unconstrained: no movement l
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,6 +25,7 @@ from hsgon_local.vocabulary import natural_name
 
 SUCCESS_DISTANCE = 1.2
 MAX_STEPS = 5
+SCAN_HORIZON = 30.0  # camera pitch while scanning: 30° down sees counter and table tops from 0.5 m on
 
 
 @dataclass(frozen=True)
@@ -57,8 +59,9 @@ def target_positions(scene: Scene, target: str) -> np.ndarray:
     """(N, 2) x, z of every instance of the target type; a clear error when there is none."""
     instances = scene.objects_of_type(target)
     if not instances:
-        close = [t for t in scene.types if t.lower() == target.lower().replace(" ", "")]
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        folded = {t.lower(): t for t in scene.types}
+        close = difflib.get_close_matches(target.lower().replace(" ", ""), list(folded), n=1)
+        hint = f" (did you mean {folded[close[0]]!r}?)" if close else ""
         raise EpisodeError(
             f"target {target!r} is not in scene {scene.name}{hint}; its object types are: {', '.join(scene.types)}"
         )
@@ -134,11 +137,13 @@ def run_episode(
     spec: EpisodeSpec,
     setting: Setting,
     max_steps: int = MAX_STEPS,
+    scan_horizon: float = SCAN_HORIZON,
 ) -> EpisodeResult:
     """One episode; the agent's timer is reset first so the result holds this episode's time only."""
     scene = env.scenes[spec.scene]
     targets = target_positions(scene, spec.target)
-    observation = env.reset(spec.scene, spec.start)
+    start_pose = spec.start or scene.agent_start
+    observation = env.reset(spec.scene, Pose(start_pose.x, start_pose.y, start_pose.z, start_pose.yaw, scan_horizon))
     start = env.pose.xz
     if distance_to_target(*start, targets) <= SUCCESS_DISTANCE:
         raise EpisodeError(f"the start {start} is already within {SUCCESS_DISTANCE} m of a {spec.target}")

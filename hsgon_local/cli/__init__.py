@@ -37,7 +37,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except (UserError, ValueError, FileNotFoundError, LookupError, ImportError) as exc:
-        # ValueError covers SceneError and the adapters' input errors: one line, no traceback.
+    except user_errors() as exc:
         print(f"hsgon: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean bad input (a file, a name, a missing model or package): one line, no traceback.
+    Anything else is a bug and keeps its traceback."""
+    from hsgon_local.evaluation import EpisodeError
+    from hsgon_local.planner import UnreachableGoalError
+    from hsgon_local.scenes import SceneError
+
+    return (UserError, SceneError, EpisodeError, UnreachableGoalError, LookupError, FileNotFoundError, ImportError)

@@ -1,9 +1,188 @@
-"""Placeholder: filled in by its issue."""
+"""``hsgon models list|verify|path``: what model files are known, present, intact, and where.
+
+Exit codes: 0 done; 1 ``verify`` found a present file whose checksum is wrong; 2 bad input
+(unknown model name, malformed registry, ``path`` of a model that is not present).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from hsgon_local.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, UserError
+from hsgon_local.registry import (
+    ROLES,
+    ModelChecksumError,
+    ModelEntry,
+    ModelNotFoundError,
+    Registry,
+    RegistryError,
+    load_registry,
+)
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # noqa: ARG001
-    return None
+def register(subparsers: argparse._SubParsersAction) -> None:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", help="machine-readable output")
+    common.add_argument(
+        "--registry", metavar="PATH", help="model registry JSON (default: $HSGON_MODEL_REGISTRY, else the built-in)"
+    )
+
+    parser = subparsers.add_parser(
+        "models",
+        help="list, verify and locate model files",
+        description="The model registry: which model files the backends know, where each is, and checksums.",
+    )
+    sub = parser.add_subparsers(dest="models_command", metavar="ACTION", required=True)
+
+    listing = sub.add_parser("list", parents=[common], help="every known model, present or not, and where")
+    listing.add_argument("--role", choices=ROLES, help="only models of this role")
+    listing.set_defaults(handler=cmd_list)
+
+    check = sub.add_parser(
+        "verify", parents=[common], help="check sha256 of present files (exit 1 on a mismatch), list missing ones"
+    )
+    check.add_argument("names", nargs="*", metavar="NAME", help="models to check (default: all)")
+    check.set_defaults(handler=cmd_verify)
+
+    path = sub.add_parser("path", parents=[common], help="print a model's file path (a chunked package is assembled first)")
+    path.add_argument("name", metavar="NAME")
+    path.add_argument("--verify", action="store_true", help="also check its sha256 (exit 1 on a mismatch)")
+    path.set_defaults(handler=cmd_path)
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+def _registry(args: argparse.Namespace) -> Registry:
+    try:
+        return load_registry(args.registry)
+    except RegistryError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _size(n: int | None) -> str:
+    if n is None:
+        return "?"
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} B"
+
+
+def _table(rows: Sequence[Sequence[str]], header: Sequence[str]) -> str:
+    widths = [max(len(str(row[i])) for row in [header, *rows]) for i in range(len(header))]
+    lines = []
+    for row in [header, *rows]:
+        cells = [str(cell).ljust(width) for cell, width in zip(row, widths, strict=True)]
+        lines.append("  ".join(cells).rstrip())
+    return "\n".join(lines)
+
+
+def _print_json(data: Any) -> None:
+    json.dump(data, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+
+
+def _state(entry: ModelEntry) -> dict[str, Any]:
+    """Presence of a model without hashing or writing anything."""
+    location = entry.locate()
+    if location is not None:
+        return {"status": "present", "path": str(location.path), "via": location.via}
+    if entry.assemblable() is not None:
+        return {"status": "assemblable", "path": None, "via": None}
+    return {"status": "missing", "path": None, "via": None}
+
+
+# --------------------------------------------------------------------------------------------- commands
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    registry = _registry(args)
+    entries = registry.by_role(args.role) if args.role else list(registry)
+    states = [(entry, _state(entry)) for entry in entries]
+    if args.json:
+        _print_json(
+            {
+                "registry": registry.origin,
+                "profiles": {name: {r: list(n) for r, n in roles.items()} for name, roles in registry.profiles.items()},
+                "models": [{**entry.to_dict(), **state, "how_to_get": entry.how_to_get()} for entry, state in states],
+            }
+        )
+        return EXIT_OK
+    rows = []
+    for entry, state in states:
+        if state["status"] == "present":
+            where = f"{state['path']}  [{state['via']}]"
+        elif state["status"] == "assemblable":
+            where = f"run: hsgon models path {entry.name}"
+        else:
+            where = "get: " + " | ".join(source.summary() for source in entry.sources)
+        rows.append((entry.name, entry.role, entry.format, _size(entry.size_bytes), state["status"], where))
+    print(f"registry: {registry.origin}")
+    print(_table(rows, ("NAME", "ROLE", "FORMAT", "SIZE", "STATUS", "WHERE")))
+    present = sum(1 for _, state in states if state["status"] == "present")
+    print(f"{present} of {len(states)} present; `hsgon models list --json` gives how to get each one")
+    return EXIT_OK
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    registry = _registry(args)
+    results = registry.verify(args.names or None)
+    mismatched = [r for r in results if r.status == "mismatch"]
+    missing = [r for r in results if r.status == "missing"]
+    if args.json:
+        _print_json(
+            {
+                "registry": registry.origin,
+                "ok": not mismatched,
+                "results": [r.to_dict() for r in results],
+                "mismatched": [r.name for r in mismatched],
+                "missing": [r.name for r in missing],
+            }
+        )
+        return EXIT_FAILED if mismatched else EXIT_OK
+    rows = []
+    for r in results:
+        if r.status == "missing":
+            continue
+        detail = {"ok": "sha256 ok", "unknown": "no sha256 in the registry", "mismatch": "CHECKSUM MISMATCH"}
+        rows.append((r.name, r.role, r.status, detail[r.status], str(r.path)))
+    if rows:
+        print(_table(rows, ("NAME", "ROLE", "STATUS", "CHECK", "PATH")))
+    for r in mismatched:
+        print(f"error: {r.message}", file=sys.stderr)
+    if missing:
+        print(f"missing ({len(missing)}): {', '.join(r.name for r in missing)}")
+        if args.names:
+            for r in missing:
+                print(f"  {r.message}")
+    checked = len(results) - len(missing)
+    print(f"{checked} present, {len(mismatched)} mismatched, {len(missing)} missing")
+    return EXIT_FAILED if mismatched else EXIT_OK
+
+
+def cmd_path(args: argparse.Namespace) -> int:
+    registry = _registry(args)
+    entry = registry.get(args.name)
+    try:
+        path = entry.resolve(verify=args.verify)
+    except ModelNotFoundError as exc:
+        if not args.json:
+            raise
+        _print_json({"name": entry.name, "role": entry.role, "path": None, "error": str(exc)})
+        return EXIT_BAD_INPUT
+    except ModelChecksumError as exc:
+        if args.json:
+            _print_json({"name": entry.name, "role": entry.role, "path": str(exc.path), "error": str(exc)})
+        else:
+            print(f"hsgon: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    if args.json:
+        _print_json({"name": entry.name, "role": entry.role, "format": entry.format, "path": str(path)})
+    else:
+        print(path)
+    return EXIT_OK

@@ -38,6 +38,7 @@ class OfflineEnvironment:
         start = pose or self.scene.agent_start
         self._pose = self._on_grid(start)
         self._walked = 0.0
+        self.trajectory: list[tuple[float, float]] = [self._pose.xz]
         return self.observe()
 
     def _load(self, scene: Scene) -> None:
@@ -111,4 +112,5 @@ class OfflineEnvironment:
         end = path[-1]
         self._pose = self._on_grid(self.pose.moved_to(end[0], end[1]))
         self._walked += walked
+        self.trajectory.extend(tuple(p) for p in path[1:])
         return walked
