@@ -47,6 +47,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
     Anything else is a bug and keeps its traceback."""
     from hsgon_local.evaluation import EpisodeError
     from hsgon_local.planner import UnreachableGoalError
+    from hsgon_local.registry import ModelError
     from hsgon_local.scenes import SceneError
 
-    return (UserError, SceneError, EpisodeError, UnreachableGoalError, LookupError, FileNotFoundError, ImportError)
+    return (UserError, SceneError, EpisodeError, UnreachableGoalError, ModelError, LookupError, FileNotFoundError,
+            ImportError)
