@@ -28,7 +28,8 @@ class ReachableGrid:
         if len(points) == 0:
             raise ValueError("the reachable grid is empty")
         self.grid_size = grid_size
-        self.points = np.asarray(points, dtype=float)
+        points = np.asarray(points, dtype=float)
+        self.points = points[np.lexsort((points[:, 1], points[:, 0]))]  # (x, z) order: nearest() ties are stable
         self.cells: list[Cell] = [self.cell_of(x, z) for x, z in self.points]
         self._cell_set = set(self.cells)
         self._neighbours = {cell: self._cell_neighbours(cell) for cell in self.cells}

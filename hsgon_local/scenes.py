@@ -87,8 +87,14 @@ class Scene:
 
     def furniture_parent(self, obj: SceneObject) -> SceneObject | None:
         """The furniture-level receptacle holding ``obj``: the largest stationary (non-pickupable)
-        receptacle among its parents and theirs, the floor only when nothing else holds it."""
-        seen: set[str] = set()
+        receptacle among its parents and theirs; the floor only when nothing else holds it.
+
+        The data has parent loops (a CounterTop "inside" the Plate on it) and a Floor with parents,
+        so the walk never returns the object itself and never climbs above the floor. A moveable
+        appliance standing on furniture (a mug on a coffee machine on a counter) yields to the
+        furniture under it: the counter is where a person would say the mug is.
+        """
+        seen: set[str] = {obj.id}
         frontier = list(obj.parent_receptacles)
         stationary: list[SceneObject] = []
         while frontier:
@@ -99,11 +105,21 @@ class Scene:
             parent = self._by_id[parent_id]
             if not parent.pickupable:
                 stationary.append(parent)
-            frontier.extend(parent.parent_receptacles)
+            if parent.type != "Floor":
+                frontier.extend(parent.parent_receptacles)
         if not stationary:
             return None
         off_floor = [p for p in stationary if p.type != "Floor"] or stationary
+        fixed = [p for p in off_floor if not p.moveable]
+        off_floor = [p for p in off_floor if not (p.moveable and any(_over(p, f) for f in fixed))]
         return max(off_floor, key=lambda p: (float(np.prod(p.aabb_size)), p.id))
+
+
+def _over(upper: SceneObject, lower: SceneObject) -> bool:
+    """Whether ``upper``'s x-z centre lies within ``lower``'s footprint."""
+    lo, hi = lower.aabb_min, lower.aabb_max
+    x, _, z = upper.aabb_center
+    return bool(lo[0] <= x <= hi[0] and lo[2] <= z <= hi[2])
 
 
 class SceneSet(Mapping[str, Scene]):
@@ -158,6 +174,8 @@ def _read_json(path: Path) -> Any:
             return json.load(handle)
     except (OSError, EOFError) as exc:
         raise SceneError(f"{path}: can't read the file ({exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"{path}: not a UTF-8 JSON file (gzip it and name it .json.gz, or save as UTF-8 JSON)") from exc
     except json.JSONDecodeError as exc:
         raise SceneError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from exc
 
@@ -317,11 +335,16 @@ def _parse_reachable(raw: Mapping[str, Any], where: _Where) -> tuple[np.ndarray,
     reachable = np.asarray(array, dtype=float)
     flags = raw.get("reachable_src")
     if isinstance(flags, list) and len(flags) == len(reachable):
-        suspect = np.array([int(f) & SUSPECT_REACHABLE_BIT != 0 for f in flags])
+        for k, flag in enumerate(flags):
+            if isinstance(flag, bool) or not isinstance(flag, int):
+                raise where.error(f"reachable_src[{k}]", f"expected an integer bitmask, got {flag!r}")
+        suspect = np.array([f & SUSPECT_REACHABLE_BIT != 0 for f in flags])
         if suspect.any():
             notes.append(f"dropped {int(suspect.sum())} reachable point(s) marked suspect")
             reachable = reachable[~suspect]
-    grid = float(raw.get("grid_size", 0.25))
+    grid = where.number(raw.get("grid_size", 0.25), "grid_size")
+    if grid <= 0:
+        raise where.error("grid_size", f"must be positive, got {grid}")
     reachable = np.unique(np.round(reachable / grid) * grid, axis=0)
     component = largest_component(reachable, grid)
     if len(component) < len(reachable):

@@ -45,10 +45,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 def user_errors() -> tuple[type[BaseException], ...]:
     """Errors that mean bad input (a file, a name, a missing model or package): one line, no traceback.
     Anything else is a bug and keeps its traceback."""
+    from hsgon_local.benchmark import ResultsFileError
+    from hsgon_local.episodes import EpisodeFileError
     from hsgon_local.evaluation import EpisodeError
     from hsgon_local.planner import UnreachableGoalError
     from hsgon_local.registry import ModelError
     from hsgon_local.scenes import SceneError
 
-    return (UserError, SceneError, EpisodeError, UnreachableGoalError, ModelError, LookupError, FileNotFoundError,
+    return (UserError, SceneError, EpisodeError, EpisodeFileError, ResultsFileError, UnreachableGoalError, ModelError, LookupError, FileNotFoundError,
             ImportError)

@@ -106,6 +106,8 @@ class OfflineEnvironment:
         """Walk along a grid path (cut after ``max_metres``); returns the metres walked now."""
         if not path:
             return 0.0
+        if math.dist(path[0], self.pose.xz) > 1e-6:
+            raise ValueError(f"the path starts at {tuple(path[0])}, not at the agent's position {self.pose.xz}")
         if max_metres is not None:
             path = cut_path(path, max_metres)
         walked = path_length([self.pose.xz, *path[1:]]) if len(path) > 1 else 0.0

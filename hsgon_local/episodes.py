@@ -1,0 +1,171 @@
+"""The zero-shot episode set (DESIGN.md section 4, "Zero-shot split"), generated from a scene file.
+
+Rules, in the order they are applied to each (scene, object type):
+1. structural types (walls, counters, cabinets, ...) are not targets;
+2. detectable types (AI2-THOR types a COCO-80 detector can name) are the detector's
+   vocabulary, so they are not zero-shot targets;
+3. every instance shut inside a closed container -> dropped ("inside closed container");
+4. no reachable grid point within 1.2 m of any instance -> dropped ("unreachable");
+5. the start already within 1.2 m of an instance -> dropped ("too close to start");
+6. no instance owns a pixel in any 360° scan (4 yaws x 90° FOV, the agent's 30° horizon) from any
+   reachable point -> dropped ("invisible").
+Then up to 3 targets per scene are drawn with a seeded generator. A target is small/movable when
+any instance is pickupable, else large/stationary (AI2-THOR's flags, as in the paper's Tables 4-5).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hsgon_local.evaluation import SCAN_HORIZON, SUCCESS_DISTANCE, EpisodeSpec
+from hsgon_local.render import Renderer
+from hsgon_local.scenes import Scene, SceneSet
+from hsgon_local.types import Intrinsics, Pose
+from hsgon_local.vocabulary import STRUCTURAL_TYPES, is_detectable
+
+EPISODES_FORMAT = "hsgon_episodes/v1"
+TARGETS_PER_SCENE = 3
+DEFAULT_SEED = 2024
+VISIBILITY_INTRINSICS = Intrinsics(96, 96, 90.0)  # coarse but enough to tell seen from unseen
+DROP_REASONS = ("structural", "detectable", "inside closed container", "unreachable", "too close to start", "invisible")
+
+
+def small_or_large(scene: Scene, target: str) -> str:
+    return "small/movable" if any(o.pickupable for o in scene.objects_of_type(target)) else "large/stationary"
+
+
+def _visible_somewhere(renderer: Renderer, scene: Scene, indices: list[int]) -> bool:
+    """Whether any of the instances owns a pixel from some reachable point (nearest the instances first)."""
+    wanted = set(indices)
+    centres = np.array([scene.objects[i].aabb_center for i in indices])[:, [0, 2]]
+    order = np.argsort(np.min(np.linalg.norm(scene.reachable[:, None, :] - centres[None], axis=2), axis=1),
+                       kind="stable")
+    for x, z in scene.reachable[order]:
+        for yaw in (0.0, 90.0, 180.0, 270.0):
+            pose = Pose(float(x), scene.agent_start.y, float(z), yaw, SCAN_HORIZON)
+            if wanted & renderer.visible_pixel_counts(pose).keys():
+                return True
+    return False
+
+
+def scene_candidates(scene: Scene, drops: Counter[str]) -> list[str]:
+    """Target types that pass every rule, sorted; ``drops`` counts each rule's removals."""
+    renderer = Renderer(scene, VISIBILITY_INTRINSICS)
+    start = np.array(scene.agent_start.xz)
+    kept = []
+    for target in scene.types:
+        reason = _drop_reason(scene, renderer, target, start)
+        if reason:
+            drops[reason] += 1
+        else:
+            kept.append(target)
+    return kept
+
+
+def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarray) -> str | None:
+    if target in STRUCTURAL_TYPES:
+        return "structural"
+    if is_detectable(target):
+        return "detectable"
+    indices = [i for i, o in enumerate(scene.objects) if o.type == target and i not in renderer.hidden]
+    if not indices:
+        return "inside closed container"
+    centres = np.array([scene.objects[i].aabb_center for i in indices])[:, [0, 2]]
+    gaps = np.linalg.norm(scene.reachable[:, None, :] - centres[None], axis=2)
+    if gaps.min() > SUCCESS_DISTANCE:
+        return "unreachable"
+    if np.linalg.norm(centres - start, axis=1).min() <= SUCCESS_DISTANCE:
+        return "too close to start"
+    if not _visible_somewhere(renderer, scene, indices):
+        return "invisible"
+    return None
+
+
+def generate_episodes(
+    scenes: SceneSet,
+    seed: int = DEFAULT_SEED,
+    per_scene: int = TARGETS_PER_SCENE,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The versioned episode file's content: episodes plus a summary of what each rule removed."""
+    drops: Counter[str] = Counter()
+    episodes: list[dict[str, Any]] = []
+    considered = 0
+    for n, scene in enumerate(scenes.values()):
+        considered += len(scene.types)
+        candidates = scene_candidates(scene, drops)
+        rng = random.Random(f"{seed}:{scene.name}")
+        chosen = sorted(rng.sample(candidates, min(per_scene, len(candidates))))
+        for target in chosen:
+            start = scene.agent_start
+            episodes.append({
+                "episode_id": f"{scene.name}/{target}",
+                "scene": scene.name,
+                "target": target,
+                "category": small_or_large(scene, target),
+                "start": {"x": start.x, "y": start.y, "z": start.z, "yaw": start.yaw},
+                "seed": _episode_seed(seed, scene.name, target),
+            })
+        if progress:
+            progress(n + 1, len(scenes))
+    return {
+        "format": EPISODES_FORMAT,
+        "generator": {"seed": seed, "targets_per_scene": per_scene, "rules": list(DROP_REASONS),
+                      "success_distance": SUCCESS_DISTANCE, "scan_horizon": SCAN_HORIZON},
+        "scenes_source": Path(scenes.source).name,
+        "summary": {
+            "scenes": len(scenes),
+            "types_considered": considered,
+            "dropped": {reason: drops.get(reason, 0) for reason in DROP_REASONS},
+            "episodes": len(episodes),
+            "by_category": dict(sorted(Counter(e["category"] for e in episodes).items())),
+        },
+        "episodes": episodes,
+    }
+
+
+def _episode_seed(seed: int, scene: str, target: str) -> int:
+    # A per-episode seed that does not depend on which process runs it or in which order.
+    return int.from_bytes(hashlib.sha256(f"{seed}:{scene}:{target}".encode()).digest()[:4], "big")
+
+
+def write_episodes(content: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(content, indent=1, sort_keys=True) + "\n")
+
+
+class EpisodeFileError(ValueError):
+    """An episode file that can't be used; the message names the file and the entry."""
+
+
+def load_episodes(path: Path) -> list[EpisodeSpec]:
+    try:
+        content = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise EpisodeFileError(f"{path}: no such episode file (make one with `hsgon benchmark episodes --out FILE`)")
+    except json.JSONDecodeError as exc:
+        raise EpisodeFileError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
+    if not isinstance(content, dict) or content.get("format") != EPISODES_FORMAT:
+        raise EpisodeFileError(f"{path}: field 'format' must be {EPISODES_FORMAT!r}")
+    specs = []
+    for i, entry in enumerate(content.get("episodes") or []):
+        try:
+            start = entry["start"]
+            specs.append(EpisodeSpec(
+                scene=entry["scene"], target=entry["target"], episode_id=entry["episode_id"],
+                start=Pose(float(start["x"]), float(start["y"]), float(start["z"]), float(start["yaw"]), 0.0),
+                category=entry.get("category", ""), seed=int(entry.get("seed", 0)),
+            ))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise EpisodeFileError(f"{path}: episodes[{i}]: missing or bad field ({exc})") from exc
+    if not specs:
+        raise EpisodeFileError(f"{path}: holds no episodes")
+    return specs

@@ -1,0 +1,203 @@
+"""The offline environment over real iTHOR scenes: reset, sensing, turning, walking, the frame cache."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hsgon_local.envs.offline import OfflineEnvironment
+from hsgon_local.planner import cut_path, path_length
+from hsgon_local.scenes import SceneError
+from hsgon_local.types import Intrinsics, Pose
+
+INTRINSICS = Intrinsics(width=96, height=72, vfov_deg=90.0)  # not square, so (H, W) order shows
+
+
+@pytest.fixture
+def env(ithor_scenes) -> OfflineEnvironment:
+    return OfflineEnvironment(ithor_scenes, INTRINSICS)
+
+
+def _on_grid(env: OfflineEnvironment) -> bool:
+    return bool(np.any(np.all(np.abs(env.scene.reachable - [env.pose.x, env.pose.z]) < 1e-9, axis=1)))
+
+
+def _yaw_difference(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+def _far_point(env: OfflineEnvironment) -> tuple[float, float]:
+    distances = env.grid.geodesic_distances(env.pose.xz)
+    return tuple(map(float, env.scene.reachable[int(np.argmax(distances))]))
+
+
+@pytest.mark.parametrize("name", ["FloorPlan1", "FloorPlan301"])
+def test_reset_puts_agent_at_start(env, ithor_scenes, name):
+    observation = env.reset(name)
+    start = ithor_scenes[name].agent_start
+    assert env.scene is ithor_scenes[name]
+    assert env.pose == start
+    assert observation.pose == start
+    assert _on_grid(env)
+    assert env.distance_walked == 0.0
+
+
+def test_reset_snaps_a_pose_onto_the_grid(env):
+    env.reset("FloorPlan1")
+    x, z = env.scene.reachable[10]
+    env.reset("FloorPlan1", Pose(x + 0.08, 0.9, z - 0.06, yaw=400.0, horizon=30.0))
+    assert env.pose.xz == (x, z)
+    assert env.pose.yaw == 40.0 and env.pose.horizon == 30.0
+
+
+def test_observe(env):
+    observation = env.reset("FloorPlan1")
+    h, w = INTRINSICS.height, INTRINSICS.width
+    assert observation.rgb.shape == (h, w, 3) and observation.rgb.dtype == np.uint8
+    assert observation.depth.shape == (h, w) and observation.depth.dtype == np.float32
+    truth = observation.ground_truth
+    assert truth is not None
+    assert truth.instance_mask.shape == (h, w)
+    assert np.issubdtype(truth.instance_mask.dtype, np.integer)
+    n = len(env.scene.objects)
+    assert len(truth.object_ids) == len(truth.object_types) == len(truth.parent_types) == n
+    assert truth.instance_mask.min() >= -1 and truth.instance_mask.max() < n
+    assert (truth.instance_mask >= 0).any()  # the start view sees some object
+    assert np.isfinite(observation.depth).all() and (observation.depth >= 0).all()
+    assert observation.intrinsics == INTRINSICS
+    assert observation.pose == env.pose
+
+
+def test_ground_truth_names_objects_in_scene_order(env):
+    truth = env.reset("FloorPlan1").ground_truth
+    assert truth.object_ids == [o.id for o in env.scene.objects]
+    apple = truth.object_ids.index(env.scene.objects_of_type("Apple")[0].id)
+    assert truth.object_types[apple] == "Apple"
+    assert truth.parent_types[apple] == "CounterTop"
+
+
+def test_rotate(env):
+    env.reset("FloorPlan1")
+    yaw0 = env.pose.yaw
+    position = (env.pose.x, env.pose.y, env.pose.z)
+    observation = env.rotate(30)
+    assert env.pose.yaw == pytest.approx((yaw0 + 30) % 360)
+    assert observation.pose == env.pose
+    assert (env.pose.x, env.pose.y, env.pose.z) == position
+    env.rotate(-60)
+    assert env.pose.yaw == pytest.approx((yaw0 - 30) % 360)
+    env.rotate(30)
+    for _ in range(12):
+        env.rotate(30)
+        assert 0.0 <= env.pose.yaw < 360.0
+    assert _yaw_difference(env.pose.yaw, yaw0) < 1e-9
+    assert env.distance_walked == 0.0
+
+
+@pytest.mark.parametrize(("dx", "dz", "yaw"), [(0.0, 2.0, 0.0), (2.0, 0.0, 90.0), (0.0, -2.0, 180.0), (-2.0, 0.0, 270.0)])
+def test_look_at_axes(env, dx, dz, yaw):
+    env.reset("FloorPlan1")
+    env.look_at(env.pose.x + dx, env.pose.z + dz)
+    assert _yaw_difference(env.pose.yaw, yaw) < 1e-9
+
+
+def test_look_at_points(env):
+    env.reset("FloorPlan301")
+    rng = np.random.default_rng(3)
+    position = env.pose.xz
+    for _ in range(20):
+        x, z = rng.uniform(-3, 3, size=2)
+        observation = env.look_at(float(x), float(z))
+        expected = math.degrees(math.atan2(x - position[0], z - position[1])) % 360.0
+        assert _yaw_difference(env.pose.yaw, expected) <= 0.5 + 1e-9  # whole degrees
+        assert env.pose.xz == position
+        assert observation.pose == env.pose
+    yaw = env.pose.yaw
+    env.look_at(*position)  # its own position: nothing to face, keeps the yaw
+    assert env.pose.yaw == yaw
+
+
+def test_look_at_an_object(env):
+    env.reset("FloorPlan1")
+    apple = env.scene.objects_of_type("Apple")[0]
+    env.look_at(apple.position[0], apple.position[2])
+    dx, dz = apple.position[0] - env.pose.x, apple.position[2] - env.pose.z
+    assert _yaw_difference(env.pose.yaw, math.degrees(math.atan2(dx, dz))) <= 0.5 + 1e-9
+
+
+def test_follow_path_cut(env):
+    env.reset("FloorPlan301")
+    path = env.grid.path(env.pose.xz, _far_point(env))
+    assert path_length(path) > 2.5
+    expected = cut_path(path, 1.2)
+    walked = env.follow_path(path, max_metres=1.2)
+    assert walked <= 1.2 + 1e-9
+    assert walked == pytest.approx(path_length(expected))
+    assert env.pose.xz == expected[-1]
+    assert _on_grid(env)
+    assert env.distance_walked == pytest.approx(walked)
+    # keep going from where it stopped
+    rest = env.grid.path(env.pose.xz, path[-1])
+    walked2 = env.follow_path(cut_path(rest, 1.2))
+    assert walked2 <= 1.2 + 1e-9
+    assert env.distance_walked == pytest.approx(walked + walked2)
+    env.follow_path(env.grid.path(env.pose.xz, path[-1]))
+    assert env.pose.xz == path[-1]
+    assert env.distance_walked == pytest.approx(path_length(path))
+    assert env.follow_path([]) == 0.0
+    assert env.follow_path([env.pose.xz]) == 0.0
+    assert env.distance_walked == pytest.approx(path_length(path))
+
+
+def test_follow_path_keeps_yaw_and_reset_zeroes_distance(env):
+    env.reset("FloorPlan1")
+    env.rotate(30)
+    yaw = env.pose.yaw
+    env.follow_path(env.grid.path(env.pose.xz, _far_point(env)), max_metres=1.2)
+    assert env.pose.yaw == yaw
+    assert env.distance_walked > 0
+    env.reset("FloorPlan1")
+    assert env.distance_walked == 0.0
+    assert env.pose == env.scene.agent_start
+
+
+def test_frame_cache(env):
+    first = env.reset("FloorPlan1")
+    rendered = env.frames_rendered
+    again = env.observe()
+    assert env.frames_rendered == rendered
+    np.testing.assert_array_equal(first.rgb, again.rgb)
+    np.testing.assert_array_equal(first.depth, again.depth)
+    np.testing.assert_array_equal(first.ground_truth.instance_mask, again.ground_truth.instance_mask)
+    turned = env.rotate(90)
+    assert env.frames_rendered == rendered + 1
+    assert not np.array_equal(turned.rgb, first.rgb)
+    back = env.rotate(-90)
+    assert env.frames_rendered == rendered + 1  # the start pose again: from the cache
+    np.testing.assert_array_equal(back.rgb, first.rgb)
+    np.testing.assert_array_equal(back.depth, first.depth)
+    np.testing.assert_array_equal(back.ground_truth.instance_mask, first.ground_truth.instance_mask)
+
+
+def test_cached_frame_matches_a_fresh_render(ithor_scenes):
+    cached = OfflineEnvironment(ithor_scenes, INTRINSICS)
+    cached.reset("FloorPlan1")
+    cached.rotate(90)
+    repeat = cached.rotate(-90)
+    fresh = OfflineEnvironment(ithor_scenes, INTRINSICS, cache_frames=0).reset("FloorPlan1")
+    np.testing.assert_array_equal(repeat.rgb, fresh.rgb)
+    np.testing.assert_array_equal(repeat.depth, fresh.depth)
+
+
+def test_unknown_scene(env):
+    with pytest.raises(SceneError, match="'FloorPlan999'"):
+        env.reset("FloorPlan999")
+
+
+def test_before_reset(env):
+    with pytest.raises(RuntimeError, match="reset"):
+        env.pose  # noqa: B018
+    with pytest.raises(RuntimeError, match="reset"):
+        env.scene  # noqa: B018
