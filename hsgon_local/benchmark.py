@@ -138,17 +138,36 @@ def _run_job(job: Job) -> tuple[str, str]:
     return _WORKER.run(job)
 
 
+def _run_scene(jobs: list[Job]) -> list[tuple[str, str]]:
+    return [_run_job(job) for job in jobs]
+
+
 # ---------------------------------------------------------------- the driver
 
 
+def _scene_groups(jobs: Sequence[Job]) -> list[list[Job]]:
+    """Consecutive jobs of one scene: a worker takes a whole scene so its frame and perception
+    caches serve every job there (splitting a scene between workers renders it twice)."""
+    groups: list[list[Job]] = []
+    for job in jobs:
+        if groups and groups[-1][0].episode.scene == job.episode.scene:
+            groups[-1].append(job)
+        else:
+            groups.append([job])
+    return groups
+
+
 def _results_in_order(jobs: Sequence[Job], config: RunConfig, workers: int) -> Iterator[tuple[str, str]]:
+    """Result lines in job order. One worker yields each job as it ends; several yield a scene's
+    jobs when that scene (and every scene before it) is done."""
     if workers <= 1:
         _init_worker(config)
         for job in jobs:
             yield _run_job(job)
         return
     with get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
-        yield from pool.imap(_run_job, jobs, chunksize=1)
+        for lines in pool.imap(_run_scene, _scene_groups(jobs), chunksize=1):
+            yield from lines
 
 
 def pending_jobs(jobs: Sequence[Job], out: Path, resume: bool) -> list[Job]:

@@ -65,6 +65,14 @@ def backproject(
     ``depth`` is the forward (z) distance in metres; zero, negative, non-finite or beyond
     ``max_depth`` readings are invalid and dropped.
     """
+    row0, col0 = 0, 0
+    if mask is not None:
+        # Work on the mask's bounding rectangle only: masks are small, frames are not.
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        if len(rows) == 0:
+            return np.empty((0, 3))
+        row0, col0 = rows[0], cols[0]
+        depth, mask = depth[row0 : rows[-1] + 1, col0 : cols[-1] + 1], mask[row0 : rows[-1] + 1, col0 : cols[-1] + 1]
     valid = np.isfinite(depth) & (depth > 0)
     if max_depth is not None:
         valid &= depth <= max_depth
@@ -72,6 +80,7 @@ def backproject(
         valid &= mask
     vs, us = np.nonzero(valid)
     d = depth[vs, us].astype(float)
+    vs, us = vs + row0, us + col0
     cam = np.stack(
         [
             (us + 0.5 - intrinsics.cx) / intrinsics.fx * d,

@@ -61,14 +61,24 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 # ---------------------------------------------------------------- nodes
 
-def _cached_geometry(node: ObjectNode | WorkspaceNode) -> tuple[tuple[float, float, float], np.ndarray]:
-    """Position and voxel codes of a node, recomputed only when its points array is replaced."""
+def _cached_geometry(node: ObjectNode | WorkspaceNode) -> tuple[Any, np.ndarray, tuple[list[float], list[float]]]:
+    """Position, voxel codes and extent of a node, recomputed only when its points array is replaced."""
     cached = node.__dict__.get("_geometry")
     if cached is None or cached[0] is not node.points:
         position = tuple(float(v) for v in node.points.mean(axis=0))
-        cached = (node.points, position, voxel_keys(node.points))
+        cached = (node.points, position, voxel_keys(node.points), _local_extent(node.points))
         node.__dict__["_geometry"] = cached
-    return cached[1], cached[2]
+    return cached[1], cached[2], cached[3]
+
+
+def _extents_touch(a: tuple[list[float], list[float]], b: tuple[list[float], list[float]]) -> bool:
+    """Whether two padded boxes intersect: a cheap test before the voxel overlap (plain floats:
+    numpy's per-call overhead dominates on three numbers)."""
+    return all(a[0][k] <= b[1][k] and b[0][k] <= a[1][k] for k in range(3))
+
+
+def _local_extent(points: np.ndarray) -> tuple[list[float], list[float]]:
+    return ((points.min(axis=0) - VOXEL).tolist(), (points.max(axis=0) + VOXEL).tolist())
 
 
 
@@ -89,6 +99,10 @@ class ObjectNode:
     @property
     def voxels(self) -> np.ndarray:
         return _cached_geometry(self)[1]
+
+    @property
+    def extent(self) -> tuple[list[float], list[float]]:
+        return _cached_geometry(self)[2]
 
     @property
     def key(self) -> str:
@@ -112,6 +126,10 @@ class WorkspaceNode:
     @property
     def voxels(self) -> np.ndarray:
         return _cached_geometry(self)[1]
+
+    @property
+    def extent(self) -> tuple[list[float], list[float]]:
+        return _cached_geometry(self)[2]
 
     @property
     def key(self) -> str:
@@ -239,11 +257,12 @@ class HierarchicalSceneGraph:
         return match.id
 
     def _matching_workspace(self, local: LocalWorkspace) -> WorkspaceNode | None:
-        centre, keys = local.points.mean(axis=0), voxel_keys(local.points)
+        centre, keys, extent = local.points.mean(axis=0), voxel_keys(local.points), _local_extent(local.points)
         best, best_distance = None, float("inf")
         for node in self.workspaces.values():
             distance = float(np.linalg.norm(np.asarray(node.position) - centre))
-            same_surface = node.name == local.name and voxel_overlap(node.voxels, keys) >= WORKSPACE_MERGE_OVERLAP
+            same_surface = (node.name == local.name and _extents_touch(node.extent, extent)
+                            and voxel_overlap(node.voxels, keys) >= WORKSPACE_MERGE_OVERLAP)
             if (distance < WORKSPACE_MERGE_DISTANCE or same_surface) and distance < best_distance:
                 best, best_distance = node, distance
         return best
@@ -265,12 +284,12 @@ class HierarchicalSceneGraph:
             self._move_object(match, workspace_id)
 
     def _matching_object(self, local: LocalObject) -> ObjectNode | None:
-        centre, keys = local.points.mean(axis=0), voxel_keys(local.points)
+        centre, keys, extent = local.points.mean(axis=0), voxel_keys(local.points), _local_extent(local.points)
         best, best_score = None, 0.0
         for node in self.objects.values():
             if node.name != local.name:
                 continue
-            overlap = voxel_overlap(node.voxels, keys)
+            overlap = voxel_overlap(node.voxels, keys) if _extents_touch(node.extent, extent) else 0.0
             distance = float(np.linalg.norm(np.asarray(node.position) - centre))
             if overlap < OBJECT_MATCH_OVERLAP and distance > OBJECT_MATCH_DISTANCE:
                 continue
