@@ -125,13 +125,15 @@ def batched_workspace_schema(count: int) -> dict:
     }
 
 
-_ARTICLES = re.compile(r"^(?:the|a|an|on|in|inside|on top of|at)\s+")
+_ARTICLES = re.compile(r"^(?:on top of|inside|the|an|a|on|in|at)\s+")
 
 
 def normalise_workspace_name(text: str) -> str:
     """Lower-case, first line, no punctuation or leading article: ``"The Countertop." -> "countertop"``."""
     line = text.strip().splitlines()[0] if text.strip() else ""
     line = re.sub(r"[^a-z0-9 ]+", " ", line.lower()).strip()
+    # "The workspace of the bread is the countertop" -> "the countertop"
+    line = re.split(r"\b(?:is|are)\b", line)[-1].strip()
     previous = None
     while previous != line:
         previous, line = line, _ARTICLES.sub("", line).strip()
