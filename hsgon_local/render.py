@@ -1,49 +1,66 @@
 """A box-world renderer: RGB, z-depth and an instance mask of a scene from a camera pose.
 
 Every object is a box: its oriented box where the scene gives one (``oobb``, 8 corner
-points; its centre and 3 axes are derived from the corners), else its axis-aligned box.
-The room shell is the scene bounds box seen from the inside (walls at the bounds, the
+points; its centre and 3 axes are derived from the corners; one within 2 degrees of the
+world axes is drawn world-aligned), else its axis-aligned box; every box is at least 1 cm
+thick. The room shell is the scene bounds box seen from the inside (walls at the bounds,
 ceiling at ``bounds_max.y``) except for its floor, which sits at the top of the scene's
-``Floor`` object where there is one: the iTHOR bounds reach 0.06 to 1.2 m below the real
+``Floor`` object where there is one: the iTHOR bounds reach 6 cm to 1.2 m below the real
 floor. Shell pixels have instance -1. Objects of type ``Floor`` are not drawn (the shell's
-floor replaces them); wall-mounted things (windows, paintings, light switches, ...) are
-drawn like anything else.
+floor replaces them); wall-mounted things (windows, paintings, light switches, ...) are.
 
 Conventions are those of :mod:`hsgon_local.geometry` and AI2-THOR: Unity left-handed,
 y up, yaw 0 looks to +z, yaw 90 to +x, a positive horizon looks down, the camera sits
 ``CAMERA_HEIGHT`` above the pose's y. Depth is the distance along the camera's forward
 axis (AI2-THOR's depth frame), which is the ray parameter of a camera ray with z = 1.
 
-Visibility rules (checked on the 60 real iTHOR scenes by tests/test_render.py):
+Rules, chosen on and checked against the 60 real iTHOR scenes (tests/test_render.py):
 
-1. Closed containers hide their contents. A *closed container* is an object that is a
-   receptacle, openable and not open (in iTHOR: Cabinet, Drawer, Fridge, Microwave, Safe,
-   LaundryHamper, Box, ...). An object is *hidden* (never drawn, listed in
-   ``Renderer.hidden``) when some closed container on its parent-receptacle chain (parents,
-   their parents, ...) contains the object's box centre, within 2 cm. The containment test
-   guards against bogus parent links in the data: FloorPlan19's Fridge lists two Cabinets
-   and a Drawer among its parents and FloorPlan310's wall cabinets list their neighbours,
-   none of which contain them. A closed container itself is drawn as a solid box.
-2. Surfaces and shelving show what is on or in them. Any other drawn object R whose box
-   would swallow its contents has its box top lowered (along world y) to the lowest
-   bottom of its *contents*; the box keeps at least 1 cm of height. R's contents are the
-   drawn objects that list R as a parent, plus those listing as parent another drawn
-   receptacle whose box centre lies inside R's box (a SinkBasin inside its Sink, a Shelf
-   inside its ShelvingUnit or Desk hutch), counted only if their x-z centre lies over R's
-   footprint and their bottom is no more than 2 cm below R's bottom (an object resting on
-   R can't reach below it; FloorPlan19's Fridge, "on" a CounterTop, is thereby ignored).
-   With thin CounterTop slabs this changes nothing; it opens up Sink, SinkBasin, Shelf,
-   ShelvingUnit, Bed (loses its headboard), Desk, Dresser and the like, so every object
-   on them is above the box that holds it and can be seen from above. Tilted oriented
-   boxes (no axis within ~18 degrees of vertical) are not clipped. ``Renderer.clipped``
-   lists what was lowered and by how much.
-3. Otherwise the z-buffer decides. Objects whose box contains the camera are skipped for
-   that frame (AI2-THOR culls back faces, so one sees out of such a box, not its inside).
+1. Closed containers hide their contents. A *closed container* is a receptacle that is
+   openable and not open (iTHOR: Cabinet, Drawer, Fridge, Microwave, Safe, LaundryHamper;
+   Box when shut). An object is *hidden* (never drawn; ``Renderer.hidden``) when a closed
+   container on its parent-receptacle chain (parents, their parents, ...) holds the
+   object's box centre, within 2 cm. The containment test guards against bogus parent
+   links: FloorPlan19's Fridge lists two Cabinets and a Drawer among its parents, and
+   FloorPlan310's wall cabinets list their neighbours. A closed container is drawn as a
+   solid box.
+2. Surfaces and shelving show what is on them: any other object R has its box top lowered
+   to the lowest bottom of its *contents* (kept at least 2 mm tall; ``Renderer.clipped``
+   gives the drop in metres). R's contents are the drawn objects that list R as a parent,
+   or list another receptacle whose box centre lies inside R's box (the SinkBasin in a
+   Sink, the Shelf in a ShelvingUnit or Desk hutch), counted where their x-z centre lies
+   over R's footprint and their bottom is at most 2 cm below R's bottom (a thing resting
+   on R can't reach under it: FloorPlan19's Fridge, "on" a CounterTop, doesn't count).
+   Thin CounterTop slabs barely change; Sink, SinkBasin, Shelf, ShelvingUnit, Bed (which
+   loses its headboard), Desk, Dresser and the like open up, so what sits on them is on
+   top of the box that holds it. Oriented boxes tilted more than 18 degrees are not clipped.
+3. Guests show through their hosts ("x-ray", ``Renderer.xray``: object -> hosts). What
+   still sits inside a bigger box after rule 2 is drawn in front of that box wherever a
+   ray hits both: a pickupable object whose centre lies inside (a DishSponge in a Sink
+   basin that the Cabinet below overlaps, desk items inside a tucked-in Chair's box, a
+   Dumbbell under a Desk), or any object whose whole box lies inside (within 2 cm): a
+   Drawer in its Dresser, a Shelf in its ShelvingUnit, a Cabinet under its Sink, Blinds in
+   their Window. The host is drawn everywhere else.
+4. Walkable floor is kept free. iTHOR gives L- and U-shaped counters (and some desks) one
+   box over the whole corner, which would put a slab over the floor the agent walks on.
+   A world-aligned box that starts below 1.8 m and has at least 2 reachable grid points
+   10 cm or more inside its footprint is split into pieces that leave free the 0.25 m grid
+   cell of every reachable point (``Renderer.carved``: object -> number of pieces). A
+   point is at least the agent's radius (~0.2 m) from any obstacle, so the cell (corner
+   0.18 m from the point) never cuts a real object. CounterTops also get a hole over each
+   SinkBasin, so what lies in the basin can be seen.
+5. A wall-mounted thing (Window, Painting, Mirror, Poster, LightSwitch, Blinds, Curtains)
+   whose box is more than 0.3 m deep both ways is cut to a slab at the box face nearest its
+   position (``Renderer.flattened``): some corner windows span the room (FloorPlan320).
+6. Otherwise the z-buffer decides; boxes are drawn biggest first and a later box wins a
+   tie, so a drawer front flush with its dresser or a picture flush with a wall shows. A
+   box that holds the camera is not drawn in that frame (one sees out of it, as in Unity,
+   which culls back faces).
 
-Speed: the shell is intersected analytically for all pixels; each object's 8 corners are
-projected (its box edges clipped at a 1 cm near plane) to get its screen rectangle, and a
+Speed: the shell is intersected analytically for all pixels; each box's 8 corners are
+projected (its edges clipped at a 1 cm near plane) to get its screen rectangle, and a
 vectorised slab test runs on that rectangle only, keeping the nearest hit. Colours are a
-flat colour per object type, shaded per face by a fixed light direction.
+flat colour per object type (``type_colour``), shaded per face by a fixed light direction.
 """
 
 from __future__ import annotations
@@ -66,6 +83,9 @@ SNAP_COS = math.cos(math.radians(2.0))  # oriented boxes within 2 degrees of the
 WALL_MOUNTED = frozenset({"Window", "Painting", "Mirror", "Poster", "LightSwitch", "Blinds", "Curtains"})
 WALL_SLAB = 0.3  # metres; a wall-mounted box deeper than this both ways is cut to a slab at its wall
 GUEST_MARGIN = 0.005  # metres; a centre this far inside another box makes the object that box's guest
+CLIP_FLOOR = 0.002  # metres; a clipped box keeps at least this much height
+BASIN_TYPES = frozenset({"SinkBasin", "BathtubBasin"})  # countertops get a hole over these
+BATCH_AREA = 256  # pixels; boxes whose screen rectangle is at most this big are drawn in one batch
 AGENT_HEIGHT = 1.8  # metres; boxes whose bottom is higher than this above the floor are never carved
 CARVE_MARGIN = 0.1  # metres; reachable points this far inside a box's footprint count as inside it
 CARVE_MIN_POINTS = 2  # boxes with fewer reachable points inside are left whole
@@ -74,7 +94,7 @@ AMBIENT, DIFFUSE = 0.7, 0.3  # intensity = AMBIENT + DIFFUSE * (normal . light),
 WALL_COLOUR = (196, 188, 172)
 FLOOR_COLOUR = (122, 96, 70)
 CEILING_COLOUR = (232, 232, 226)
-_EPS_DIRECTION = 1e-9
+DEFAULT_INTRINSICS = Intrinsics()  # 224 x 224, vertical field of view 90 degrees
 
 # corner k of a box has the sign pattern of bit 0 (axis 0), bit 1 (axis 1), bit 2 (axis 2)
 _CORNER_SIGNS = np.array([[1.0 if k & (1 << a) else -1.0 for a in range(3)] for k in range(8)])
@@ -120,25 +140,27 @@ def _box_from_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
         return None
     centre = corners.mean(axis=0)
     edges = corners[1:] - corners[0]
-    lengths = np.linalg.norm(edges, axis=1)
-    usable = [i for i in np.argsort(lengths) if lengths[i] > 1e-4]
-    if not usable:
+    lengths = np.sqrt((edges * edges).sum(axis=1))
+    order = [i for i in np.argsort(lengths).tolist() if lengths[i] > 1e-4]
+    if not order:
         return None
-    first = edges[usable[0]] / lengths[usable[0]]
-    second = None
-    for i in usable[1:]:
-        v = edges[i] / lengths[i]
-        if abs(float(v @ first)) < 0.05:
-            second = v - (v @ first) * first
-            second /= np.linalg.norm(second)
-            break
-    if second is None:  # all corners on one line: give up on the oriented box
+    first = edges[order[0]] / lengths[order[0]]
+    units = edges[order[1:]] / lengths[order[1:], None]
+    square = np.flatnonzero(np.abs(units @ first) < 0.05)
+    if not len(square):  # all corners on one line: give up on the oriented box
         return None
-    axes = np.stack([first, second, np.cross(first, second)], axis=1)
+    second = units[square[0]] - (units[square[0]] @ first) * first
+    second /= np.sqrt(second @ second)
+    third = np.array([
+        first[1] * second[2] - first[2] * second[1],
+        first[2] * second[0] - first[0] * second[2],
+        first[0] * second[1] - first[1] * second[0],
+    ])
+    axes = np.stack([first, second, third], axis=1)
     half = np.abs((corners - centre) @ axes).max(axis=0)
     rebuilt = centre + (_CORNER_SIGNS * half) @ axes.T
-    error = np.linalg.norm(corners[:, None, :] - rebuilt[None, :, :], axis=2).min(axis=1).max()
-    if error > 0.01:  # not a box
+    gaps = corners[:, None, :] - rebuilt[None, :, :]
+    if np.sqrt((gaps * gaps).sum(axis=2)).min(axis=1).max() > 0.01:  # not a box
         return None
     magnitude = np.abs(axes)
     if np.all(magnitude.max(axis=0) > SNAP_COS):  # (nearly) axis-aligned: the corners' world box
@@ -166,7 +188,8 @@ def _box_corners(centre: np.ndarray, axes: np.ndarray, half: np.ndarray) -> np.n
     return centre + (_CORNER_SIGNS * half) @ axes.T
 
 
-def _hidden_objects(scene: Scene) -> frozenset[int]:
+def hidden_objects(scene: Scene) -> frozenset[int]:
+    """Indices of the objects shut inside a closed container (rule 1 of the module docstring)."""
     index = {obj.id: i for i, obj in enumerate(scene.objects)}
     hidden: set[int] = set()
     for i, obj in enumerate(scene.objects):
@@ -190,15 +213,37 @@ def _inside(point: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float = CONT
     return bool(np.all(point >= lo - tol) and np.all(point <= hi + tol))
 
 
+@dataclass
+class _Buffers:
+    """One frame's z-buffer and rays, flat and as (H, W) views of the same memory."""
+
+    intrinsics: Intrinsics
+    depth: np.ndarray
+    index: np.ndarray
+    face: np.ndarray
+    dirs: np.ndarray
+    inv: np.ndarray
+    origin: np.ndarray
+
+    def __post_init__(self) -> None:
+        height, width = self.intrinsics.height, self.intrinsics.width
+        self.width = width
+        self.depth2 = self.depth.reshape(height, width)
+        self.index2 = self.index.reshape(height, width)
+        self.face2 = self.face.reshape(height, width)
+        self.dirs3 = self.dirs.reshape(3, height, width)
+        self.inv3 = self.inv.reshape(3, height, width)
+
+
 class Renderer:
     """Renders one scene; everything that depends only on the scene and intrinsics is built here."""
 
-    def __init__(self, scene: Scene, intrinsics: Intrinsics = Intrinsics()) -> None:
+    def __init__(self, scene: Scene, intrinsics: Intrinsics = DEFAULT_INTRINSICS) -> None:
         self.scene = scene
         self.intrinsics = intrinsics
         objects = scene.objects
         n = len(objects)
-        self.hidden: frozenset[int] = _hidden_objects(scene)
+        self.hidden: frozenset[int] = hidden_objects(scene)
         drawn = [i for i, obj in enumerate(objects) if obj.type != "Floor" and i not in self.hidden]
 
         boxes = {i: object_box(objects[i]) for i in drawn}
@@ -222,8 +267,11 @@ class Renderer:
         # the boxes actually drawn ("parts"): one per object, or several where carving split it
         self.carved: dict[int, int] = {}
         parts: list[tuple[int, tuple[np.ndarray, np.ndarray, np.ndarray]]] = []
+        basins = [np.array([lo[0], hi[0], lo[2], hi[2]]) for lo, hi in
+                  (_world_extent(*boxes[i]) for i in drawn if objects[i].type in BASIN_TYPES)]
         for i in drawn:
-            pieces = self._carve(boxes[i], floor_y=shell_min[1]) if is_axis_aligned(boxes[i][1]) else None
+            holes = basins if objects[i].type == "CounterTop" else []
+            pieces = self._carve(boxes[i], shell_min[1], holes) if is_axis_aligned(boxes[i][1]) else None
             if pieces is None:
                 parts.append((i, boxes[i]))
             else:
@@ -240,8 +288,8 @@ class Renderer:
         self._part_hosts = [tuple(sorted(self.xray.get(i, ()))) for i, _ in parts]
         self._part_object = [i for i, _ in parts]
         self._part_obb = [not is_axis_aligned(box[1]) for _, box in parts]
-        aligned = [box for (_, box), obb in zip(parts, self._part_obb) if not obb]
-        oriented = [box for (_, box), obb in zip(parts, self._part_obb) if obb]
+        aligned = [box for (_, box), obb in zip(parts, self._part_obb, strict=True) if not obb]
+        oriented = [box for (_, box), obb in zip(parts, self._part_obb, strict=True) if obb]
         counters = {False: 0, True: 0}
         self._part_slot = []
         for obb in self._part_obb:
@@ -310,7 +358,7 @@ class Renderer:
                     bottoms.append(c_lo[1])
             if not bottoms:
                 continue
-            new_top = max(min(bottoms), lo[1] + MIN_THICKNESS)
+            new_top = max(min(bottoms), lo[1] + CLIP_FLOOR)
             drop = hi[1] - new_top
             if drop <= 1e-4:
                 continue
@@ -320,32 +368,34 @@ class Renderer:
                 self.clipped[r] = float(drop)
 
     def _carve(
-        self, box: tuple[np.ndarray, np.ndarray, np.ndarray], floor_y: float
+        self, box: tuple[np.ndarray, np.ndarray, np.ndarray], floor_y: float, holes: list[np.ndarray]
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
-        """Split a world-aligned box into pieces that leave the reachable floor cells free; None: leave it whole."""
+        """Split a world-aligned box into pieces that leave free the reachable floor cells and the
+        given x-z holes (x0, x1, z0, z1); None: leave it whole."""
         centre, _, half = box
         lo, hi = centre - half, centre + half
-        if lo[1] >= floor_y + AGENT_HEIGHT:
-            return None
-        points = self.scene.reachable
-        if len(points) == 0:
-            return None
-        m = CARVE_MARGIN
-        inside = (points[:, 0] > lo[0] + m) & (points[:, 0] < hi[0] - m) & (points[:, 1] > lo[2] + m) & (points[:, 1] < hi[2] - m)
-        if int(inside.sum()) < CARVE_MIN_POINTS:
-            return None
+        points = self.scene.reachable.reshape(-1, 2)
         cell = self.scene.grid_size / 2.0
-        near = (
-            (points[:, 0] + cell > lo[0]) & (points[:, 0] - cell < hi[0])
-            & (points[:, 1] + cell > lo[2]) & (points[:, 1] - cell < hi[2])
+        m = CARVE_MARGIN
+        inside = (
+            (points[:, 0] > lo[0] + m) & (points[:, 0] < hi[0] - m) & (points[:, 1] > lo[2] + m) & (points[:, 1] < hi[2] - m)
         )
-        squares = points[near]
-        xs = np.unique(np.clip(np.concatenate([[lo[0], hi[0]], squares[:, 0] - cell, squares[:, 0] + cell]), lo[0], hi[0]))
-        zs = np.unique(np.clip(np.concatenate([[lo[2], hi[2]], squares[:, 1] - cell, squares[:, 1] + cell]), lo[2], hi[2]))
+        rects = [h for h in holes if h[0] < hi[0] and h[1] > lo[0] and h[2] < hi[2] and h[3] > lo[2]]
+        if lo[1] < floor_y + AGENT_HEIGHT and int(inside.sum()) >= CARVE_MIN_POINTS:
+            near = (
+                (points[:, 0] + cell > lo[0]) & (points[:, 0] - cell < hi[0])
+                & (points[:, 1] + cell > lo[2]) & (points[:, 1] - cell < hi[2])
+            )
+            rects += [np.array([x - cell, x + cell, z - cell, z + cell]) for x, z in points[near]]
+        if not rects:
+            return None
+        free_rects = np.array(rects)  # (r, 4)
+        xs = np.unique(np.clip(np.concatenate([[lo[0], hi[0]], free_rects[:, 0], free_rects[:, 1]]), lo[0], hi[0]))
+        zs = np.unique(np.clip(np.concatenate([[lo[2], hi[2]], free_rects[:, 2], free_rects[:, 3]]), lo[2], hi[2]))
         mx, mz = (xs[:-1] + xs[1:]) / 2.0, (zs[:-1] + zs[1:]) / 2.0
         free = (
-            (np.abs(mx[:, None, None] - squares[None, None, :, 0]) < cell)
-            & (np.abs(mz[None, :, None] - squares[None, None, :, 1]) < cell)
+            (mx[:, None, None] > free_rects[None, None, :, 0]) & (mx[:, None, None] < free_rects[None, None, :, 1])
+            & (mz[None, :, None] > free_rects[None, None, :, 2]) & (mz[None, :, None] < free_rects[None, None, :, 3])
         ).any(axis=2)
         pieces = []
         for x0, x1, z0, z1 in _rectangles(~free):
@@ -366,18 +416,25 @@ class Renderer:
         ShelvingUnit, a Cabinet under its Sink, Blinds in their Window.
         """
         objects = self.scene.objects
-        corners = {i: _box_corners(*box) for i, box in parts}
+        owners = np.array([i for i, _ in parts])
+        centres = np.array([c for _, (c, _, _) in parts]).reshape(-1, 3)
+        frames = np.array([a for _, (_, a, _) in parts]).reshape(-1, 3, 3)
+        halves = np.array([h for _, (_, _, h) in parts]).reshape(-1, 3)
+        sizes = np.array([volume[i] for i in owners])
+        corners: dict[int, list[np.ndarray]] = {}
+        for i, box in parts:
+            corners.setdefault(i, []).append(_box_corners(*box))
         out: dict[int, set[int]] = {}
         for i in volume:
             if objects[i].pickupable:
                 points, margin = np.asarray(objects[i].aabb_center, dtype=float)[None, :], -GUEST_MARGIN
             else:
-                points, margin = corners[i], CONTAIN_TOLERANCE
-            for j, (c, axes, half) in parts:
-                if j == i or volume[j] <= volume[i]:
-                    continue
-                if np.all(np.abs((points - c) @ axes) < half + margin):
-                    out.setdefault(i, set()).add(j)
+                points, margin = np.concatenate(corners[i]), CONTAIN_TOLERANCE
+            local = np.einsum("pnj,pjk->pnk", points[None, :, :] - centres[:, None, :], frames)
+            holds = np.all(np.abs(local) < halves[:, None, :] + margin, axis=(1, 2))
+            holds &= (owners != i) & (sizes > volume[i])
+            if holds.any():
+                out[i] = {int(j) for j in owners[holds]}
         return {i: frozenset(hosts) for i, hosts in out.items()}
 
     # ------------------------------------------------------------ rendering
@@ -415,8 +472,6 @@ class Renderer:
         Face value: 0..2 = the world axis whose face was hit (shell and world-aligned boxes),
         3 + face code for oriented boxes. Sign bit k is set where the ray runs along +axis k.
         """
-        intr = self.intrinsics
-        height, width = intr.height, intr.width
         f32 = np.float32
         rotation = camera_rotation(pose.yaw, pose.horizon).astype(f32)
         origin = np.asarray(pose.camera_position, dtype=float)
@@ -442,81 +497,151 @@ class Renderer:
         index[vertical] = n + 1
         index[vertical & positive[1]] = n + 2
 
-        depth2 = depth.reshape(height, width)
-        index2 = index.reshape(height, width)
-        face2 = face.reshape(height, width)
-        dirs3 = dirs.reshape(3, height, width)
-        inv3 = inv.reshape(3, height, width)
-        rel_min = (self._aabb_min - origin).tolist()
-        rel_max = (self._aabb_max - origin).tolist()
-
-        for k, (x0, x1, y0, y1) in self._screen_rects(pose, origin):
-            obj = self._part_object[k]
-            slot = self._part_slot[k]
-            hosts = self._part_hosts[k]
-            z = depth2[y0:y1, x0:x1]
-            owner = index2[y0:y1, x0:x1]
-            if not self._part_obb[k]:
-                # world-aligned box, camera outside it: along an axis whose slab doesn't hold the
-                # camera, rays enter through the near face and leave through the far one, both
-                # per-frame constants; inside a slab they only leave
-                t_near = t_far = hit_axis = None
-                for axis in range(3):
-                    a, b = rel_min[slot][axis], rel_max[slot][axis]
-                    iv = inv3[axis, y0:y1, x0:x1]
-                    if a > 0.0 or b < 0.0:
-                        near, far = (a, b) if a > 0.0 else (b, a)
-                        t_in = iv * f32(near)
-                        t_out = iv * f32(far)
-                        if t_near is None:
-                            t_near, hit_axis = t_in, axis
-                        else:
-                            later = t_in > t_near
-                            t_near = np.maximum(t_near, t_in)
-                            hit_axis = np.where(later, axis, hit_axis)
-                    else:
-                        t_out = np.maximum(iv * f32(a), iv * f32(b))
-                    t_far = t_out if t_far is None else np.minimum(t_far, t_out)
-                if t_near is None:  # the camera is inside: not drawn
-                    continue
-                closer = t_near <= z
-                for host in hosts:  # a guest shows through the boxes it sits inside
-                    closer |= owner == host
-                closer &= t_near <= t_far
-                closer &= t_near > 0
-                if not closer.any():
-                    continue
+        # boxes: big rectangles one by one, small ones in one vectorised batch, guests last
+        # (after their hosts, which are bigger)
+        buffers = _Buffers(self.intrinsics, depth, index, face, dirs, inv, origin)
+        big, small, guests = [], [], []
+        for rect in self._screen_rects(pose, origin):
+            k, x0, x1, y0, y1, _ = rect
+            if self._part_hosts[k]:
+                guests.append(rect)
+            elif (x1 - x0) * (y1 - y0) <= BATCH_AREA:
+                small.append(rect)
             else:
-                axes = self._obb_axes[slot]
-                shape = z.shape
-                local = axes.T.astype(f32) @ dirs3[:, y0:y1, x0:x1].reshape(3, -1)  # ray directions in the box frame
-                with np.errstate(divide="ignore"):
-                    inv_local = 1.0 / local
-                centre = axes.T @ (self._obb_centre[slot] - origin)
-                half = self._obb_half[slot]
-                t1 = (centre - half).astype(f32)[:, None] * inv_local
-                t2 = (centre + half).astype(f32)[:, None] * inv_local
-                t_min = np.minimum(t1, t2)
-                t_far = np.maximum(t1, t2).min(axis=0)
-                t_01 = np.maximum(t_min[0], t_min[1])
-                t_near = np.maximum(t_01, t_min[2])
-                closer = t_near <= z.reshape(-1)
-                for host in hosts:
-                    closer |= owner.reshape(-1) == host
-                closer = (closer & (t_near <= t_far) & (t_near > 0)).reshape(shape)
-                if not closer.any():
-                    continue
-                axis = np.where(t_min[2] > t_01, 2, t_min[1] > t_min[0])
-                along = np.where(axis == 2, inv_local[2], np.where(axis == 1, inv_local[1], inv_local[0])) > 0
-                hit_axis = (3 + 2 * axis + along).reshape(shape)
-                t_near = t_near.reshape(shape)
-            np.copyto(z, t_near, where=closer)
-            np.copyto(owner, obj, where=closer)
-            np.copyto(face2[y0:y1, x0:x1], hit_axis, where=closer, casting="unsafe")
+                big.append(rect)
+        for rect in big:
+            self._draw_part(buffers, *rect)
+        if small:
+            self._draw_batch(buffers, small)
+        for rect in guests:
+            self._draw_part(buffers, *rect)
         return depth, index, face, signs
 
-    def _screen_rects(self, pose: Pose, origin: np.ndarray) -> list[tuple[int, tuple[int, int, int, int]]]:
-        """(draw slot, (x0, x1, y0, y1)) for every box that may cover a pixel and doesn't hold the camera."""
+    def _draw_part(self, buf: _Buffers, k: int, x0: int, x1: int, y0: int, y1: int, nearest: float) -> None:
+        """Slab-test one part on its screen rectangle and keep its hits that are nearest (or inside a host)."""
+        f32 = np.float32
+        hosts = self._part_hosts[k]
+        z = buf.depth2[y0:y1, x0:x1]
+        if not hosts and z.max() < nearest:  # hidden behind what is drawn already
+            return
+        owner = buf.index2[y0:y1, x0:x1]
+        slot = self._part_slot[k]
+        if not self._part_obb[k]:
+            # world-aligned box, camera outside it: along an axis whose slab doesn't hold the
+            # camera, rays enter through the near face and leave through the far one, both
+            # per-frame constants; inside a slab they only leave
+            rel_min = self._aabb_min[slot] - buf.origin
+            rel_max = self._aabb_max[slot] - buf.origin
+            t_near = t_far = hit_axis = None
+            for axis in range(3):
+                a, b = float(rel_min[axis]), float(rel_max[axis])
+                iv = buf.inv3[axis, y0:y1, x0:x1]
+                if a > 0.0 or b < 0.0:
+                    near, far = (a, b) if a > 0.0 else (b, a)
+                    t_in = iv * f32(near)
+                    t_out = iv * f32(far)
+                    if t_near is None:
+                        t_near, hit_axis = t_in, axis
+                    else:
+                        later = t_in > t_near
+                        t_near = np.maximum(t_near, t_in)
+                        hit_axis = np.where(later, axis, hit_axis)
+                else:
+                    t_out = np.maximum(iv * f32(a), iv * f32(b))
+                t_far = t_out if t_far is None else np.minimum(t_far, t_out)
+            if t_near is None:  # the camera is inside: not drawn
+                return
+            closer = t_near <= z
+            for host in hosts:  # a guest shows through the boxes it sits inside
+                closer |= owner == host
+            closer &= t_near <= t_far
+            closer &= t_near > 0
+            if not closer.any():
+                return
+        else:
+            axes = self._obb_axes[slot]
+            shape = z.shape
+            local = axes.T.astype(f32) @ buf.dirs3[:, y0:y1, x0:x1].reshape(3, -1)  # ray directions in the box frame
+            with np.errstate(divide="ignore"):
+                inv_local = 1.0 / local
+            centre = axes.T @ (self._obb_centre[slot] - buf.origin)
+            half = self._obb_half[slot]
+            t1 = (centre - half).astype(f32)[:, None] * inv_local
+            t2 = (centre + half).astype(f32)[:, None] * inv_local
+            t_min = np.minimum(t1, t2)
+            t_far = np.maximum(t1, t2).min(axis=0)
+            t_01 = np.maximum(t_min[0], t_min[1])
+            t_near = np.maximum(t_01, t_min[2])
+            closer = t_near <= z.reshape(-1)
+            for host in hosts:
+                closer |= owner.reshape(-1) == host
+            closer = (closer & (t_near <= t_far) & (t_near > 0)).reshape(shape)
+            if not closer.any():
+                return
+            axis = np.where(t_min[2] > t_01, 2, t_min[1] > t_min[0])
+            along = np.where(axis == 2, inv_local[2], np.where(axis == 1, inv_local[1], inv_local[0])) > 0
+            hit_axis = (3 + 2 * axis + along).reshape(shape)
+            t_near = t_near.reshape(shape)
+        np.copyto(z, t_near, where=closer)
+        np.copyto(owner, self._part_object[k], where=closer)
+        np.copyto(buf.face2[y0:y1, x0:x1], hit_axis, where=closer, casting="unsafe")
+
+    def _draw_batch(self, buf: _Buffers, rects: list[tuple[int, int, int, int, int, float]]) -> None:
+        """Slab-test many parts with small rectangles at once (none of them a guest); a later part wins ties."""
+        f32 = np.float32
+        table = np.array([r[:5] for r in rects], dtype=np.int64)  # part, x0, x1, y0, y1
+        width = table[:, 2] - table[:, 1]
+        area = width * (table[:, 4] - table[:, 3])
+        total = int(area.sum())
+        member = np.repeat(np.arange(len(table)), area)  # which rectangle each (part, pixel) pair is from
+        offset = np.arange(total) - np.repeat(np.cumsum(area) - area, area)
+        pixel = (offset // width[member] + table[member, 3]) * buf.width + offset % width[member] + table[member, 1]
+        part = table[member, 0]
+        t_near = np.empty(total, dtype=f32)
+        t_far = np.empty(total, dtype=f32)
+        face = np.empty(total, dtype=np.uint8)
+        obb = np.asarray(self._part_obb)[part]
+        slot = np.asarray(self._part_slot)[part]
+        for oriented in (False, True):
+            rows = np.flatnonzero(obb == oriented)
+            if not len(rows):
+                continue
+            if not oriented:
+                iv = buf.inv[:, pixel[rows]]  # (3, m)
+                t1 = (self._aabb_min[slot[rows]] - buf.origin).T.astype(f32) * iv
+                t2 = (self._aabb_max[slot[rows]] - buf.origin).T.astype(f32) * iv
+            else:
+                frames = self._obb_axes[slot[rows]]  # (m, 3, 3), columns = box axes
+                local = np.einsum("mjk,jm->km", frames.astype(f32), buf.dirs[:, pixel[rows]])
+                with np.errstate(divide="ignore"):
+                    iv = 1.0 / local
+                centre = np.einsum("mjk,mj->km", frames, self._obb_centre[slot[rows]] - buf.origin)
+                half = self._obb_half[slot[rows]].T
+                t1 = (centre - half).astype(f32) * iv
+                t2 = (centre + half).astype(f32) * iv
+            t_min = np.minimum(t1, t2)
+            t_far[rows] = np.maximum(t1, t2).min(axis=0)
+            t_01 = np.maximum(t_min[0], t_min[1])
+            t_near[rows] = np.maximum(t_01, t_min[2])
+            axis = np.where(t_min[2] > t_01, 2, t_min[1] > t_min[0]).astype(np.uint8)
+            if oriented:
+                along = np.where(axis == 2, iv[2], np.where(axis == 1, iv[1], iv[0])) > 0
+                axis = 3 + 2 * axis + along
+            face[rows] = axis
+        hit = np.flatnonzero((t_near <= t_far) & (t_near > 0) & (t_near <= buf.depth[pixel]))
+        if not len(hit):
+            return
+        pixel, t_near = pixel[hit], t_near[hit]
+        np.minimum.at(buf.depth, pixel, t_near)
+        won = hit[t_near == buf.depth[pixel]][::-1]  # the nearest, latest first
+        pixel = pixel[t_near == buf.depth[pixel]][::-1]
+        _, first = np.unique(pixel, return_index=True)
+        won, pixel = won[first], pixel[first]
+        buf.index[pixel] = np.asarray(self._part_object, dtype=np.int32)[part[won]]
+        buf.face[pixel] = face[won]
+
+    def _screen_rects(self, pose: Pose, origin: np.ndarray) -> list[tuple[int, int, int, int, int, float]]:
+        """(part, x0, x1, y0, y1, nearest depth) for every part that may cover a pixel and doesn't hold the camera."""
         corners = self._corners
         m = len(corners)
         if m == 0:
@@ -526,12 +651,10 @@ class Renderer:
         uv = uv.reshape(m, 8, 2)
         z = z.reshape(m, 8)
         front = z > NEAR_PLANE
-        any_front = front.any(axis=1)
-        u_lo = np.where(front, uv[..., 0], np.inf).min(axis=1)
-        u_hi = np.where(front, uv[..., 0], -np.inf).max(axis=1)
-        v_lo = np.where(front, uv[..., 1], np.inf).min(axis=1)
-        v_hi = np.where(front, uv[..., 1], -np.inf).max(axis=1)
-        partial = np.flatnonzero(any_front & ~front.all(axis=1))
+        lo = np.where(front[..., None], uv, np.inf).min(axis=1)  # (m, 2): u, v
+        hi = np.where(front[..., None], uv, -np.inf).max(axis=1)
+        n_front = front.sum(axis=1)
+        partial = np.flatnonzero((n_front > 0) & (n_front < 8))
         if len(partial):
             # clip the box edges that cross the near plane, and add their crossing points
             za, zb = z[partial][:, _EDGES[:, 0]], z[partial][:, _EDGES[:, 1]]
@@ -539,24 +662,22 @@ class Renderer:
             with np.errstate(divide="ignore", invalid="ignore"):
                 s = np.where(crossing, (NEAR_PLANE - za) / (zb - za), 0.0)
             pa, pb = corners[partial][:, _EDGES[:, 0]], corners[partial][:, _EDGES[:, 1]]
-            points = pa + s[..., None] * (pb - pa)  # (p, 12, 3)
-            puv, _ = project_points(points.reshape(-1, 3), pose, intr)
+            puv, _ = project_points((pa + s[..., None] * (pb - pa)).reshape(-1, 3), pose, intr)
             puv = puv.reshape(len(partial), 12, 2)
-            u_lo[partial] = np.minimum(u_lo[partial], np.where(crossing, puv[..., 0], np.inf).min(axis=1))
-            u_hi[partial] = np.maximum(u_hi[partial], np.where(crossing, puv[..., 0], -np.inf).max(axis=1))
-            v_lo[partial] = np.minimum(v_lo[partial], np.where(crossing, puv[..., 1], np.inf).min(axis=1))
-            v_hi[partial] = np.maximum(v_hi[partial], np.where(crossing, puv[..., 1], -np.inf).max(axis=1))
-        inside = self._camera_inside(origin)
-        keep = any_front & ~inside
+            lo[partial] = np.minimum(lo[partial], np.where(crossing[..., None], puv, np.inf).min(axis=1))
+            hi[partial] = np.maximum(hi[partial], np.where(crossing[..., None], puv, -np.inf).max(axis=1))
+        size = np.array([intr.width, intr.height])
         with np.errstate(invalid="ignore"):
-            x0 = np.clip(np.floor(u_lo - 0.5), 0, intr.width)
-            x1 = np.clip(np.floor(u_hi + 0.5) + 1, 0, intr.width)
-            y0 = np.clip(np.floor(v_lo - 0.5), 0, intr.height)
-            y1 = np.clip(np.floor(v_hi + 0.5) + 1, 0, intr.height)
-        keep &= (x1 > x0) & (y1 > y0)
-        slots = np.flatnonzero(keep)
-        rect = np.stack([x0[slots], x1[slots], y0[slots], y1[slots]], axis=1).astype(np.int64).tolist()
-        return list(zip(slots.tolist(), [tuple(r) for r in rect]))
+            start = np.clip(np.floor(lo - 0.5), 0, size)
+            stop = np.clip(np.floor(hi + 0.5) + 1, 0, size)
+        keep = (n_front > 0) & ~self._camera_inside(origin) & np.all(stop > start, axis=1)
+        parts = np.flatnonzero(keep)
+        nearest = np.maximum(z[parts].min(axis=1), 0.0)
+        rects = np.concatenate([start[parts], stop[parts]], axis=1).astype(np.int64).tolist()
+        return [
+            (k, x0, x1, y0, y1, near)
+            for k, (x0, y0, x1, y1), near in zip(parts.tolist(), rects, nearest.tolist(), strict=True)
+        ]
 
     def _camera_inside(self, origin: np.ndarray) -> np.ndarray:
         """Per part, in draw order: does the box hold the camera?"""
@@ -603,7 +724,7 @@ def _lower_top(
     if cos < math.cos(math.radians(18.0)):
         return None
     up = axes[:, k] * (1.0 if axes[1, k] > 0 else -1.0)
-    along = min(drop / cos, 2.0 * half[k] - MIN_THICKNESS)
+    along = min(drop / cos, 2.0 * half[k] - CLIP_FLOOR)
     if along <= 0:
         return None
     new_half = half.copy()

@@ -1,0 +1,346 @@
+"""The hierarchical scene graph: local edges, the 0.5 m workspace merge, instance association, export."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from hsgon_local.graph import (
+    MAX_POINTS,
+    HierarchicalSceneGraph,
+    LocalObject,
+    LocalSceneGraph,
+    LocalWorkspace,
+    bound_points,
+    build_local_graph,
+    link_objects_to_workspaces,
+    point_overlap,
+)
+from hsgon_local.types import Detection, Intrinsics, Observation, Pose, Segment
+
+
+def surface(cx: float, cz: float, width: float = 0.4, depth: float | None = None, y: float = 0.9,
+            step: float = 0.02) -> np.ndarray:
+    """A flat horizontal patch of points centred on (cx, y, cz)."""
+    depth = width if depth is None else depth
+    xs = np.arange(-width / 2, width / 2 + 1e-9, step) + cx
+    zs = np.arange(-depth / 2, depth / 2 + 1e-9, step) + cz
+    gx, gz = np.meshgrid(xs, zs)
+    return np.stack([gx.ravel(), np.full(gx.size, y), gz.ravel()], axis=1)
+
+
+def blob(cx: float, cy: float, cz: float, half: float = 0.05, step: float = 0.02) -> np.ndarray:
+    """A small cube of points (an object)."""
+    r = np.arange(-half, half + 1e-9, step)
+    g = np.stack(np.meshgrid(r, r, r), axis=-1).reshape(-1, 3)
+    return g + np.array([cx, cy, cz])
+
+
+def ws(name: str, points: np.ndarray, box=(0, 0, 100, 100)) -> LocalWorkspace:
+    return LocalWorkspace(name, box, points)
+
+
+def obj(name: str, points: np.ndarray, workspace: str | None = None, box=(10, 10, 20, 20),
+        embedding: np.ndarray | None = None) -> LocalObject:
+    return LocalObject(name, box, points, workspace, embedding)
+
+
+def local(objects, workspaces) -> LocalSceneGraph:
+    return LocalSceneGraph(list(objects), list(workspaces), link_objects_to_workspaces(objects, workspaces))
+
+
+# ---------------------------------------------------------------- point overlap
+
+
+def test_point_overlap_hand_cases():
+    a = surface(0.0, 0.0, width=0.4)
+    assert point_overlap(a, a) == pytest.approx(1.0)
+    assert point_overlap(a, surface(2.0, 0.0)) == 0.0
+    assert point_overlap(a, np.empty((0, 3))) == 0.0
+    # a cloud that is a subset of another: the smaller one's voxels are all shared
+    assert point_overlap(a, a[: len(a) // 2]) == pytest.approx(1.0)
+
+
+def test_bound_points_is_deterministic_and_bounded():
+    points = np.arange(3 * 5000, dtype=float).reshape(5000, 3)
+    bounded = bound_points(points)
+    assert len(bounded) == MAX_POINTS
+    np.testing.assert_array_equal(bounded, bound_points(points))
+    np.testing.assert_array_equal(bounded[0], points[0])
+    np.testing.assert_array_equal(bounded[-1], points[-1])
+    small = points[:10]
+    assert bound_points(small) is small
+
+
+# ---------------------------------------------------------------- local graph edges
+
+
+def test_object_links_to_same_name_workspace_with_largest_box_overlap():
+    cup = obj("cup", blob(0, 0.95, 0), "countertop", box=(10, 10, 20, 20))
+    workspaces = [
+        ws("dining table", surface(0, 0), box=(0, 0, 40, 40)),  # full overlap, but the wrong name
+        ws("countertop", surface(0, 0), box=(15, 15, 60, 60)),  # 5 x 5 = 25 px
+        ws("countertop", surface(0, 0), box=(12, 0, 40, 40)),  # 8 x 10 = 80 px
+        ws("countertop", surface(0, 0), box=(50, 50, 90, 90)),  # none
+    ]
+    assert link_objects_to_workspaces([cup], workspaces) == {0: 2}
+
+
+def test_object_never_links_to_a_different_name():
+    cup = obj("cup", blob(0, 0.95, 0), "countertop")
+    assert link_objects_to_workspaces([cup], [ws("dining table", surface(0, 0))]) == {}
+    unnamed = obj("cup", blob(0, 0.95, 0), None)
+    assert link_objects_to_workspaces([unnamed], [ws("countertop", surface(0, 0))]) == {}
+
+
+def test_nearest_same_name_fallback_within_one_metre():
+    # no box overlaps: the nearest same-name workspace within 1 m (centre to centre) is taken
+    cup = obj("cup", blob(0.0, 0.9, 0.0), "countertop", box=(0, 0, 5, 5))
+    far = ws("countertop", surface(0.9, 0.0), box=(50, 50, 60, 60))  # 0.9 m
+    near = ws("countertop", surface(0.5, 0.0), box=(70, 70, 80, 80))  # 0.5 m
+    other = ws("sink", surface(0.1, 0.0), box=(80, 80, 90, 90))
+    assert link_objects_to_workspaces([cup], [far, near, other]) == {0: 1}
+    too_far = ws("countertop", surface(1.1, 0.0), box=(50, 50, 60, 60))
+    assert link_objects_to_workspaces([cup], [too_far]) == {}
+
+
+def test_build_local_graph_from_a_synthetic_frame():
+    intr = Intrinsics(64, 64, 90.0)
+    depth = np.full((64, 64), 1.0, dtype=np.float32)
+    depth[:, 56:] = 0.0  # a stripe with no depth reading
+    observation = Observation(np.zeros((64, 64, 3), np.uint8), depth, Pose(0, 0.9, 0, 0, 30), intr)
+    cup_mask = np.zeros((64, 64), dtype=bool)
+    cup_mask[30:34, 30:34] = True
+    detections = [
+        Detection("bowl", (58, 10, 62, 14)),  # lies entirely in the no-depth stripe: dropped
+        Detection("cup", (30, 30, 34, 34), mask=cup_mask),
+        Detection("apple", (5, 5, 9, 9)),  # no mask: its box is used
+    ]
+    counter_mask = np.zeros((64, 64), dtype=bool)
+    counter_mask[20:40, 0:60] = True
+    table_mask = np.zeros((64, 64), dtype=bool)
+    table_mask[0:12, 0:12] = True
+    segments = [Segment("countertop", (0, 20, 60, 40), counter_mask), Segment("dining table", (0, 0, 12, 12), table_mask)]
+    names = {0: "countertop", 1: "countertop", 2: "dining table"}
+    graph = build_local_graph(observation, detections, names, segments)
+    assert [o.name for o in graph.objects] == ["cup", "apple"]
+    assert [o.workspace_name for o in graph.objects] == ["countertop", "dining table"]
+    assert len(graph.objects[0].points) == 16
+    assert len(graph.objects[1].points) == 16
+    assert [w.name for w in graph.workspaces] == ["countertop", "dining table"]
+    assert len(graph.workspaces[0].points) == 20 * 56  # the no-depth columns are not perceived
+    assert graph.edges == {0: 0, 1: 1}
+
+
+def test_build_local_graph_max_depth_drops_far_nodes_and_bounds_points():
+    intr = Intrinsics(64, 64, 90.0)
+    depth = np.full((64, 64), 3.0, dtype=np.float32)
+    depth[:, :32] = 1.0
+    observation = Observation(np.zeros((64, 64, 3), np.uint8), depth, Pose(0, 0.9, 0), intr)
+    far = Detection("cup", (40, 40, 50, 50))
+    big = Detection("bed", (0, 0, 32, 64))  # 2048 pixels
+    graph = build_local_graph(observation, [far, big], {}, [], max_depth=1.2)
+    assert [o.name for o in graph.objects] == ["bed"]
+    assert len(graph.objects[0].points) == MAX_POINTS
+
+
+# ---------------------------------------------------------------- workspace merge (0.5 m)
+
+
+def test_workspace_04m_away_merges_and_its_objects_join_it():
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), "countertop")], [ws("countertop", surface(0.0, 0.0))]))
+    report = graph.merge(
+        local([obj("bread", blob(0.4, 0.95, 0), "countertop")], [ws("countertop", surface(0.4, 0.0))])
+    )
+    assert report.merged_workspaces == ["ws_0"] and report.new_workspaces == []
+    assert list(graph.workspaces) == ["ws_0"]
+    assert graph.workspaces["ws_0"].views == 2
+    assert [o.name for o in graph.objects_in("ws_0")] == ["cup", "bread"]
+    assert graph.objects["obj_1"].workspace_id == "ws_0"
+
+
+def test_workspace_06m_away_without_shared_surface_is_new():
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([], [ws("countertop", surface(0.0, 0.0))]))
+    report = graph.merge(
+        local([obj("bread", blob(0.6, 0.95, 0), "countertop")], [ws("countertop", surface(0.6, 0.0))])
+    )
+    assert report.new_workspaces == ["ws_1"]
+    assert list(graph.workspaces) == ["ws_0", "ws_1"]
+    assert graph.objects["obj_0"].workspace_id == "ws_1"
+    assert graph.objects_in("ws_0") == []
+
+
+def test_long_counter_sharing_surface_merges_beyond_05m_but_only_same_name():
+    long_a = surface(1.0, 0.0, width=2.0, depth=0.5)
+    long_b = surface(1.6, 0.0, width=2.0, depth=0.5)  # centres 0.6 m apart, 70 % shared surface
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([], [ws("countertop", long_a)]))
+    assert graph.merge(local([], [ws("countertop", long_b)])).merged_workspaces == ["ws_0"]
+    other = HierarchicalSceneGraph()
+    other.merge(local([], [ws("countertop", long_a)]))
+    assert other.merge(local([], [ws("dining table", long_b)])).new_workspaces == ["ws_1"]
+
+
+def test_workspace_merge_picks_the_nearest_global_workspace():
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([], [ws("countertop", surface(0.0, 0.0)), ws("countertop", surface(0.0, 0.7))]))
+    assert list(graph.workspaces) == ["ws_0", "ws_1"]
+    report = graph.merge(local([], [ws("countertop", surface(0.0, 0.45))]))  # 0.45 from ws_0, 0.25 from ws_1
+    assert report.merged_workspaces == ["ws_1"]
+
+
+def test_object_moves_when_seen_on_another_workspace():
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), "countertop")], [ws("countertop", surface(0.3, 0.0))]))
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), "dining table")], [ws("dining table", surface(-0.4, 0.0))]))
+    assert list(graph.objects) == ["obj_0"]
+    assert graph.objects["obj_0"].workspace_id == "ws_1"
+    assert graph.workspaces["ws_0"].object_ids == [] and graph.workspaces["ws_1"].object_ids == ["obj_0"]
+
+
+# ---------------------------------------------------------------- instance association
+
+
+def test_same_object_seen_twice_is_one_instance():
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", blob(0.0, 0.95, 0.0))], []))
+    report = graph.merge(local([obj("cup", blob(0.03, 0.95, 0.0))], []))  # overlapping points
+    assert report.matched_objects == ["obj_0"] and report.new_objects == []
+    assert list(graph.objects) == ["obj_0"]
+    assert graph.objects["obj_0"].views == 2
+
+
+def test_same_name_one_metre_apart_are_two_instances():
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", blob(0.0, 0.95, 0.0))], []))
+    graph.merge(local([obj("cup", blob(1.0, 0.95, 0.0))], []))
+    assert list(graph.objects) == ["obj_0", "obj_1"]
+    assert [o.views for o in graph.objects.values()] == [1, 1]
+
+
+def test_different_names_never_merge():
+    graph = HierarchicalSceneGraph()
+    points = blob(0.0, 0.95, 0.0)
+    graph.merge(local([obj("cup", points)], []))
+    graph.merge(local([obj("bowl", points.copy())], []))
+    assert [(o.id, o.name) for o in graph.objects.values()] == [("obj_0", "cup"), ("obj_1", "bowl")]
+
+
+def test_embeddings_below_threshold_prevent_a_merge():
+    e1 = np.array([1.0, 0.0])
+    e_far = np.array([0.6, 0.8])  # cosine 0.6 < 0.75
+    e_near = np.array([0.8, 0.6])  # cosine 0.8 >= 0.75
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), embedding=e1)], []))
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), embedding=e_far)], []))
+    assert list(graph.objects) == ["obj_0", "obj_1"]
+
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), embedding=e1)], []))
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), embedding=e_near)], []))
+    assert list(graph.objects) == ["obj_0"]
+    np.testing.assert_allclose(graph.objects["obj_0"].embedding, (e1 + e_near) / 2)
+
+
+def test_points_per_node_stay_bounded_over_many_views():
+    graph = HierarchicalSceneGraph()
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        counter = surface(0.0, 0.0, width=1.0) + rng.normal(0, 0.005, size=(2601, 3))
+        cup = blob(0.0, 0.95, 0.0, half=0.1, step=0.01) + rng.normal(0, 0.002, size=(9261, 3))
+        graph.merge(local([obj("cup", bound_points(cup), "countertop")], [ws("countertop", bound_points(counter))]))
+    assert list(graph.workspaces) == ["ws_0"] and list(graph.objects) == ["obj_0"]
+    assert graph.workspaces["ws_0"].views == 10 and graph.objects["obj_0"].views == 10
+    assert len(graph.workspaces["ws_0"].points) <= MAX_POINTS
+    assert len(graph.objects["obj_0"].points) <= MAX_POINTS
+
+
+# ---------------------------------------------------------------- export
+
+
+def test_paper_dict_format_exactly():
+    graph = HierarchicalSceneGraph()
+    graph.merge(
+        local(
+            [obj("apple", blob(3, 0.9, 3)), obj("bread", blob(0, 0.95, 0), "countertop")],
+            [ws("countertop", surface(0, 0))],
+        )
+    )
+    assert graph.to_paper_dict() == {"countertop(ws_0)": ["bread(obj_1)"]}
+    assert json.dumps(graph.to_paper_dict()) == '{"countertop(ws_0)": ["bread(obj_1)"]}'
+    assert graph.workspace_key("ws_0") == "countertop(ws_0)"
+
+
+def test_paper_dict_lists_empty_workspaces_and_keeps_creation_order():
+    graph = HierarchicalSceneGraph()
+    graph.merge(
+        local(
+            [obj("cup", blob(0, 0.95, 0), "countertop"), obj("fork", blob(0.1, 0.95, 0.1), "countertop")],
+            [ws("countertop", surface(0, 0)), ws("dining table", surface(3, 0))],
+        )
+    )
+    assert graph.to_paper_dict() == {"countertop(ws_0)": ["cup(obj_0)", "fork(obj_1)"], "dining table(ws_1)": []}
+
+
+def test_to_json_structure():
+    graph = HierarchicalSceneGraph(room="kitchen")
+    counter = surface(0.5, -1.0)
+    cup = blob(0.5, 0.95, -1.0)
+    graph.merge(local([obj("cup", cup, "countertop")], [ws("countertop", counter)]))
+    record = graph.to_json()
+    assert record["room"] == "kitchen"
+    (workspace,) = record["workspaces"]
+    assert workspace == {
+        "id": "ws_0", "name": "countertop", "position": [round(v, 4) for v in counter.mean(axis=0)],
+        "points": len(counter), "views": 1, "objects": ["obj_0"],
+    }
+    (cup_record,) = record["objects"]
+    assert cup_record == {
+        "id": "obj_0", "name": "cup", "position": [round(v, 4) for v in cup.mean(axis=0)],
+        "points": len(cup), "views": 1, "workspace": "ws_0",
+    }
+    assert json.loads(graph.dumps()) == record
+
+
+def test_real_frames_give_graph_ids_never_derived_from_simulator_ids(ithor_scenes):
+    """A 360 degree scan of FloorPlan1 with oracle perception: ids are ws_k/obj_k, no simulator id anywhere."""
+    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+
+    from hsgon_local.envs.offline import OfflineEnvironment
+
+    scene = ithor_scenes["FloorPlan1"]
+    env = OfflineEnvironment(ithor_scenes)
+    start = scene.agent_start
+    observation = env.reset("FloorPlan1", Pose(start.x, start.y, start.z, start.yaw, 30.0))
+    detector, lvlm, segmenter = OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()
+    graph = HierarchicalSceneGraph()
+    for _ in range(12):
+        detections = detector.detect(observation)
+        names = lvlm.infer(observation, detections)
+        segments = segmenter.segment(observation, sorted(set(names.values())))
+        graph.merge(build_local_graph(observation, detections, names, segments))
+        observation = env.rotate(30.0)
+    assert graph.workspaces and graph.objects
+    assert list(graph.workspaces) == [f"ws_{k}" for k in range(len(graph.workspaces))]
+    assert list(graph.objects) == [f"obj_{k}" for k in range(len(graph.objects))]
+    text = graph.dumps() + json.dumps(graph.to_paper_dict())
+    for scene_object in scene.objects:
+        assert scene_object.id not in text
+    assert "|" not in text  # AI2-THOR ids look like "Type|x|y|z"
+    for key, values in graph.to_paper_dict().items():
+        assert re.fullmatch(r"[a-z ]+\(ws_\d+\)", key)
+        assert all(re.fullmatch(r"[a-z ]+\(obj_\d+\)", v) for v in values)
+    for node in [*graph.workspaces.values(), *graph.objects.values()]:
+        assert len(node.points) <= MAX_POINTS
+    # edges both ways agree, and an object sits in at most one workspace
+    listed = [o for w in graph.workspaces.values() for o in w.object_ids]
+    assert len(listed) == len(set(listed))
+    for w in graph.workspaces.values():
+        assert all(graph.objects[o].workspace_id == w.id for o in w.object_ids)
+    for o in graph.objects.values():
+        assert o.workspace_id is None or o.id in graph.workspaces[o.workspace_id].object_ids
