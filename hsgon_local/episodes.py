@@ -150,7 +150,9 @@ def load_episodes(path: Path) -> list[EpisodeSpec]:
     try:
         content = json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise EpisodeFileError(f"{path}: no such episode file (make one with `hsgon benchmark episodes --out FILE`)")
+        raise EpisodeFileError(
+            f"{path}: no such episode file (make one with `hsgon benchmark episodes --out FILE`)"
+        ) from None
     except json.JSONDecodeError as exc:
         raise EpisodeFileError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
     if not isinstance(content, dict) or content.get("format") != EPISODES_FORMAT:

@@ -52,5 +52,5 @@ def user_errors() -> tuple[type[BaseException], ...]:
     from hsgon_local.registry import ModelError
     from hsgon_local.scenes import SceneError
 
-    return (UserError, SceneError, EpisodeError, EpisodeFileError, ResultsFileError, UnreachableGoalError, ModelError, LookupError, FileNotFoundError,
-            ImportError)
+    return (UserError, SceneError, EpisodeError, EpisodeFileError, ResultsFileError, UnreachableGoalError, ModelError,
+            LookupError, FileNotFoundError, ImportError)
