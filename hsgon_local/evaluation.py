@@ -158,7 +158,8 @@ def run_episode(
         while len(steps) < max_steps and not success:
             action = agent.act(observation)
             if isinstance(action, Rotate):
-                observation = env.rotate(action.degrees)
+                with agent.timer.span("render", "offline"):
+                    observation = env.rotate(action.degrees)
                 continue
             with agent.timer.span("move", "planner"):
                 walked, cut = _move(env, action, setting)
@@ -167,7 +168,8 @@ def run_episode(
             fallback = action.ranking.fallback if action.ranking else None
             fallbacks += fallback is not None
             steps.append(_step_record(len(steps) + 1, action, walked, cut, env, gap, success, fallback))
-            observation = env.look_at(*action.look_at)
+            with agent.timer.span("render", "offline"):
+                observation = env.look_at(*action.look_at)
     timing = {stage: totals.to_dict() for stage, totals in agent.timer.totals().items()}
     return EpisodeResult(
         spec=spec,
