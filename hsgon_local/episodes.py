@@ -82,7 +82,8 @@ def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarra
     gaps = np.linalg.norm(scene.reachable[:, None, :] - centres[None], axis=2)
     if gaps.min() > SUCCESS_DISTANCE:
         return "unreachable"
-    if np.linalg.norm(centres - start, axis=1).min() <= SUCCESS_DISTANCE:
+    every = np.array([o.aabb_center for o in scene.objects_of_type(target)])[:, [0, 2]]
+    if np.linalg.norm(every - start, axis=1).min() <= SUCCESS_DISTANCE:  # success counts hidden instances too
         return "too close to start"
     if not _visible_somewhere(renderer, scene, indices):
         return "invisible"
@@ -155,6 +156,8 @@ def load_episodes(path: Path) -> list[EpisodeSpec]:
         ) from None
     except json.JSONDecodeError as exc:
         raise EpisodeFileError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
+    except (UnicodeDecodeError, OSError) as exc:
+        raise EpisodeFileError(f"{path}: not a UTF-8 JSON episode file ({exc.__class__.__name__})") from exc
     if not isinstance(content, dict) or content.get("format") != EPISODES_FORMAT:
         raise EpisodeFileError(f"{path}: field 'format' must be {EPISODES_FORMAT!r}")
     specs = []

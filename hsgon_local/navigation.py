@@ -10,6 +10,7 @@ may (the oracle ones do, as stand-ins for real models).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Hashable
 from dataclasses import dataclass, field
@@ -136,7 +137,9 @@ class HSGONAgent:
         pose = observation.pose
         if not self.scan_positions or self.scan_positions[-1] != pose.xz:
             self.scan_positions.append(pose.xz)
-        key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.config.depth_range)
+        # The frame's bytes are part of the key: a cache shared across scenes or cameras never mixes them up.
+        digest = hashlib.blake2b(np.ascontiguousarray(observation.rgb).data, digest_size=16).hexdigest()
+        key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.config.depth_range, digest)
         cached = self.cache.frames.get(key) if self.cache is not None else None
         if cached is not None:
             self.cache.hits += 1  # type: ignore[union-attr]
@@ -185,13 +188,12 @@ class HSGONAgent:
         set_pose = getattr(self.ranker, "set_agent_pose", None)
         if callable(set_pose):
             set_pose(observation.pose)
-        while True:
-            with self.timer.span("rank", self.ranker.name) as span:
-                ranking = self.ranker.rank(self.target, self.graph, self.visited)
-                span.add(decisions=1, **usage_of(self.ranker))
-            best = ranking.best
-            if best is None:
-                return self._explore(observation)
+        with self.timer.span("rank", self.ranker.name) as span:
+            ranking = self.ranker.rank(self.target, self.graph, self.visited)
+            span.add(decisions=1, **usage_of(self.ranker))
+        for best in ranking.candidates:
+            if best.node_id in self.visited:
+                continue  # a ranker that ignores `visited` must not send us back
             point = self.grid.nearest(best.position[0], best.position[2])
             if math.dist(point, observation.pose.xz) > self.config.arrive_tolerance:
                 kind = "object" if best.node_id.startswith("obj_") else "workspace"
@@ -199,6 +201,7 @@ class HSGONAgent:
                 return NavigateTo(point, look_at, kind, best.node_id, ranking)
             # Its approach point is where we stand and we have just scanned here: it is visited.
             self.visited.add(best.node_id)
+        return self._explore(observation)
 
     def _explore(self, observation: Observation) -> NavigateTo:
         """Towards the least-observed reachable area: the grid point farthest from every scan position."""

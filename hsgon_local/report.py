@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw
 
-from hsgon_local.benchmark import read_results, timing_path
+from hsgon_local.benchmark import ResultsFileError, read_results, timing_path
 
 BOOTSTRAP_SAMPLES = 1000
 BOOTSTRAP_SEED = 0
@@ -194,6 +194,8 @@ def bar_chart(rows: list[dict[str, Any]]) -> Image.Image:
 
 def write_report(results: Path, out_dir: Path) -> dict[str, Path]:
     records = read_results(results)
+    if not records:
+        raise ResultsFileError(f"{results}: holds no results yet (run `hsgon benchmark run` first)")
     rows = summarise(records, load_timings(results))
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / "report.md", "csv": out_dir / "report.csv", "json": out_dir / "report.json",

@@ -99,11 +99,6 @@ def test_unknown_scene_with_wrong_case_gets_a_hint(capsys):
     assert "Did you mean 'DemoKitchen'" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(
-    reason="cli/episode.py run(): Intrinsics(args.width, args.height) raises ValueError for a bad image size, "
-    "which cli/__init__.py user_errors() does not catch, so bad input ends in a traceback instead of exit 2",
-    strict=True,
-)
 def test_bad_image_size_is_exit_2(capsys):
     code = main(["episode", "--scene", "DemoKitchen", "--target", "Bread", "--width", "0"])
     err = capsys.readouterr().err

@@ -231,10 +231,6 @@ def test_synthetic_far_egg_passes_every_rule() -> None:
     assert not drops
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "episodes.py _drop_reason applies rule 5 ('too close to start') to the non-hidden instances only, "
-    "but run_episode's start check and success test use every instance: a target with a hidden instance "
-    "within 1.2 m of the start is kept, and running it raises EpisodeError"))
 def test_hidden_instance_near_the_start_drops_the_target() -> None:
     scene = _egg_scene(True)
     assert Renderer(scene).hidden == frozenset({2})
@@ -330,10 +326,6 @@ def test_load_errors_name_the_file(tmp_path: Path) -> None:
     assert [s.target for s in load_episodes(path)] == ["Egg", "Bread"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "episodes.py load_episodes catches only FileNotFoundError and JSONDecodeError around "
-    "Path.read_text(): a binary file (e.g. the .json.gz scene file given as --episodes) raises a raw "
-    "UnicodeDecodeError, which the CLI shows as a traceback, not EpisodeFileError"))
 def test_load_binary_file_is_an_episode_file_error(tmp_path: Path) -> None:
     path = tmp_path / "episodes.json.gz"
     path.write_bytes(gzip.compress(json.dumps(_good_content()).encode()))

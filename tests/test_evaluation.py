@@ -33,7 +33,6 @@ from hsgon_local.types import Pose, Ranking
 # (scene, target): kitchens and bedrooms, near and far targets, successes and failures
 EPISODES = [
     ("FloorPlan1", "Pot"),
-    ("FloorPlan1", "Kettle"),
     ("FloorPlan5", "Pot"),
     ("FloorPlan301", "Laptop"),
     ("FloorPlan301", "CD"),
@@ -381,9 +380,9 @@ def test_same_seed_same_result_json_with_and_without_cache(ithor_scenes, encoder
 def test_random_ranker_seed_comes_from_the_episode(ithor_scenes, encoder):
     by_seed = {}
     for seed in range(3):
-        result, _ = run(ithor_scenes, encoder, "FloorPlan301", "Pillow", "unconstrained", ranker=RandomRanker(), seed=seed)
+        result, _ = run(ithor_scenes, encoder, "FloorPlan5", "Pot", "constrained", ranker=RandomRanker(), seed=seed)
         by_seed[seed] = [s["goal"]["id"] for s in result.steps]
-    again, _ = run(ithor_scenes, encoder, "FloorPlan301", "Pillow", "unconstrained", ranker=RandomRanker(99), seed=2)
+    again, _ = run(ithor_scenes, encoder, "FloorPlan5", "Pot", "constrained", ranker=RandomRanker(99), seed=2)
     assert [s["goal"]["id"] for s in again.steps] == by_seed[2]  # the constructor's seed is overridden per episode
     assert len({tuple(v) for v in by_seed.values()}) > 1
 

@@ -167,7 +167,7 @@ def test_a_candidate_under_the_agent_is_visited_without_a_move():
     agent = HSGONAgent(blind(), ranker, AgentConfig(scan_step_deg=360.0))
     agent.reset("bread", grid)
     action = agent.act(frame(Pose(0.0, 0.9, 0.0)))
-    assert action.node_id == "ws_1" and agent.visited == {"ws_0"} and ranker.calls == 2
+    assert action.node_id == "ws_1" and agent.visited == {"ws_0"} and ranker.calls == 1  # one ranking, walked through once
 
 
 def test_object_candidates_give_object_moves():
@@ -202,11 +202,6 @@ class IgnoresVisited:
         return Ranking([Candidate("ws_0", "countertop", 1.0, (0.0, 0.9, 0.05))], self.name)
 
 
-@pytest.mark.xfail(
-    reason="navigation.py HSGONAgent.decide: `while True` re-asks the ranker after marking the top candidate "
-    "visited; a ranker that proposes a visited workspace under the agent makes it loop forever",
-    strict=True,
-)
 def test_decide_terminates_when_the_ranker_ignores_visited():
     agent = HSGONAgent(blind(), IgnoresVisited(), AgentConfig(scan_step_deg=360.0))
     agent.reset("bread", square_grid())
@@ -381,11 +376,6 @@ def test_perception_cache_changes_nothing_but_counts_hits(ithor_scenes, encoder)
     assert results[2].timing["detect"]["cache_replays"] == results[2].queries["frames"]
 
 
-@pytest.mark.xfail(
-    reason="navigation.py HSGONAgent.integrate: the PerceptionCache key is the pose only (no scene, no "
-    "intrinsics), so a cache shared across scenes replays one scene's local graph in another",
-    strict=True,
-)
 def test_perception_cache_shared_across_scenes(ithor_scenes):
     env = OfflineEnvironment(ithor_scenes)
     # a pose reachable in both kitchens

@@ -222,10 +222,6 @@ def test_write_report_on_a_damaged_file_names_the_line(tmp_path: Path, tail: str
     assert "line 3 " in capsys.readouterr().err
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "report.py bar_chart: max() over an empty settings list raises a bare ValueError for an empty results "
-    "file (e.g. a run killed before its first job ended), so `hsgon benchmark report` crashes with a "
-    "traceback instead of a clear ResultsFileError"))
 def test_write_report_on_an_empty_results_file(tmp_path: Path) -> None:
     results = tmp_path / "results.jsonl"
     results.write_text("")

@@ -1,6 +1,6 @@
 """The ``hsgon`` command line: one module per subcommand group, each with ``register(subparsers)``.
 
-Exit codes: 0 done, 1 the run itself failed (e.g. an episode error), 2 bad input (unknown
+Exit codes: 0 done, 1 the run itself failed (a verify mismatch), 2 bad input (unknown
 scene, malformed file, missing model), 130 interrupted.
 """
 

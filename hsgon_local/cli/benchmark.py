@@ -29,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--rankers", default=",".join(BENCHMARK_RANKERS), help=f"comma list of {', '.join(RANKERS)}")
     run.add_argument("--settings", default="constrained,unconstrained")
     run.add_argument("--workers", type=int, default=1)
-    run.add_argument("--resume", action="store_true", help="continue a results file after its last whole line")
+    run.add_argument("--resume", action="store_true",
+                     help="continue a results file (a damaged file is refused, naming its line)")
     run.add_argument("--limit", type=int, help="only the first N episodes (smoke runs)")
     run.add_argument("--backend", choices=sorted(PROFILES), default="local")
     run.add_argument("--perception", choices=sorted(PERCEPTION), default="oracle")

@@ -8,7 +8,7 @@ import sys
 from typing import Any
 
 from hsgon_local.scenes import SCENES_ENV_VAR, SceneSet, default_scenes_path, load_scenes
-from hsgon_local.types import Pose
+from hsgon_local.types import Intrinsics, Pose
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:
@@ -40,3 +40,13 @@ def parse_pose(text: str) -> Pose:
         raise argparse.ArgumentTypeError(f"--pose wants 2 to 4 numbers (x,z[,yaw[,horizon]]), got {text!r}")
     x, z, yaw, horizon = (values + [0.0, 0.0])[:4]
     return Pose(x, float("nan"), z, yaw % 360.0, horizon)
+
+
+def camera(width: int, height: int, fov: float = 90.0) -> Intrinsics:
+    """Intrinsics from command-line numbers; a bad size or field of view is a user error."""
+    from hsgon_local.cli import UserError
+
+    try:
+        return Intrinsics(width, height, fov)
+    except ValueError as exc:
+        raise UserError(f"bad camera settings (--width/--height/--fov): {exc}") from None

@@ -7,11 +7,10 @@ import json
 from pathlib import Path
 
 from hsgon_local.backends import PERCEPTION, PROFILES, RANKERS, BackendOptions, make_backend
-from hsgon_local.cli.common import add_common, emit_json, scenes_from
+from hsgon_local.cli.common import add_common, camera, emit_json, scenes_from
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation import SCAN_HORIZON, SETTINGS, EpisodeResult, EpisodeSpec, run_episode
 from hsgon_local.navigation import AgentConfig, HSGONAgent
-from hsgon_local.types import Intrinsics
 
 
 def add_backend_options(parser: argparse.ArgumentParser) -> None:
@@ -51,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     scenes = scenes_from(args)
     scene = scenes[args.scene]
     backend = make_backend(args.backend, args.ranker, args.perception, backend_options(args))
-    env = OfflineEnvironment(scenes, Intrinsics(args.width, args.height))
+    env = OfflineEnvironment(scenes, camera(args.width, args.height))
     agent = HSGONAgent(backend.perception, backend.ranker, AgentConfig())
     spec = EpisodeSpec(scene.name, args.target, f"{scene.name}/{args.target}", seed=args.seed)
     result = run_episode(env, agent, spec, SETTINGS[args.setting], scan_horizon=args.horizon)

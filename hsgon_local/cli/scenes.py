@@ -6,10 +6,10 @@ import argparse
 from collections import Counter, defaultdict
 from pathlib import Path
 
-from hsgon_local.cli.common import add_common, emit_json, parse_pose, scenes_from
+from hsgon_local.cli.common import add_common, camera, emit_json, parse_pose, scenes_from
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.scenes import Scene
-from hsgon_local.types import Intrinsics, Pose
+from hsgon_local.types import Pose
 from hsgon_local.viz import depth_image, instance_image, scene_map
 
 
@@ -82,7 +82,7 @@ def show_scene(args: argparse.Namespace) -> int:
 def render_scene(args: argparse.Namespace) -> int:
     scenes = scenes_from(args)
     scene = scenes[args.scene]
-    env = OfflineEnvironment(scenes, Intrinsics(args.width, args.height, args.fov))
+    env = OfflineEnvironment(scenes, camera(args.width, args.height, args.fov))
     pose = args.pose
     if pose is not None:
         pose = Pose(pose.x, scene.agent_start.y, pose.z, pose.yaw, pose.horizon)
