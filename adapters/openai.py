@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hsgon_local import prompts
-from hsgon_local.interfaces import RankerError
+from hsgon_local.interfaces import BackendError, RankerError
 from hsgon_local.types import Candidate, Detection, Observation, Ranking
 
 if TYPE_CHECKING:
@@ -56,7 +56,7 @@ USAGE_KEYS = (
 )
 
 
-class OpenAIBackendError(RuntimeError):
+class OpenAIBackendError(BackendError):
     """The OpenAI-compatible server could not answer.
 
     ``fatal`` is True for errors that retrying or falling back cannot fix (a missing or

@@ -225,6 +225,8 @@ def _query_counts(timing: dict[str, dict[str, Any]]) -> dict[str, float]:
         "frames": ("detect", "frames"),
         "lvlm_objects": ("lvlm", "objects"),
         "lvlm_requests": ("lvlm", "requests"),
+        "lvlm_prompt_tokens": ("lvlm", "prompt_tokens"),
+        "lvlm_completion_tokens": ("lvlm", "completion_tokens"),
         "segment_queries": ("segment", "queries"),
         "rank_decisions": ("rank", "decisions"),
         "llm_requests": ("rank", "requests"),

@@ -95,3 +95,13 @@ class RankerError(RuntimeError):
 
     The agent catches it and falls back to the semantic ranker, recording why in the episode.
     """
+
+
+class BackendError(RuntimeError):
+    """A model backend that can't serve at all (a missing key, a refused request, a dead server).
+
+    ``fatal`` means retrying or falling back can't help and the user must fix something; the
+    CLI prints the message as one line (exit 2 when fatal, else 1).
+    """
+
+    fatal: bool = False

@@ -11,6 +11,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from hsgon_local.interfaces import BackendError
+
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 # Subcommand modules, imported lazily so `hsgon scenes` never loads a model library.
@@ -40,6 +42,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except user_errors() as exc:
         print(f"hsgon: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BackendError as exc:
+        print(f"hsgon: backend error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT if exc.fatal else EXIT_FAILED
 
 
 def user_errors() -> tuple[type[BaseException], ...]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -84,7 +85,7 @@ class _Handler(BaseHTTPRequestHandler):
         if self.path != CHAT_PATH:
             answer = error(404, f"fake server: unknown path {self.path}")
         else:
-            answer = owner._next()
+            answer = owner._next(raw)
         if answer.delay and owner._stopping.wait(answer.delay):
             return  # shutting down: drop the connection
         body = answer.body
@@ -120,6 +121,8 @@ class FakeOpenAIServer:
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self.requests: list[RecordedRequest] = []
+        # Answers requests once the script is used up (a whole episode asks more than a test can list).
+        self.responder: Callable[[dict], Scripted] | None = None
 
     @property
     def port(self) -> int:
@@ -148,10 +151,12 @@ class FakeOpenAIServer:
         with self._lock:
             self.requests.append(request)
 
-    def _next(self) -> Scripted:
+    def _next(self, body: bytes = b"") -> Scripted:
         with self._lock:
             if self._script:
                 return self._script.popleft()
+        if self.responder is not None:
+            return self.responder(json.loads(body))
         return error(500, "fake server: no scripted response left")
 
     def start(self) -> FakeOpenAIServer:
