@@ -11,6 +11,7 @@ embedding, the embeddings agree. Nothing here ever sees a simulator id.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,15 +62,6 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 # ---------------------------------------------------------------- nodes
 
-def _cached_geometry(node: ObjectNode | WorkspaceNode) -> tuple[Any, np.ndarray, tuple[list[float], list[float]]]:
-    """Position, voxel codes and extent of a node, recomputed only when its points array is replaced."""
-    cached = node.__dict__.get("_geometry")
-    if cached is None or cached[0] is not node.points:
-        position = tuple(float(v) for v in node.points.mean(axis=0))
-        cached = (node.points, position, voxel_keys(node.points), _local_extent(node.points))
-        node.__dict__["_geometry"] = cached
-    return cached[1], cached[2], cached[3]
-
 
 def _extents_touch(a: tuple[list[float], list[float]], b: tuple[list[float], list[float]]) -> bool:
     """Whether two padded boxes intersect: a cheap test before the voxel overlap (plain floats:
@@ -77,59 +69,80 @@ def _extents_touch(a: tuple[list[float], list[float]], b: tuple[list[float], lis
     return all(a[0][k] <= b[1][k] and b[0][k] <= a[1][k] for k in range(3))
 
 
-def _local_extent(points: np.ndarray) -> tuple[list[float], list[float]]:
-    return ((points.min(axis=0) - VOXEL).tolist(), (points.max(axis=0) + VOXEL).tolist())
+@dataclass(frozen=True)
+class PointCloud:
+    """A node's world points (bounded) with what matching needs, computed once.
 
+    ``voxels`` is the occupancy of every point ever absorbed (a union), so the bound on
+    ``points`` never shrinks what overlap tests see; ``position`` is the mean of ``points``.
+    """
 
-
-@dataclass
-class ObjectNode:
-    id: str
-    name: str
-    box: Box2D
     points: np.ndarray
-    embedding: np.ndarray | None = None
-    workspace_id: str | None = None
-    views: int = 1
+    voxels: np.ndarray
+    extent: tuple[list[float], list[float]]
+    position: tuple[float, float, float]
+
+    @classmethod
+    def of(cls, points: np.ndarray) -> PointCloud:
+        points = bound_points(np.asarray(points, dtype=float))
+        extent = ((points.min(axis=0) - VOXEL).tolist(), (points.max(axis=0) + VOXEL).tolist())
+        return cls(points, voxel_keys(points), extent, tuple(float(v) for v in points.mean(axis=0)))  # type: ignore[arg-type]
+
+    def absorb(self, other: PointCloud) -> PointCloud:
+        points = bound_points(np.concatenate([self.points, other.points]))
+        extent = ([min(a, b) for a, b in zip(self.extent[0], other.extent[0], strict=True)],
+                  [max(a, b) for a, b in zip(self.extent[1], other.extent[1], strict=True)])
+        position = tuple(float(v) for v in points.mean(axis=0))
+        return PointCloud(points, np.union1d(self.voxels, other.voxels), extent, position)  # type: ignore[arg-type]
+
+
+class _Geometry:
+    """``points``, ``position``, ``voxels`` and ``extent`` of a node, from its PointCloud.
+
+    Assigning ``points`` directly (tests, tools) rebuilds the cloud, so derived values never go stale.
+    """
+
+    cloud: PointCloud
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.cloud.points
+
+    @points.setter
+    def points(self, value: np.ndarray) -> None:
+        self.cloud = PointCloud.of(value)
 
     @property
     def position(self) -> tuple[float, float, float]:
-        return _cached_geometry(self)[0]
+        return self.cloud.position
 
     @property
     def voxels(self) -> np.ndarray:
-        return _cached_geometry(self)[1]
+        return self.cloud.voxels
 
     @property
     def extent(self) -> tuple[list[float], list[float]]:
-        return _cached_geometry(self)[2]
+        return self.cloud.extent
+
+
+class ObjectNode(_Geometry):
+    def __init__(self, id: str, name: str, box: Box2D, points: np.ndarray | PointCloud,  # noqa: A002
+                 embedding: np.ndarray | None = None, workspace_id: str | None = None, views: int = 1) -> None:
+        self.id, self.name, self.box = id, name, box
+        self.cloud = points if isinstance(points, PointCloud) else PointCloud.of(points)
+        self.embedding, self.workspace_id, self.views = embedding, workspace_id, views
 
     @property
     def key(self) -> str:
         return f"{self.name}({self.id})"
 
 
-@dataclass
-class WorkspaceNode:
-    id: str
-    name: str
-    box: Box2D
-    points: np.ndarray
-    embedding: np.ndarray | None = None
-    object_ids: list[str] = field(default_factory=list)
-    views: int = 1
-
-    @property
-    def position(self) -> tuple[float, float, float]:
-        return _cached_geometry(self)[0]
-
-    @property
-    def voxels(self) -> np.ndarray:
-        return _cached_geometry(self)[1]
-
-    @property
-    def extent(self) -> tuple[list[float], list[float]]:
-        return _cached_geometry(self)[2]
+class WorkspaceNode(_Geometry):
+    def __init__(self, id: str, name: str, box: Box2D, points: np.ndarray | PointCloud,  # noqa: A002
+                 embedding: np.ndarray | None = None, object_ids: list[str] | None = None, views: int = 1) -> None:
+        self.id, self.name, self.box = id, name, box
+        self.cloud = points if isinstance(points, PointCloud) else PointCloud.of(points)
+        self.embedding, self.object_ids, self.views = embedding, list(object_ids or []), views
 
     @property
     def key(self) -> str:
@@ -140,20 +153,28 @@ class WorkspaceNode:
 
 
 @dataclass
-class LocalObject:
+class LocalObject(_Geometry):
     name: str
     box: Box2D
-    points: np.ndarray
+    cloud: PointCloud
     workspace_name: str | None
     embedding: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.cloud, PointCloud):  # plain points are welcome too
+            self.cloud = PointCloud.of(self.cloud)
+
 
 @dataclass
-class LocalWorkspace:
+class LocalWorkspace(_Geometry):
     name: str
     box: Box2D
-    points: np.ndarray
+    cloud: PointCloud
     embedding: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.cloud, PointCloud):
+            self.cloud = PointCloud.of(self.cloud)
 
 
 @dataclass
@@ -182,13 +203,13 @@ def build_local_graph(
             continue
         embedding = embeddings.get(index) if embeddings else None
         objects.append(
-            LocalObject(detection.label, detection.box, bound_points(points), workspace_names.get(index), embedding)
+            LocalObject(detection.label, detection.box, PointCloud.of(points), workspace_names.get(index), embedding)
         )
     workspaces: list[LocalWorkspace] = []
     for segment in segments:
         points = backproject(observation.depth, observation.pose, observation.intrinsics, segment.mask, max_depth)
         if len(points):
-            workspaces.append(LocalWorkspace(segment.name, segment.box, bound_points(points)))
+            workspaces.append(LocalWorkspace(segment.name, segment.box, PointCloud.of(points)))
     return LocalSceneGraph(objects, workspaces, link_objects_to_workspaces(objects, workspaces))
 
 
@@ -207,8 +228,7 @@ def link_objects_to_workspaces(objects: Sequence[LocalObject], workspaces: Seque
         if max(overlaps) > 0:
             edges[i] = candidates[int(np.argmax(overlaps))]
             continue
-        centre = obj.points.mean(axis=0)
-        distances = [float(np.linalg.norm(workspaces[j].points.mean(axis=0) - centre)) for j in candidates]
+        distances = [math.dist(workspaces[j].position, obj.position) for j in candidates]
         if min(distances) <= 1.0:
             edges[i] = candidates[int(np.argmin(distances))]
     return edges
@@ -246,23 +266,22 @@ class HierarchicalSceneGraph:
     def _merge_workspace(self, local: LocalWorkspace, report: MergeReport) -> str:
         match = self._matching_workspace(local)
         if match is None:
-            node = WorkspaceNode(f"ws_{self._next_ws}", local.name, local.box, local.points, local.embedding)
+            node = WorkspaceNode(f"ws_{self._next_ws}", local.name, local.box, local.cloud, local.embedding)
             self._next_ws += 1
             self.workspaces[node.id] = node
             report.new_workspaces.append(node.id)
             return node.id
-        match.points = bound_points(np.concatenate([match.points, local.points]))
+        match.cloud = match.cloud.absorb(local.cloud)
         match.box, match.views = local.box, match.views + 1
         report.merged_workspaces.append(match.id)
         return match.id
 
     def _matching_workspace(self, local: LocalWorkspace) -> WorkspaceNode | None:
-        centre, keys, extent = local.points.mean(axis=0), voxel_keys(local.points), _local_extent(local.points)
         best, best_distance = None, float("inf")
         for node in self.workspaces.values():
-            distance = float(np.linalg.norm(np.asarray(node.position) - centre))
-            same_surface = (node.name == local.name and _extents_touch(node.extent, extent)
-                            and voxel_overlap(node.voxels, keys) >= WORKSPACE_MERGE_OVERLAP)
+            distance = math.dist(node.position, local.position)
+            same_surface = (node.name == local.name and _extents_touch(node.extent, local.extent)
+                            and voxel_overlap(node.voxels, local.voxels) >= WORKSPACE_MERGE_OVERLAP)
             if (distance < WORKSPACE_MERGE_DISTANCE or same_surface) and distance < best_distance:
                 best, best_distance = node, distance
         return best
@@ -270,12 +289,12 @@ class HierarchicalSceneGraph:
     def _merge_object(self, local: LocalObject, workspace_id: str | None, report: MergeReport) -> None:
         match = self._matching_object(local)
         if match is None:
-            match = ObjectNode(f"obj_{self._next_obj}", local.name, local.box, local.points, local.embedding)
+            match = ObjectNode(f"obj_{self._next_obj}", local.name, local.box, local.cloud, local.embedding)
             self._next_obj += 1
             self.objects[match.id] = match
             report.new_objects.append(match.id)
         else:
-            match.points = bound_points(np.concatenate([match.points, local.points]))
+            match.cloud = match.cloud.absorb(local.cloud)
             match.box, match.views = local.box, match.views + 1
             if local.embedding is not None:
                 match.embedding = local.embedding if match.embedding is None else (match.embedding + local.embedding) / 2
@@ -284,13 +303,13 @@ class HierarchicalSceneGraph:
             self._move_object(match, workspace_id)
 
     def _matching_object(self, local: LocalObject) -> ObjectNode | None:
-        centre, keys, extent = local.points.mean(axis=0), voxel_keys(local.points), _local_extent(local.points)
         best, best_score = None, 0.0
         for node in self.objects.values():
             if node.name != local.name:
                 continue
-            overlap = voxel_overlap(node.voxels, keys) if _extents_touch(node.extent, extent) else 0.0
-            distance = float(np.linalg.norm(np.asarray(node.position) - centre))
+            touching = _extents_touch(node.extent, local.extent)
+            overlap = voxel_overlap(node.voxels, local.voxels) if touching else 0.0
+            distance = math.dist(node.position, local.position)
             if overlap < OBJECT_MATCH_OVERLAP and distance > OBJECT_MATCH_DISTANCE:
                 continue
             score = overlap + max(0.0, 1.0 - distance / OBJECT_MATCH_DISTANCE)

@@ -10,8 +10,8 @@ may (the oracle ones do, as stand-ins for real models).
 
 from __future__ import annotations
 
-import hashlib
 import math
+import zlib
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 
@@ -138,7 +138,7 @@ class HSGONAgent:
         if not self.scan_positions or self.scan_positions[-1] != pose.xz:
             self.scan_positions.append(pose.xz)
         # The frame's bytes are part of the key: a cache shared across scenes or cameras never mixes them up.
-        digest = hashlib.blake2b(np.ascontiguousarray(observation.rgb).data, digest_size=16).hexdigest()
+        digest = zlib.crc32(np.ascontiguousarray(observation.rgb).data)
         key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.config.depth_range, digest)
         cached = self.cache.frames.get(key) if self.cache is not None else None
         if cached is not None:
