@@ -20,27 +20,33 @@ Rules, chosen on and checked against the 60 real iTHOR scenes (tests/test_render
    openable and not open (iTHOR: Cabinet, Drawer, Fridge, Microwave, Safe, LaundryHamper;
    Box when shut). An object is *hidden* (never drawn; ``Renderer.hidden``) when a closed
    container on its parent-receptacle chain (parents, their parents, ...) holds the
-   object's box centre, within 2 cm. The containment test guards against bogus parent
-   links: FloorPlan19's Fridge lists two Cabinets and a Drawer among its parents, and
-   FloorPlan310's wall cabinets list their neighbours. A closed container is drawn as a
-   solid box.
-2. Surfaces and shelving show what is on them: any other object R has its box top lowered
-   to the lowest bottom of its *contents* (kept at least 2 mm tall; ``Renderer.clipped``
-   gives the drop in metres). R's contents are the drawn objects that list R as a parent,
-   or list another receptacle whose box centre lies inside R's box (the SinkBasin in a
-   Sink, the Shelf in a ShelvingUnit or Desk hutch), counted where their x-z centre lies
-   over R's footprint and their bottom is at most 2 cm below R's bottom (a thing resting
-   on R can't reach under it: FloorPlan19's Fridge, "on" a CounterTop, doesn't count).
-   Thin CounterTop slabs barely change; Sink, SinkBasin, Shelf, ShelvingUnit, Bed (which
-   loses its headboard), Desk, Dresser and the like open up, so what sits on them is on
-   top of the box that holds it. Oriented boxes tilted more than 18 degrees are not clipped.
+   object's box centre, within 2 cm, and is bigger than the object. These tests guard
+   against bogus parent links: FloorPlan19's Fridge lists two Cabinets and a Drawer among
+   its parents, FloorPlan310's wall cabinets are each other's parents, and FloorPlan8's and
+   FloorPlan9's wall cabinets have the Mug or Cup inside them as parent (the chain never
+   returns to the object itself). A closed container is drawn as a solid box.
+2. Surfaces and shelving show what is on them: any other object R that isn't itself
+   pickupable has its box top lowered to the lowest bottom of its *contents* (kept at
+   least 2 mm tall; ``Renderer.clipped`` gives the drop in metres). R's contents are the
+   drawn objects that list R as a parent, or list another receptacle whose box centre lies
+   inside R's box (the SinkBasin in a Sink, the Shelf in a ShelvingUnit or Desk hutch),
+   counted where their x-z box overlaps R's footprint by 1 cm or more both ways and their
+   bottom is at most 2 cm below R's bottom (a thing resting on R can't reach under it:
+   FloorPlan19's Fridge, "on" a CounterTop, doesn't count). Thin CounterTop slabs barely
+   change; Sink, SinkBasin, ShelvingUnit, Bed (which loses its headboard), Desk, Dresser
+   and the like open up, so what sits on them is on top of the box that holds it. A Shelf's
+   box is the compartment above the board, so a Shelf is drawn as a 2 cm board at its
+   bottom even when empty. Vessels (pickupable receptacles: Pot, Bowl, Mug, Box, ...) keep
+   their shape: their contents show through them by rule 3. Oriented boxes tilted more
+   than 18 degrees are not clipped.
 3. Guests show through their hosts ("x-ray", ``Renderer.xray``: object -> hosts). What
    still sits inside a bigger box after rule 2 is drawn in front of that box wherever a
    ray hits both: a pickupable object whose centre lies inside (a DishSponge in a Sink
    basin that the Cabinet below overlaps, desk items inside a tucked-in Chair's box, a
    Dumbbell under a Desk), or any object whose whole box lies inside (within 2 cm): a
    Drawer in its Dresser, a Shelf in its ShelvingUnit, a Cabinet under its Sink, Blinds in
-   their Window. The host is drawn everywhere else.
+   their Window; such furniture-in-furniture shows through the host's sides only, so a
+   dresser's top stays the dresser's. The host is drawn everywhere else.
 4. Walkable floor is kept free. iTHOR gives L- and U-shaped counters (and some desks) one
    box over the whole corner, which would put a slab over the floor the agent walks on.
    A world-aligned box that starts below 1.8 m and has at least 2 reachable grid points
@@ -82,8 +88,11 @@ CONTAIN_TOLERANCE = 0.02  # metres, for "the centre lies inside the container"
 SNAP_COS = math.cos(math.radians(2.0))  # oriented boxes within 2 degrees of the world axes are drawn world-aligned
 WALL_MOUNTED = frozenset({"Window", "Painting", "Mirror", "Poster", "LightSwitch", "Blinds", "Curtains"})
 WALL_SLAB = 0.3  # metres; a wall-mounted box deeper than this both ways is cut to a slab at its wall
-GUEST_MARGIN = 0.005  # metres; a centre this far inside another box makes the object that box's guest
+GUEST_MARGIN = 0.0  # metres; a centre this far inside another box makes the object that box's guest
 CLIP_FLOOR = 0.002  # metres; a clipped box keeps at least this much height
+FOOTPRINT_OVERLAP = 0.01  # metres; contents overlapping a box's x-z footprint by less don't lower its top
+BOARD_TYPES = frozenset({"Shelf"})  # boxes that are compartments: drawn as a board at their bottom
+BOARD_THICKNESS = 0.02  # metres
 BASIN_TYPES = frozenset({"SinkBasin", "BathtubBasin"})  # countertops get a hole over these
 BATCH_AREA = 256  # pixels; boxes whose screen rectangle is at most this big are drawn in one batch
 AGENT_HEIGHT = 1.8  # metres; boxes whose bottom is higher than this above the floor are never carved
@@ -194,7 +203,8 @@ def hidden_objects(scene: Scene) -> frozenset[int]:
     hidden: set[int] = set()
     for i, obj in enumerate(scene.objects):
         centre = np.asarray(obj.aabb_center)
-        seen: set[str] = set()
+        size = float(np.prod(obj.aabb_size))
+        seen: set[str] = {obj.id}  # parent links run in cycles (FloorPlan8: a Cabinet's parent is the Mug in it)
         stack = list(obj.parent_receptacles)
         while stack:
             parent_id = stack.pop()
@@ -202,7 +212,11 @@ def hidden_objects(scene: Scene) -> frozenset[int]:
                 continue
             seen.add(parent_id)
             parent = scene.objects[index[parent_id]]
-            if is_closed_container(parent) and _inside(centre, parent.aabb_min, parent.aabb_max):
+            if (
+                is_closed_container(parent)
+                and float(np.prod(parent.aabb_size)) > size
+                and _inside(centre, parent.aabb_min, parent.aabb_max)
+            ):
                 hidden.add(i)
                 break
             stack.extend(parent.parent_receptacles)
@@ -286,6 +300,7 @@ class Renderer:
         self._parts = parts
         self.xray: dict[int, frozenset[int]] = self._guests(parts, volume)
         self._part_hosts = [tuple(sorted(self.xray.get(i, ()))) for i, _ in parts]
+        self._part_sides_only = [not objects[i].pickupable for i, _ in parts]
         self._part_object = [i for i, _ in parts]
         self._part_obb = [not is_axis_aligned(box[1]) for _, box in parts]
         aligned = [box for (_, box), obb in zip(parts, self._part_obb, strict=True) if not obb]
@@ -338,7 +353,7 @@ class Renderer:
         extent = {i: _world_extent(*boxes[i]) for i in drawn}
         for r in drawn:
             obj = objects[r]
-            if is_closed_container(obj):
+            if is_closed_container(obj) or obj.pickupable:  # vessels (Pot, Bowl, Mug, ...) keep their shape
                 continue
             lo, hi = extent[r]
             holders = [r] + [
@@ -350,12 +365,14 @@ class Renderer:
                     if c == r or c not in drawn_set:
                         continue
                     c_lo, c_hi = extent[c]
-                    cx, cz = (c_lo[0] + c_hi[0]) / 2.0, (c_lo[2] + c_hi[2]) / 2.0
-                    if not (lo[0] <= cx <= hi[0] and lo[2] <= cz <= hi[2]):
+                    overlap = np.minimum(hi, c_hi) - np.maximum(lo, c_lo)
+                    if overlap[0] < FOOTPRINT_OVERLAP or overlap[2] < FOOTPRINT_OVERLAP:
                         continue
                     if c_lo[1] < lo[1] - CONTAIN_TOLERANCE:
                         continue
                     bottoms.append(c_lo[1])
+            if obj.type in BOARD_TYPES:  # a shelf's box is its compartment: draw the board under it
+                bottoms.append(lo[1] + BOARD_THICKNESS)
             if not bottoms:
                 continue
             new_top = max(min(bottoms), lo[1] + CLIP_FLOOR)
@@ -552,8 +569,8 @@ class Renderer:
             if t_near is None:  # the camera is inside: not drawn
                 return
             closer = t_near <= z
-            for host in hosts:  # a guest shows through the boxes it sits inside
-                closer |= owner == host
+            if hosts:  # a guest shows through the boxes it sits inside
+                closer |= self._through_host(buf, k, owner, y0, y1, x0, x1)
             closer &= t_near <= t_far
             closer &= t_near > 0
             if not closer.any():
@@ -573,8 +590,8 @@ class Renderer:
             t_01 = np.maximum(t_min[0], t_min[1])
             t_near = np.maximum(t_01, t_min[2])
             closer = t_near <= z.reshape(-1)
-            for host in hosts:
-                closer |= owner.reshape(-1) == host
+            if hosts:
+                closer |= self._through_host(buf, k, owner, y0, y1, x0, x1).reshape(-1)
             closer = (closer & (t_near <= t_far) & (t_near > 0)).reshape(shape)
             if not closer.any():
                 return
@@ -585,6 +602,17 @@ class Renderer:
         np.copyto(z, t_near, where=closer)
         np.copyto(owner, self._part_object[k], where=closer)
         np.copyto(buf.face2[y0:y1, x0:x1], hit_axis, where=closer, casting="unsafe")
+
+    def _through_host(self, buf: _Buffers, k: int, owner: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """Where part k, a guest, may show whatever the depth: its hosts' pixels (for furniture inside
+        furniture, a drawer in a dresser, only through the host's sides: the top stays the host's)."""
+        mask = np.zeros(owner.shape, dtype=bool)
+        for host in self._part_hosts[k]:
+            mask |= owner == host
+        if self._part_sides_only[k]:
+            face = buf.face2[y0:y1, x0:x1]
+            mask &= (face != 1) & (face != 5) & (face != 6)  # 1: a world-aligned y face; 5, 6: local axis 1
+        return mask
 
     def _draw_batch(self, buf: _Buffers, rects: list[tuple[int, int, int, int, int, float]]) -> None:
         """Slab-test many parts with small rectangles at once (none of them a guest); a later part wins ties."""

@@ -277,6 +277,25 @@ def test_things_in_and_on_receptacles_are_visible_from_the_nearest_point(ithor_s
     assert seen / total >= 0.95
 
 
+def test_surfaces_open_up_and_vessels_keep_their_shape(ithor_scenes, renderers):
+    scene = ithor_scenes["FloorPlan1"]
+    renderer = renderers("FloorPlan1", Intrinsics(8, 8))
+    clipped = {scene.objects[i].type for i in renderer.clipped}
+    assert {"Sink", "SinkBasin", "ShelvingUnit", "Shelf"} <= clipped
+    assert not any(scene.objects[i].pickupable for i in renderer.clipped)
+    for i, obj in enumerate(scene.objects):
+        if obj.type == "Shelf":
+            (box,) = renderer.drawn_boxes(i)
+            assert 2 * box[2][1] <= 0.0201  # a board, not the compartment above it
+    # what stands on the shelving unit's boards is above the unit's (clipped) box
+    unit = first(scene, "ShelvingUnit")
+    (box,) = renderer.drawn_boxes(unit)
+    top = box[0][1] + box[2][1]
+    for obj in scene.objects:
+        if obj.parent_receptacles and scene.object(obj.parent_receptacles[0]).type == "Shelf":
+            assert obj.aabb_min[1] >= top - 1e-6, obj.id
+
+
 def test_the_sponge_in_floorplan1s_sink_shows_through_the_cabinet_below(ithor_scenes, renderers):
     scene = ithor_scenes["FloorPlan1"]
     renderer = renderers("FloorPlan1")
@@ -302,16 +321,20 @@ def test_hidden_objects_over_all_scenes(ithor_scenes):
         for i in hidden_objects(scene):
             obj = scene.objects[i]
             # a closed container up its parent chain holds it
-            chain, containers = list(obj.parent_receptacles), []
-            while chain:
-                parent = scene.object(chain.pop())
+            chain, seen, containers = list(obj.parent_receptacles), set(), []
+            while chain:  # (FloorPlan310's wall cabinets are each other's parents)
+                parent_id = chain.pop()
+                if parent_id in seen:
+                    continue
+                seen.add(parent_id)
+                parent = scene.object(parent_id)
                 containers += [parent] if is_closed_container(parent) else []
                 chain += list(parent.parent_receptacles)
             assert any(np.all(np.abs(np.asarray(obj.aabb_center) - c.aabb_center) <= np.asarray(c.aabb_size) / 2 + 0.02)
                        for c in containers), obj.id
             by_type[obj.type] = by_type.get(obj.type, 0) + 1
     assert by_type.get("Egg", 0) >= 10  # eggs start in the fridge in many kitchens
-    assert sum(by_type.values()) > 100
+    assert sum(by_type.values()) > 80
     assert not {"Fridge", "Cabinet", "CounterTop", "Drawer"} & set(by_type)
 
 
