@@ -29,8 +29,9 @@ chat template is rendered with llama-cpp-python's ``Jinja2ChatFormatter`` (exact
 ``create_chat_completion`` does for such a model) and sent with ``create_completion``. That
 gives (1) a real timeout (a stopping criterion checked after every generated token, which the
 chat-completion path does not pass through), (2) the exact prompt tokens, shared byte-for-byte
-with the likelihood ranker, and (3) prefix reuse across decisions (llama.cpp keeps the KV cache
-of the longest common token prefix). A llama-cpp-python chat format *name* (``"chatml"``,
+with the likelihood ranker, and (3) control over what a decision reuses of the KV cache of the
+one before (``LlamaCppConfig.prefix_cache``: by default only the fixed instruction prefix, so
+answers do not depend on what was asked before). A llama-cpp-python chat format *name* (``"chatml"``,
 ``"gemma"``, ...) in ``chat_format`` goes through that format's registered chat handler instead
 (then the timeout is checked only after the call).
 """
@@ -40,6 +41,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import os
 import re
 import threading
 import time
@@ -82,6 +84,9 @@ class LlamaCppMissingError(ImportError):
 
 
 def import_llama_cpp() -> Any:
+    # llama.cpp's OpenMP threads spin while waiting; on a 2-core robot sharing its CPU that made
+    # single decisions 10-50x slower here. PASSIVE waits sleep; a user's own setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         import llama_cpp
     except ImportError:
@@ -132,9 +137,9 @@ class LlamaCppConfig:
     decision that takes longer raises RankerError (None: no limit).
 
     ``prefix_cache``: what a decision reuses of the KV cache left by the one before.
-    llama.cpp's arithmetic is not batch-invariant (a token evaluated alone or inside a batch
-    of 500 gets logits that differ in the 3rd-4th digit), so reusing "whatever the last
-    prompt shared" makes an answer depend on what was asked before. ``"static"`` (default)
+    llama.cpp's arithmetic is not batch-invariant (the same tokens evaluated alone or inside a
+    larger batch get log-probabilities that differ by up to ~0.1 here), so reusing "whatever
+    the last prompt shared" makes an answer depend on what was asked before. ``"static"`` (default)
     reuses only the fixed instruction text before the graph, always evaluated on its own, so
     a prompt's answer is the same whatever came before (reproducible runs, any episode
     order) and still saves ~90 prompt tokens a decision; ``"longest"`` reuses the longest
@@ -188,28 +193,33 @@ class LlamaHandle:
             n += 1
         return max(0, min(n - 1, len(tokens) - 1))  # the boundary token may merge with what follows
 
-    def prepare(self, tokens: Sequence[int], static: int, policy: str) -> int:
+    def prepare(self, tokens: Sequence[int], static: int, policy: str) -> tuple[int, int]:
         """Set the KV cache up for evaluating ``tokens`` under a prefix-cache policy.
 
-        Returns how many leading tokens stay cached; the caller (or create_completion, whose
-        own longest-prefix match then finds exactly these) evaluates the rest in one go.
+        Returns (kept, reused): how many leading tokens the KV cache now holds, and how many of
+        those were there already (not evaluated for this decision). The caller (or
+        create_completion, whose own longest-prefix match then finds exactly the kept ones)
+        evaluates the rest in one go.
         """
         llama = self.llama
         tokens = [int(t) for t in tokens]
         if policy == "longest":
             self._static = None
-            return min(_cached_prefix(llama, tokens), len(tokens) - 1)
+            kept = min(_cached_prefix(llama, tokens), len(tokens) - 1)
+            return kept, kept
         if policy == "off" or static <= 0:
             self._static = None
             llama.reset()
-            return 0
+            return 0, 0
         head = tuple(tokens[:static])
+        reused = static
         if self._static != head or _cached_prefix(llama, head) < static:
             llama.reset()
             llama.eval(list(head))
             self._static = head
+            reused = 0
         llama.n_tokens = static
-        return static
+        return static, reused
 
     def forget_prefix(self) -> None:
         """Something else used the context: the static prefix can no longer be trusted."""
@@ -350,6 +360,13 @@ def _cached_prefix(llama: Any, tokens: Sequence[int]) -> int:
     return done
 
 
+def _reset_handle(handle: LlamaHandle | None) -> None:
+    if handle is not None:
+        with handle.lock:
+            handle.llama.reset()
+            handle.forget_prefix()
+
+
 USAGE_KEYS = ("requests", "prompt_tokens", "completion_tokens")
 
 
@@ -403,6 +420,11 @@ class LlamaCppRanker:
     def pop_usage(self) -> dict[str, float]:
         return self._usage.pop()
 
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the KV cache: call at an episode's start so that, with ``prefix_cache="longest"``,
+        an episode's answers do not depend on the episodes run before it."""
+        _reset_handle(self._handle)
+
     def schema(self, keys: Sequence[str]) -> dict[str, Any]:
         schema = prompts.ranking_schema(keys)
         schema["properties"]["ranking"]["maxItems"] = min(len(keys), self.max_ranked or len(keys))
@@ -455,7 +477,7 @@ class LlamaCppRanker:
                             f"llama.cpp ranker: the prompt ({len(tokens)} tokens) plus max_tokens ({config.max_tokens}) "
                             f"exceeds n_ctx ({config.n_ctx})"
                         )
-                    cached = handle.prepare(tokens, handle.static_length(tokens, text, mode), config.prefix_cache)
+                    _, cached = handle.prepare(tokens, handle.static_length(tokens, text, mode), config.prefix_cache)
                     stop = _RankingStop(config.timeout_s, handle.llama, len(tokens))
                     self._usage.count("requests")
                     out = handle.llama.create_completion(
@@ -516,6 +538,21 @@ def _logprobs_of(row: np.ndarray, tokens: Sequence[int]) -> dict[int, float]:
     return {int(t): float(row[t]) - log_total for t in tokens}
 
 
+def distinguishing_lengths(continuations: Sequence[Sequence[int]]) -> list[int]:
+    """For each token sequence, the length of its shortest prefix no other sequence starts with
+    (its whole length when it is a prefix of another, or a duplicate)."""
+    lengths = []
+    for i, c in enumerate(continuations):
+        others = [o for k, o in enumerate(continuations) if k != i]
+        length = len(c)
+        for j in range(1, len(c) + 1):
+            if not any(list(o[:j]) == list(c[:j]) for o in others):
+                length = j
+                break
+        lengths.append(length)
+    return lengths
+
+
 def score_continuations(
     llama: Any,
     prefix: Sequence[int],
@@ -537,6 +574,8 @@ def score_continuations(
     matters for gemma's 262k-token vocabulary. Leaves the context holding exactly the
     prefix (so the next decision, or the generating ranker, reuses it). Reads logits through
     llama-cpp-python's context and batch objects (``_ctx``, ``_batch``: 0.3.36, pinned).
+    Pass continuations cut with ``distinguishing_lengths`` to score each only as far as it
+    differs from the others (most then need no decode at all).
     """
     llama_cpp = import_llama_cpp()
     prefix = [int(t) for t in prefix]
@@ -592,32 +631,44 @@ class LlamaCppLikelihoodRanker:
     the opening of its JSON answer, ``{"ranking": ["``; the continuation scored for a
     workspace is its key, e.g. ``countertop(ws_0)`` (tokenised on its own; for the GPT-2
     style and SentencePiece tokenizers here the boundary after ``["`` is a token boundary
-    anyway). So the score is the model's own belief about the first entry of the answer the
-    generating ranker would write, over all candidates at once, without a grammar's greedy,
-    token-by-token commitment.
+    anyway, which the tests check). So the score is the model's own belief about the first
+    entry of the answer the generating ranker would write, over all candidates at once,
+    without a grammar's greedy, token-by-token commitment.
 
-    Reduction: ``"sum"`` (default) of the token log-probs, i.e. log P(first entry = key), a
-    proper distribution over mutually exclusive answers: every token of the key must be
-    produced, and a long name is not penalised for its length because its later tokens are
-    near-certain once it has started (log-prob ~ 0). The per-token mean (``"mean"``) instead
-    dilutes the one informative token (the name's first) with those near-certain ones, so
-    long names (``dining table(ws_3)``) beat short ones for no semantic reason, and it is not
-    a probability. One correction with ``"sum"`` (``per_name=True``): k workspaces with the
-    same name share the name's probability through their id token, so each would look k
-    times less likely than a unique name the model likes equally; we add log k, making the
-    score log P(name) + log(k * P(id | name)): name-level belief, plus the model's
-    preference among the instances relative to uniform (it may pick the countertop that
-    holds the bread). Ties are broken by workspace id.
+    Reduction: ``"sum"`` (default) of the token log-probs, i.e. a log-probability of the
+    answer, comparable across candidates: a long name is not penalised for its length,
+    because its later tokens are near-certain once it has started (log-prob ~ 0). The
+    per-token mean (``"mean"``) instead dilutes the informative tokens with those
+    near-certain ones, so long names (``dining table(ws_3)``) beat short ones for no
+    semantic reason, and it is not a probability.
+
+    Which tokens (``until_distinct=True``, default): each key is scored up to and including
+    the first token at which no other candidate key shares its prefix (``bed`` for a lone
+    bed; ``cabinet(ws_3`` among cabinets). Past that point, an answer restricted to the keys
+    (as the generating ranker's grammar restricts it) is already decided, so the rest only
+    measures how well the model keeps the format, noise rather than belief; and most keys
+    then need no decoding of their own, which is what makes this ranker fast.
+    ``until_distinct=False`` scores every token of the key.
+
+    Instances (``per_name=True``, with ``"sum"``): k workspaces with the same name share the
+    name's probability through their id token, so each would look k times less likely than a
+    unique name the model likes equally; we add log k, making the score log P(name) +
+    log(k * P(id | name)): name-level belief, plus the model's preference among the
+    instances relative to uniform (it may pick the countertop that holds the bread). Ties
+    are broken by workspace id.
 
     ``Candidate.score`` is that (corrected) log-probability; ``info["logprobs"]`` holds the
     raw per-key sums, ``info["probabilities"]`` the scores renormalised over the candidates.
-    One prompt evaluation per decision (none of the prefix already in the KV cache is
-    re-evaluated), then one short decode per candidate.
+    One prompt evaluation per decision (only what follows the cached prefix, see
+    ``LlamaCppConfig.prefix_cache``), then one short decode per shared trie branch
+    (``score_continuations``).
     """
 
     name = "likelihood"
 
-    def __init__(self, config: LlamaCppConfig, reduction: str = "sum", per_name: bool = True) -> None:
+    def __init__(
+        self, config: LlamaCppConfig, reduction: str = "sum", per_name: bool = True, until_distinct: bool = True
+    ) -> None:
         if reduction not in ("sum", "mean"):
             raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
         if config.chat_format not in (None, "auto", *PROMPT_MODES):
@@ -628,6 +679,7 @@ class LlamaCppLikelihoodRanker:
         self.config = config
         self.reduction = reduction
         self.per_name = per_name and reduction == "sum"
+        self.until_distinct = until_distinct
         self._usage = _Usage()
         self._handle: LlamaHandle | None = None
 
@@ -639,6 +691,10 @@ class LlamaCppLikelihoodRanker:
 
     def pop_usage(self) -> dict[str, float]:
         return self._usage.pop()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the KV cache (see ``LlamaCppRanker.reset``)."""
+        _reset_handle(self._handle)
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         unvisited = _unvisited(graph, visited)
@@ -659,15 +715,18 @@ class LlamaCppLikelihoodRanker:
             with handle.lock:
                 prefix, text = handle.render(mode, prompts.RANKING_SYSTEM, user, ANSWER_PREFIX)
                 continuations = [handle.llama.tokenize(k.encode("utf-8"), add_bos=False, special=False) for k in keys]
+                if self.until_distinct:
+                    cuts = distinguishing_lengths(continuations)
+                    continuations = [c[:n] for c, n in zip(continuations, cuts, strict=True)]
                 longest = max(len(c) for c in continuations)
                 if len(prefix) + longest > self.config.n_ctx:
                     raise RankerError(
                         f"likelihood ranker: the prompt ({len(prefix)} tokens) plus a key ({longest}) exceeds n_ctx "
                         f"({self.config.n_ctx})"
                     )
-                keep = handle.prepare(prefix, handle.static_length(prefix, text, mode), self.config.prefix_cache)
+                keep, cached = handle.prepare(prefix, handle.static_length(prefix, text, mode), self.config.prefix_cache)
                 self._usage.count("requests")
-                token_logprobs, cached, decoded = score_continuations(handle.llama, prefix, continuations, check, keep)
+                token_logprobs, _, decoded = score_continuations(handle.llama, prefix, continuations, check, keep)
         except RankerError:
             raise
         except Exception as exc:
@@ -705,6 +764,7 @@ class LlamaCppLikelihoodRanker:
             "seconds": seconds,
             "reduction": self.reduction,
             "per_name": self.per_name,
+            "until_distinct": self.until_distinct,
             "logprobs": {ws_id: s for ws_id, s in zip(unvisited, sums, strict=True)},
             "probabilities": {ws_id: w / total for ws_id, w in weights.items()},
             "model": Path(self.config.model_path).name,
@@ -937,7 +997,10 @@ def make_llamacpp_backend_parts(
 
 
 def receptacle_graph(
-    scene: Scene, max_workspaces: int | None = None, exclude_types: Sequence[str] = ()
+    scene: Scene,
+    max_workspaces: int | None = None,
+    exclude_types: Sequence[str] = (),
+    source_ids: dict[str, str] | None = None,
 ) -> HierarchicalSceneGraph:
     """A ground-truth HSG of a scene for tests and benchmarks: furniture-level receptacles as
     workspaces (receptacle, not pickupable, not the floor), every other non-structural object
@@ -945,6 +1008,8 @@ def receptacle_graph(
 
     Workspaces holding objects come first (scene order), then the empty ones; at most
     ``max_workspaces``. Objects of ``exclude_types`` (e.g. the target) are left out.
+    ``source_ids``, when given, is filled with graph id -> scene object id (for scoring).
+    (A test and benchmark helper: the lead may move it into the core.)
     """
     from hsgon_local.graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
     from hsgon_local.vocabulary import STRUCTURAL_TYPES, natural_name
@@ -966,8 +1031,12 @@ def receptacle_graph(
         ws_id = f"ws_{ws_index}"
         node = WorkspaceNode(ws_id, natural_name(ws.type), (0, 0, 1, 1), np.asarray([ws.aabb_center], dtype=float))
         graph.workspaces[ws_id] = node
+        if source_ids is not None:
+            source_ids[ws_id] = ws_obj_id
         for obj in children[ws_obj_id]:
             obj_id = f"obj_{len(graph.objects)}"
+            if source_ids is not None:
+                source_ids[obj_id] = obj.id
             graph.objects[obj_id] = ObjectNode(
                 obj_id, natural_name(obj.type), (0, 0, 1, 1), np.asarray([obj.aabb_center], dtype=float), workspace_id=ws_id
             )

@@ -101,6 +101,7 @@ def known_unvisited(ranking, graph, visited) -> bool:
 def test_llm_ranker_real_model_answers_known_ids_deterministically(smol_llm):
     graph = build_graph(KITCHEN)
     assert isinstance(smol_llm, Ranker)
+    smol_llm.pop_usage()
     first = smol_llm.rank("apple", graph, set())
     between = smol_llm.rank("pillow", build_graph(TWO_COUNTERS), set())  # leaves other tokens in the KV cache
     second = smol_llm.rank("apple", graph, set())
@@ -165,6 +166,7 @@ def test_llm_ranker_real_model_on_an_ithor_scene(smol_llm, smol_likelihood, itho
 
 def test_likelihood_ranker_real_scores(smol_likelihood):
     graph = build_graph(KITCHEN)
+    smol_likelihood.pop_usage()
     first = smol_likelihood.rank("apple", graph, {"ws_1"})
     smol_likelihood.rank("tomato", build_graph(TWO_COUNTERS), set())
     again = smol_likelihood.rank("apple", graph, {"ws_1"})
@@ -176,7 +178,8 @@ def test_likelihood_ranker_real_scores(smol_likelihood):
     assert scores == sorted(scores, reverse=True)
     assert [(c.node_id, c.score) for c in again.candidates] == [(c.node_id, c.score) for c in first.candidates]
     assert math.isclose(sum(first.info["probabilities"].values()), 1.0)
-    assert first.info["raw"] == "" and first.info["completion_tokens"] >= 4 * 5  # scored, not generated
+    assert first.info["raw"] == "" and first.info["completion_tokens"] >= 4  # scored, not generated
+    assert first.info["decoded_positions"] == 0  # distinct names: decided by their first token
     usage = usage_of(smol_likelihood)
     assert usage["requests"] == 3 and usage["prompt_tokens"] > 300
 
@@ -225,6 +228,20 @@ def test_likelihood_evaluates_the_prompt_once_per_decision(smol_config, monkeypa
     assert sum(calls) < 2 * 300
 
 
+def test_distinguishing_lengths():
+    keys = [[5, 6, 7, 1, 9], [5, 6, 7, 2, 9], [8, 6, 9], [5, 4], [3, 3], [3, 3, 4]]
+    assert llamacpp.distinguishing_lengths(keys) == [4, 4, 1, 2, 2, 3]
+
+
+def test_likelihood_can_score_every_token_of_each_key(smol_config):
+    graph = build_graph(TWO_COUNTERS)
+    short = LlamaCppLikelihoodRanker(smol_config).rank("bread", graph, set())
+    full = LlamaCppLikelihoodRanker(smol_config, until_distinct=False).rank("bread", graph, set())
+    assert full.info["completion_tokens"] > short.info["completion_tokens"] >= 3
+    assert sorted(c.node_id for c in full.candidates) == ["ws_0", "ws_1", "ws_2"]
+    assert all(full.info["logprobs"][k] <= short.info["logprobs"][k] + 0.3 for k in full.info["logprobs"])
+
+
 def test_likelihood_shares_a_names_probability_among_its_instances(smol_likelihood):
     graph = build_graph(TWO_COUNTERS)
     ranking = smol_likelihood.rank("bread", graph, set())
@@ -244,8 +261,8 @@ def test_gemma_base_model_ranks_through_plain_completion(gemma_config):
     ranking = ranker.rank("apple", graph, {"ws_2"})
     assert ranking.candidates and known_unvisited(ranking, graph, {"ws_2"})
     assert ranking.info["raw"].startswith('{"ranking": ["')
-    scored = LlamaCppLikelihoodRanker(gemma_config).rank("apple", graph, {"ws_2"})
-    assert sorted(c.node_id for c in scored.candidates) == ["ws_0", "ws_1", "ws_3", "ws_4"]
+    scored = LlamaCppLikelihoodRanker(gemma_config).rank("bread", build_graph(TWO_COUNTERS), {"ws_1"})
+    assert sorted(c.node_id for c in scored.candidates) == ["ws_0", "ws_2"]
     assert all(math.isfinite(c.score) for c in scored.candidates)
 
 
@@ -261,6 +278,7 @@ class FakeLlama:
         self.input_ids = np.zeros(4096, dtype=np.intc)
         self.n_tokens = 0
         self.prompts: list[list[int]] = []
+        self.evals: list[int] = []
 
     def tokenize(self, text: bytes, add_bos: bool = True, special: bool = False) -> list[int]:
         return ([1] if add_bos else []) + list(text)
@@ -278,6 +296,7 @@ class FakeLlama:
         self.n_tokens = 0
 
     def eval(self, tokens) -> None:
+        self.evals.append(len(tokens))
         self.input_ids[self.n_tokens : self.n_tokens + len(tokens)] = tokens
         self.n_tokens += len(tokens)
 
@@ -382,8 +401,20 @@ def test_static_prefix_is_reused_and_evaluated_alone(fake):
     first = ranker.rank("laptop", build_graph(KITCHEN), set())
     second = ranker.rank("cup", build_graph(TWO_COUNTERS), set())
     head = f"{prompts.RANKING_SYSTEM}\n\n{prompts.RANKING_FORMAT_EXPLANATION}\n\n"
-    assert first.info["cached_prompt_tokens"] == second.info["cached_prompt_tokens"] >= len(head)
+    assert first.info["cached_prompt_tokens"] == 0  # evaluated (alone) for the first decision
+    assert second.info["cached_prompt_tokens"] >= len(head)
     assert llama.n_tokens == second.info["cached_prompt_tokens"]
+    assert llama.evals == [second.info["cached_prompt_tokens"]]  # the fixed head, once, on its own
+
+
+def test_reset_forgets_the_kv_cache(fake):
+    llama = fake('{"ranking": ["countertop(ws_0)"]}')
+    ranker = LlamaCppRanker(LlamaCppConfig("/nonexistent/fake.gguf", prefix_cache="longest"))
+    ranker.reset()  # before any use: nothing to forget, nothing loaded
+    ranker.rank("laptop", build_graph(KITCHEN), set())
+    llama.eval([5, 6, 7])
+    ranker.reset()
+    assert llama.n_tokens == 0
 
 
 def test_missing_model_file_is_fatal_not_a_fallback():

@@ -1,0 +1,268 @@
+"""The llama.cpp workspace LVLM, with a FAKE at the llama_cpp.Llama / chat-handler boundary.
+
+No vision-language GGUF (with its mmproj) can be had offline here, so these tests check our
+side only: the messages (question text, the image with the right red boxes), the grammar of
+batched mode, parsing and normalisation, the per-instance cache and the query counts. One
+test runs the batched grammar for real on the text-only SmolLM2 (skipped if absent).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import os
+
+import numpy as np
+import pytest
+from hsgon_local.adapters import llamacpp
+from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM, make_llamacpp_backend_parts
+from PIL import Image
+
+from hsgon_local import prompts
+from hsgon_local.interfaces import WorkspaceLVLM, usage_of
+from hsgon_local.types import Detection, Intrinsics, Observation, Pose
+
+CONFIG = LlamaCppConfig("/nonexistent/vlm.gguf", n_ctx=4096)
+MMPROJ = "/nonexistent/mmproj.gguf"
+
+
+class FakeVLM:
+    """create_chat_completion only; answers from a function of the question text."""
+
+    def __init__(self, answer) -> None:
+        self.answer = answer
+        self.calls: list[dict] = []
+
+    def create_chat_completion(self, messages, **kwargs):
+        self.calls.append({"messages": messages, **kwargs})
+        text = next(part["text"] for part in messages[0]["content"] if part["type"] == "text")
+        return {"choices": [{"message": {"role": "assistant", "content": self.answer(text)}}],
+                "usage": {"prompt_tokens": 600, "completion_tokens": 4}}
+
+
+@pytest.fixture
+def vlm(monkeypatch):
+    """Install a fake VLM behind the factories; returns a function making the adapter."""
+    llamacpp.clear_llama_cache()
+    made: dict = {"handlers": [], "llamas": [], "schemas": []}
+
+    def make_handler(family, mmproj_path):
+        made["handlers"].append((family, mmproj_path))
+        return ("handler", family)
+
+    def create(path, **kwargs):
+        assert kwargs["chat_handler"] == ("handler", made["handlers"][-1][0])
+        assert kwargs["n_ctx"] == CONFIG.n_ctx and kwargs["n_threads"] == CONFIG.n_threads
+        made["llamas"].append((path, kwargs))
+        return made["fake"]
+
+    monkeypatch.setattr(llamacpp, "make_chat_handler", make_handler)
+    monkeypatch.setattr(llamacpp, "create_llama", create)
+    monkeypatch.setattr(llamacpp, "make_grammar", lambda schema: made["schemas"].append(schema) or ("grammar", schema))
+
+    def build(answer, **kwargs) -> LlamaCppWorkspaceLVLM:
+        made["fake"] = FakeVLM(answer)
+        adapter = LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, **kwargs)
+        adapter.made, adapter.fake = made, made["fake"]
+        return adapter
+
+    yield build
+    llamacpp.clear_llama_cache()
+
+
+def frame() -> Observation:
+    rgb = np.full((120, 160, 3), 90, dtype=np.uint8)
+    return Observation(rgb, np.ones((120, 160), np.float32), Pose(0, 0, 0), Intrinsics(160, 120))
+
+
+BREAD = Detection("bread", (10, 20, 50, 60))
+CUP = Detection("cup", (90, 30, 140, 80))
+BOOK = Detection("book", (60, 85, 100, 115))
+
+
+def image_of(call: dict) -> np.ndarray:
+    url = next(p["image_url"]["url"] for p in call["messages"][0]["content"] if p["type"] == "image_url")
+    assert url.startswith("data:image/png;base64,")
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB"))
+
+
+def is_red(pixel) -> bool:
+    return tuple(int(v) for v in pixel) == (255, 0, 0)
+
+
+def question_of(call: dict) -> str:
+    return next(p["text"] for p in call["messages"][0]["content"] if p["type"] == "text")
+
+
+# ---------------------------------------------------------------- per object (the paper)
+
+
+def test_per_object_asks_once_per_detection_with_only_its_box(vlm):
+    adapter = vlm(lambda q: "On the Countertop." if "bread" in q else "the dining table")
+    assert isinstance(adapter, WorkspaceLVLM) and adapter.name == "llamacpp-vlm"
+    answers = adapter.infer(frame(), [BREAD, CUP])
+    assert answers == {0: "countertop", 1: "dining table"}
+    calls = adapter.fake.calls
+    assert [question_of(c) for c in calls] == [prompts.workspace_question("bread"), prompts.workspace_question("cup")]
+    first, second = image_of(calls[0]), image_of(calls[1])
+    assert first.shape == (120, 160, 3)
+    assert is_red(first[20, 30]) and is_red(first[40, 10])  # the bread box's top and left edges
+    assert not is_red(first[30, 115]) and not is_red(first[55, 90])  # no cup box in the bread's image
+    assert is_red(second[30, 115]) and is_red(second[55, 90]) and not is_red(first[30, 40]) and not is_red(second[20, 30])
+    assert tuple(first[40, 30]) == (90, 90, 90)  # inside the box: the frame itself
+    for call in calls:
+        assert call["temperature"] == 0.0 and call["grammar"] is None and call["repeat_penalty"] == 1.0
+        assert call["messages"][0]["role"] == "user"
+    assert adapter.made["handlers"] == [("llava", MMPROJ)]  # one Llama + handler for both queries
+    assert usage_of(adapter) == {"requests": 2, "cache_hits": 0, "prompt_tokens": 1200, "completion_tokens": 8}
+    assert usage_of(adapter) == {"requests": 0, "cache_hits": 0, "prompt_tokens": 0, "completion_tokens": 0}
+
+
+def test_empty_answers_are_left_out_and_not_cached(vlm):
+    adapter = vlm(lambda q: "..." if "bread" in q else "shelf")
+    assert adapter.infer(frame(), [BREAD, CUP], ["b", "c"]) == {1: "shelf"}
+    assert adapter.cache == {"c": "shelf"}
+    adapter.infer(frame(), [BREAD, CUP], ["b", "c"])
+    assert usage_of(adapter)["requests"] == 3  # bread asked again, cup from the cache
+
+
+def test_no_detections_no_query(vlm):
+    adapter = vlm(lambda q: "table")
+    assert adapter.infer(frame(), []) == {}
+    assert adapter.fake.calls == [] and adapter.made["llamas"] == []  # the model is not even loaded
+
+
+# ---------------------------------------------------------------- the instance cache
+
+
+def test_cache_asks_each_instance_once(vlm):
+    adapter = vlm(lambda q: "countertop" if "bread" in q else "desk")
+    assert adapter.infer(frame(), [BREAD, CUP], ["obj-a", "obj-b"]) == {0: "countertop", 1: "desk"}
+    assert adapter.infer(frame(), [CUP, BREAD], ["obj-b", "obj-a"]) == {0: "desk", 1: "countertop"}
+    assert usage_of(adapter) == {"requests": 2, "cache_hits": 2, "prompt_tokens": 1200, "completion_tokens": 8}
+    assert adapter.infer(frame(), [BREAD, CUP, BOOK], ["obj-a", None, "obj-c"]) == {0: "countertop", 1: "desk", 2: "desk"}
+    assert usage_of(adapter)["requests"] == 2  # the unkeyed cup and the new book
+    assert adapter.cache == {"obj-a": "countertop", "obj-b": "desk", "obj-c": "desk"}
+
+
+def test_same_instance_twice_in_a_frame_is_asked_once(vlm):
+    adapter = vlm(lambda q: "sofa")
+    assert adapter.infer(frame(), [BREAD, BREAD], ["k", "k"]) == {0: "sofa", 1: "sofa"}
+    assert usage_of(adapter) == {"requests": 1, "cache_hits": 1, "prompt_tokens": 600, "completion_tokens": 4}
+
+
+def test_a_shared_cache_serves_another_adapter(vlm):
+    shared: dict[str, str] = {"obj-a": "fridge"}
+    adapter = vlm(lambda q: "never asked", cache=shared)
+    assert adapter.infer(frame(), [BREAD], ["obj-a"]) == {0: "fridge"}
+    assert adapter.fake.calls == []
+
+
+def test_instance_keys_must_match_detections(vlm):
+    adapter = vlm(lambda q: "desk")
+    with pytest.raises(ValueError, match="instance keys"):
+        adapter.infer(frame(), [BREAD, CUP], ["only-one"])
+
+
+# ---------------------------------------------------------------- batched
+
+
+def test_batched_one_query_per_frame_numbered_boxes_and_grammar(vlm):
+    adapter = vlm(lambda q: '{"1": "Countertop", "2": "the dining table", "3": "shelf"}', mode="batched")
+    assert adapter.infer(frame(), [BREAD, CUP, BOOK]) == {0: "countertop", 1: "dining table", 2: "shelf"}
+    (call,) = adapter.fake.calls
+    assert question_of(call) == prompts.batched_workspace_question(["bread", "cup", "book"])
+    assert adapter.made["schemas"] == [prompts.batched_workspace_schema(3)]
+    assert call["grammar"] == ("grammar", prompts.batched_workspace_schema(3))
+    assert call["max_tokens"] >= 3 * 10
+    image = image_of(call)
+    for x1, y1, x2, y2 in (BREAD.box, CUP.box, BOOK.box):
+        assert is_red(image[y1 + 6, x1]) and is_red(image[y2 - 1, x2 - 1])  # every box drawn
+    assert is_red(image[max(0, 20 - 11) + 1, 10 + 2])  # the filled label tab above box 1
+    assert usage_of(adapter)["requests"] == 1
+
+
+def test_batched_asks_only_about_uncached_instances(vlm):
+    adapter = vlm(lambda q: '{"1": "bed"}', mode="batched")
+    adapter.cache["obj-a"] = "countertop"
+    assert adapter.infer(frame(), [BREAD, CUP], ["obj-a", "obj-b"]) == {0: "countertop", 1: "bed"}
+    (call,) = adapter.fake.calls
+    assert question_of(call) == prompts.batched_workspace_question(["cup"])
+    assert adapter.made["schemas"] == [prompts.batched_workspace_schema(1)]
+    image = image_of(call)
+    assert is_red(image[30, 115]) and not is_red(image[40, 10])  # only the cup's box
+    assert adapter.cache == {"obj-a": "countertop", "obj-b": "bed"}
+    assert usage_of(adapter) == {"requests": 1, "cache_hits": 1, "prompt_tokens": 600, "completion_tokens": 4}
+
+
+def test_batched_unparsable_answer_names_nothing(vlm):
+    adapter = vlm(lambda q: "I cannot see any boxes", mode="batched")
+    assert adapter.infer(frame(), [BREAD, CUP], ["a", "b"]) == {}
+    assert adapter.cache == {}
+
+
+def test_batched_partial_answer_keeps_what_it_names(vlm):
+    adapter = vlm(lambda q: '{"2": "Desk", "7": "sofa"}', mode="batched")
+    assert adapter.infer(frame(), [BREAD, CUP]) == {1: "desk"}
+
+
+# ---------------------------------------------------------------- families, wiring, the real grammar
+
+
+@pytest.mark.parametrize("family", ["qwen2vl", "llava16", "mtmd"])
+def test_family_picks_its_chat_handler(vlm, family):
+    adapter = vlm(lambda q: "desk", family=family)
+    adapter.infer(frame(), [BREAD])
+    assert adapter.made["handlers"] == [(family, MMPROJ)]
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="mode"):
+        LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, mode="sometimes")
+    with pytest.raises(ValueError, match="family"):
+        LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, family="gpt")
+    with pytest.raises(ValueError, match="mmproj"):
+        make_llamacpp_backend_parts(CONFIG, vlm_config=CONFIG)
+
+
+def test_every_family_names_a_handler_this_llama_cpp_has():
+    pytest.importorskip("llama_cpp")
+    from llama_cpp import llama_chat_format
+
+    for family, class_name in llamacpp.VLM_FAMILIES.items():
+        assert hasattr(llama_chat_format, class_name), family
+    with pytest.raises(FileNotFoundError, match="mmproj"):
+        llamacpp.make_chat_handler("llava", MMPROJ)
+
+
+def test_backend_parts():
+    parts = make_llamacpp_backend_parts(CONFIG, ranker="likelihood", vlm_config=CONFIG, mmproj_path=MMPROJ,
+                                        vlm_family="qwen2vl", lvlm_mode="batched")
+    assert parts["ranker"].name == "likelihood" and parts["lvlm"].mode == "batched" and parts["lvlm"].family == "qwen2vl"
+    assert make_llamacpp_backend_parts(CONFIG)["ranker"].name == "llm"
+
+
+def test_batched_grammar_for_real_on_a_text_model():
+    """The batched schema's grammar, run by real llama.cpp (SmolLM2, text only), always parses."""
+    try:
+        llamacpp.import_llama_cpp()
+        path = llamacpp.find_smollm2()
+    except llamacpp.LlamaCppMissingError as exc:
+        path, reason = None, str(exc)
+    else:
+        reason = "SmolLM2-135M-Instruct GGUF is not installed"
+    if path is None:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(reason + " -- required under CI")
+        pytest.skip(reason)
+    grammar = llamacpp.make_grammar(prompts.batched_workspace_schema(3))
+    assert '"\\"1\\""' in grammar._grammar and '"\\"3\\""' in grammar._grammar
+    handle = llamacpp.shared_llama(LlamaCppConfig(str(path)))
+    question = prompts.batched_workspace_question(["bread", "cup", "book"])
+    with handle.lock:
+        handle.forget_prefix()
+        tokens, _ = handle.render(handle.prompt_mode(None), "You answer only with JSON.", question)
+        out = handle.llama.create_completion(tokens, grammar=grammar, temperature=0.0, max_tokens=60)
+    text = out["choices"][0]["text"]
+    answers = prompts.parse_batched_answer(text, 3)
+    assert set(answers) <= {0, 1, 2} and answers, text
