@@ -857,6 +857,7 @@ class LlamaCppWorkspaceLVLM:
     """
 
     name = "llamacpp-vlm"
+    accepts_instance_keys = True  # the agent passes graph object ids so an instance is asked about once
 
     def __init__(
         self,
@@ -888,6 +889,11 @@ class LlamaCppWorkspaceLVLM:
 
     def pop_usage(self) -> dict[str, float]:
         return self._usage.pop()
+
+    def remember(self, instance_key: str, workspace: str) -> None:
+        """Cache an answer under an instance key the caller learned afterwards (the agent does this
+        once a first sighting is merged into its graph)."""
+        self.cache.setdefault(instance_key, workspace)
 
     def infer(
         self,

@@ -26,11 +26,13 @@ ADAPTERS: dict[str, str] = {
     "openai-llm": "hsgon_local.backends:_openai_ranker",
     "llamacpp-llm": "hsgon_local.backends:_llamacpp_ranker",
     "llamacpp-likelihood": "hsgon_local.backends:_llamacpp_likelihood",
+    "llamacpp-vlm": "hsgon_local.backends:_llamacpp_vlm",
 }
 
 # profile -> role -> adapter. Perception roles are chosen separately (--perception).
 PROFILES: dict[str, dict[str, str]] = {
-    "local": {"text_encoder": "minilm", "llm": "llamacpp-llm", "likelihood": "llamacpp-likelihood"},
+    "local": {"text_encoder": "minilm", "llm": "llamacpp-llm", "likelihood": "llamacpp-likelihood",
+              "lvlm": "llamacpp-vlm"},
     "openai": {"text_encoder": "minilm", "llm": "openai-llm", "lvlm": "openai-lvlm"},
 }
 PERCEPTION: dict[str, dict[str, str]] = {
@@ -53,8 +55,12 @@ def make_adapter(name: str, **options: Any) -> Any:
 class BackendOptions:
     """What the CLI can set; adapters get only the options they understand."""
 
-    llm_model: str | None = None  # a GGUF path for the local LLM rankers
+    llm_model: str | None = None  # a GGUF path, or a registry name, for the local LLM rankers
     llm_threads: int = 2
+    vlm_model: str | None = None  # a vision-language GGUF (path or registry name) for --perception oracle-boxes
+    mmproj: str | None = None  # its multimodal projector
+    vlm_family: str = "llava"
+    lvlm_mode: str = "per_object"  # or "batched": one query per frame
     openai_model: str = "gpt-4o"
     base_url: str | None = None
     cache_dir: str | None = None
@@ -135,7 +141,7 @@ def _openai_config(options: BackendOptions) -> Any:
 def _openai_lvlm(options: BackendOptions) -> Any:
     from hsgon_local.adapters.openai import OpenAIWorkspaceLVLM
 
-    return OpenAIWorkspaceLVLM(_openai_config(options))
+    return OpenAIWorkspaceLVLM(_openai_config(options), mode=options.lvlm_mode)
 
 
 def _openai_ranker(options: BackendOptions) -> Any:
@@ -144,10 +150,28 @@ def _openai_ranker(options: BackendOptions) -> Any:
     return OpenAIRanker(_openai_config(options))
 
 
+DEFAULT_LOCAL_LLM = "smollm2-135m-instruct-q4_1"
+
+
+def model_file(name_or_path: str, role: str) -> str:
+    """A model file from a path, or from the model registry by name (one clear error when missing)."""
+    from pathlib import Path
+
+    from hsgon_local.registry import load_registry
+
+    path = Path(name_or_path).expanduser()
+    if path.suffix or path.exists() or "/" in name_or_path:
+        if not path.is_file():
+            raise FileNotFoundError(f"{role} model file {path} does not exist (give a GGUF path or a name from "
+                                    "`hsgon models list`)")
+        return str(path)
+    return str(load_registry().get(name_or_path).resolve())
+
+
 def _llamacpp_config(options: BackendOptions) -> Any:
     from hsgon_local.adapters import llamacpp
 
-    model = options.llm_model or str(llamacpp.find_smollm2())
+    model = model_file(options.llm_model or DEFAULT_LOCAL_LLM, "LLM")
     return llamacpp.LlamaCppConfig(model_path=model, n_threads=options.llm_threads, seed=options.seed)
 
 
@@ -161,3 +185,18 @@ def _llamacpp_likelihood(options: BackendOptions) -> Any:
     from hsgon_local.adapters.llamacpp import LlamaCppLikelihoodRanker
 
     return LlamaCppLikelihoodRanker(_llamacpp_config(options))
+
+
+def _llamacpp_vlm(options: BackendOptions) -> Any:
+    from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM
+
+    if not options.vlm_model or not options.mmproj:
+        raise LookupError(
+            "the local backend's workspace LVLM needs a vision-language GGUF and its projector: "
+            "--vlm-model PATH --mmproj PATH (e.g. Qwen2-VL-2B-Instruct or LLaVA-1.5; `hsgon models list --role lvlm` "
+            "says where to get them), or use --perception oracle"
+        )
+    config = LlamaCppConfig(model_path=model_file(options.vlm_model, "VLM"), n_threads=options.llm_threads,
+                            n_ctx=4096, seed=options.seed)
+    return LlamaCppWorkspaceLVLM(config, model_file(options.mmproj, "mmproj"), family=options.vlm_family,
+                                 mode=options.lvlm_mode)

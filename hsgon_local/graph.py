@@ -191,26 +191,35 @@ def build_local_graph(
     segments: Sequence[Segment],
     max_depth: float | None = None,
     embeddings: Mapping[int, np.ndarray] | None = None,
+    object_clouds: Sequence[PointCloud | None] | None = None,
 ) -> LocalSceneGraph:
     """Nodes and edges of one frame. Pixels without valid depth (or beyond ``max_depth``) are dropped,
     and so is any node left with no points: the robot did not really perceive it."""
-    shape = observation.depth.shape
     objects: list[LocalObject] = []
-    for index, detection in enumerate(detections):
-        mask = detection.mask if detection.mask is not None else box_mask(shape, detection.box)
-        points = backproject(observation.depth, observation.pose, observation.intrinsics, mask, max_depth)
-        if len(points) == 0:
+    clouds = object_clouds if object_clouds is not None else detection_clouds(observation, detections, max_depth)
+    for index, (detection, cloud) in enumerate(zip(detections, clouds, strict=True)):
+        if cloud is None:
             continue
         embedding = embeddings.get(index) if embeddings else None
-        objects.append(
-            LocalObject(detection.label, detection.box, PointCloud.of(points), workspace_names.get(index), embedding)
-        )
+        objects.append(LocalObject(detection.label, detection.box, cloud, workspace_names.get(index), embedding))
     workspaces: list[LocalWorkspace] = []
     for segment in segments:
         points = backproject(observation.depth, observation.pose, observation.intrinsics, segment.mask, max_depth)
         if len(points):
             workspaces.append(LocalWorkspace(segment.name, segment.box, PointCloud.of(points)))
     return LocalSceneGraph(objects, workspaces, link_objects_to_workspaces(objects, workspaces))
+
+
+def detection_clouds(
+    observation: Observation, detections: Sequence[Detection], max_depth: float | None = None
+) -> list[PointCloud | None]:
+    """World points of each detection's mask (or box) with valid depth; None where there are none."""
+    clouds: list[PointCloud | None] = []
+    for detection in detections:
+        mask = detection.mask if detection.mask is not None else box_mask(observation.depth.shape, detection.box)
+        points = backproject(observation.depth, observation.pose, observation.intrinsics, mask, max_depth)
+        clouds.append(PointCloud.of(points) if len(points) else None)
+    return clouds
 
 
 def link_objects_to_workspaces(objects: Sequence[LocalObject], workspaces: Sequence[LocalWorkspace]) -> dict[int, int]:
@@ -243,6 +252,7 @@ class MergeReport:
     merged_workspaces: list[str] = field(default_factory=list)
     new_objects: list[str] = field(default_factory=list)
     matched_objects: list[str] = field(default_factory=list)
+    object_ids: list[str] = field(default_factory=list)  # the global id of each local object, in order
 
 
 class HierarchicalSceneGraph:
@@ -287,7 +297,7 @@ class HierarchicalSceneGraph:
         return best
 
     def _merge_object(self, local: LocalObject, workspace_id: str | None, report: MergeReport) -> None:
-        match = self._matching_object(local)
+        match = self.match_object(local)
         if match is None:
             match = ObjectNode(f"obj_{self._next_obj}", local.name, local.box, local.cloud, local.embedding)
             self._next_obj += 1
@@ -299,10 +309,13 @@ class HierarchicalSceneGraph:
             if local.embedding is not None:
                 match.embedding = local.embedding if match.embedding is None else (match.embedding + local.embedding) / 2
             report.matched_objects.append(match.id)
+        report.object_ids.append(match.id)
         if workspace_id is not None and workspace_id != match.workspace_id:
             self._move_object(match, workspace_id)
 
-    def _matching_object(self, local: LocalObject) -> ObjectNode | None:
+    def match_object(self, local: LocalObject) -> ObjectNode | None:
+        """The global object this local one is another view of, if any (same name, overlapping points,
+        agreeing embeddings when both have one)."""
         best, best_score = None, 0.0
         for node in self.objects.values():
             if node.name != local.name:

@@ -17,7 +17,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hsgon_local.graph import HierarchicalSceneGraph, LocalSceneGraph, build_local_graph
+from hsgon_local.graph import (
+    HierarchicalSceneGraph,
+    LocalObject,
+    LocalSceneGraph,
+    MergeReport,
+    PointCloud,
+    build_local_graph,
+    detection_clouds,
+)
 from hsgon_local.interfaces import Detector, Ranker, Segmenter, WorkspaceLVLM, usage_of
 from hsgon_local.planner import ReachableGrid
 from hsgon_local.timing import Timer
@@ -150,7 +158,18 @@ class HSGONAgent:
             if self.cache is not None:
                 self.cache.frames[key] = _CachedFrame(local, counters)
         with self.timer.span("graph", "hsg"):
-            self.graph.merge(local)
+            report = self.graph.merge(local)
+        self._remember_new_instances(local, report)
+
+    def _remember_new_instances(self, local: LocalSceneGraph, report: MergeReport) -> None:
+        """Tell a caching LVLM which graph object each freshly named detection became, so the next
+        sighting of that instance (keyed by its id) costs no query."""
+        remember = getattr(self.perception.lvlm, "remember", None)
+        if not callable(remember):
+            return
+        for obj, object_id in zip(local.objects, report.object_ids, strict=True):
+            if obj.workspace_name:
+                remember(object_id, obj.workspace_name)
 
     def _perceive(self, observation: Observation) -> tuple[LocalSceneGraph, dict[str, dict[str, float]]]:
         counters: dict[str, dict[str, float]] = {}
@@ -160,9 +179,14 @@ class HSGONAgent:
             span.add(frames=1, detections=len(detections), **usage_of(detector))
         counters["detect"] = dict(span.counters)
         names: dict[int, str] = {}
+        clouds = detection_clouds(observation, detections, self.config.depth_range)
         if detections:
             with self.timer.span("lvlm", lvlm.name) as span:
-                names = lvlm.infer(observation, detections)
+                if getattr(lvlm, "accepts_instance_keys", False):
+                    # An instance already in the graph is asked about once: its id is the cache key.
+                    names = lvlm.infer(observation, detections, instance_keys=self._instance_keys(detections, clouds))
+                else:
+                    names = lvlm.infer(observation, detections)
                 span.add(objects=len(detections), **usage_of(lvlm))
             counters["lvlm"] = dict(span.counters)
         segments = []
@@ -172,8 +196,16 @@ class HSGONAgent:
                 span.add(queries=len(set(names.values())), segments=len(segments), **usage_of(segmenter))
             counters["segment"] = dict(span.counters)
         with self.timer.span("graph", "hsg"):
-            local = build_local_graph(observation, detections, names, segments, self.config.depth_range)
+            local = build_local_graph(observation, detections, names, segments, self.config.depth_range,
+                                      object_clouds=clouds)
         return local, counters
+
+    def _instance_keys(self, detections: list, clouds: list[PointCloud | None]) -> list[str | None]:
+        keys: list[str | None] = []
+        for detection, cloud in zip(detections, clouds, strict=True):
+            match = self.graph.match_object(LocalObject(detection.label, detection.box, cloud, None)) if cloud else None
+            keys.append(match.id if match is not None else None)
+        return keys
 
     def _replay_counters(self, counters: dict[str, dict[str, float]]) -> None:
         for stage, values in counters.items():

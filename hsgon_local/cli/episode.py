@@ -17,8 +17,14 @@ def add_backend_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=sorted(PROFILES), default="local", help="model profile (default local)")
     parser.add_argument("--perception", choices=sorted(PERCEPTION), default="oracle",
                         help="oracle: simulator masks; oracle-boxes: simulator boxes + the backend's LVLM")
-    parser.add_argument("--llm-model", metavar="GGUF", help="GGUF for the local llm/likelihood rankers (default SmolLM2)")
+    parser.add_argument("--llm-model", metavar="GGUF",
+                        help="GGUF path or registry name for the local llm/likelihood rankers (default SmolLM2)")
     parser.add_argument("--llm-threads", type=int, default=2)
+    parser.add_argument("--vlm-model", metavar="GGUF", help="local vision-language GGUF for --perception oracle-boxes")
+    parser.add_argument("--mmproj", metavar="GGUF", help="the VLM's multimodal projector")
+    parser.add_argument("--vlm-family", default="llava", help="chat handler family: llava, qwen2vl, ... (default llava)")
+    parser.add_argument("--lvlm-mode", choices=("per_object", "batched"), default="per_object",
+                        help="one LVLM query per object (the paper) or one per frame")
     parser.add_argument("--openai-model", default="gpt-4o")
     parser.add_argument("--base-url", help="OpenAI-compatible server (default $OPENAI_BASE_URL or api.openai.com)")
     parser.add_argument("--cache-dir", help="on-disk response cache for the openai backend")
@@ -30,7 +36,8 @@ def add_backend_options(parser: argparse.ArgumentParser) -> None:
 
 def backend_options(args: argparse.Namespace) -> BackendOptions:
     return BackendOptions(llm_model=args.llm_model, llm_threads=args.llm_threads, openai_model=args.openai_model,
-                          base_url=args.base_url, cache_dir=args.cache_dir, seed=args.seed)
+                          base_url=args.base_url, cache_dir=args.cache_dir, seed=args.seed, vlm_model=args.vlm_model,
+                          mmproj=args.mmproj, vlm_family=args.vlm_family, lvlm_mode=args.lvlm_mode)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -1,0 +1,83 @@
+"""A whole episode with the local VLM adapter (faked at the llama_cpp.Llama boundary): the agent's
+instance keys make each object instance cost one LVLM query; batched mode asks once per frame."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+from hsgon_local.adapters import llamacpp
+
+from hsgon_local.backends import BackendOptions, make_backend
+from hsgon_local.envs.offline import OfflineEnvironment
+from hsgon_local.evaluation import SETTINGS, EpisodeSpec, run_episode
+from hsgon_local.navigation import HSGONAgent
+from hsgon_local.scenes import load_scenes
+
+
+class FakeVLM:
+    def __init__(self) -> None:
+        self.questions: list[str] = []
+
+    def create_chat_completion(self, messages, **kwargs):
+        text = next(part["text"] for part in messages[0]["content"] if part["type"] == "text")
+        self.questions.append(text)
+        numbered = re.findall(r"(\d+): ([a-z ]+)", text)
+        answer = json.dumps({n: "countertop" for n, _ in numbered}) if numbered else "The countertop."
+        return {"choices": [{"message": {"content": answer}}], "usage": {"prompt_tokens": 700, "completion_tokens": 4}}
+
+
+@pytest.fixture
+def fake_vlm(monkeypatch, tmp_path):
+    llamacpp.clear_llama_cache()
+    fake = FakeVLM()
+    monkeypatch.setattr(llamacpp, "make_chat_handler", lambda family, mmproj: ("handler", family))
+    monkeypatch.setattr(llamacpp, "create_llama", lambda path, **kwargs: fake)
+    monkeypatch.setattr(llamacpp, "make_grammar", lambda schema: ("grammar", schema))
+    model = tmp_path / "vlm.gguf"
+    model.write_bytes(b"GGUF")
+    yield fake, str(model)
+    llamacpp.clear_llama_cache()
+
+
+def episode(model: str, mode: str):
+    options = BackendOptions(vlm_model=model, mmproj=model, lvlm_mode=mode)
+    backend = make_backend("local", "semantic", "oracle-boxes", options)
+    agent = HSGONAgent(backend.perception, backend.ranker)
+    result = run_episode(OfflineEnvironment(load_scenes(None)), agent, EpisodeSpec("DemoKitchen", "Egg"),
+                         SETTINGS["unconstrained"])
+    return result, agent
+
+
+def test_per_object_mode_asks_each_instance_once(fake_vlm) -> None:
+    fake, model = fake_vlm
+    result, agent = episode(model, "per_object")
+    lvlm = result.timing["lvlm"]
+    assert lvlm["requests"] == len(fake.questions) == result.queries["lvlm_requests"]
+    assert lvlm["requests"] + lvlm["cache_hits"] == lvlm["objects"]  # every sighting: asked or cached
+    assert lvlm["requests"] < lvlm["objects"] / 3  # the same instances are seen from many views
+    # One question per object instance the graph holds: later sightings hit the cache.
+    assert lvlm["requests"] == len(agent.graph.objects)
+    asked = sorted(re.search(r"workspace of the (.+?)\?", q).group(1) for q in fake.questions)
+    assert asked == sorted(node.name for node in agent.graph.objects.values())
+    assert {key.split("(")[0] for key in result.graph} == {"countertop"}
+
+
+def test_batched_mode_asks_once_per_frame_at_most(fake_vlm) -> None:
+    fake, model = fake_vlm
+    batched, _ = episode(model, "batched")
+    assert batched.timing["lvlm"]["requests"] <= batched.queries["frames"]
+    assert all(re.search(r"numbered red boxes", q) for q in fake.questions)
+    llamacpp.clear_llama_cache()
+    fake.questions.clear()
+    per_object, _ = episode(model, "per_object")
+    assert batched.timing["lvlm"]["requests"] < per_object.timing["lvlm"]["requests"]
+
+
+def test_missing_vlm_files_give_one_clear_error(tmp_path) -> None:
+    with pytest.raises(LookupError, match="--vlm-model PATH --mmproj PATH"):
+        make_backend("local", "semantic", "oracle-boxes", BackendOptions())
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        make_backend("local", "semantic", "oracle-boxes",
+                     BackendOptions(vlm_model=str(tmp_path / "no.gguf"), mmproj=str(tmp_path / "no.gguf")))
