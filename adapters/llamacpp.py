@@ -386,7 +386,30 @@ class _Usage:
 # ---------------------------------------------------------------- HSG-ON-LLM
 
 
-class LlamaCppRanker:
+class _LlamaModelRanker:
+    """What both llama.cpp rankers share: the config, the shared model handle, usage, reset."""
+
+    def __init__(self, config: LlamaCppConfig) -> None:
+        self.config = config
+        self._usage = _Usage()
+        self._handle: LlamaHandle | None = None
+
+    @property
+    def handle(self) -> LlamaHandle:
+        if self._handle is None:
+            self._handle = shared_llama(self.config)
+        return self._handle
+
+    def pop_usage(self) -> dict[str, float]:
+        return self._usage.pop()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the KV cache: the agent calls this at an episode's start so that, with
+        ``prefix_cache="longest"``, an episode's answers do not depend on the episodes before it."""
+        _reset_handle(self._handle)
+
+
+class LlamaCppRanker(_LlamaModelRanker):
     """Ranker: the paper's HSG-ON-LLM query on a local GGUF model.
 
     The whole graph goes into the prompt (the paper's dictionary, visited workspaces
@@ -406,24 +429,8 @@ class LlamaCppRanker:
     def __init__(self, config: LlamaCppConfig, max_ranked: int | None = None) -> None:
         if max_ranked is not None and max_ranked < 1:
             raise ValueError(f"max_ranked must be >= 1 or None, got {max_ranked}")
-        self.config = config
+        super().__init__(config)
         self.max_ranked = max_ranked
-        self._usage = _Usage()
-        self._handle: LlamaHandle | None = None
-
-    @property
-    def handle(self) -> LlamaHandle:
-        if self._handle is None:
-            self._handle = shared_llama(self.config)
-        return self._handle
-
-    def pop_usage(self) -> dict[str, float]:
-        return self._usage.pop()
-
-    def reset(self, seed: int | None = None) -> None:
-        """Forget the KV cache: call at an episode's start so that, with ``prefix_cache="longest"``,
-        an episode's answers do not depend on the episodes run before it."""
-        _reset_handle(self._handle)
 
     def schema(self, keys: Sequence[str]) -> dict[str, Any]:
         schema = prompts.ranking_schema(keys)
@@ -624,7 +631,7 @@ def score_continuations(
     return results, cached, decoded
 
 
-class LlamaCppLikelihoodRanker:
+class LlamaCppLikelihoodRanker(_LlamaModelRanker):
     """Ranker by the model's likelihood of naming each unvisited workspace first (no generation).
 
     The prompt is exactly the generating ranker's (same template, same words) followed by
@@ -676,25 +683,10 @@ class LlamaCppLikelihoodRanker:
                 f"the likelihood ranker renders its own prompt: chat_format must be None, 'template' or 'completion', "
                 f"got {config.chat_format!r}"
             )
-        self.config = config
+        super().__init__(config)
         self.reduction = reduction
         self.per_name = per_name and reduction == "sum"
         self.until_distinct = until_distinct
-        self._usage = _Usage()
-        self._handle: LlamaHandle | None = None
-
-    @property
-    def handle(self) -> LlamaHandle:
-        if self._handle is None:
-            self._handle = shared_llama(self.config)
-        return self._handle
-
-    def pop_usage(self) -> dict[str, float]:
-        return self._usage.pop()
-
-    def reset(self, seed: int | None = None) -> None:
-        """Forget the KV cache (see ``LlamaCppRanker.reset``)."""
-        _reset_handle(self._handle)
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         unvisited = _unvisited(graph, visited)
