@@ -105,7 +105,11 @@ def story(result: EpisodeResult, backend: dict[str, str]) -> str:
     lines.append(f"{verdict} after {len(result.steps)} step(s): walked {result.path_length:.2f} m, shortest "
                  f"{result.shortest_path:.2f} m, SPL {result.spl:.3f}, {result.seconds:.2f} s.")
     queries = result.queries
-    lines.append(f"Queries: {queries.get('frames', 0)} frames, {queries.get('lvlm_objects', 0)} LVLM object queries, "
-                 f"{queries.get('rank_decisions', 0)} ranking decisions.")
+    line = (f"Queries: {queries.get('frames', 0)} frames, {queries.get('lvlm_objects', 0)} objects named by the LVLM"
+            f" ({queries.get('lvlm_requests', 'no')} model requests), {queries.get('rank_decisions', 0)} ranking decisions")
+    if queries.get("llm_requests"):
+        line += (f" ({queries['llm_requests']} LLM requests, {queries.get('llm_prompt_tokens', 0)} prompt + "
+                 f"{queries.get('llm_completion_tokens', 0)} generated tokens)")
+    lines.append(line + ".")
     lines.append("Graph: " + json.dumps(result.graph))
     return "\n".join(lines)
