@@ -178,6 +178,10 @@ def bar_chart(rows: list[dict[str, Any]]) -> Image.Image:
         scale = panel_h - 80
         draw.text((10, top), setting, fill="black")
         draw.line([60, base, width - 10, base], fill="black")
+        for tick in (0.0, 0.5, 1.0):
+            y = base - tick * scale
+            draw.line([56, y, 60, y], fill="black")
+            draw.text((30, y - 6), f"{tick:.1f}", fill="black")
         for k, r in enumerate([r for r in rows if r["setting"] == setting]):
             x = 70 + 90 * k
             for j, (key, colour) in enumerate((("sr", (60, 110, 200)), ("spl", (235, 140, 40)))):
@@ -187,7 +191,7 @@ def bar_chart(rows: list[dict[str, Any]]) -> Image.Image:
                 if paper is not None:
                     y = base - paper * scale
                     draw.line([x + j * bar_w - 2, y, x + j * bar_w + bar_w - 2, y], fill="black", width=3)
-            draw.text((x, base + 5), r["method"][:13], fill="black")
+            draw.text((x, base + 5), r["ranker"], fill="black")
             draw.text((x, base - r["sr"] * scale - 14), f"{r['sr']:.2f}", fill=(60, 110, 200))
     return image
 
