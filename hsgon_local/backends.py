@@ -172,7 +172,11 @@ def _llamacpp_config(options: BackendOptions) -> Any:
     from hsgon_local.adapters import llamacpp
 
     model = model_file(options.llm_model or DEFAULT_LOCAL_LLM, "LLM")
-    return llamacpp.LlamaCppConfig(model_path=model, n_threads=options.llm_threads, seed=options.seed)
+    # "longest": a decision reuses the KV cache of the episode's previous prompt (the graph grows at its
+    # end), which cut decisions from ~3-5 s to ~1-1.8 s here. Still reproducible: the agent resets the
+    # ranker, and so the cache, at every episode start, so an answer depends only on its own episode.
+    return llamacpp.LlamaCppConfig(model_path=model, n_threads=options.llm_threads, seed=options.seed,
+                                   prefix_cache="longest")
 
 
 def _llamacpp_ranker(options: BackendOptions) -> Any:
