@@ -149,7 +149,7 @@ def run_episode(
         raise EpisodeError(f"the start {start} is already within {SUCCESS_DISTANCE} m of a {spec.target}")
     shortest = shortest_path_length(env, start, targets)
     agent.timer.reset()
-    agent.config.depth_range = setting.depth_range
+    agent.config.depth_range = setting.depth_range  # the setting fixes the sensor's effective range
     agent.reset(natural_name(spec.target), env.grid, seed=spec.seed)
     steps: list[dict[str, Any]] = []
     success = False

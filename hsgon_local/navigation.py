@@ -145,17 +145,19 @@ class HSGONAgent:
         pose = observation.pose
         if not self.scan_positions or self.scan_positions[-1] != pose.xz:
             self.scan_positions.append(pose.xz)
-        # The frame's bytes are part of the key: a cache shared across scenes or cameras never mixes them up.
-        digest = zlib.crc32(np.ascontiguousarray(observation.rgb).data)
-        key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.config.depth_range, digest)
-        cached = self.cache.frames.get(key) if self.cache is not None else None
-        if cached is not None:
-            self.cache.hits += 1  # type: ignore[union-attr]
-            self._replay_counters(cached.counters)
-            local = cached.local
+        if self.cache is None:
+            local, _ = self._perceive(observation)
         else:
-            local, counters = self._perceive(observation)
-            if self.cache is not None:
+            # The frame's bytes are part of the key: a cache shared across scenes or cameras never mixes them up.
+            digest = zlib.crc32(np.ascontiguousarray(observation.rgb).data)
+            key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.config.depth_range, digest)
+            cached = self.cache.frames.get(key)
+            if cached is not None:
+                self.cache.hits += 1
+                self._replay_counters(cached.counters)
+                local = cached.local
+            else:
+                local, counters = self._perceive(observation)
                 self.cache.frames[key] = _CachedFrame(local, counters)
         with self.timer.span("graph", "hsg"):
             report = self.graph.merge(local)
