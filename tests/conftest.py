@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 
@@ -15,13 +16,17 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared"))
 
 
+def skip_or_fail(message: str) -> NoReturn:
+    """Real data or a real model is missing: skip with the reason, but fail under CI (CI=true)."""
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(message + " -- required under CI")
+    pytest.skip(message)
+
+
 def require_path(env_var: str, default: Path, what: str) -> Path:
     path = Path(os.environ.get(env_var) or default)
     if not path.exists():
-        message = f"{what} not found at {path} (set {env_var})"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(message + " -- required under CI")
-        pytest.skip(message)
+        skip_or_fail(f"{what} not found at {path} (set {env_var})")
     return path
 
 

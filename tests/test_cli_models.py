@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import pytest
+from conftest import skip_or_fail
 
 from hsgon_local import registry as reg
 from hsgon_local.cli import main
@@ -190,9 +190,7 @@ def require_present(name: str) -> None:
     entry = reg.load_registry(ROOT / "models" / "registry.json").get(name)
     if entry.locate() is None:
         message = f"{name} not present ({entry.how_to_get()})"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(message + " -- required under CI")
-        pytest.skip(message)
+        skip_or_fail(message)
 
 
 def test_real_registry_path_and_verify(capsys, monkeypatch):

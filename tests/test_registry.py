@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import skip_or_fail
 
 from hsgon_local import registry as reg
 from hsgon_local.registry import (
@@ -411,9 +411,7 @@ def require_real(name: str):
     entry = load_registry(REPO_MANIFEST).get(name)
     if entry.locate() is None:
         message = f"{name} not present ({entry.how_to_get()})"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(message + " -- required under CI")
-        pytest.skip(message)
+        skip_or_fail(message)
     return entry
 
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import base64
 import io
-import os
 
 import numpy as np
 import pytest
+from conftest import skip_or_fail
 from hsgon_local.adapters import llamacpp
 from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM, make_llamacpp_backend_parts
 from PIL import Image
@@ -252,9 +252,7 @@ def test_batched_grammar_for_real_on_a_text_model():
     else:
         reason = "SmolLM2-135M-Instruct GGUF is not installed"
     if path is None:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(reason + " -- required under CI")
-        pytest.skip(reason)
+        skip_or_fail(reason)
     grammar = llamacpp.make_grammar(prompts.batched_workspace_schema(3))
     assert '"\\"1\\""' in grammar._grammar and '"\\"3\\""' in grammar._grammar
     handle = llamacpp.shared_llama(LlamaCppConfig(str(path)))

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import struct
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import skip_or_fail
 
 from hsgon_local.interfaces import TextEncoder
 from hsgon_local.registry import ModelChecksumError, ModelNotFoundError, load_registry
@@ -33,9 +33,7 @@ def require_model(name: str) -> Path:
     location = entry.locate()
     if location is None:
         message = f"{name} not installed ({entry.how_to_get()})"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(message + " -- required under CI")
-        pytest.skip(message)
+        skip_or_fail(message)
     return location.path
 
 
