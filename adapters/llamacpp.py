@@ -408,6 +408,13 @@ class _LlamaModelRanker:
         ``prefix_cache="longest"``, an episode's answers do not depend on the episodes before it."""
         _reset_handle(self._handle)
 
+    @staticmethod
+    def _question(target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> tuple[list[str], list[str], str]:
+        """The unvisited workspace ids, their ``name(id)`` keys and the ranking prompt (the whole graph)."""
+        unvisited = _unvisited(graph, visited)
+        keys = [graph.workspace_key(ws_id) for ws_id in unvisited]
+        return unvisited, keys, prompts.ranking_prompt(target, graph.to_paper_dict())
+
 
 class LlamaCppRanker(_LlamaModelRanker):
     """Ranker: the paper's HSG-ON-LLM query on a local GGUF model.
@@ -438,11 +445,9 @@ class LlamaCppRanker(_LlamaModelRanker):
         return schema
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
-        unvisited = _unvisited(graph, visited)
+        unvisited, keys, user = self._question(target, graph, visited)
         if not unvisited:
             return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
-        keys = [graph.workspace_key(ws_id) for ws_id in unvisited]
-        user = prompts.ranking_prompt(target, graph.to_paper_dict())
         start = time.perf_counter()
         answer = self._generate(user, keys)
         seconds = time.perf_counter() - start
@@ -689,11 +694,9 @@ class LlamaCppLikelihoodRanker(_LlamaModelRanker):
         self.until_distinct = until_distinct
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
-        unvisited = _unvisited(graph, visited)
+        unvisited, keys, user = self._question(target, graph, visited)
         if not unvisited:
             return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
-        keys = [graph.workspace_key(ws_id) for ws_id in unvisited]
-        user = prompts.ranking_prompt(target, graph.to_paper_dict())
         deadline = _Deadline(self.config.timeout_s)
 
         def check() -> None:

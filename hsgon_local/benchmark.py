@@ -213,6 +213,8 @@ def run_benchmark(
 ) -> int:
     """Run the pending jobs, appending each result line as soon as it is in order; returns how many ran."""
     todo = pending_jobs(jobs, out, resume)
+    if not todo:
+        return 0  # a finished run resumed: nothing to build workers for
     out.parent.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     results_fd = os.open(out, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)

@@ -100,8 +100,9 @@ def load_timings(results: Path) -> dict[str, dict[str, Any]]:
     for line in path.read_text().splitlines():
         try:
             entry = json.loads(line)
-            timings[entry["job"]] = entry
-        except (json.JSONDecodeError, KeyError, TypeError):
+            if isinstance(entry.get("seconds"), (int, float)) and isinstance(entry.get("timing"), dict):
+                timings[entry["job"]] = entry
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError):
             continue  # wall times are best effort; results are what must be whole
     return timings
 

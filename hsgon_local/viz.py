@@ -114,12 +114,7 @@ def graph_picture(graph: HierarchicalSceneGraph, title: str = "") -> Image.Image
     return image
 
 
-def frame_strip(images: Sequence[np.ndarray]) -> Image.Image:
-    """Frames side by side (RGB arrays of one size)."""
-    return Image.fromarray(np.concatenate([np.asarray(i, dtype=np.uint8) for i in images], axis=1))
-
-
-def depth_image(depth: np.ndarray, max_depth: float | None = None) -> Image.Image:
+def depth_image(depth: np.ndarray) -> Image.Image:
     """Depth as 16-bit PNG in millimetres (lossless, what robot tools read)."""
     millimetres = np.clip(np.nan_to_num(depth) * 1000.0, 0, 65535).astype(np.uint16)
     return Image.fromarray(millimetres)
