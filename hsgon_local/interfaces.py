@@ -15,6 +15,8 @@ from hsgon_local.types import Detection, Observation, Pose, Ranking, Segment
 
 if TYPE_CHECKING:
     from hsgon_local.graph import HierarchicalSceneGraph
+    from hsgon_local.planner import ReachableGrid
+    from hsgon_local.truth import SceneTruth
 
 
 @runtime_checkable
@@ -62,16 +64,39 @@ class Ranker(Protocol):
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking: ...
 
 
+@runtime_checkable
 class Environment(Protocol):
-    """What the episode runner needs from a world, simulated or real."""
+    """What the episode runner needs from a world, simulated or real.
 
-    def reset(self, scene: str, pose: Pose | None = None) -> Observation: ...
+    The runner speaks to a world only through these members; the offline box world, AI2-THOR and a
+    robot log all implement them. Ground truth (where the target is) is not part of it: that is the
+    evaluator's, see ``GroundTruthSource``.
+    """
+
+    def reset(self, scene: str, pose: Pose | None = None) -> Observation:
+        """Load a scene (or a room of a house) and place the agent; ``None`` means the scene's own start."""
+        ...
+
+    def start_pose(self, scene: str) -> Pose:
+        """The scene's default agent start (an episode without a start of its own begins there)."""
+        ...
 
     def observe(self) -> Observation: ...
 
     def rotate(self, degrees: float) -> Observation: ...
 
-    def follow_path(self, path: Sequence[tuple[float, float]], max_metres: float | None = None) -> float: ...
+    def look_at(self, x: float, z: float) -> Observation:
+        """Turn in place to face a world point on the floor."""
+        ...
+
+    def follow_path(self, path: Sequence[tuple[float, float]], max_metres: float | None = None) -> float:
+        """Walk a free-space path (cut after ``max_metres``); the metres really walked."""
+        ...
+
+    @property
+    def grid(self) -> ReachableGrid:
+        """The free-space map the agent plans on (a robot's occupancy map; the simulator's reachable grid)."""
+        ...
 
     @property
     def pose(self) -> Pose: ...
@@ -80,14 +105,41 @@ class Environment(Protocol):
     def distance_walked(self) -> float: ...
 
 
-def usage_of(adapter: object) -> dict[str, float]:
-    """Counters (requests, tokens) an adapter accumulated since last asked, if it keeps any.
+@runtime_checkable
+class GroundTruthSource(Protocol):
+    """An environment that can tell the evaluator (never the agent) where the objects of its scene are."""
 
-    Adapters that talk to a model may define ``pop_usage()``; the agent folds the numbers
-    into the timing span of the call that caused them.
-    """
-    pop = getattr(adapter, "pop_usage", None)
-    return dict(pop()) if callable(pop) else {}
+    def truth(self) -> SceneTruth: ...
+
+
+# ---------------------------------------------------------------- optional capabilities
+# Adapters may declare these; the agent checks them once, when it is built (no getattr on every call).
+
+
+@runtime_checkable
+class Resettable(Protocol):
+    """Holds per-episode state (a seeded RNG, a KV cache): reset at every episode start."""
+
+    def reset(self, seed: int) -> None: ...
+
+
+@runtime_checkable
+class UsageReporting(Protocol):
+    """Counts model use (requests, tokens, cache hits); ``pop_usage`` returns and clears the counters."""
+
+    def pop_usage(self) -> dict[str, float]: ...
+
+
+@runtime_checkable
+class PoseAware(Protocol):
+    """Wants the agent's pose before each decision (e.g. the nearest-workspace baseline)."""
+
+    def set_pose(self, pose: Pose) -> None: ...
+
+
+def usage_of(adapter: object) -> dict[str, float]:
+    """Counters an adapter accumulated since last asked, or nothing when it keeps none."""
+    return dict(adapter.pop_usage()) if isinstance(adapter, UsageReporting) else {}
 
 
 class RankerError(RuntimeError):

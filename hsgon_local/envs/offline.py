@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from hsgon_local.planner import ReachableGrid, cut_path, path_length
 from hsgon_local.render import Frame, Renderer
 from hsgon_local.scenes import Scene, SceneSet
+from hsgon_local.truth import SceneTruth
 from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
 
 
@@ -40,6 +41,13 @@ class OfflineEnvironment:
         self._walked = 0.0
         self.trajectory: list[tuple[float, float]] = [self._pose.xz]
         return self.observe()
+
+    def start_pose(self, scene: str) -> Pose:
+        return self.scenes[scene].agent_start
+
+    def truth(self) -> SceneTruth:
+        """The evaluator's view of the current scene (the agent never gets this)."""
+        return SceneTruth.from_scene(self.scene)
 
     def _load(self, scene: Scene) -> None:
         self._scene = scene
