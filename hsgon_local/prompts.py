@@ -1,7 +1,10 @@
 """Prompts, answer schemas and tolerant parsers shared by every LLM/LVLM client.
 
 The cloud (OpenAI-compatible) and local (llama.cpp) clients send the same words, so
-their answers are comparable; only the transport differs.
+their answers are comparable; only the transport differs. Two ranking prompt styles:
+``paper`` (the paper's whole dictionary with object ids and its format explanation) and
+``compact`` (only the unvisited workspaces, objects grouped with counts, one short instruction:
+about a third of the tokens). This module builds text and parses answers; it never calls a model.
 """
 
 from __future__ import annotations
@@ -10,12 +13,18 @@ import base64
 import io
 import json
 import re
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image, ImageDraw
 
 from hsgon_local.types import Box2D
+
+if TYPE_CHECKING:
+    from hsgon_local.graph import HierarchicalSceneGraph
 
 # ---------------------------------------------------------------- workspace ranking (HSG-ON-LLM)
 
@@ -46,6 +55,82 @@ def ranking_schema(keys: Sequence[str]) -> dict:
         "properties": {"ranking": {"type": "array", "items": {"type": "string", "enum": list(keys)}, "minItems": 1}},
         "required": ["ranking"],
     }
+
+
+PROMPT_STYLES = ("paper", "compact")
+DEFAULT_PROMPT_STYLE = "paper"  # chosen by measurement: benchmarks/reports/llm_quality.md
+PAPER_STATIC_END = "Scene graph: "  # the paper prompt is the same for every decision up to here
+
+COMPACT_INSTRUCTION = (
+    "A robot searches a home for an object. Each key below is a workspace it has not searched yet, "
+    "name(id), with the objects seen on or in it. "
+    'Answer as JSON {"ranking": [keys, most likely first]}.'
+)
+COMPACT_STATIC_END = "Answer as JSON {\"ranking\": [keys, most likely first]}."
+
+
+def grouped_objects(names: Iterable[str]) -> list[str]:
+    """``["bowl", "toaster", "bowl"] -> ["bowl x2", "toaster"]`` (first-seen order)."""
+    counts = Counter(names)
+    return [name if count == 1 else f"{name} x{count}" for name, count in counts.items()]
+
+
+def compact_graph_dict(
+    graph: HierarchicalSceneGraph, visited: Iterable[str] = (), rooms: dict[str, str] | None = None
+) -> dict[str, list[str]] | dict[str, dict[str, list[str]]]:
+    """The unvisited workspaces, ``{"countertop(ws_0)": ["bowl x2", "toaster"]}``: no object ids, no
+    visited workspace (the paper excludes explored ones).
+
+    ``rooms`` (workspace id -> room key such as ``"kitchen(room_0)"``) nests the workspaces under
+    their rooms, ``{"kitchen(room_0)": {...}}``, for graphs with a room level; workspaces without a
+    room go under ``"unknown room"``.
+    """
+    skip = set(visited)
+    flat = {
+        ws.key: grouped_objects(o.name for o in graph.objects_in(ws.id))
+        for ws in graph.workspaces.values()
+        if ws.id not in skip
+    }
+    if rooms is None:
+        return flat
+    nested: dict[str, dict[str, list[str]]] = {}
+    for ws in graph.workspaces.values():
+        if ws.id not in skip:
+            nested.setdefault(rooms.get(ws.id, "unknown room"), {})[ws.key] = flat[ws.key]
+    return nested
+
+
+def compact_ranking_prompt(target: str, graph_dict: dict) -> str:
+    """The compact user message: the instruction first (the same for every decision), then the graph and target."""
+    return f"{COMPACT_INSTRUCTION}\n{json.dumps(graph_dict, ensure_ascii=False)}\nObject: {target}"
+
+
+@dataclass(frozen=True)
+class RankingQuestion:
+    """One ranking query: the messages, the answer keys allowed (the unvisited ones, graph order) and
+    where the part of ``user`` that is the same for every decision ends (``static_end``)."""
+
+    system: str
+    user: str
+    keys: tuple[str, ...]
+    static_end: str
+
+    def parse(self, text: str) -> list[str]:
+        return parse_ranking(text, self.keys)
+
+
+def ranking_question(
+    target: str, graph: HierarchicalSceneGraph, visited: Iterable[str] = (), style: str = DEFAULT_PROMPT_STYLE
+) -> RankingQuestion:
+    """The ranking query in a prompt style (see the module docstring) for the unvisited workspaces."""
+    skip = set(visited)
+    keys = tuple(graph.workspace_key(ws_id) for ws_id in graph.workspaces if ws_id not in skip)
+    if style == "paper":
+        return RankingQuestion(RANKING_SYSTEM, ranking_prompt(target, graph.to_paper_dict()), keys, PAPER_STATIC_END)
+    if style == "compact":
+        user = compact_ranking_prompt(target, compact_graph_dict(graph, skip))
+        return RankingQuestion(RANKING_SYSTEM, user, keys, COMPACT_STATIC_END)
+    raise ValueError(f"prompt style must be one of {PROMPT_STYLES}, got {style!r}")
 
 
 class AnswerParseError(ValueError):

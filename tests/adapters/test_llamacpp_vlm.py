@@ -2,8 +2,9 @@
 
 No vision-language GGUF (with its mmproj) can be had offline here, so these tests check our
 side only: the messages (question text, the image with the right red boxes), the grammar of
-batched mode, parsing and normalisation, the per-instance cache and the query counts. One
-test runs the batched grammar for real on the text-only SmolLM2 (skipped if absent).
+batched mode, parsing and normalisation, and the query counts (the adapter keeps no answer
+cache: that is the core's per-instance wrapper). One test runs the batched grammar for real on
+the text-only SmolLM2 (skipped if absent).
 """
 
 from __future__ import annotations
@@ -14,12 +15,15 @@ import io
 import numpy as np
 import pytest
 from conftest import skip_or_fail
-from hsgon_local.adapters import llamacpp
-from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM, make_llamacpp_backend_parts
+from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM, runtime
+from hsgon_local.adapters.llamacpp import vlm as vlm_module
+from hsgon_local.adapters.llamacpp.runtime import LlamaRuntime
 from PIL import Image
 
 from hsgon_local import prompts
-from hsgon_local.interfaces import WorkspaceLVLM, usage_of
+from hsgon_local.errors import MissingDependencyError
+from hsgon_local.interfaces import UsageReporting, WorkspaceLVLM, usage_of
+from hsgon_local.registry import ModelNotFoundError, load_registry
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose
 
 CONFIG = LlamaCppConfig("/nonexistent/vlm.gguf", n_ctx=4096)
@@ -43,7 +47,6 @@ class FakeVLM:
 @pytest.fixture
 def vlm(monkeypatch):
     """Install a fake VLM behind the factories; returns a function making the adapter."""
-    llamacpp.clear_llama_cache()
     made: dict = {"handlers": [], "llamas": [], "schemas": []}
 
     def make_handler(family, mmproj_path):
@@ -56,9 +59,9 @@ def vlm(monkeypatch):
         made["llamas"].append((path, kwargs))
         return made["fake"]
 
-    monkeypatch.setattr(llamacpp, "make_chat_handler", make_handler)
-    monkeypatch.setattr(llamacpp, "create_llama", create)
-    monkeypatch.setattr(llamacpp, "make_grammar", lambda schema: made["schemas"].append(schema) or ("grammar", schema))
+    monkeypatch.setattr(vlm_module, "make_chat_handler", make_handler)
+    monkeypatch.setattr(runtime, "create_llama", create)
+    monkeypatch.setattr(runtime, "make_grammar", lambda schema: made["schemas"].append(schema) or ("grammar", schema))
 
     def build(answer, **kwargs) -> LlamaCppWorkspaceLVLM:
         made["fake"] = FakeVLM(answer)
@@ -66,8 +69,7 @@ def vlm(monkeypatch):
         adapter.made, adapter.fake = made, made["fake"]
         return adapter
 
-    yield build
-    llamacpp.clear_llama_cache()
+    return build
 
 
 def frame() -> Observation:
@@ -99,7 +101,7 @@ def question_of(call: dict) -> str:
 
 def test_per_object_asks_once_per_detection_with_only_its_box(vlm):
     adapter = vlm(lambda q: "On the Countertop." if "bread" in q else "the dining table")
-    assert isinstance(adapter, WorkspaceLVLM) and adapter.name == "llamacpp-vlm"
+    assert isinstance(adapter, WorkspaceLVLM) and isinstance(adapter, UsageReporting) and adapter.name == "llamacpp-vlm"
     answers = adapter.infer(frame(), [BREAD, CUP])
     assert answers == {0: "countertop", 1: "dining table"}
     calls = adapter.fake.calls
@@ -114,54 +116,21 @@ def test_per_object_asks_once_per_detection_with_only_its_box(vlm):
         assert call["temperature"] == 0.0 and call["grammar"] is None and call["repeat_penalty"] == 1.0
         assert call["messages"][0]["role"] == "user"
     assert adapter.made["handlers"] == [("llava", MMPROJ)]  # one Llama + handler for both queries
-    assert usage_of(adapter) == {"requests": 2, "cache_hits": 0, "prompt_tokens": 1200, "completion_tokens": 8}
-    assert usage_of(adapter) == {"requests": 0, "cache_hits": 0, "prompt_tokens": 0, "completion_tokens": 0}
+    assert usage_of(adapter) == {"requests": 2, "prompt_tokens": 1200, "completion_tokens": 8}
+    assert usage_of(adapter) == {"requests": 0, "prompt_tokens": 0, "completion_tokens": 0}
 
 
-def test_empty_answers_are_left_out_and_not_cached(vlm):
+def test_empty_answers_are_left_out(vlm):
     adapter = vlm(lambda q: "..." if "bread" in q else "shelf")
-    assert adapter.infer(frame(), [BREAD, CUP], ["b", "c"]) == {1: "shelf"}
-    assert adapter.cache == {"c": "shelf"}
-    adapter.infer(frame(), [BREAD, CUP], ["b", "c"])
-    assert usage_of(adapter)["requests"] == 3  # bread asked again, cup from the cache
+    assert adapter.infer(frame(), [BREAD, CUP]) == {1: "shelf"}
+    adapter.infer(frame(), [BREAD, CUP])
+    assert usage_of(adapter)["requests"] == 4  # no cache here: every detection is asked about every time
 
 
 def test_no_detections_no_query(vlm):
     adapter = vlm(lambda q: "table")
     assert adapter.infer(frame(), []) == {}
     assert adapter.fake.calls == [] and adapter.made["llamas"] == []  # the model is not even loaded
-
-
-# ---------------------------------------------------------------- the instance cache
-
-
-def test_cache_asks_each_instance_once(vlm):
-    adapter = vlm(lambda q: "countertop" if "bread" in q else "desk")
-    assert adapter.infer(frame(), [BREAD, CUP], ["obj-a", "obj-b"]) == {0: "countertop", 1: "desk"}
-    assert adapter.infer(frame(), [CUP, BREAD], ["obj-b", "obj-a"]) == {0: "desk", 1: "countertop"}
-    assert usage_of(adapter) == {"requests": 2, "cache_hits": 2, "prompt_tokens": 1200, "completion_tokens": 8}
-    assert adapter.infer(frame(), [BREAD, CUP, BOOK], ["obj-a", None, "obj-c"]) == {0: "countertop", 1: "desk", 2: "desk"}
-    assert usage_of(adapter)["requests"] == 2  # the unkeyed cup and the new book
-    assert adapter.cache == {"obj-a": "countertop", "obj-b": "desk", "obj-c": "desk"}
-
-
-def test_same_instance_twice_in_a_frame_is_asked_once(vlm):
-    adapter = vlm(lambda q: "sofa")
-    assert adapter.infer(frame(), [BREAD, BREAD], ["k", "k"]) == {0: "sofa", 1: "sofa"}
-    assert usage_of(adapter) == {"requests": 1, "cache_hits": 1, "prompt_tokens": 600, "completion_tokens": 4}
-
-
-def test_a_shared_cache_serves_another_adapter(vlm):
-    shared: dict[str, str] = {"obj-a": "fridge"}
-    adapter = vlm(lambda q: "never asked", cache=shared)
-    assert adapter.infer(frame(), [BREAD], ["obj-a"]) == {0: "fridge"}
-    assert adapter.fake.calls == []
-
-
-def test_instance_keys_must_match_detections(vlm):
-    adapter = vlm(lambda q: "desk")
-    with pytest.raises(ValueError, match="instance keys"):
-        adapter.infer(frame(), [BREAD, CUP], ["only-one"])
 
 
 # ---------------------------------------------------------------- batched
@@ -182,23 +151,9 @@ def test_batched_one_query_per_frame_numbered_boxes_and_grammar(vlm):
     assert usage_of(adapter)["requests"] == 1
 
 
-def test_batched_asks_only_about_uncached_instances(vlm):
-    adapter = vlm(lambda q: '{"1": "bed"}', mode="batched")
-    adapter.cache["obj-a"] = "countertop"
-    assert adapter.infer(frame(), [BREAD, CUP], ["obj-a", "obj-b"]) == {0: "countertop", 1: "bed"}
-    (call,) = adapter.fake.calls
-    assert question_of(call) == prompts.batched_workspace_question(["cup"])
-    assert adapter.made["schemas"] == [prompts.batched_workspace_schema(1)]
-    image = image_of(call)
-    assert is_red(image[30, 115]) and not is_red(image[40, 10])  # only the cup's box
-    assert adapter.cache == {"obj-a": "countertop", "obj-b": "bed"}
-    assert usage_of(adapter) == {"requests": 1, "cache_hits": 1, "prompt_tokens": 600, "completion_tokens": 4}
-
-
 def test_batched_unparsable_answer_names_nothing(vlm):
     adapter = vlm(lambda q: "I cannot see any boxes", mode="batched")
-    assert adapter.infer(frame(), [BREAD, CUP], ["a", "b"]) == {}
-    assert adapter.cache == {}
+    assert adapter.infer(frame(), [BREAD, CUP]) == {}
 
 
 def test_batched_partial_answer_keeps_what_it_names(vlm):
@@ -221,41 +176,28 @@ def test_bad_arguments():
         LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, mode="sometimes")
     with pytest.raises(ValueError, match="family"):
         LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, family="gpt")
-    with pytest.raises(ValueError, match="mmproj"):
-        make_llamacpp_backend_parts(CONFIG, vlm_config=CONFIG)
 
 
 def test_every_family_names_a_handler_this_llama_cpp_has():
     pytest.importorskip("llama_cpp")
     from llama_cpp import llama_chat_format
 
-    for family, class_name in llamacpp.VLM_FAMILIES.items():
+    for family, class_name in vlm_module.VLM_FAMILIES.items():
         assert hasattr(llama_chat_format, class_name), family
     with pytest.raises(FileNotFoundError, match="mmproj"):
-        llamacpp.make_chat_handler("llava", MMPROJ)
-
-
-def test_backend_parts():
-    parts = make_llamacpp_backend_parts(CONFIG, ranker="likelihood", vlm_config=CONFIG, mmproj_path=MMPROJ,
-                                        vlm_family="qwen2vl", lvlm_mode="batched")
-    assert parts["ranker"].name == "likelihood" and parts["lvlm"].mode == "batched" and parts["lvlm"].family == "qwen2vl"
-    assert make_llamacpp_backend_parts(CONFIG)["ranker"].name == "llm"
+        vlm_module.make_chat_handler("llava", MMPROJ)
 
 
 def test_batched_grammar_for_real_on_a_text_model():
     """The batched schema's grammar, run by real llama.cpp (SmolLM2, text only), always parses."""
     try:
-        llamacpp.import_llama_cpp()
-        path = llamacpp.find_smollm2()
-    except llamacpp.LlamaCppMissingError as exc:
-        path, reason = None, str(exc)
-    else:
-        reason = "SmolLM2-135M-Instruct GGUF is not installed"
-    if path is None:
-        skip_or_fail(reason)
-    grammar = llamacpp.make_grammar(prompts.batched_workspace_schema(3))
+        runtime.import_llama_cpp()
+        path = load_registry().get("smollm2-135m-instruct-q4_1").resolve()
+    except (MissingDependencyError, ModelNotFoundError) as exc:
+        skip_or_fail(str(exc))
+    grammar = runtime.make_grammar(prompts.batched_workspace_schema(3))
     assert '"\\"1\\""' in grammar._grammar and '"\\"3\\""' in grammar._grammar
-    handle = llamacpp.shared_llama(LlamaCppConfig(str(path)))
+    handle = LlamaRuntime(runtime.load_llama(LlamaCppConfig(str(path))))
     question = prompts.batched_workspace_question(["bread", "cup", "book"])
     with handle.lock:
         handle.forget_prefix()

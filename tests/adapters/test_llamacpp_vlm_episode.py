@@ -1,5 +1,11 @@
 """A whole episode with the local VLM adapter (faked at the llama_cpp.Llama boundary): the agent's
-instance keys make each object instance cost one LVLM query; batched mode asks once per frame."""
+instance keys make each object instance cost one LVLM query; batched mode asks once per frame.
+
+For the lead: the adapter no longer caches answers per instance (no ``remember``, no
+``accepts_instance_keys``, no ``instance_keys`` argument); ``test_per_object_mode_asks_each_instance_once``
+holds only once the core's per-instance LVLM wrapper sits between the agent and the adapter, and the
+backend is built through the new run configuration (``BackendOptions``/``make_backend`` are going).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +13,8 @@ import json
 import re
 
 import pytest
-from hsgon_local.adapters import llamacpp
+from hsgon_local.adapters.llamacpp import runtime
+from hsgon_local.adapters.llamacpp import vlm as vlm_module
 
 from hsgon_local.backends import BackendOptions, make_backend
 from hsgon_local.envs.offline import OfflineEnvironment
@@ -30,15 +37,13 @@ class FakeVLM:
 
 @pytest.fixture
 def fake_vlm(monkeypatch, tmp_path):
-    llamacpp.clear_llama_cache()
     fake = FakeVLM()
-    monkeypatch.setattr(llamacpp, "make_chat_handler", lambda family, mmproj: ("handler", family))
-    monkeypatch.setattr(llamacpp, "create_llama", lambda path, **kwargs: fake)
-    monkeypatch.setattr(llamacpp, "make_grammar", lambda schema: ("grammar", schema))
+    monkeypatch.setattr(vlm_module, "make_chat_handler", lambda family, mmproj: ("handler", family))
+    monkeypatch.setattr(runtime, "create_llama", lambda path, **kwargs: fake)
+    monkeypatch.setattr(runtime, "make_grammar", lambda schema: ("grammar", schema))
     model = tmp_path / "vlm.gguf"
     model.write_bytes(b"GGUF")
-    yield fake, str(model)
-    llamacpp.clear_llama_cache()
+    return fake, str(model)
 
 
 def episode(model: str, mode: str):
@@ -69,7 +74,6 @@ def test_batched_mode_asks_once_per_frame_at_most(fake_vlm) -> None:
     batched, _ = episode(model, "batched")
     assert batched.timing["lvlm"]["requests"] <= batched.queries["frames"]
     assert all(re.search(r"numbered red boxes", q) for q in fake.questions)
-    llamacpp.clear_llama_cache()
     fake.questions.clear()
     per_object, _ = episode(model, "per_object")
     assert batched.timing["lvlm"]["requests"] < per_object.timing["lvlm"]["requests"]

@@ -1,0 +1,291 @@
+"""The likelihood ranker (beyond the paper): each unvisited workspace scored by the model's
+log-probability of naming it first, read from one prompt evaluation and a token trie; no generation.
+
+Also the calibrated variant (``calibration="pmi"``): each workspace's score minus the model's
+log-probability of naming it first when the question holds no target (pointwise mutual
+information), which removes a small model's blind preference for some names or the first key.
+This module scores; it does not choose models or fall back (failures raise ``RankerError``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from hsgon_local.adapters.llamacpp import runtime
+from hsgon_local.adapters.llamacpp.ranker import PromptedRanker
+from hsgon_local.adapters.llamacpp.runtime import (
+    PROMPT_MODES,
+    Deadline,
+    LlamaCppConfig,
+    LlamaRuntime,
+    cached_prefix,
+    id_order,
+    unvisited_ids,
+)
+
+from hsgon_local import prompts
+from hsgon_local.interfaces import RankerError
+from hsgon_local.types import Candidate, Ranking
+
+if TYPE_CHECKING:
+    from hsgon_local.graph import HierarchicalSceneGraph
+
+# The answer opening the likelihood ranker scores from: the ranking prompt asks for
+# {"ranking": [...]}, so the first entry is what follows this.
+ANSWER_PREFIX = '{"ranking": ["'
+CALIBRATIONS = ("none", "pmi")
+NO_TARGET = "anything"  # the target word of the calibration question (a content-free target)
+
+
+def logprobs_of(row: np.ndarray, tokens: Sequence[int]) -> dict[int, float]:
+    """log softmax(row)[t] for the given tokens only (no vocabulary-sized log table)."""
+    row = np.asarray(row, dtype=np.float64)
+    top = float(row.max())
+    log_total = top + math.log(float(np.exp(row - top).sum()))
+    return {int(t): float(row[t]) - log_total for t in tokens}
+
+
+def distinguishing_lengths(continuations: Sequence[Sequence[int]]) -> list[int]:
+    """For each token sequence, the length of its shortest prefix no other sequence starts with
+    (its whole length when it is a prefix of another, or a duplicate)."""
+    lengths = []
+    for i, c in enumerate(continuations):
+        others = [o for k, o in enumerate(continuations) if k != i]
+        length = len(c)
+        for j in range(1, len(c) + 1):
+            if not any(list(o[:j]) == list(c[:j]) for o in others):
+                length = j
+                break
+        lengths.append(length)
+    return lengths
+
+
+def score_continuations(
+    llama: Any,
+    prefix: Sequence[int],
+    continuations: Sequence[Sequence[int]],
+    check: Callable[[], None] | None = None,
+    cached: int | None = None,
+) -> tuple[list[list[float]], int, int]:
+    """Per-token log-probabilities of each continuation after a shared prefix; also how many
+    prefix tokens were already cached and how many continuation positions were decoded.
+
+    The prefix is evaluated once (only what follows the first ``cached`` tokens, which the KV
+    cache must hold; None: the longest cached common prefix); its last logits give every
+    continuation's first token. The continuations form a token trie (``cabinet(ws_`` is shared
+    by all cabinets): visited in sorted order, each continuation decodes, in one batch with
+    logits for every position, only its tokens (but the last) beyond the longest prefix it
+    shares with the one decoded before. So a decision costs one prompt evaluation plus one
+    output-layer row per trie node. Leaves the context holding exactly the prefix. Reads logits
+    through llama-cpp-python's context and batch objects (``_ctx``, ``_batch``: 0.3.36, pinned).
+    """
+    llama_cpp = runtime.import_llama_cpp()
+    prefix = [int(t) for t in prefix]
+    tokens_of = [[int(t) for t in c] for c in continuations]
+    if not prefix or any(not c for c in tokens_of):
+        raise ValueError("the prefix and every continuation must hold at least one token")
+    wanted: dict[tuple[int, ...], set[int]] = {}  # trie node -> the next tokens whose log-prob we need there
+    for c in tokens_of:
+        for j, token in enumerate(c):
+            wanted.setdefault(tuple(c[:j]), set()).add(token)
+    n_vocab = llama.n_vocab()
+    if cached is None:
+        cached = cached_prefix(llama, prefix)
+    cached = min(cached, len(prefix) - 1)  # re-evaluate >= 1 token to get its logits
+    llama.n_tokens = cached
+    llama.eval(prefix[cached:])
+    n_past = llama.n_tokens
+    root = np.ctypeslib.as_array(llama_cpp.llama_get_logits_ith(llama.ctx, -1), shape=(n_vocab,))
+    known: dict[tuple[int, ...], dict[int, float]] = {(): logprobs_of(root, wanted[()])}
+    in_cache: list[int] = []  # continuation tokens held in the KV cache after the prefix
+    decoded = 0
+    try:
+        for c in sorted(tokens_of):
+            if check is not None:
+                check()
+            need = c[:-1]
+            if any(tuple(need[: j + 1]) not in known for j in range(len(need))):
+                common = 0
+                while common < min(len(in_cache), len(need)) and in_cache[common] == need[common]:
+                    common += 1
+                todo = need[common:]
+                if len(todo) > llama.n_batch:
+                    raise ValueError(f"continuation of {len(c)} tokens is longer than n_batch")
+                llama._ctx.kv_cache_seq_rm(-1, n_past + common, -1)
+                llama._batch.set_batch(batch=todo, n_past=n_past + common, logits_all=True)
+                llama._ctx.decode(llama._batch)
+                rows = np.ctypeslib.as_array(llama._ctx.get_logits(), shape=(len(todo), n_vocab))
+                for j in range(len(todo)):
+                    node = tuple(need[: common + j + 1])
+                    known[node] = logprobs_of(rows[j], wanted[node])
+                in_cache = list(need)
+                decoded += len(todo)
+    finally:
+        llama._ctx.kv_cache_seq_rm(-1, n_past, -1)
+    results = [[known[tuple(c[:j])][token] for j, token in enumerate(c)] for c in tokens_of]
+    return results, cached, decoded
+
+
+def calibrated_scores(conditional: Sequence[float], unconditional: Sequence[float]) -> list[float]:
+    """PMI: log P(key | target question) - log P(key | content-free question), per workspace."""
+    return [float(c) - float(u) for c, u in zip(conditional, unconditional, strict=True)]
+
+
+def instance_correction(scores: Sequence[float], names: Sequence[str]) -> list[float]:
+    """Add log k to each of k same-named workspaces: they share the name's probability through their id."""
+    return [s + math.log(names.count(name)) for s, name in zip(scores, names, strict=True)]
+
+
+class LlamaCppLikelihoodRanker(PromptedRanker):
+    """Ranker by the model's likelihood of naming each unvisited workspace first (no generation).
+
+    The prompt is the generating ranker's (same style, same template) followed by the opening of
+    its JSON answer, ``{"ranking": ["``; the continuation scored for a workspace is its key, e.g.
+    ``countertop(ws_0)``.
+
+    Reduction: ``"sum"`` (default) of the token log-probs, a log-probability of the answer,
+    comparable across candidates (a long name's later tokens are near-certain, log-prob ~ 0);
+    ``"mean"`` dilutes the informative tokens, so long names win for no semantic reason.
+    ``until_distinct=True`` (default) scores each key up to its first token no other key shares
+    (past that point an answer restricted to the keys is decided; most keys then need no decoding).
+    ``per_name=True`` (with ``"sum"``) adds log k to each of k same-named workspaces.
+    ``calibration="pmi"`` subtracts each key's log-probability under the same question with a
+    content-free target (``NO_TARGET``): one more prompt evaluation per decision.
+
+    ``Candidate.score`` is the final score; ``info["logprobs"]`` holds the raw per-key sums,
+    ``info["unconditional"]`` the calibration's, ``info["probabilities"]`` the scores
+    renormalised over the candidates. Ties are broken by workspace id.
+    """
+
+    name = "likelihood"
+
+    def __init__(
+        self,
+        config: LlamaCppConfig,
+        reduction: str = "sum",
+        per_name: bool = True,
+        until_distinct: bool = True,
+        calibration: str = "none",
+        prompt_style: str = prompts.DEFAULT_PROMPT_STYLE,
+    ) -> None:
+        if reduction not in ("sum", "mean"):
+            raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
+        if calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
+        if config.chat_format not in (None, "auto", *PROMPT_MODES):
+            raise ValueError(
+                f"the likelihood ranker renders its own prompt: chat_format must be None, 'template' or 'completion', "
+                f"got {config.chat_format!r}"
+            )
+        super().__init__(config, prompt_style)
+        self.reduction = reduction
+        self.per_name = per_name and reduction == "sum"
+        self.until_distinct = until_distinct
+        self.calibration = calibration
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        unvisited = unvisited_ids(graph, visited)
+        if not unvisited:
+            return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
+        deadline = Deadline(self.config.timeout_s)
+
+        def check() -> None:
+            if deadline.expired():
+                raise RankerError(f"likelihood ranker: no answer within {self.config.timeout_s:g} s")
+
+        start = time.perf_counter()
+        model = self.runtime  # a missing model file or llama-cpp-python is fatal, not a fallback
+        question = self._question(target, graph, visited)
+        conditional = self._score(model, question, check)
+        unconditional = None
+        if self.calibration == "pmi":
+            unconditional = self._score(model, self._question(NO_TARGET, graph, visited), check)
+        check()
+        seconds = time.perf_counter() - start
+        names = [graph.workspaces[ws_id].name for ws_id in unvisited]
+        scores = self._final(conditional["token_logprobs"], unconditional, names)
+        return self._ranking(graph, unvisited, scores, conditional, unconditional, seconds)
+
+    def _final(self, token_logprobs: list[list[float]], unconditional: dict | None, names: list[str]) -> list[float]:
+        reduce = (lambda lp: float(np.mean(lp))) if self.reduction == "mean" else (lambda lp: float(sum(lp)))
+        scores = [reduce(lp) for lp in token_logprobs]
+        if unconditional is not None:
+            scores = calibrated_scores(scores, [reduce(lp) for lp in unconditional["token_logprobs"]])
+        elif self.per_name:  # PMI already cancels the shared-name term: k instances share it in both
+            scores = instance_correction(scores, names)
+        if not all(math.isfinite(s) for s in scores):
+            raise RankerError(f"likelihood ranker: non-finite scores {scores}")
+        return scores
+
+    def _score(self, model: LlamaRuntime, question: prompts.RankingQuestion, check: Callable[[], None]) -> dict:
+        mode = model.prompt_mode(self.config.chat_format)
+        try:
+            with model.lock:
+                prefix, text = model.render(mode, question.system, question.user, ANSWER_PREFIX)
+                tokenize = model.llama.tokenize
+                continuations = [tokenize(k.encode("utf-8"), add_bos=False, special=False) for k in question.keys]
+                if self.until_distinct:
+                    cuts = distinguishing_lengths(continuations)
+                    continuations = [c[:n] for c, n in zip(continuations, cuts, strict=True)]
+                longest = max(len(c) for c in continuations)
+                if len(prefix) + longest > self.config.n_ctx:
+                    raise RankerError(
+                        f"likelihood ranker: the prompt ({len(prefix)} tokens) plus a key ({longest}) exceeds n_ctx "
+                        f"({self.config.n_ctx})"
+                    )
+                static = model.static_length(prefix, text, mode, question.static_end)
+                keep, cached = model.prepare(prefix, static, self.config.prefix_cache)
+                self._usage.count("requests")
+                token_logprobs, _, decoded = score_continuations(model.llama, prefix, continuations, check, keep)
+        except RankerError:
+            raise
+        except Exception as exc:
+            raise RankerError(f"likelihood ranker: {type(exc).__name__}: {exc}") from exc
+        scored = sum(len(c) for c in continuations)
+        self._usage.count("prompt_tokens", len(prefix))
+        self._usage.count("completion_tokens", scored)
+        return {"token_logprobs": token_logprobs, "prompt_tokens": len(prefix), "cached": cached, "decoded": decoded,
+                "scored": scored}
+
+    def _ranking(
+        self,
+        graph: HierarchicalSceneGraph,
+        unvisited: list[str],
+        scores: list[float],
+        conditional: dict,
+        unconditional: dict | None,
+        seconds: float,
+    ) -> Ranking:
+        candidates = [
+            Candidate(ws_id, graph.workspaces[ws_id].name, score, graph.workspaces[ws_id].position)
+            for ws_id, score in zip(unvisited, scores, strict=True)
+        ]
+        candidates.sort(key=lambda c: (-c.score, id_order(c.node_id)))
+        top = max(scores)
+        weights = {c.node_id: math.exp(c.score - top) for c in candidates}
+        total = sum(weights.values())
+        parts = [conditional] + ([unconditional] if unconditional else [])
+        info = {
+            "raw": "",  # nothing is generated
+            "prompt_tokens": sum(p["prompt_tokens"] for p in parts),
+            "completion_tokens": sum(p["scored"] for p in parts),  # tokens scored, not generated
+            "cached_prompt_tokens": sum(p["cached"] for p in parts),
+            "decoded_positions": sum(p["decoded"] for p in parts),
+            "seconds": seconds,
+            "reduction": self.reduction,
+            "per_name": self.per_name,
+            "until_distinct": self.until_distinct,
+            "calibration": self.calibration,
+            "logprobs": {ws_id: float(sum(lp)) for ws_id, lp in zip(unvisited, conditional["token_logprobs"], strict=True)},
+            "probabilities": {ws_id: w / total for ws_id, w in weights.items()},
+            "model": self.model_name,
+        }
+        if unconditional is not None:
+            info["unconditional"] = {
+                ws_id: float(sum(lp)) for ws_id, lp in zip(unvisited, unconditional["token_logprobs"], strict=True)
+            }
+        return Ranking(candidates, self.name, info=info)

@@ -1,0 +1,188 @@
+"""HSG-ON-LLM on a local GGUF model: the paper's ranking question, answered under a JSON grammar.
+
+The grammar (from ``prompts.ranking_schema`` over the *unvisited* keys) allows only a non-empty
+list of known, unvisited workspace keys, so every answer parses. Chat models get their GGUF chat
+template, base models (no template, e.g. gemma-3-270m) a plain completion prompt with the same
+grammar. This module asks and parses; it does not pick models or fall back (a failure raises
+``RankerError`` and the agent falls back to the semantic ranker).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from hsgon_local.adapters.llamacpp import runtime
+from hsgon_local.adapters.llamacpp.runtime import PROMPT_MODES, Deadline, LlamaCppConfig, ModelAdapter, unvisited_ids
+
+from hsgon_local import prompts
+from hsgon_local.interfaces import RankerError
+from hsgon_local.types import Candidate, Ranking
+
+if TYPE_CHECKING:
+    from hsgon_local.graph import HierarchicalSceneGraph
+
+_QUOTED = re.compile(r'"([^"]*)"')
+
+
+class RankingStop(Deadline):
+    """The deadline, and stop as soon as the answer repeats a workspace.
+
+    Small models at temperature 0 often loop on one key (``"desk(ws_1)","desk(ws_1)",...``) until
+    ``maxItems`` or ``max_tokens``: everything after the first repeat carries no information, so
+    generation stops there and the tolerant parser reads the truncated list.
+    """
+
+    def __init__(self, timeout_s: float | None, llama: Any, n_prompt: int) -> None:
+        super().__init__(timeout_s)
+        self.llama, self.n_prompt = llama, n_prompt
+        self.repeated = False
+
+    def __call__(self, input_ids: Any, logits: Any) -> bool:
+        if self.expired():
+            return True
+        completion = [int(t) for t in input_ids[self.n_prompt :]]
+        text = self.llama.detokenize(completion).decode("utf-8", errors="ignore") if completion else ""
+        entries = _QUOTED.findall(text.split("[", 1)[1]) if "[" in text else []
+        self.repeated = len(entries) != len(set(entries))
+        return self.repeated
+
+
+class PromptedRanker(ModelAdapter):
+    """What both llama.cpp workspace rankers share: the question they put to the model."""
+
+    name = "llamacpp-ranker"
+
+    def __init__(self, config: LlamaCppConfig, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE) -> None:
+        if prompt_style not in prompts.PROMPT_STYLES:
+            raise ValueError(f"prompt_style must be one of {prompts.PROMPT_STYLES}, got {prompt_style!r}")
+        super().__init__(config)
+        self.prompt_style = prompt_style
+
+    def _question(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> prompts.RankingQuestion:
+        return prompts.ranking_question(target, graph, visited, style=self.prompt_style)
+
+
+class LlamaCppRanker(PromptedRanker):
+    """Ranker: the paper's HSG-ON-LLM query on a local GGUF model.
+
+    Greedy at temperature 0, hence deterministic. Duplicates in the answer are kept once;
+    workspaces the model does not name are not appended. Scores are 1 / (rank + 1), as the
+    OpenAI ranker's. A llama.cpp failure, a timeout, or an answer with nothing usable raises
+    RankerError. With no unvisited workspace it returns an empty Ranking without asking.
+    """
+
+    name = "llm"
+
+    def __init__(
+        self, config: LlamaCppConfig, max_ranked: int | None = None, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE
+    ) -> None:
+        if max_ranked is not None and max_ranked < 1:
+            raise ValueError(f"max_ranked must be >= 1 or None, got {max_ranked}")
+        super().__init__(config, prompt_style)
+        self.max_ranked = max_ranked
+
+    def schema(self, keys: Sequence[str]) -> dict[str, Any]:
+        schema = prompts.ranking_schema(keys)
+        schema["properties"]["ranking"]["maxItems"] = min(len(keys), self.max_ranked or len(keys))
+        return schema
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        unvisited = unvisited_ids(graph, visited)
+        if not unvisited:
+            return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
+        question = self._question(target, graph, visited)
+        start = time.perf_counter()
+        answer = self._generate(question)
+        seconds = time.perf_counter() - start
+        if answer["timed_out"] or (self.config.timeout_s is not None and seconds > self.config.timeout_s):
+            raise RankerError(f"llama.cpp ranker: no answer within {self.config.timeout_s:g} s (took {seconds:.2f} s)")
+        text = answer["raw"]
+        try:
+            ranked = question.parse(text)
+        except prompts.AnswerParseError as exc:
+            raise RankerError(f"llama.cpp ranker: {exc}") from None
+        chosen = [ws_id for ws_id in ranked if ws_id in graph.workspaces and ws_id not in visited]
+        if not chosen:
+            raise RankerError(f"llama.cpp ranker: the answer names no unvisited workspace: {text[:200]!r}")
+        candidates = []
+        for rank, ws_id in enumerate(chosen):
+            node = graph.workspaces[ws_id]
+            candidates.append(Candidate(ws_id, node.name, 1.0 / (rank + 1), node.position))
+        info = {
+            **{k: v for k, v in answer.items() if k != "timed_out"},
+            "seconds": seconds,
+            "keys_allowed": len(question.keys),
+            "model": self.model_name,
+        }
+        return Ranking(candidates, self.name, info=info)
+
+    def _generate(self, question: prompts.RankingQuestion) -> dict[str, Any]:
+        config = self.config
+        model = self.runtime  # a missing model file or llama-cpp-python is fatal, not a fallback
+        mode = model.prompt_mode(config.chat_format)
+        stop: RankingStop | None = None
+        cached = 0
+        try:
+            grammar = runtime.make_grammar(self.schema(question.keys))
+            with model.lock:
+                if mode in PROMPT_MODES:
+                    tokens, text = model.render(mode, question.system, question.user)
+                    if len(tokens) + config.max_tokens > config.n_ctx:
+                        raise RankerError(
+                            f"llama.cpp ranker: the prompt ({len(tokens)} tokens) plus max_tokens ({config.max_tokens}) "
+                            f"exceeds n_ctx ({config.n_ctx})"
+                        )
+                    static = model.static_length(tokens, text, mode, question.static_end)
+                    _, cached = model.prepare(tokens, static, config.prefix_cache)
+                    stop = RankingStop(config.timeout_s, model.llama, len(tokens))
+                    self._usage.count("requests")
+                    out = model.llama.create_completion(
+                        tokens,
+                        max_tokens=config.max_tokens,
+                        temperature=config.temperature,
+                        seed=config.seed,
+                        repeat_penalty=1.0,
+                        grammar=grammar,
+                        stopping_criteria=stop,
+                    )
+                    text = out["choices"][0]["text"]
+                else:
+                    text, out = self._chat_format_answer(mode, question, grammar)
+        except RankerError:
+            raise
+        except Exception as exc:  # llama.cpp errors come as ValueError/RuntimeError/OSError...: all mean "no answer"
+            raise RankerError(f"llama.cpp ranker: {type(exc).__name__}: {exc}") from exc
+        usage = out.get("usage") or {}
+        prompt_tokens, completion_tokens = int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0))
+        self._usage.count("prompt_tokens", prompt_tokens)
+        self._usage.count("completion_tokens", completion_tokens)
+        return {
+            "raw": text,
+            "prompt_tokens": prompt_tokens,
+            "completion_tokens": completion_tokens,
+            "cached_prompt_tokens": cached,
+            "stopped_on_repeat": bool(stop and stop.repeated),
+            "timed_out": bool(stop and stop.hit),
+        }
+
+    def _chat_format_answer(self, mode: str, question: prompts.RankingQuestion, grammar: Any) -> tuple[str, dict]:
+        """A llama-cpp-python chat format by name: its own handler renders (the timeout is checked after)."""
+        from llama_cpp import llama_chat_format
+
+        config, model = self.config, self.runtime
+        chat = llama_chat_format.get_chat_completion_handler(mode)
+        model.forget_prefix()
+        self._usage.count("requests")
+        out = chat(
+            llama=model.llama,
+            messages=[{"role": "system", "content": question.system}, {"role": "user", "content": question.user}],
+            max_tokens=config.max_tokens,
+            temperature=config.temperature,
+            seed=config.seed,
+            repeat_penalty=1.0,
+            grammar=grammar,
+        )
+        return out["choices"][0]["message"]["content"] or "", out

@@ -1,0 +1,301 @@
+"""One GGUF model in llama.cpp, owned by one adapter: loading, prompt rendering, the KV-cache policy.
+
+Every adapter instance (ranker, likelihood ranker, VLM) owns its own ``llama_cpp.Llama``, hence its
+own context and KV cache: one ranker's ``reset()`` never clears another's cache, and two adapters on
+the same file never see each other's prompts. The weights are memory-mapped (llama.cpp's default),
+so two instances on one file share the file's pages; only the contexts are per instance.
+
+Model files come from the caller as paths; this module does not look for models (names resolve
+through ``hsgon_local.registry`` in the run configuration). ``llama_cpp`` is imported lazily; its
+absence raises ``MissingDependencyError`` naming the ``llamacpp`` extra.
+
+Prompts are rendered here, not by ``create_chat_completion``: for chat models the GGUF's own chat
+template is rendered with llama-cpp-python's ``Jinja2ChatFormatter`` (what ``create_chat_completion``
+does for such a model) and sent with ``create_completion``. That gives a real timeout (a stopping
+criterion checked after every token), the exact prompt tokens (shared byte for byte by the two
+rankers), and control over what a decision reuses of the KV cache (``LlamaCppConfig.prefix_cache``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from hsgon_local.errors import MissingDependencyError, missing_extra
+
+if TYPE_CHECKING:
+    from hsgon_local.graph import HierarchicalSceneGraph
+
+COMPLETION_SUFFIX = "\n\nAnswer: "  # base models: system line, user prompt, then this
+PROMPT_MODES = ("template", "completion")  # besides None (auto) and llama-cpp-python format names
+PREFIX_CACHE_POLICIES = ("static", "longest", "off")
+
+__all__ = ["LlamaCppConfig", "LlamaRuntime", "MissingDependencyError", "create_llama", "import_llama_cpp", "make_grammar"]
+
+
+def import_llama_cpp() -> Any:
+    # llama.cpp's OpenMP threads spin while waiting; on a 2-core robot sharing its CPU that made
+    # single decisions 10-50x slower here. PASSIVE waits sleep; a user's own setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    try:
+        import llama_cpp
+    except ImportError:
+        raise missing_extra("llama-cpp-python", "llamacpp", "the local LLM backend") from None
+    return llama_cpp
+
+
+@dataclass(frozen=True)
+class LlamaCppConfig:
+    """One GGUF model file and how to run it.
+
+    ``chat_format``: None = auto (the GGUF's chat template when it has one, else a plain
+    completion prompt); ``"template"`` / ``"completion"`` force either; any other string is a
+    llama-cpp-python chat format name (``"chatml"``, ``"gemma"``, ...). ``timeout_s``: a
+    decision that takes longer raises RankerError (None: no limit).
+
+    ``prefix_cache``: what a decision reuses of the KV cache left by the one before.
+    llama.cpp's arithmetic is not batch-invariant (the same tokens evaluated alone or inside a
+    larger batch get log-probabilities that differ by up to ~0.1 here), so reusing "whatever
+    the last prompt shared" makes an answer depend on what was asked before. ``"static"`` (default)
+    reuses only the fixed instruction text before the graph, always evaluated on its own, so a
+    prompt's answer is the same whatever came before; ``"longest"`` reuses the longest common
+    prefix (faster within an episode when the graph grows at the end; near-ties may flip by
+    rounding); ``"off"`` evaluates every prompt whole.
+    """
+
+    model_path: str
+    n_threads: int = 2
+    n_ctx: int = 2048
+    n_batch: int = 512
+    seed: int = 0
+    temperature: float = 0.0
+    max_tokens: int = 128
+    chat_format: str | None = None
+    timeout_s: float | None = 30.0
+    prefix_cache: str = "static"
+
+    def __post_init__(self) -> None:
+        if self.prefix_cache not in PREFIX_CACHE_POLICIES:
+            raise ValueError(f"prefix_cache must be one of {PREFIX_CACHE_POLICIES}, got {self.prefix_cache!r}")
+        if self.n_threads < 1 or self.n_ctx < 64 or self.n_batch < 1:
+            raise ValueError(f"n_threads >= 1, n_ctx >= 64 and n_batch >= 1 needed, got {self}")
+
+
+def create_llama(model_path: str, **kwargs: Any) -> Any:
+    """The one place a ``llama_cpp.Llama`` is constructed (tests replace this with a fake)."""
+    llama_cpp = import_llama_cpp()
+    if not Path(model_path).is_file():
+        raise FileNotFoundError(f"GGUF model not found: {model_path}")
+    return llama_cpp.Llama(model_path=str(model_path), verbose=False, **kwargs)
+
+
+def make_grammar(schema: dict[str, Any]) -> Any:
+    """A llama.cpp grammar accepting exactly the JSON the schema describes (tests replace this)."""
+    llama_cpp = import_llama_cpp()
+    return llama_cpp.LlamaGrammar.from_json_schema(json.dumps(schema), verbose=False)
+
+
+def load_llama(config: LlamaCppConfig, **extra: Any) -> Any:
+    """A new Llama for one adapter. ``logits_all`` stays False: the likelihood ranker reads the logits
+    it needs straight from the context; logits_all=True would copy vocabulary-sized rows for every
+    prompt token (2 GiB for gemma's 262k vocabulary at n_ctx 2048)."""
+    return create_llama(
+        config.model_path,
+        n_ctx=config.n_ctx,
+        n_batch=config.n_batch,
+        n_threads=config.n_threads,
+        n_threads_batch=config.n_threads,  # llama-cpp-python's default is every core
+        seed=config.seed,
+        **extra,
+    )
+
+
+def cached_prefix(llama: Any, tokens: Sequence[int]) -> int:
+    """How many leading prompt tokens are already in the context's KV cache."""
+    input_ids, n_tokens = getattr(llama, "input_ids", None), getattr(llama, "n_tokens", None)
+    if input_ids is None or not isinstance(n_tokens, int):
+        return 0
+    done = 0
+    for have, want in zip(list(input_ids[:n_tokens]), tokens, strict=False):
+        if int(have) != int(want):
+            break
+        done += 1
+    return done
+
+
+class LlamaRuntime:
+    """One adapter's Llama, the lock that serialises its use, and the prompt rendering for it."""
+
+    def __init__(self, llama: Any) -> None:
+        self.llama = llama
+        self.lock = threading.RLock()
+        self._formatter: Any = None
+        self._static: tuple[int, ...] | None = None  # the static prefix, when the KV cache holds it evaluated alone
+
+    def static_length(self, tokens: Sequence[int], text: str, mode: str, static_end: str) -> int:
+        """How many leading tokens of a rendered prompt belong to its fixed part (up to ``static_end``)."""
+        end = text.find(static_end) if static_end else -1
+        if end < 0:
+            return 0
+        head = text[: end + len(static_end)].encode("utf-8")
+        head_tokens = self.llama.tokenize(head, add_bos=mode == "completion", special=mode == "template")
+        n = 0
+        for a, b in zip(head_tokens, tokens, strict=False):
+            if int(a) != int(b):
+                break
+            n += 1
+        return max(0, min(n - 1, len(tokens) - 1))  # the boundary token may merge with what follows
+
+    def prepare(self, tokens: Sequence[int], static: int, policy: str) -> tuple[int, int]:
+        """Set the KV cache up for evaluating ``tokens`` under a prefix-cache policy.
+
+        Returns (kept, reused): how many leading tokens the KV cache now holds, and how many of
+        those were there already. The caller (or create_completion, whose own longest-prefix
+        match then finds exactly the kept ones) evaluates the rest in one go.
+        """
+        llama = self.llama
+        tokens = [int(t) for t in tokens]
+        if policy == "longest":
+            self._static = None
+            kept = min(cached_prefix(llama, tokens), len(tokens) - 1)
+            return kept, kept
+        if policy == "off" or static <= 0:
+            self._static = None
+            llama.reset()
+            return 0, 0
+        head = tuple(tokens[:static])
+        reused = static
+        if self._static != head or cached_prefix(llama, head) < static:
+            llama.reset()
+            llama.eval(list(head))
+            self._static = head
+            reused = 0
+        llama.n_tokens = static
+        return static, reused
+
+    def forget_prefix(self) -> None:
+        """Something else used the context: the static prefix can no longer be trusted."""
+        self._static = None
+
+    def reset(self) -> None:
+        with self.lock:
+            self.llama.reset()
+            self._static = None
+
+    def prompt_mode(self, chat_format: str | None) -> str:
+        if chat_format in (None, "auto"):
+            return "template" if self.chat_template() else "completion"
+        if chat_format == "template" and not self.chat_template():
+            raise ValueError("chat_format='template' but the GGUF has no tokenizer.chat_template")
+        return chat_format
+
+    def chat_template(self) -> str | None:
+        """The GGUF's own chat template (``tokenizer.chat_template`` metadata), or None."""
+        template = (getattr(self.llama, "metadata", None) or {}).get("tokenizer.chat_template")
+        return template if isinstance(template, str) and template.strip() else None
+
+    def _token_text(self, token: int) -> str:
+        if token is None or token < 0:
+            return ""
+        return self.llama.detokenize([token], special=True).decode("utf-8", errors="ignore")
+
+    def render(self, mode: str, system: str, user: str, answer_prefix: str = "") -> tuple[list[int], str]:
+        """Prompt tokens and text for ``template`` or ``completion`` mode, ending with ``answer_prefix``."""
+        if mode == "template":
+            if self._formatter is None:
+                from llama_cpp.llama_chat_format import Jinja2ChatFormatter
+
+                self._formatter = Jinja2ChatFormatter(
+                    template=self.chat_template() or "",
+                    eos_token=self._token_text(self.llama.token_eos()),
+                    bos_token=self._token_text(self.llama.token_bos()),
+                )
+            messages = [{"role": "system", "content": system}, {"role": "user", "content": user}]
+            text = self._formatter(messages=messages).prompt + answer_prefix
+            # as llama-cpp-python's chat handler does: the template writes any BOS itself
+            return self.llama.tokenize(text.encode("utf-8"), add_bos=False, special=True), text
+        if mode == "completion":
+            text = f"{system}\n\n{user}{COMPLETION_SUFFIX}{answer_prefix}"
+            return self.llama.tokenize(text.encode("utf-8"), add_bos=True, special=False), text
+        raise ValueError(f"not a rendered prompt mode: {mode!r}")
+
+
+class Deadline:
+    """A stopping criterion: stop generating once the decision's time is up."""
+
+    def __init__(self, timeout_s: float | None) -> None:
+        self.deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        self.hit = False
+
+    def expired(self) -> bool:
+        self.hit = self.hit or (self.deadline is not None and time.monotonic() > self.deadline)
+        return self.hit
+
+    def __call__(self, input_ids: Any, logits: Any) -> bool:
+        return self.expired()
+
+
+USAGE_KEYS = ("requests", "prompt_tokens", "completion_tokens")
+
+
+class Usage:
+    """Counters an adapter reports through ``pop_usage``."""
+
+    def __init__(self, keys: Sequence[str] = USAGE_KEYS) -> None:
+        self._keys = tuple(keys)
+        self._usage = dict.fromkeys(self._keys, 0.0)
+
+    def count(self, key: str, amount: float = 1.0) -> None:
+        self._usage[key] = self._usage.get(key, 0.0) + amount
+
+    def pop(self) -> dict[str, float]:
+        usage, self._usage = self._usage, dict.fromkeys(self._keys, 0.0)
+        return usage
+
+
+class ModelAdapter:
+    """What every llama.cpp adapter shares: its config, its own Llama (loaded on first use), usage."""
+
+    def __init__(self, config: LlamaCppConfig, usage_keys: Sequence[str] = USAGE_KEYS) -> None:
+        self.config = config
+        self._usage = Usage(usage_keys)
+        self._runtime: LlamaRuntime | None = None
+
+    def _load(self) -> Any:
+        return load_llama(self.config)
+
+    @property
+    def runtime(self) -> LlamaRuntime:
+        """This adapter's model; a missing file or llama-cpp-python raises here (fatal, not a fallback)."""
+        if self._runtime is None:
+            self._runtime = LlamaRuntime(self._load())
+        return self._runtime
+
+    @property
+    def model_name(self) -> str:
+        return Path(self.config.model_path).name
+
+    def pop_usage(self) -> dict[str, float]:
+        return self._usage.pop()
+
+    def reset(self, seed: int = 0) -> None:
+        """Forget this adapter's KV cache (the agent calls this at an episode's start, so that with
+        ``prefix_cache="longest"`` an episode's answers do not depend on the episodes before it)."""
+        if self._runtime is not None:
+            self._runtime.reset()
+
+
+def unvisited_ids(graph: HierarchicalSceneGraph, visited: set[str]) -> list[str]:
+    return [ws_id for ws_id in graph.workspaces if ws_id not in visited]
+
+
+def id_order(node_id: str) -> tuple[str, int]:
+    """``ws_10`` after ``ws_9``: ties between scores are broken by id, numerically."""
+    prefix, _, number = node_id.rpartition("_")
+    return (prefix, int(number) if number.isdigit() else 0)
