@@ -1,0 +1,350 @@
+"""Workspace naming with no vision-language model: what each detected object stands on, from depth.
+
+``SupportWorkspaceNamer`` (``name = "support"``) is a ``WorkspaceLVLM`` for robots with 2 CPU cores
+and no VLM. For every detection of a frame it back-projects the depth (``geometry.backproject``;
+metres, the frame's pose and intrinsics) and answers with the name of the surface under the
+object. Nothing is learnt; every number below is a documented constant (class attributes, so a
+robot with another camera height can change them).
+
+How the support is found, per detection:
+
+1. *The object's foot.* The bottom band of its pixels (the mask's lowest ``BAND`` fraction of rows
+   when the detection has a mask, else the box's, central 60 % of columns) plus a strip just below
+   the box (where the surface in front of the object shows) are back-projected. The foot is the
+   median x-z of the band's points; the object's bottom is the band's 20th height percentile
+   (boxes include surface pixels in front of the object, which are at the support's height).
+2. *Furniture a COCO detector sees* (``FURNITURE``: dining table, bed, couch, chair, bench, toilet,
+   sink, refrigerator, oven, microwave, tv). A furniture detection's top is the highest
+   horizontal plane in its pixels (a 2 cm height histogram; the highest bin holding at least
+   ``PEAK_SHARE`` of the biggest bin), its footprint the x-z extent of that plane's points. The
+   object rests *on* it when its bottom is within ``ON_TOLERANCE`` (8 cm) of the top and its foot
+   within ``FOOTPRINT_MARGIN`` (10 cm) of the footprint; it is *inside* a container (sink,
+   refrigerator, oven, microwave) when its foot lies in the container's footprint and its bottom
+   is between the floor and the top. Among several, the top nearest the bottom wins.
+3. *Otherwise a horizontal surface fitted in the depth under the object*: among the frame's points
+   within ``NEIGHBOURHOOD`` (0.3 m) horizontally of the foot and no higher than the object's
+   bottom + 5 cm, the highest 2 cm height bin holding at least ``PEAK_SHARE`` of the biggest one.
+   The surface's patch is the set of frame points at that height (+-3 cm) connected to the foot
+   on a 5 cm x-z grid, at most ``PATCH_RADIUS`` (1.5 m) away; its longer and shorter x-z extent
+   are measured.
+
+How a fitted surface is named (``name_surface``), by what can be measured: h = height above the
+floor (the floor is the frame's lowest big plane near the camera height's prior,
+``CAMERA_ABOVE_FLOOR`` = 1.576 m for AI2-THOR's default agent), the patch's size, and what else the
+frame shows (kitchen cues: refrigerator, oven, microwave, toaster, sink and kitchenware; bedroom
+cues: bed, laptop, book, clock, teddy bear, cell phone, keyboard, mouse):
+
+- h < 0.2 m: "floor";  h > 1.15 m: "shelf";
+- 0.8-1.15 m: a kitchen frame or a patch longer than 1.2 m: "countertop"; in a bedroom frame
+  "dresser" (h >= 0.9) or "desk";
+- 0.6-0.8 m: in a kitchen frame "dining table"; in a bedroom frame "desk" when a laptop, book,
+  keyboard or mouse stands on the patch or it is longer than 1.0 m, else "side table";
+- 0.2-0.6 m: "side table" in a bedroom frame, else "shelf".
+
+What it refuses to do: guess without depth (a frame with no valid depth under an object gets no
+name for it, as an LVLM that can't see it), or name an object's support from another frame.
+``support_of`` returns the whole measurement (``Support``), which the benchmark
+(``benchmarks/support_namer.py``) checks against the simulator's parent receptacle.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from hsgon_local.geometry import backproject, box_mask
+from hsgon_local.types import Detection, Observation
+
+FURNITURE = frozenset(
+    {"dining table", "bed", "couch", "chair", "bench", "toilet", "sink", "refrigerator", "oven", "microwave", "tv"}
+)
+CONTAINERS = frozenset({"sink", "refrigerator", "oven", "microwave"})
+KITCHEN_CUES = frozenset(
+    {"refrigerator", "oven", "microwave", "toaster", "sink", "bowl", "knife", "fork", "spoon", "apple", "banana",
+     "orange", "wine glass", "dining table"}
+)
+BEDROOM_CUES = frozenset({"bed", "laptop", "book", "clock", "teddy bear", "cell phone", "keyboard", "mouse", "remote"})
+DESK_THINGS = frozenset({"laptop", "book", "keyboard", "mouse"})
+# Workspace names are spelled as the oracle LVLM spells them (natural names of AI2-THOR types), so a
+# graph built with this namer and one built with the oracle use the same words for the same furniture.
+WORKSPACE_WORD = {"refrigerator": "fridge", "couch": "sofa", "tv": "television"}
+
+
+@dataclass(frozen=True)
+class Support:
+    """What an object was found to stand on: a furniture detection or a fitted horizontal surface."""
+
+    name: str
+    kind: str  # "furniture" (on or inside a detection) or "surface" (fitted in the depth)
+    height: float  # world y of the supporting surface, metres
+    centre: tuple[float, float, float]  # world centroid of the supporting plane's points
+    extent: tuple[float, float]  # longer and shorter x-z size of that plane's points, metres
+    furniture: int | None = None  # index of the furniture detection, for kind "furniture"
+
+
+@dataclass
+class _Frame:
+    """Per-frame world coordinates of every pixel (NaN where the depth is invalid) and the floor."""
+
+    points: np.ndarray  # (H, W, 3)
+    valid: np.ndarray  # (H, W) bool
+    floor: float
+
+
+class SupportWorkspaceNamer:
+    """WorkspaceLVLM: names each detection's workspace from 3-D support in the same frame's depth."""
+
+    name = "support"
+
+    BAND = 0.2  # bottom fraction of an object's rows that holds its lowest points
+    BELOW = 0.15  # strip under the box, as a fraction of its height, where the surface in front shows
+    BIN = 0.02  # metres: height histogram bin
+    PEAK_SHARE = 0.25  # a plane is a height bin with at least this share of the biggest bin
+    PLANE_TOLERANCE = 0.03  # metres: a point belongs to a plane within this height
+    ON_TOLERANCE = 0.08  # metres: an object's bottom this close to a furniture top rests on it
+    FOOTPRINT_MARGIN = 0.10  # metres: how far outside a furniture footprint the foot may be
+    NEIGHBOURHOOD = 0.3  # metres: horizontal radius around the foot searched for a surface
+    PATCH_RADIUS = 1.5  # metres: how far a fitted patch is grown from the foot
+    CELL = 0.05  # metres: x-z grid used to grow a patch
+    CAMERA_ABOVE_FLOOR = 1.576  # metres: AI2-THOR's default agent (0.901 + 0.675)
+    FLOOR_SEARCH = 0.25  # metres: the floor plane is looked for this far around the prior
+
+    def __init__(self, max_depth: float | None = None) -> None:
+        self.max_depth = max_depth
+
+    # -- WorkspaceLVLM ----------------------------------------------------------------------------
+
+    def infer(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
+        return {i: support.name for i, support in self.support_of(observation, detections).items()}
+
+    # -- measurement ------------------------------------------------------------------------------
+
+    def support_of(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, Support]:
+        """The support of every detection that has depth under it, by detection index."""
+        frame = self._frame(observation)
+        tops = {j: self._furniture_top(frame, d) for j, d in enumerate(detections) if d.label in FURNITURE}
+        feet = {i: self._foot(frame, d) for i, d in enumerate(detections)}
+        room = _room_cue([d.label for d in detections])
+        supports: dict[int, Support] = {}
+        for i, detection in enumerate(detections):
+            foot = feet[i]
+            if foot is None:
+                continue
+            on_furniture = self._on_furniture(i, foot, tops, detections, frame.floor)
+            if on_furniture is not None:
+                supports[i] = on_furniture
+                continue
+            surface = self._fitted_surface(frame, foot, detections, feet, room)
+            if surface is not None:
+                supports[i] = surface
+        return supports
+
+    def _frame(self, observation: Observation) -> _Frame:
+        depth = np.asarray(observation.depth, dtype=np.float32)
+        height, width = depth.shape
+        valid = np.isfinite(depth) & (depth > 0)
+        if self.max_depth is not None:
+            valid &= depth <= self.max_depth
+        points = np.full((height, width, 3), np.nan)
+        # backproject returns the valid pixels in row-major order, which is how boolean indexing assigns them
+        points[valid] = backproject(depth, observation.pose, observation.intrinsics, valid)
+        prior = observation.pose.camera_position[1] - self.CAMERA_ABOVE_FLOOR
+        heights = points[valid][:, 1]
+        near = heights[np.abs(heights - prior) <= self.FLOOR_SEARCH]
+        floor = float(np.median(near)) if len(near) >= max(20, 0.02 * valid.size) else prior
+        return _Frame(points, valid, floor)
+
+    def _region(self, frame: _Frame, detection: Detection) -> np.ndarray:
+        shape = frame.valid.shape
+        if detection.mask is not None and detection.mask.shape == shape and detection.mask.any():
+            return detection.mask.astype(bool)
+        return box_mask(shape, detection.box)
+
+    def _foot(self, frame: _Frame, detection: Detection) -> tuple[float, float, float] | None:
+        """(x, bottom height, z) of the object's lowest points, or None without depth there."""
+        region = self._region(frame, detection)
+        rows = np.flatnonzero(region.any(axis=1))
+        cols = np.flatnonzero(region.any(axis=0))
+        if len(rows) == 0:
+            return None
+        top, bottom, left, right = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        band_rows = max(2, int(round((bottom - top) * self.BAND)))
+        margin = int((right - left) * 0.2)
+        band = np.zeros_like(region)
+        band[bottom - band_rows : bottom, left + margin : right - margin] = True
+        band &= region
+        points = frame.points[band & frame.valid]
+        if len(points) < 3:
+            return None
+        below = np.zeros_like(region)
+        below[bottom : bottom + max(2, int(round((bottom - top) * self.BELOW))), left + margin : right - margin] = True
+        under = frame.points[below & frame.valid]
+        lowest = np.percentile(np.concatenate([points[:, 1], under[:, 1]]) if len(under) else points[:, 1], 20)
+        return (float(np.median(points[:, 0])), float(lowest), float(np.median(points[:, 2])))
+
+    def _furniture_top(self, frame: _Frame, detection: Detection) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """(top height, plane points, all points above the floor) of a furniture detection."""
+        points = frame.points[self._region(frame, detection) & frame.valid]
+        points = points[points[:, 1] > frame.floor + 0.1]
+        if len(points) < 10:
+            return None
+        top = _highest_plane(points[:, 1], self.BIN, self.PEAK_SHARE)
+        plane = points[np.abs(points[:, 1] - top) <= self.PLANE_TOLERANCE]
+        return top, plane, points
+
+    def _on_furniture(
+        self,
+        i: int,
+        foot: tuple[float, float, float],
+        tops: dict[int, tuple[float, np.ndarray, np.ndarray] | None],
+        detections: Sequence[Detection],
+        floor: float,
+    ) -> Support | None:
+        x, bottom, z = foot
+        best: tuple[float, Support] | None = None
+        for j, top_info in tops.items():
+            if j == i or top_info is None:
+                continue
+            top, plane, points = top_info
+            label = detections[j].label
+            resting = abs(bottom - top) <= self.ON_TOLERANCE and _inside_xz(plane, x, z, self.FOOTPRINT_MARGIN)
+            inside = (
+                label in CONTAINERS
+                and floor + 0.05 < bottom < top + self.ON_TOLERANCE
+                and _inside_xz(points, x, z, self.FOOTPRINT_MARGIN)
+            )
+            if not (resting or inside):
+                continue
+            gap = abs(bottom - top)
+            if best is None or gap < best[0]:
+                best = (gap, Support(WORKSPACE_WORD.get(label, label), "furniture", top, _centroid(plane), _extent(plane), j))
+        return best[1] if best else None
+
+    def _fitted_surface(
+        self,
+        frame: _Frame,
+        foot: tuple[float, float, float],
+        detections: Sequence[Detection],
+        feet: dict[int, tuple[float, float, float] | None],
+        room: str,
+    ) -> Support | None:
+        x, bottom, z = foot
+        points = frame.points[frame.valid]
+        near = points[np.hypot(points[:, 0] - x, points[:, 2] - z) <= self.NEIGHBOURHOOD]
+        near = near[near[:, 1] <= bottom + 0.05]
+        if len(near) < 5:
+            return None
+        height = _highest_plane(near[:, 1], self.BIN, self.PEAK_SHARE)
+        patch = _grow_patch(points, (x, z), height, self.PLANE_TOLERANCE, self.CELL, self.PATCH_RADIUS)
+        if len(patch) == 0:
+            patch = near[np.abs(near[:, 1] - height) <= self.PLANE_TOLERANCE]
+        extent = _extent(patch)
+        standing = [
+            d.label for d, f in zip(detections, (feet[k] for k in range(len(detections))), strict=True)
+            if f is not None and abs(f[1] - height) <= self.ON_TOLERANCE and _inside_xz(patch, f[0], f[2], self.CELL)
+        ]
+        name = name_surface(height - frame.floor, extent, standing, room)
+        return Support(name, "surface", height, _centroid(patch), extent)
+
+
+# --------------------------------------------------------------------------------------------- naming
+
+
+def name_surface(height_above_floor: float, extent: tuple[float, float], standing: Sequence[str], room: str) -> str:
+    """The name of a fitted horizontal surface from its height, size and what stands on it (module docstring)."""
+    h, longer = height_above_floor, extent[0]
+    if h < 0.2:
+        return "floor"
+    if h > 1.15:
+        return "shelf"
+    if h >= 0.8:
+        if room == "kitchen" or longer > 1.2:
+            return "countertop"
+        return "dresser" if h >= 0.9 else "desk"
+    if h >= 0.6:
+        if room == "kitchen":
+            return "dining table"
+        return "desk" if DESK_THINGS & set(standing) or longer > 1.0 else "side table"
+    return "side table" if room == "bedroom" else "shelf"
+
+
+def _room_cue(labels: Sequence[str]) -> str:
+    kitchen = sum(label in KITCHEN_CUES for label in labels)
+    bedroom = sum(label in BEDROOM_CUES for label in labels)
+    if kitchen == bedroom:
+        return "unknown"
+    return "kitchen" if kitchen > bedroom else "bedroom"
+
+
+# --------------------------------------------------------------------------------------------- geometry
+
+
+def _highest_plane(heights: np.ndarray, bin_size: float, share: float) -> float:
+    """Centre of the highest height bin holding at least ``share`` of the biggest bin's count."""
+    low = float(heights.min())
+    bins = np.floor((heights - low) / bin_size).astype(int)
+    counts = np.bincount(bins)
+    qualified = np.flatnonzero(counts >= max(1, share * counts.max()))
+    top_bin = int(qualified[-1])
+    members = heights[bins == top_bin]
+    return float(np.median(members))
+
+
+def _inside_xz(points: np.ndarray, x: float, z: float, margin: float) -> bool:
+    if len(points) == 0:
+        return False
+    low, high = points[:, [0, 2]].min(axis=0) - margin, points[:, [0, 2]].max(axis=0) + margin
+    return bool(low[0] <= x <= high[0] and low[1] <= z <= high[1])
+
+
+def _centroid(points: np.ndarray) -> tuple[float, float, float]:
+    centre = np.median(points, axis=0) if len(points) else np.full(3, np.nan)
+    return (float(centre[0]), float(centre[1]), float(centre[2]))
+
+
+def _extent(points: np.ndarray) -> tuple[float, float]:
+    if len(points) == 0:
+        return (0.0, 0.0)
+    size = points[:, [0, 2]].max(axis=0) - points[:, [0, 2]].min(axis=0)
+    return (float(size.max()), float(size.min()))
+
+
+def _grow_patch(
+    points: np.ndarray, seed: tuple[float, float], height: float, tolerance: float, cell: float, radius: float
+) -> np.ndarray:
+    """Points at ``height`` connected to ``seed`` on an x-z grid of ``cell`` (8-connected, one-cell gaps bridged)."""
+    on_plane = points[(np.abs(points[:, 1] - height) <= tolerance)]
+    on_plane = on_plane[np.hypot(on_plane[:, 0] - seed[0], on_plane[:, 2] - seed[1]) <= radius]
+    if len(on_plane) == 0:
+        return on_plane
+    size = int(np.ceil(2 * radius / cell)) + 1
+    cells = np.floor((on_plane[:, [0, 2]] - (np.asarray(seed) - radius)) / cell).astype(int).clip(0, size - 1)
+    occupied = np.zeros((size, size), dtype=bool)
+    occupied[cells[:, 0], cells[:, 1]] = True
+    start = (min(size - 1, int(radius / cell)), min(size - 1, int(radius / cell)))
+    reached = _flood(occupied, start)
+    return on_plane[reached[cells[:, 0], cells[:, 1]]]
+
+
+def _flood(occupied: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """Cells reachable from the occupied cell nearest ``start`` through occupied cells at most 2 apart."""
+    reached = np.zeros_like(occupied)
+    filled = np.argwhere(occupied)
+    if len(filled) == 0:
+        return reached
+    first = filled[np.argmin(np.abs(filled - np.asarray(start)).sum(axis=1))]
+    queue = deque([(int(first[0]), int(first[1]))])
+    reached[first[0], first[1]] = True
+    size = occupied.shape[0]
+    while queue:
+        a, b = queue.popleft()
+        for da in (-2, -1, 0, 1, 2):
+            for db in (-2, -1, 0, 1, 2):
+                p, q = a + da, b + db
+                if 0 <= p < size and 0 <= q < size and occupied[p, q] and not reached[p, q]:
+                    reached[p, q] = True
+                    queue.append((p, q))
+    return reached
