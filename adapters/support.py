@@ -129,7 +129,7 @@ class SupportWorkspaceNamer:
         feet = {i: self._foot(frame, d) for i, d in enumerate(detections)}
         room = _room_cue([d.label for d in detections])
         supports: dict[int, Support] = {}
-        for i, detection in enumerate(detections):
+        for i in range(len(detections)):
             foot = feet[i]
             if foot is None:
                 continue
@@ -220,7 +220,8 @@ class SupportWorkspaceNamer:
                 continue
             gap = abs(bottom - top)
             if best is None or gap < best[0]:
-                best = (gap, Support(WORKSPACE_WORD.get(label, label), "furniture", top, _centroid(plane), _extent(plane), j))
+                word = WORKSPACE_WORD.get(label, label)
+                best = (gap, Support(word, "furniture", top, _centroid(plane), _extent(plane), j))
         return best[1] if best else None
 
     def _fitted_surface(

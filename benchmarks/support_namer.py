@@ -26,9 +26,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
 from hsgon_local.adapters.oracle import OracleDetector
 from hsgon_local.adapters.support import SupportWorkspaceNamer
+
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.scenes import Scene, SceneSet, load_scenes
 from hsgon_local.types import Pose
