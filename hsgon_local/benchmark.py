@@ -9,6 +9,7 @@ run killed at any moment leaves a prefix of the final file, ``--resume`` continu
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import sys
@@ -19,38 +20,101 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from hsgon_local.evaluation import SETTINGS, EpisodeSpec
+from hsgon_local.config import EnvironmentConfig, RunConfig
+from hsgon_local.errors import UserError
+from hsgon_local.evaluation import EpisodeSpec
+from hsgon_local.provenance import digest, first_difference, provenance, split_shared
 
-RESULTS_FORMAT = "hsgon_results/v1"
+RESULTS_FORMAT = "hsgon_results/v2"
 
 
 @dataclass(frozen=True)
 class Job:
     episode: EpisodeSpec
-    setting: str
-    ranker: str
+    config: RunConfig
+    digest: str  # of the job's provenance: part of its key, so two configurations never share a key
+    own: dict[str, Any]  # the job's provenance less what every job of the run shares (the header)
+
+    @property
+    def setting(self) -> str:
+        return self.config.protocol.setting
+
+    @property
+    def ranker(self) -> str:
+        return self.config.ranker_choice
 
     @property
     def key(self) -> str:
-        return f"{self.episode.episode_id}|{self.setting}|{self.ranker}"
+        return f"{self.episode.episode_id}|{self.setting}|{self.ranker}|{self.digest}"
 
 
-def plan_jobs(episodes: Sequence[EpisodeSpec], rankers: Sequence[str], settings: Sequence[str]) -> list[Job]:
-    """Episode-major order, so one worker's caches serve a scene's consecutive jobs."""
-    for setting in settings:
-        if setting not in SETTINGS:
-            raise LookupError(f"unknown setting {setting!r}; choose from {', '.join(SETTINGS)}")
-    return [Job(e, s, r) for e in episodes for s in settings for r in rankers]
+@dataclass(frozen=True)
+class BenchmarkPlan:
+    jobs: list[Job]
+    header: dict[str, Any]  # provenance shared by every job
 
 
-class ResultsFileError(ValueError):
+def check_choice_list(values: Sequence[str], option: str, allowed: Sequence[str]) -> list[str]:
+    """A comma list from the command line: not empty, no repeats, every item known."""
+    items = [v.strip() for v in values]
+    if not items or any(not v for v in items):
+        raise UserError(f"{option} needs a comma-separated list without empty items, e.g. {','.join(allowed[:2])}")
+    repeated = sorted({v for v in items if items.count(v) > 1})
+    if repeated:
+        raise UserError(f"{option} lists {', '.join(repeated)} more than once: every job would run twice")
+    unknown = [v for v in items if v not in allowed]
+    if unknown:
+        raise UserError(f"{option}: unknown {', '.join(unknown)}; choose from {', '.join(allowed)}")
+    return items
+
+
+def plan_jobs(episodes: Sequence[EpisodeSpec], make_config: Callable[[str, str], RunConfig] | RunConfig,
+              rankers: Sequence[str], settings: Sequence[str]) -> BenchmarkPlan:
+    """Episode-major order, so one worker's caches serve a scene's consecutive jobs. ``make_config(ranker,
+    setting)`` gives each job's config (or pass one base config). Every job's model and scene files are
+    resolved and hashed here, before any work starts."""
+    from hsgon_local.config import RANKER_CHOICES
+    from hsgon_local.protocol import SETTINGS
+
+    rankers = check_choice_list(rankers, "--rankers", RANKER_CHOICES)
+    settings = check_choice_list(settings, "--settings", tuple(SETTINGS))
+    if not episodes:
+        raise UserError("no episodes to run (the episode file is empty or --limit is 0)")
+    if isinstance(make_config, RunConfig):
+        base = make_config
+        make_config = lambda ranker, setting: base.with_ranker(ranker).with_setting(setting)  # noqa: E731
+    configs = {(s, r): make_config(r, s) for s in settings for r in rankers}
+    environments = {json.dumps(c.environment.__dict__, sort_keys=True) for c in configs.values()}
+    if len(environments) > 1:
+        raise UserError("the jobs of one benchmark must share one environment configuration")
+    records = {key: provenance(config) for key, config in configs.items()}
+    header, owns = split_shared(list(records.values()))
+    parts = {key: (digest(record), own) for (key, record), own in zip(records.items(), owns, strict=True)}
+    jobs = [Job(e, configs[(s, r)], *parts[(s, r)]) for e in episodes for s in settings for r in rankers]
+    return BenchmarkPlan(jobs, header)
+
+
+class ResultsFileError(UserError, ValueError):
     """A results file with a line that is not a complete result; names the file and the line."""
 
 
 def read_results(path: Path) -> list[dict[str, Any]]:
-    """Every line of a results JSONL file, checked: a truncated or corrupt line is an error naming it."""
+    """Every result record of a results JSONL file, checked (the header line is skipped)."""
+    return read_results_file(path)[1]
+
+
+def read_results_file(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
+    """(header, records) of a results file; a truncated, corrupt or repeated line is an error naming it."""
+    if path.is_dir():
+        raise ResultsFileError(f"{path} is a directory, not a results file (give the .jsonl file)")
+    header = None
     records = []
-    with open(path, "rb") as handle:
+    seen: dict[str, int] = {}
+    try:
+        handle = open(path, "rb")
+    except OSError as exc:
+        raise ResultsFileError(f"{path}: can't read the results file ({exc.strerror or exc})") from None
+    with handle:
         for number, raw in enumerate(handle, start=1):
             text = raw.decode("utf-8", errors="replace")
             if not text.endswith("\n"):
@@ -59,10 +123,17 @@ def read_results(path: Path) -> list[dict[str, Any]]:
                 record = json.loads(text)
             except json.JSONDecodeError as exc:
                 raise ResultsFileError(f"{path}: line {number} is not valid JSON ({exc.msg}): {text[:80]!r}") from exc
+            if number == 1 and isinstance(record, dict) and "format" in record and "job" not in record:
+                header = record
+                continue
             if not isinstance(record, dict) or "job" not in record or "success" not in record:
                 raise ResultsFileError(f"{path}: line {number} is not a result record: {text[:80]!r}")
+            if record["job"] in seen:
+                raise ResultsFileError(f"{path}: line {number} repeats job {record['job']!r} of line {seen[record['job']]} "
+                                       "(two runs wrote to one file?); remove the duplicates before reporting")
+            seen[record["job"]] = number
             records.append(record)
-    return records
+    return header, records
 
 
 def timing_path(results: Path) -> Path:
@@ -72,65 +143,50 @@ def timing_path(results: Path) -> Path:
 # ---------------------------------------------------------------- the worker side
 
 
-@dataclass(frozen=True)
-class RunConfig:
-    """Everything a worker needs to rebuild the world and the backend in its own process."""
-
-    scenes_path: str | None
-    backend: str = "local"
-    perception: str = "oracle"
-    llm_model: str | None = None
-    llm_threads: int = 1
-    base_url: str | None = None
-    cache_dir: str | None = None
-
-
 class _Worker:
-    """One process's world: scenes, environment, text encoder, rankers and caches, built once."""
+    """One process's world: the environment, text encoders, backends and caches, built once."""
 
-    def __init__(self, config: RunConfig) -> None:
-        from hsgon_local.backends import make_adapter
-        from hsgon_local.envs.offline import OfflineEnvironment
-        from hsgon_local.scenes import load_scenes
+    def __init__(self, environment: EnvironmentConfig) -> None:
+        from hsgon_local.runs import make_environment
 
-        self.config = config
-        self.env = OfflineEnvironment(load_scenes(config.scenes_path))
-        self.encoder = make_adapter("minilm")
+        self.env = make_environment(environment)
+        self.encoders: dict[str, Any] = {}
         self.backends: dict[str, Any] = {}
         self.caches: dict[str, Any] = {}
 
-    def backend(self, ranker: str) -> Any:
-        from hsgon_local.backends import BackendOptions, make_backend
+    def backend(self, job: Job) -> Any:
+        from hsgon_local.backends import make_backend
+        from hsgon_local.config import BuildContext
 
-        if ranker not in self.backends:
-            options = BackendOptions(llm_model=self.config.llm_model, llm_threads=self.config.llm_threads,
-                                     base_url=self.config.base_url, cache_dir=self.config.cache_dir)
-            self.backends[ranker] = make_backend(self.config.backend, ranker, self.config.perception, options,
-                                                 text_encoder=self.encoder)
-        return self.backends[ranker]
+        if job.digest not in self.backends:
+            key = json.dumps(job.config.text_encoder.to_dict(), sort_keys=True)
+            if key not in self.encoders:  # one encoder (and its cache) serves every ranker of the worker
+                self.encoders[key] = job.config.text_encoder.build(BuildContext(seed=job.config.seed))
+            self.backends[job.digest] = make_backend(job.config, text_encoder=self.encoders[key])
+        return self.backends[job.digest]
 
     def run(self, job: Job) -> tuple[str, str]:
-        from hsgon_local.evaluation import run_episode
-        from hsgon_local.navigation import HSGONAgent, PerceptionCache
+        from hsgon_local.navigation import PerceptionCache
+        from hsgon_local.runs import perception_is_deterministic, run_configured_episode
 
-        backend = self.backend(job.ranker)
+        backend = self.backend(job)
         if job.episode.scene not in self.caches:
             self.caches = {job.episode.scene: PerceptionCache()}  # one scene at a time bounds memory
-        cache = self.caches[job.episode.scene] if self.config.perception == "oracle" else None
-        agent = HSGONAgent(backend.perception, backend.ranker, cache=cache)
-        result = run_episode(self.env, agent, job.episode, SETTINGS[job.setting])
-        record = {"job": job.key, **result.to_json(with_timing=False)}
+        cache = self.caches[job.episode.scene] if perception_is_deterministic(job.config) else None
+        result = run_configured_episode(self.env, backend, job.episode, cache=cache)
+        record = {"job": job.key, "config_digest": job.digest, "label": job.config.ranker_label(), "config": job.own,
+                  **result.to_json(with_timing=False)}
         timing = {"job": job.key, "seconds": round(result.seconds, 6), "timing": result.timing}
-        return json.dumps(record, sort_keys=True) + "\n", json.dumps(timing, sort_keys=True) + "\n"
+        return json.dumps(record, sort_keys=True, allow_nan=False) + "\n", json.dumps(timing, sort_keys=True) + "\n"
 
 
 _WORKER: _Worker | None = None
 
 
-def _init_worker(config: RunConfig) -> None:
+def _init_worker(environment: EnvironmentConfig) -> None:
     global _WORKER
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER = _Worker(config)
+    _WORKER = _Worker(environment)
 
 
 def _run_job(job: Job) -> tuple[str, str]:
@@ -157,36 +213,55 @@ def _scene_groups(jobs: Sequence[Job]) -> list[list[Job]]:
     return groups
 
 
-def _results_in_order(jobs: Sequence[Job], config: RunConfig, workers: int) -> Iterator[tuple[str, str]]:
+def _results_in_order(jobs: Sequence[Job], environment: EnvironmentConfig, workers: int) -> Iterator[tuple[str, str]]:
     """Result lines in job order. One worker yields each job as it ends; several yield a scene's
     jobs when that scene (and every scene before it) is done."""
     if workers <= 1:
-        _init_worker(config)
+        _init_worker(environment)
         for job in jobs:
             yield _run_job(job)
         return
-    with get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
+    with get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(environment,)) as pool:
         for lines in pool.imap(_run_scene, _scene_groups(jobs), chunksize=1):
             yield from lines
 
 
-def pending_jobs(jobs: Sequence[Job], out: Path, resume: bool) -> list[Job]:
-    """The jobs still to run; the output so far must be exactly the first of them, in order."""
+def header_line(plan: BenchmarkPlan) -> str:
+    return json.dumps({"format": RESULTS_FORMAT, "header": plan.header}, sort_keys=True, allow_nan=False) + "\n"
+
+
+def pending_jobs(plan: BenchmarkPlan, out: Path, resume: bool) -> list[Job]:
+    """The jobs still to run; the output so far must be this run's header and exactly its first jobs."""
+    jobs = plan.jobs
     if not out.exists() or out.stat().st_size == 0:
         return list(jobs)
     if not resume:
         raise ResultsFileError(f"{out} already holds results: pass --resume to continue it, or choose another --out")
-    done = read_results(out)
-    for number, (record, job) in enumerate(zip(done, jobs, strict=False), start=1):
+    header, done = read_results_file(out)
+    if header is None or header.get("format") != RESULTS_FORMAT:
+        raise ResultsFileError(f"--resume: {out} was written by another results format "
+                               f"({(header or {}).get('format', 'hsgon_results/v1, no header')}); start a new --out")
+    difference = first_difference(header.get("header", {}), plan.header)
+    if difference is not None:
+        raise ResultsFileError(_changed(out, *difference))
+    for number, (record, job) in enumerate(zip(done, jobs, strict=False), start=2):
+        if record.get("config") != job.own:
+            field, old, new = first_difference(record.get("config") or {}, job.own) or ("config", "?", "?")
+            raise ResultsFileError(_changed(out, field, old, new, f" (line {number})"))
         if record["job"] != job.key:
             raise ResultsFileError(
-                f"{out}: line {number} is job {record['job']!r}, but this run's job {number} is {job.key!r}: "
+                f"{out}: line {number} is job {record['job']!r}, but this run's job {number - 1} is {job.key!r}: "
                 "the episodes, rankers or settings differ from the run that wrote it"
             )
     if len(done) > len(jobs):
         raise ResultsFileError(f"{out} holds {len(done)} results, more than this run's {len(jobs)} jobs")
     _trim_timing(timing_path(out), {r["job"] for r in done})
     return list(jobs[len(done):])
+
+
+def _changed(out: Path, field: str, old: Any, new: Any, where: str = "") -> str:
+    return (f"--resume: {out}{where} was made with a different configuration: {field} was {old!r}, this run has "
+            f"{new!r}; resume with the same options, or choose another --out")
 
 
 def _trim_timing(path: Path, keep: set[str]) -> None:
@@ -198,39 +273,106 @@ def _trim_timing(path: Path, keep: set[str]) -> None:
         try:
             if raw.endswith("\n") and json.loads(raw).get("job") in keep:
                 lines.append(raw)
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, AttributeError):
             continue
     path.write_text("".join(lines))
 
 
+class ResultsLockedError(UserError):
+    """Another process is writing the same results file."""
+
+
+class ResultsLock:
+    """An exclusive lock on a results file (a ``.lock`` file beside it holds the writer's PID).
+
+    ``flock`` is released by the kernel when the holder dies, so a killed run never leaves a stale lock."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out.with_name(out.name + ".lock")
+        self.fd: int | None = None
+
+    def __enter__(self) -> ResultsLock:
+        import fcntl
+
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise ResultsLockedError(f"{self.path.with_suffix('')} is being written by another hsgon process "
+                                     f"(PID {holder}); wait for it, or choose another --out") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+            try:
+                self.path.unlink()
+            except OSError:
+                pass
+
+
+class ResultsWriteError(RuntimeError):
+    """A result line could not be written (disk full, file too large); the file was cut back to whole lines."""
+
+
+def append_whole_line(fd: int, data: bytes, path: Path) -> None:
+    """Write one line completely (looping on short writes); on failure cut the file back to its last
+    whole line, so ``--resume`` can continue it, and raise ``ResultsWriteError`` saying so."""
+    start = os.lseek(fd, 0, os.SEEK_END)
+    written = 0
+    try:
+        while written < len(data):
+            n = os.write(fd, data[written:])
+            if n <= 0:
+                raise OSError(errno.ENOSPC, "no progress writing")
+            written += n
+    except OSError as exc:
+        os.ftruncate(fd, start)
+        reason = exc.strerror or str(exc)
+        raise ResultsWriteError(f"could not write to {path} ({reason}); it was cut back to its last whole line "
+                                f"({start} bytes kept): free space, then run again with --resume") from None
+
+
 def run_benchmark(
-    jobs: Sequence[Job],
+    plan: BenchmarkPlan,
     out: Path,
-    config: RunConfig,
     workers: int = 1,
     resume: bool = False,
     progress: Callable[[int, int, float], None] | None = None,
 ) -> int:
     """Run the pending jobs, appending each result line as soon as it is in order; returns how many ran."""
-    todo = pending_jobs(jobs, out, resume)
-    if not todo:
-        return 0  # a finished run resumed: nothing to build workers for
     out.parent.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    results_fd = os.open(out, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    timing_fd = os.open(timing_path(out), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    finished = len(jobs) - len(todo)
-    try:
-        for record, timing in _results_in_order(todo, config, workers):
-            os.write(results_fd, record.encode())  # one write per line: a kill leaves whole lines only
-            os.write(timing_fd, timing.encode())
-            finished += 1
-            if progress:
-                progress(finished, len(jobs), time.perf_counter() - started)
-    finally:
-        os.close(results_fd)
-        os.close(timing_fd)
-    return len(todo)
+    with ResultsLock(out):
+        todo = pending_jobs(plan, out, resume)
+        if not todo:
+            return 0  # a finished run resumed: nothing to build workers for
+        environment = plan.jobs[0].config.environment
+        started = time.perf_counter()
+        results_fd = os.open(out, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        timing_fd = os.open(timing_path(out), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        finished = len(plan.jobs) - len(todo)
+        try:
+            if finished == 0 and os.fstat(results_fd).st_size == 0:
+                append_whole_line(results_fd, header_line(plan).encode(), out)
+            for record, timing in _results_in_order(todo, environment, min(workers, len(_scene_groups(todo)))):
+                append_whole_line(results_fd, record.encode(), out)  # a kill leaves whole lines only
+                try:
+                    append_whole_line(timing_fd, timing.encode(), timing_path(out))
+                except ResultsWriteError:
+                    pass  # wall times are best effort; results are what must be whole
+                finished += 1
+                if progress:
+                    progress(finished, len(plan.jobs), time.perf_counter() - started)
+        finally:
+            os.close(results_fd)
+            os.close(timing_fd)
+        return len(todo)
 
 
 def progress_bar(stream: Any = sys.stderr) -> Callable[[int, int, float], None]:

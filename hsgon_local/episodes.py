@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from hsgon_local.errors import UserError
 from hsgon_local.evaluation import SCAN_HORIZON, SUCCESS_DISTANCE, EpisodeSpec
 from hsgon_local.render import Renderer
 from hsgon_local.scenes import Scene, SceneSet
@@ -143,7 +144,7 @@ def write_episodes(content: dict[str, Any], path: Path) -> None:
     path.write_text(json.dumps(content, indent=1, sort_keys=True) + "\n")
 
 
-class EpisodeFileError(ValueError):
+class EpisodeFileError(UserError, ValueError):
     """An episode file that can't be used; the message names the file and the entry."""
 
 

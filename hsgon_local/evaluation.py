@@ -1,44 +1,35 @@
-"""The episode runner and its metrics (DESIGN.md section 4).
+"""The episode runner and its metrics (docs/protocol.md).
 
-The runner owns the environment, the success check and SPL; the agent only sees
-observations. Protocol: a 360° scan at the start and after each movement, top-1 workspace,
-at most 5 movement steps, success when the agent stands within 1.2 m (horizontal) of any
-instance of the target type after a movement. Distance-constrained: each movement stops
-after 1.2 m and the effective depth range is 1.2 m. Unconstrained: no movement limit and a
-10 m depth range (long-range depth / LiDAR; iTHOR rooms are smaller than that).
+The runner owns the environment, the success check and SPL; the agent only sees observations, and
+the ground truth comes from a separate evaluator-side object (``SceneTruth``), never the agent's.
+It speaks to a world only through the ``Environment`` Protocol, so the offline world, AI2-THOR and
+a robot log share it. Protocol: a 360° scan at the start and after each movement, top-1 workspace,
+at most 5 movement steps, success when the agent stands within 1.2 m (horizontal) of any instance
+of the target type after a movement. Distance-constrained: each movement stops after 1.2 m and the
+effective depth range is 1.2 m. Unconstrained: no movement limit and a 10 m depth range.
 """
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from hsgon_local.envs.offline import OfflineEnvironment
+from hsgon_local.interfaces import Environment, GroundTruthSource
 from hsgon_local.navigation import HSGONAgent, NavigateTo, Rotate
-from hsgon_local.scenes import Scene
+from hsgon_local.planner import ReachableGrid
+from hsgon_local.protocol import SETTINGS, Setting
+from hsgon_local.truth import EpisodeError, SceneTruth
 from hsgon_local.types import Pose
 from hsgon_local.vocabulary import natural_name
+
+__all__ = ["SETTINGS", "Setting", "EpisodeError", "EpisodeSpec", "EpisodeResult", "run_episode"]
 
 SUCCESS_DISTANCE = 1.2
 MAX_STEPS = 5
 SCAN_HORIZON = 30.0  # camera pitch while scanning: 30° down sees counter and table tops from 0.5 m on
-
-
-@dataclass(frozen=True)
-class Setting:
-    name: str
-    max_step_metres: float | None
-    depth_range: float | None
-
-
-SETTINGS = {
-    "constrained": Setting("constrained", 1.2, 1.2),
-    "unconstrained": Setting("unconstrained", None, 10.0),
-}
 
 
 @dataclass(frozen=True)
@@ -51,35 +42,24 @@ class EpisodeSpec:
     seed: int = 0
 
 
-class EpisodeError(ValueError):
-    """An episode that can't be run as asked (unknown target, target absent, start already at the target)."""
-
-
-def target_positions(scene: Scene, target: str) -> np.ndarray:
+def target_positions(truth: SceneTruth, target: str) -> np.ndarray:
     """(N, 2) x, z of every instance of the target type; a clear error when there is none."""
-    instances = scene.objects_of_type(target)
-    if not instances:
-        folded = {t.lower(): t for t in scene.types}
-        close = difflib.get_close_matches(target.lower().replace(" ", ""), list(folded), n=1)
-        hint = f" (did you mean {folded[close[0]]!r}?)" if close else ""
-        raise EpisodeError(
-            f"target {target!r} is not in scene {scene.name}{hint}; its object types are: {', '.join(scene.types)}"
-        )
-    return np.array([(o.aabb_center[0], o.aabb_center[2]) for o in instances])
+    return truth.target_positions(target)
 
 
 def distance_to_target(x: float, z: float, targets: np.ndarray) -> float:
     return float(np.min(np.hypot(targets[:, 0] - x, targets[:, 1] - z)))
 
 
-def shortest_path_length(env: OfflineEnvironment, start: tuple[float, float], targets: np.ndarray) -> float:
+def shortest_path_length(grid: ReachableGrid, start: tuple[float, float], targets: np.ndarray,
+                         success_distance: float = SUCCESS_DISTANCE) -> float:
     """Geodesic grid distance from the start to the nearest reachable point within 1.2 m of a target."""
-    distances = env.grid.geodesic_distances(start)
-    points = env.grid.points
+    distances = grid.geodesic_distances(start)
+    points = grid.points
     near = np.min(np.hypot(points[:, None, 0] - targets[None, :, 0], points[:, None, 1] - targets[None, :, 1]), axis=1)
-    reachable_goal = (near <= SUCCESS_DISTANCE) & np.isfinite(distances)
+    reachable_goal = (near <= success_distance) & np.isfinite(distances)
     if not reachable_goal.any():
-        raise EpisodeError("no reachable point lies within 1.2 m of the target: the episode can't succeed")
+        raise EpisodeError(f"no reachable point lies within {success_distance} m of the target: the episode can't succeed")
     return float(distances[reachable_goal].min())
 
 
@@ -132,25 +112,29 @@ class EpisodeResult:
 
 
 def run_episode(
-    env: OfflineEnvironment,
+    env: Environment,
     agent: HSGONAgent,
     spec: EpisodeSpec,
     setting: Setting,
     max_steps: int = MAX_STEPS,
     scan_horizon: float = SCAN_HORIZON,
+    truth: SceneTruth | None = None,
+    success_distance: float = SUCCESS_DISTANCE,
 ) -> EpisodeResult:
-    """One episode; the agent's timer is reset first so the result holds this episode's time only."""
-    scene = env.scenes[spec.scene]
-    targets = target_positions(scene, spec.target)
-    start_pose = spec.start or scene.agent_start
+    """One episode; the agent's timer is reset first so the result holds this episode's time only.
+
+    ``truth`` is the evaluator's view of the scene; by default the environment's (``env.truth()``)."""
+    start_pose = spec.start or env.start_pose(spec.scene)
     observation = env.reset(spec.scene, Pose(start_pose.x, start_pose.y, start_pose.z, start_pose.yaw, scan_horizon))
+    truth = truth or _truth_of(env)
+    targets = target_positions(truth, spec.target)
     start = env.pose.xz
-    if distance_to_target(*start, targets) <= SUCCESS_DISTANCE:
-        raise EpisodeError(f"the start {start} is already within {SUCCESS_DISTANCE} m of a {spec.target}")
-    shortest = shortest_path_length(env, start, targets)
+    if distance_to_target(*start, targets) <= success_distance:
+        raise EpisodeError(f"the start {start} is already within {success_distance} m of a {spec.target}")
+    shortest = shortest_path_length(env.grid, start, targets, success_distance)
     agent.timer.reset()
-    agent.config.depth_range = setting.depth_range  # the setting fixes the sensor's effective range
-    agent.reset(natural_name(spec.target), env.grid, seed=spec.seed)
+    agent.reset(natural_name(spec.target), env.grid, setting=setting, seed=spec.seed)
+    env_name = env.name
     steps: list[dict[str, Any]] = []
     success = False
     fallbacks = 0
@@ -158,17 +142,17 @@ def run_episode(
         while len(steps) < max_steps and not success:
             action = agent.act(observation)
             if isinstance(action, Rotate):
-                with agent.timer.span("render", "offline"):
+                with agent.timer.span("render", env_name):
                     observation = env.rotate(action.degrees)
                 continue
             with agent.timer.span("move", "planner"):
                 walked, cut = _move(env, action, setting)
             gap = distance_to_target(*env.pose.xz, targets)
-            success = gap <= SUCCESS_DISTANCE
+            success = gap <= success_distance
             fallback = action.ranking.fallback if action.ranking else None
             fallbacks += fallback is not None
             steps.append(_step_record(len(steps) + 1, action, walked, cut, env, gap, success, fallback))
-            with agent.timer.span("render", "offline"):
+            with agent.timer.span("render", env_name):
                 observation = env.look_at(*action.look_at)
     timing = {stage: totals.to_dict() for stage, totals in agent.timer.totals().items()}
     return EpisodeResult(
@@ -188,14 +172,20 @@ def run_episode(
     )
 
 
-def _move(env: OfflineEnvironment, action: NavigateTo, setting: Setting) -> tuple[float, bool]:
+def _truth_of(env: Environment) -> SceneTruth:
+    if not isinstance(env, GroundTruthSource):
+        raise TypeError(f"{type(env).__name__} gives no ground truth: pass run_episode(..., truth=SceneTruth(...))")
+    return env.truth()
+
+
+def _move(env: Environment, action: NavigateTo, setting: Setting) -> tuple[float, bool]:
     path = env.grid.path(env.pose.xz, action.point)
     walked = env.follow_path(path, setting.max_step_metres)
     return walked, math.dist(env.pose.xz, action.point) > 1e-6
 
 
 def _step_record(
-    number: int, action: NavigateTo, walked: float, cut: bool, env: OfflineEnvironment, gap: float, success: bool,
+    number: int, action: NavigateTo, walked: float, cut: bool, env: Environment, gap: float, success: bool,
     fallback: str | None,
 ) -> dict[str, Any]:
     def brief(candidate: Any) -> dict[str, Any] | None:

@@ -3,9 +3,36 @@
 A local graph is built from one frame: detections and workspace segments are back-projected
 into world points, and each object is linked to the name-matching workspace whose image box
 overlaps it most. Local graphs merge into the global graph: a workspace within 0.5 m of a
-global one (or sharing much of its surface) is the same workspace; an object seen again is
-the same instance when its points overlap (ConceptGraphs-style) and, when both carry a visual
-embedding, the embeddings agree. Nothing here ever sees a simulator id.
+global one (or sharing much of its surface) is the same workspace. Nothing here ever sees a
+simulator id.
+
+Instance association (one node per object). A local object is another view of a global node
+of the same label when, with occupancy measured on a 5 cm voxel grid over *every* point of
+each view (not the bounded sample kept for memory), any of these holds:
+
+1. **overlap**: at least 10 % of the smaller cloud's voxels are occupied by the other
+   (ConceptGraphs-style);
+2. **proximity**: the centroids lie within 0.25 m of each other;
+3. **contact of compatible parts**: the clouds touch (at least 3 voxels of the smaller cloud,
+   or all of it when it has fewer, are face-, edge- or corner-neighbours of the other's
+   voxels, i.e. a gap under 5 cm always counts and up to ~10 cm may) *and* the parts fit one
+   object: their vertical extents overlap by at least half of the shorter one (two faces of
+   one fridge, seen from two sides), or their horizontal (x-z) footprints overlap by at least
+   half of the smaller one's 5 cm cells (the lower and the upper part of one face, seen from
+   near and far);
+4. **containment**: at least 90 % of the smaller cloud's voxels lie inside the other's
+   bounding box (padded by one voxel): a sliver of a face the earlier views missed, or a full
+   view of what was only a sliver.
+
+Rules 3 and 4 are what hold tall objects together: partial views at different heights, or of
+perpendicular faces, share few voxels and have centroids a metre apart, but they touch, and
+the oracle measurement over the benchmark's episodes (``benchmarks/association.py``) showed
+no split refrigerator after it. Two same-label objects that do not touch (stools side by
+side, mugs 30 cm apart, a mug on the shelf above another) stay two nodes; two that touch and
+fit (stacked plates, books shoulder to shoulder) become one: geometry alone can't tell them
+apart, which is what the optional visual embedding is for. When both carry an embedding, the
+embeddings must also agree (cosine >= 0.75). The best match scores overlap + proximity, or
+overlap + the contact or contained share (+ similarity); ties go to the older node.
 """
 
 from __future__ import annotations
@@ -28,6 +55,12 @@ WORKSPACE_MERGE_OVERLAP = 0.3  # same-name workspaces sharing this much surface 
 OBJECT_MATCH_OVERLAP = 0.1
 OBJECT_MATCH_DISTANCE = 0.25
 OBJECT_MATCH_COSINE = 0.75
+CONTACT_MIN_VOXELS = 3  # touching voxels needed for rule 3 (fewer when the smaller cloud is smaller than that)
+CONTACT_VERTICAL_OVERLAP = 0.5  # share of the shorter vertical extent the two must share (rule 3)
+CONTACT_FOOTPRINT_OVERLAP = 0.5  # or: share of the smaller x-z footprint the two must share (rule 3)
+CONTAINED_SHARE = 0.9  # share of the smaller cloud's voxels inside the other's box (rule 4)
+_FIELD = (1 << 21) - 1  # one axis of a voxel code
+_Y_BITS = np.int64(_FIELD << 21)
 
 
 def bound_points(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
@@ -56,6 +89,36 @@ def point_overlap(a: np.ndarray, b: np.ndarray, voxel: float = VOXEL) -> float:
     return voxel_overlap(voxel_keys(a, voxel), voxel_keys(b, voxel))
 
 
+# The 26 neighbours of a voxel and itself, as offsets on the packed codes: each axis field
+# stays inside its 21 bits for any cell within +-52 km, so adding a packed offset never borrows.
+_NEIGHBOUR_OFFSETS = np.array(
+    [(dx << 42) + (dy << 21) + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)], dtype=np.int64
+)
+
+
+def voxel_contact(keys_a: np.ndarray, keys_b: np.ndarray) -> int:
+    """How many voxels of the smaller set occupy or neighbour (26-connectivity) a voxel of the other."""
+    small, large = (keys_a, keys_b) if len(keys_a) <= len(keys_b) else (keys_b, keys_a)
+    if len(small) == 0:
+        return 0
+    near = np.isin(small[:, None] + _NEIGHBOUR_OFFSETS[None, :], large, kind="sort" if len(large) > 64 else None)
+    return int(near.any(axis=1).sum())
+
+
+def footprint_keys(keys: np.ndarray) -> np.ndarray:
+    """Sorted unique x-z cells (the horizontal footprint) of a voxel set."""
+    return np.unique(keys & ~_Y_BITS)
+
+
+def interval_overlap(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Length shared by two intervals over the shorter one's length (0..1; 1 when either is a point inside)."""
+    shared = min(a[1], b[1]) - max(a[0], b[0])
+    shorter = min(a[1] - a[0], b[1] - b[0])
+    if shared < 0:
+        return 0.0
+    return 1.0 if shorter <= 0 else min(1.0, shared / shorter)
+
+
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.dot(a, b) / max(1e-12, float(np.linalg.norm(a) * np.linalg.norm(b))))
 
@@ -73,8 +136,10 @@ def _extents_touch(a: tuple[list[float], list[float]], b: tuple[list[float], lis
 class PointCloud:
     """A node's world points (bounded) with what matching needs, computed once.
 
-    ``voxels`` is the occupancy of every point ever absorbed (a union), so the bound on
-    ``points`` never shrinks what overlap tests see; ``position`` is the mean of ``points``.
+    ``voxels`` is the occupancy of every point ever given (computed before the bound, and a
+    union over absorbed views), so the bound on ``points`` never shrinks what overlap tests see;
+    ``extent`` (padded by one voxel) likewise covers every point; ``position`` is the mean of
+    ``points``.
     """
 
     points: np.ndarray
@@ -84,9 +149,16 @@ class PointCloud:
 
     @classmethod
     def of(cls, points: np.ndarray) -> PointCloud:
-        points = bound_points(np.asarray(points, dtype=float))
-        extent = ((points.min(axis=0) - VOXEL).tolist(), (points.max(axis=0) + VOXEL).tolist())
-        return cls(points, voxel_keys(points), extent, tuple(float(v) for v in points.mean(axis=0)))  # type: ignore[arg-type]
+        full = np.asarray(points, dtype=float)
+        extent = ((full.min(axis=0) - VOXEL).tolist(), (full.max(axis=0) + VOXEL).tolist())
+        voxels = voxel_keys(full)  # before the bound: a subsample leaves holes in a big face's occupancy
+        points = bound_points(full)
+        return cls(points, voxels, extent, tuple(float(v) for v in points.mean(axis=0)))  # type: ignore[arg-type]
+
+    @property
+    def vertical(self) -> tuple[float, float]:
+        """The cloud's height interval (y), without the extent's padding."""
+        return (self.extent[0][1] + VOXEL, self.extent[1][1] - VOXEL)
 
     def absorb(self, other: PointCloud) -> PointCloud:
         points = bound_points(np.concatenate([self.points, other.points]))
@@ -243,6 +315,50 @@ def link_objects_to_workspaces(objects: Sequence[LocalObject], workspaces: Seque
     return edges
 
 
+# ---------------------------------------------------------------- instance association
+
+
+def association_score(node: PointCloud, local: PointCloud) -> float | None:
+    """How well a local view fits a same-label node (higher is better), or None when no rule of the
+    module docstring says they are one object."""
+    distance = math.dist(node.position, local.position)
+    if not _extents_touch(node.extent, local.extent):  # padded by a voxel: no overlap and no contact possible
+        return 1.0 - distance / OBJECT_MATCH_DISTANCE if distance <= OBJECT_MATCH_DISTANCE else None
+    proximity = max(0.0, 1.0 - distance / OBJECT_MATCH_DISTANCE)
+    overlap = voxel_overlap(node.voxels, local.voxels)
+    if overlap >= OBJECT_MATCH_OVERLAP or distance <= OBJECT_MATCH_DISTANCE:
+        return overlap + proximity
+    smaller = min(len(node.voxels), len(local.voxels))
+    touching = voxel_contact(node.voxels, local.voxels)
+    if touching >= min(CONTACT_MIN_VOXELS, smaller) and _parts_fit(node, local):
+        return overlap + touching / smaller
+    contained = _contained_share(node, local)
+    return overlap + contained if contained >= CONTAINED_SHARE else None
+
+
+def _contained_share(a: PointCloud, b: PointCloud) -> float:
+    """Share of the smaller cloud's voxel centres inside the larger cloud's padded bounding box."""
+    small, large = (a, b) if len(a.voxels) <= len(b.voxels) else (b, a)
+    if len(small.voxels) == 0:
+        return 0.0
+    centres = (_voxel_cells(small.voxels) + 0.5) * VOXEL
+    low, high = np.asarray(large.extent[0]), np.asarray(large.extent[1])
+    return float(np.mean(np.all((centres >= low) & (centres <= high), axis=1)))
+
+
+def _voxel_cells(keys: np.ndarray) -> np.ndarray:
+    """(N, 3) integer cells of packed voxel codes (the inverse of ``voxel_keys``)."""
+    return np.stack([(keys >> 42) & _FIELD, (keys >> 21) & _FIELD, keys & _FIELD], axis=1) - (1 << 20)
+
+
+def _parts_fit(a: PointCloud, b: PointCloud) -> bool:
+    """Whether two touching clouds can be parts of one object: they span the same heights, or one
+    stands on the other's footprint."""
+    if interval_overlap(a.vertical, b.vertical) >= CONTACT_VERTICAL_OVERLAP:
+        return True
+    return voxel_overlap(footprint_keys(a.voxels), footprint_keys(b.voxels)) >= CONTACT_FOOTPRINT_OVERLAP
+
+
 # ---------------------------------------------------------------- the global graph
 
 
@@ -253,6 +369,24 @@ class MergeReport:
     new_objects: list[str] = field(default_factory=list)
     matched_objects: list[str] = field(default_factory=list)
     object_ids: list[str] = field(default_factory=list)  # the global id of each local object, in order
+    fused_objects: dict[str, str] = field(default_factory=dict)  # a node found to duplicate another -> the survivor
+
+
+def _creation_rank(node_id: str) -> float:
+    """``obj_k`` -> k; any other id (nodes a caller put in by hand) ranks last."""
+    number = node_id.rpartition("_")[2]
+    return int(number) if number.isdigit() else math.inf
+
+
+def _record_fusion(report: MergeReport, drop: str, keep: str) -> None:
+    """The frame's report in terms of the surviving node."""
+    report.fused_objects = {old: (keep if new == drop else new) for old, new in report.fused_objects.items()}
+    report.fused_objects[drop] = keep
+    report.object_ids = [keep if i == drop else i for i in report.object_ids]
+    report.new_objects = [i for i in report.new_objects if i != drop]
+    report.matched_objects = list(dict.fromkeys(keep if i == drop else i for i in report.matched_objects))
+    if keep not in report.new_objects and keep not in report.matched_objects:
+        report.matched_objects.append(keep)
 
 
 class HierarchicalSceneGraph:
@@ -312,20 +446,47 @@ class HierarchicalSceneGraph:
         report.object_ids.append(match.id)
         if workspace_id is not None and workspace_id != match.workspace_id:
             self._move_object(match, workspace_id)
+        if match.views > 1:  # it grew: it may now reach a node an earlier, partial view started
+            self._fuse_duplicates(match, report)
+
+    def _fuse_duplicates(self, node: ObjectNode, report: MergeReport) -> None:
+        """Fold into one node every same-label node the grown ``node`` now associates with (the rules of
+        the module docstring, node against node): the older id survives, the newest sighting's box and
+        workspace win."""
+        while (other := self._duplicate_of(node)) is not None:
+            keep, drop = (other, node) if _creation_rank(other.id) < _creation_rank(node.id) else (node, other)
+            keep.cloud = keep.cloud.absorb(drop.cloud)
+            keep.box, keep.views = node.box, keep.views + drop.views
+            if drop.embedding is not None:
+                keep.embedding = drop.embedding if keep.embedding is None else (keep.embedding + drop.embedding) / 2
+            workspace_id = node.workspace_id or keep.workspace_id
+            if drop.workspace_id is not None:
+                self.workspaces[drop.workspace_id].object_ids.remove(drop.id)
+            del self.objects[drop.id]
+            if workspace_id is not None and workspace_id != keep.workspace_id:
+                self._move_object(keep, workspace_id)
+            _record_fusion(report, drop.id, keep.id)
+            node = keep
+
+    def _duplicate_of(self, node: ObjectNode) -> ObjectNode | None:
+        """The oldest other node that ``node`` associates with, if any."""
+        for other in self.objects.values():
+            if other is node or other.name != node.name or association_score(other.cloud, node.cloud) is None:
+                continue
+            if other.embedding is None or node.embedding is None or cosine(other.embedding, node.embedding) >= OBJECT_MATCH_COSINE:
+                return other
+        return None
 
     def match_object(self, local: LocalObject) -> ObjectNode | None:
-        """The global object this local one is another view of, if any (same name, overlapping points,
-        agreeing embeddings when both have one)."""
+        """The global object this local one is another view of, if any: same name, one of the three
+        geometric rules of the module docstring, agreeing embeddings when both have one."""
         best, best_score = None, 0.0
         for node in self.objects.values():
             if node.name != local.name:
                 continue
-            touching = _extents_touch(node.extent, local.extent)
-            overlap = voxel_overlap(node.voxels, local.voxels) if touching else 0.0
-            distance = math.dist(node.position, local.position)
-            if overlap < OBJECT_MATCH_OVERLAP and distance > OBJECT_MATCH_DISTANCE:
+            score = association_score(node.cloud, local.cloud)
+            if score is None:
                 continue
-            score = overlap + max(0.0, 1.0 - distance / OBJECT_MATCH_DISTANCE)
             if node.embedding is not None and local.embedding is not None:
                 similarity = cosine(node.embedding, local.embedding)
                 if similarity < OBJECT_MATCH_COSINE:

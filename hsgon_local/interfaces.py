@@ -73,6 +73,8 @@ class Environment(Protocol):
     evaluator's, see ``GroundTruthSource``.
     """
 
+    name: str  # for timing spans and results ("offline", "ai2thor", ...)
+
     def reset(self, scene: str, pose: Pose | None = None) -> Observation:
         """Load a scene (or a room of a house) and place the agent; ``None`` means the scene's own start."""
         ...
@@ -135,6 +137,13 @@ class PoseAware(Protocol):
     """Wants the agent's pose before each decision (e.g. the nearest-workspace baseline)."""
 
     def set_pose(self, pose: Pose) -> None: ...
+
+
+@runtime_checkable
+class InstanceKeyed(Protocol):
+    """An LVLM front that takes the graph object each detection matches and remembers answers per object."""
+
+    def remember(self, instance_key: str, workspace: str) -> None: ...
 
 
 def usage_of(adapter: object) -> dict[str, float]:

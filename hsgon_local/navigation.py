@@ -26,8 +26,18 @@ from hsgon_local.graph import (
     build_local_graph,
     detection_clouds,
 )
-from hsgon_local.interfaces import Detector, Ranker, Segmenter, WorkspaceLVLM, usage_of
+from hsgon_local.interfaces import (
+    Detector,
+    InstanceKeyed,
+    PoseAware,
+    Ranker,
+    Resettable,
+    Segmenter,
+    WorkspaceLVLM,
+    usage_of,
+)
 from hsgon_local.planner import ReachableGrid
+from hsgon_local.protocol import Setting
 from hsgon_local.timing import Timer
 from hsgon_local.types import Observation, Ranking
 
@@ -58,10 +68,9 @@ class Perception:
     segmenter: Segmenter
 
 
-@dataclass
+@dataclass(frozen=True)
 class AgentConfig:
     scan_step_deg: float = 30.0  # the 360° scan's yaw increment (the paper's value was lost)
-    depth_range: float | None = None  # the effective depth range: farther pixels are not perceived
     arrive_tolerance: float = 0.3  # metres: closer than this to the approach point counts as arrived
 
     def __post_init__(self) -> None:
@@ -105,19 +114,26 @@ class HSGONAgent:
         self.timer = timer or Timer()
         self.cache = cache
         self.target = ""
+        self.depth_range: float | None = None
+        # Optional capabilities, checked once: per-episode state, pose-aware rankers, a keyed LVLM cache.
+        self._resettable = [a for a in (ranker, perception.detector, perception.lvlm, perception.segmenter)
+                            if isinstance(a, Resettable)]
+        self._pose_aware = ranker if isinstance(ranker, PoseAware) else None
+        self._keyed_lvlm = perception.lvlm if isinstance(perception.lvlm, InstanceKeyed) else None
 
-    def reset(self, target: str, grid: ReachableGrid, seed: int = 0) -> None:
+    def reset(self, target: str, grid: ReachableGrid, setting: Setting | None = None, seed: int = 0) -> None:
+        """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed."""
         if not target.strip():
             raise ValueError("the target name is empty")
         self.target, self.grid = target, grid
+        self.depth_range = setting.depth_range if setting is not None else None
         self.graph = HierarchicalSceneGraph()
         self.visited: set[str] = set()
         self.scan_positions: list[tuple[float, float]] = []
         self._views_left = self.config.scan_views
         self._goal: NavigateTo | None = None
-        reset = getattr(self.ranker, "reset", None)
-        if callable(reset):
-            reset(seed)
+        for adapter in self._resettable:
+            adapter.reset(seed)
 
     def act(self, observation: Observation) -> Action:
         if self._goal is not None:
@@ -150,7 +166,7 @@ class HSGONAgent:
         else:
             # The frame's bytes are part of the key: a cache shared across scenes or cameras never mixes them up.
             digest = zlib.crc32(np.ascontiguousarray(observation.rgb).data)
-            key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.config.depth_range, digest)
+            key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.depth_range, digest)
             cached = self.cache.frames.get(key)
             if cached is not None:
                 self.cache.hits += 1
@@ -166,12 +182,11 @@ class HSGONAgent:
     def _remember_new_instances(self, local: LocalSceneGraph, report: MergeReport) -> None:
         """Tell a caching LVLM which graph object each freshly named detection became, so the next
         sighting of that instance (keyed by its id) costs no query."""
-        remember = getattr(self.perception.lvlm, "remember", None)
-        if not callable(remember):
+        if self._keyed_lvlm is None:
             return
         for obj, object_id in zip(local.objects, report.object_ids, strict=True):
             if obj.workspace_name:
-                remember(object_id, obj.workspace_name)
+                self._keyed_lvlm.remember(object_id, obj.workspace_name)
 
     def _perceive(self, observation: Observation) -> tuple[LocalSceneGraph, dict[str, dict[str, float]]]:
         counters: dict[str, dict[str, float]] = {}
@@ -181,12 +196,13 @@ class HSGONAgent:
             span.add(frames=1, detections=len(detections), **usage_of(detector))
         counters["detect"] = dict(span.counters)
         names: dict[int, str] = {}
-        clouds = detection_clouds(observation, detections, self.config.depth_range)
+        clouds = detection_clouds(observation, detections, self.depth_range)
         if detections:
             with self.timer.span("lvlm", lvlm.name) as span:
-                if getattr(lvlm, "accepts_instance_keys", False):
+                if self._keyed_lvlm is not None:
                     # An instance already in the graph is asked about once: its id is the cache key.
-                    names = lvlm.infer(observation, detections, instance_keys=self._instance_keys(detections, clouds))
+                    keys = self._instance_keys(detections, clouds)
+                    names = lvlm.infer(observation, detections, instance_keys=keys)  # type: ignore[call-arg]
                 else:
                     names = lvlm.infer(observation, detections)
                 span.add(objects=len(detections), **usage_of(lvlm))
@@ -198,7 +214,7 @@ class HSGONAgent:
                 span.add(queries=len(set(names.values())), segments=len(segments), **usage_of(segmenter))
             counters["segment"] = dict(span.counters)
         with self.timer.span("graph", "hsg"):
-            local = build_local_graph(observation, detections, names, segments, self.config.depth_range,
+            local = build_local_graph(observation, detections, names, segments, self.depth_range,
                                       object_clouds=clouds)
         return local, counters
 
@@ -219,9 +235,8 @@ class HSGONAgent:
 
     def decide(self, observation: Observation) -> NavigateTo:
         """The next place to go: the best unvisited candidate, else an exploration move."""
-        set_pose = getattr(self.ranker, "set_agent_pose", None)
-        if callable(set_pose):
-            set_pose(observation.pose)
+        if self._pose_aware is not None:
+            self._pose_aware.set_pose(observation.pose)
         with self.timer.span("rank", self.ranker.name) as span:
             ranking = self.ranker.rank(self.target, self.graph, self.visited)
             span.add(decisions=1, **usage_of(self.ranker))

@@ -15,11 +15,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from hsgon_local.errors import UserError
+
 SQRT2 = math.sqrt(2.0)
 Cell = tuple[int, int]
 
 
-class UnreachableGoalError(ValueError):
+class UnreachableGoalError(UserError, ValueError):
     """No path exists between two points of the grid."""
 
 

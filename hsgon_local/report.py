@@ -47,17 +47,30 @@ def bootstrap_interval(values: list[float], seed: int = BOOTSTRAP_SEED) -> tuple
     return (means[int(0.025 * BOOTSTRAP_SAMPLES)], means[int(0.975 * BOOTSTRAP_SAMPLES) - 1])
 
 
+def method_label(record: dict[str, Any]) -> str:
+    """The paper's name for the ranker, plus the model that served it (``HSG-ON-LLM (smollm2-...)``)."""
+    ranker = record["ranker"]
+    label = str(record.get("label", ranker))
+    model = label[len(ranker):].strip() if label.startswith(ranker) else ""
+    return f"{RANKER_LABELS.get(ranker, ranker)} {model}".strip()
+
+
 def summarise(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
-    """One row per (ranker, setting), in first-seen order."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    """One row per (method, setting, configuration), in first-seen order: two configurations are never pooled."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
     for record in records:
-        groups[(record["ranker"], record["setting"])].append(record)
+        groups[(method_label(record), record["setting"], str(record.get("config_digest", "")))].append(record)
+    labels = [(label, setting) for label, setting, _ in groups]
     rows = []
-    for (ranker, setting), group in groups.items():
+    for (label, setting, config_digest), group in groups.items():
+        ranker = group[0]["ranker"]
+        if labels.count((label, setting)) > 1:  # same method name, another configuration: say which
+            label = f"{label} [config {config_digest[:8]}]"
         success = [1.0 if r["success"] else 0.0 for r in group]
         spl = [float(r["spl"]) for r in group]
         row: dict[str, Any] = {
-            "method": RANKER_LABELS.get(ranker, ranker), "ranker": ranker, "setting": setting, "episodes": len(group),
+            "method": label, "ranker": ranker, "setting": setting, "episodes": len(group),
+            "config_digest": config_digest,
             "sr": _mean(success), "sr_ci": bootstrap_interval(success), "spl": _mean(spl), "spl_ci": bootstrap_interval(spl),
             "mean_steps": _mean([r["num_steps"] for r in group]),
             "mean_path_m": _mean([r["path_length"] for r in group]),
@@ -197,11 +210,29 @@ def bar_chart(rows: list[dict[str, Any]]) -> Image.Image:
     return image
 
 
-def write_report(results: Path, out_dir: Path) -> dict[str, Path]:
-    records = read_results(results)
+def read_many(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]]]:
+    """Records and timings of several results files; a job key in two files is refused (double counting)."""
+    records: list[dict[str, Any]] = []
+    timings: dict[str, dict[str, Any]] = {}
+    first_file: dict[str, Path] = {}
+    for path in paths:
+        for record in read_results(path):
+            if record["job"] in first_file:
+                raise ResultsFileError(f"job {record['job']!r} is in both {first_file[record['job']]} and {path}: "
+                                       "a report would count it twice; give each result once")
+            first_file[record["job"]] = path
+            records.append(record)
+        timings.update(load_timings(path))
+    return records, timings
+
+
+def write_report(results: Path | list[Path], out_dir: Path) -> dict[str, Path]:
+    paths_in = [results] if isinstance(results, Path) else list(results)
+    records, timings = read_many(paths_in)
     if not records:
-        raise ResultsFileError(f"{results}: holds no results yet (run `hsgon benchmark run` first)")
-    rows = summarise(records, load_timings(results))
+        raise ResultsFileError(f"{', '.join(map(str, paths_in))}: holds no results yet (run `hsgon benchmark run` first)")
+    rows = summarise(records, timings)
+    results = paths_in[0] if len(paths_in) == 1 else Path(", ".join(p.name for p in paths_in))
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / "report.md", "csv": out_dir / "report.csv", "json": out_dir / "report.json",
              "chart": out_dir / "report.png"}

@@ -19,15 +19,18 @@ from typing import Any
 
 import numpy as np
 
+from hsgon_local.errors import UserError
 from hsgon_local.types import Pose
 
 SCENES_FORMAT = "ithor_offline_scenes/v1"
 SCENES_ENV_VAR = "HSGON_ITHOR_SCENES"
 SUSPECT_REACHABLE_BIT = 64
 DEMO_SCENES = "demo_scenes.json"
+ITHOR_SCENES = "ithor_kitchens_bedrooms_v1.json.gz"  # the real iTHOR rooms, shipped as benchmark data (NOTICE)
+BUILTIN_SCENE_FILES = (ITHOR_SCENES, DEMO_SCENES)
 
 
-class SceneError(ValueError):
+class SceneError(UserError, ValueError):
     """A scene file or scene that can't be used; the message names file, scene and field."""
 
 
@@ -151,15 +154,29 @@ class SceneSet(Mapping[str, Scene]):
 
 
 def default_scenes_path() -> str | None:
-    """The scene file from ``HSGON_ITHOR_SCENES``, or None for the built-in demo scenes."""
+    """The scene file from ``HSGON_ITHOR_SCENES``, or None for the built-in scenes (iTHOR + demo)."""
     return os.environ.get(SCENES_ENV_VAR) or None
 
 
+def builtin_scene_files() -> list[Path]:
+    """The packaged scene files: the 60 real iTHOR kitchens and bedrooms, then the demo scenes."""
+    folder = Path(str(resources.files("hsgon_local.data")))
+    return [folder / name for name in BUILTIN_SCENE_FILES]
+
+
+_BUILTIN: SceneSet | None = None
+
+
 def load_scenes(path: str | os.PathLike[str] | None = None) -> SceneSet:
-    """Load a scene file (``.json`` or ``.json.gz``); None loads the built-in demo scenes."""
+    """Load a scene file (``.json`` or ``.json.gz``); None loads the built-in scenes (iTHOR + demo)."""
+    global _BUILTIN
     if path is None:
-        text = resources.files("hsgon_local.data").joinpath(DEMO_SCENES).read_text()
-        return parse_scene_file(json.loads(text), source=f"<built-in {DEMO_SCENES}>")
+        if _BUILTIN is None:  # parsed once per process: 60 rooms take ~0.3 s
+            scenes: list[Scene] = []
+            for file in builtin_scene_files():
+                scenes.extend(parse_scene_file(_read_json(file), source=f"<built-in {file.name}>").values())
+            _BUILTIN = SceneSet(scenes, source="<built-in scenes>")
+        return _BUILTIN
     source = str(path)
     data = _read_json(Path(path))
     return parse_scene_file(data, source=source)

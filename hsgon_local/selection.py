@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hsgon_local.graph import HierarchicalSceneGraph
-from hsgon_local.interfaces import Ranker, RankerError, TextEncoder
+from hsgon_local.interfaces import PoseAware, Ranker, RankerError, Resettable, TextEncoder, usage_of
 from hsgon_local.types import Candidate, Pose, Ranking
 
 
@@ -125,7 +125,7 @@ class NearestRanker:
     def __init__(self) -> None:
         self._pose: Pose | None = None
 
-    def set_agent_pose(self, pose: Pose) -> None:
+    def set_pose(self, pose: Pose) -> None:
         self._pose = pose
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
@@ -139,23 +139,43 @@ class NearestRanker:
 
 
 class FallbackRanker:
-    """A model-backed ranker with the semantic ranker behind it for when the model fails."""
+    """A model-backed ranker with the semantic ranker behind it for when the model fails.
+
+    Every decision is counted as served by the model or by the fallback, so an episode (and a run)
+    can tell whether the model ranker answered at all (``--on-model-failure``).
+    """
 
     def __init__(self, primary: Ranker, fallback: Ranker) -> None:
         self.primary, self.fallback = primary, fallback
         self.name = primary.name
+        self.served = 0
+        self.fell_back = 0
+        self.last_failure: str | None = None
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         if not any(w not in visited for w in graph.workspaces):
             return Ranking([], ranker=self.name)  # nothing to ask the model about
         try:
             ranking = self.primary.rank(target, graph, visited)
+            self.served += 1
         except RankerError as exc:
             ranking = self.fallback.rank(target, graph, visited)
             ranking.fallback = f"{self.primary.name} failed ({exc}); used {self.fallback.name}"
+            self.fell_back += 1
+            self.last_failure = str(exc)
         return ranking
 
-    def __getattr__(self, attribute: str):  # pop_usage, reset, ... reach the model ranker
-        if attribute in ("primary", "fallback"):
-            raise AttributeError(attribute)
-        return getattr(self.primary, attribute)
+    def reset(self, seed: int) -> None:
+        self.served = self.fell_back = 0
+        self.last_failure = None
+        for ranker in (self.primary, self.fallback):
+            if isinstance(ranker, Resettable):
+                ranker.reset(seed)
+
+    def pop_usage(self) -> dict[str, float]:
+        return usage_of(self.primary)
+
+    def set_pose(self, pose: Pose) -> None:
+        for ranker in (self.primary, self.fallback):
+            if isinstance(ranker, PoseAware):
+                ranker.set_pose(pose)

@@ -1,61 +1,115 @@
 """The ``hsgon`` command line: one module per subcommand group, each with ``register(subparsers)``.
 
-Exit codes: 0 done, 1 the run itself failed (a verify mismatch), 2 bad input (unknown
-scene, malformed file, missing model), 130 interrupted.
+Exit codes: 0 done, 1 the run failed (a model that answered nothing, a disk that filled, a bug in
+our code), 2 bad input (the message names the option, file or field and the fix), 130 interrupted
+(Ctrl-C or SIGTERM; results written so far are whole and ``--resume`` continues them). A bug shows
+a one-line summary; ``--debug`` (or ``HSGON_DEBUG=1``) shows its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
+import traceback
 from collections.abc import Sequence
 
+from hsgon_local.errors import UserError
 from hsgon_local.interfaces import BackendError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+MAX_ECHO = 300  # characters of a user's value echoed back in a message
 
 # Subcommand modules, imported lazily so `hsgon scenes` never loads a model library.
-SUBCOMMAND_MODULES = ("scenes", "episode", "benchmark", "models")
+SUBCOMMAND_MODULES = ("scenes", "episode", "benchmark", "models", "config")
 
-
-class UserError(Exception):
-    """Bad input from the user: printed as one line, exit code 2."""
+__all__ = ["UserError", "main", "build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsgon", description="HSG-ON object navigation, offline first.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(f"hsgon_local.cli.{name}").register(subparsers)
     return parser
 
 
+def _terminate(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # SIGTERM ends a run like Ctrl-C: whole lines, resumable, one message
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get("HSGON_DEBUG", "") not in ("", "0")
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _terminate) if _main_thread() else None
     try:
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("hsgon: interrupted; results written so far are whole (continue with --resume)", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_OK
     except user_errors() as exc:
-        print(f"hsgon: error: {exc}", file=sys.stderr)
+        print(f"hsgon: error: {cut(str(exc))}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except BackendError as exc:
-        print(f"hsgon: backend error: {exc}", file=sys.stderr)
+        print(f"hsgon: backend error: {cut(str(exc))}", file=sys.stderr)
         return EXIT_BAD_INPUT if exc.fatal else EXIT_FAILED
+    except Exception as exc:  # noqa: BLE001 - everything else is a bug or a failed run: exit 1
+        return _failed(exc, debug)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _failed(exc: Exception, debug: bool) -> int:
+    from hsgon_local.benchmark import ResultsWriteError
+    from hsgon_local.runs import ModelRankerFailure
+
+    if isinstance(exc, (ModelRankerFailure, ResultsWriteError)):
+        print(f"hsgon: failed: {cut(str(exc))}", file=sys.stderr)
+        return EXIT_FAILED
+    if isinstance(exc, OSError) and exc.errno == 28:  # ENOSPC
+        print(f"hsgon: failed: the disk is full ({exc.filename or 'output'}): free space and run again", file=sys.stderr)
+        return EXIT_FAILED
+    if debug:
+        traceback.print_exc()
+    summary = f"{type(exc).__name__}: {cut(str(exc))}" if str(exc) else type(exc).__name__
+    print(f"hsgon: internal error ({summary}); this is a bug. Run with --debug (or HSGON_DEBUG=1) for the "
+          "traceback and report it", file=sys.stderr)
+    return EXIT_FAILED
+
+
+def cut(text: str, limit: int = MAX_ECHO * 3) -> str:
+    """A message cut to a readable length (a 100,000-character target name is not echoed whole)."""
+    text = " ".join(text.split("\n")) if "\n" in text else text
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text) - limit} more characters)"
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _quiet_stdout() -> None:
+    """A closed pipe (``hsgon ... | head``): stop quietly, without a second error at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
-    """Errors that mean bad input (a file, a name, a missing model or package): one line, no traceback.
-    Anything else is a bug and keeps its traceback."""
-    from hsgon_local.benchmark import ResultsFileError
-    from hsgon_local.episodes import EpisodeFileError
-    from hsgon_local.evaluation import EpisodeError
+    """Errors that mean bad input: one line, no traceback. Anything else is a failure (exit 1)."""
     from hsgon_local.planner import UnreachableGoalError
     from hsgon_local.registry import ModelError
-    from hsgon_local.scenes import SceneError
 
-    return (UserError, SceneError, EpisodeError, EpisodeFileError, ResultsFileError, UnreachableGoalError, ModelError,
-            LookupError, FileNotFoundError, ImportError)
+    return (UserError, UnreachableGoalError, ModelError)

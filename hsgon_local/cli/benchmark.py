@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from hsgon_local.backends import PERCEPTION, PROFILES, RANKERS
-from hsgon_local.cli.common import add_common, emit_json, scenes_from
+from hsgon_local.cli.common import add_common, check_output_dir, check_output_file, emit_json, scenes_from
+from hsgon_local.cli.run_options import add_run_options
 
 BENCHMARK_RANKERS = ("semantic", "nonhier", "random", "nearest")
 
@@ -26,22 +26,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run = actions.add_parser("run", help="rankers x settings over an episode file (JSONL out)")
     run.add_argument("--episodes", type=Path, required=True)
     run.add_argument("--out", type=Path, required=True, help="results JSONL (wall times go to *.timing.jsonl)")
-    run.add_argument("--rankers", default=",".join(BENCHMARK_RANKERS), help=f"comma list of {', '.join(RANKERS)}")
+    run.add_argument("--rankers", default=",".join(BENCHMARK_RANKERS),
+                     help="comma list of semantic, nonhier, random, nearest, llm, likelihood")
     run.add_argument("--settings", default="constrained,unconstrained")
-    run.add_argument("--workers", type=int, default=1)
+    run.add_argument("--workers", type=int, default=1, help="worker processes (at most one per scene; default 1)")
     run.add_argument("--resume", action="store_true",
-                     help="continue a results file (a damaged file is refused, naming its line)")
+                     help="continue a results file (a damaged file or another configuration is refused)")
     run.add_argument("--limit", type=int, help="only the first N episodes (smoke runs)")
-    run.add_argument("--backend", choices=sorted(PROFILES), default="local")
-    run.add_argument("--perception", choices=sorted(PERCEPTION), default="oracle")
-    run.add_argument("--llm-model", metavar="GGUF")
-    run.add_argument("--base-url")
-    run.add_argument("--cache-dir")
-    add_common(run)
+    run.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    add_run_options(run, benchmark=True)
     run.set_defaults(handler=run_benchmark)
 
     report = actions.add_parser("report", help="markdown/CSV/JSON tables and a bar chart from a results file")
-    report.add_argument("results", type=Path)
+    report.add_argument("results", type=Path, nargs="+", help="one or more results files (rows are kept apart by "
+                        "configuration, never pooled)")
     report.add_argument("--out", type=Path, required=True, help="output folder")
     report.add_argument("--json", action="store_true")
     report.set_defaults(handler=make_report)
@@ -68,34 +66,44 @@ def make_episodes(args: argparse.Namespace) -> int:
 
 
 def run_benchmark(args: argparse.Namespace) -> int:
-    from hsgon_local.benchmark import RunConfig, plan_jobs, progress_bar
-    from hsgon_local.benchmark import run_benchmark as run_jobs
-    from hsgon_local.episodes import load_episodes
-    from hsgon_local.scenes import default_scenes_path
+    import os
 
-    rankers = [r.strip() for r in args.rankers.split(",") if r.strip()]
-    unknown = [r for r in rankers if r not in RANKERS]
-    if unknown:
-        raise LookupError(f"unknown ranker(s) {', '.join(unknown)}; choose from {', '.join(RANKERS)}")
+    from hsgon_local.benchmark import plan_jobs, progress_bar
+    from hsgon_local.benchmark import run_benchmark as run_jobs
+    from hsgon_local.cli import UserError
+    from hsgon_local.cli.run_options import base_config, configure, given_field_flags, refuse_unused
+    from hsgon_local.episodes import load_episodes
+
     if args.workers < 1:
-        raise LookupError("--workers must be at least 1")
+        raise UserError(f"--workers must be at least 1, got {args.workers}")
+    if args.limit is not None and args.limit < 1:
+        raise UserError(f"--limit must be a positive number of episodes, got {args.limit}")
+    out = check_output_file(args.out, "--out")
+    base = base_config(args)
+    flags = given_field_flags(args)
+    used: set[str] = set()
     episodes = load_episodes(args.episodes)[: args.limit]
-    jobs = plan_jobs(episodes, rankers, [s.strip() for s in args.settings.split(",") if s.strip()])
-    config = RunConfig(scenes_path=args.scenes or default_scenes_path(), backend=args.backend,
-                       perception=args.perception, llm_model=args.llm_model, base_url=args.base_url,
-                       cache_dir=args.cache_dir)
-    ran = run_jobs(jobs, args.out, config, workers=args.workers, resume=args.resume, progress=progress_bar())
+    plan = plan_jobs(episodes, lambda ranker, setting: configure(base, ranker, setting, flags, used),
+                     args.rankers.split(","), args.settings.split(","))
+    refuse_unused(flags, used, plan.jobs[0].config)
+    scenes = len({job.episode.scene for job in plan.jobs})
+    workers = min(args.workers, scenes)  # a worker takes whole scenes: more would sit idle
+    cores = os.cpu_count() or 1
+    if workers > cores:
+        print(f"hsgon: warning: {workers} workers on {cores} cores will run slower than {cores}", file=sys.stderr)
+    ran = run_jobs(plan, out, workers=workers, resume=args.resume, progress=progress_bar())
     if args.json:
-        emit_json({"jobs": len(jobs), "ran": ran, "out": str(args.out)})
+        emit_json({"jobs": len(plan.jobs), "ran": ran, "out": str(out)})
     else:
-        print(f"{ran} episode(s) run, {len(jobs)} in {args.out}")
+        print(f"{ran} episode(s) run, {len(plan.jobs)} in {out}")
     return 0
 
 
 def make_report(args: argparse.Namespace) -> int:
     from hsgon_local.report import write_report
 
-    paths = write_report(args.results, args.out)
+    out = check_output_dir(args.out, "--out")
+    paths = write_report(args.results, out)
     if args.json:
         emit_json({k: str(v) for k, v in paths.items()})
     else:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 from typing import Any
 
 from hsgon_local.scenes import SCENES_ENV_VAR, SceneSet, default_scenes_path, load_scenes
@@ -26,7 +28,7 @@ def scenes_from(args: argparse.Namespace) -> SceneSet:
 
 
 def emit_json(value: Any) -> None:
-    json.dump(value, sys.stdout, indent=2, sort_keys=True)
+    json.dump(value, sys.stdout, indent=2, sort_keys=True, allow_nan=False)
     sys.stdout.write("\n")
 
 
@@ -50,3 +52,54 @@ def camera(width: int, height: int, fov: float = 90.0) -> Intrinsics:
         return Intrinsics(width, height, fov)
     except ValueError as exc:
         raise UserError(f"bad camera settings (--width/--height/--fov): {exc}") from None
+
+
+# ---------------------------------------------------------------- output paths, checked before work starts
+
+
+def check_output_file(path: Path, option: str) -> Path:
+    """A file we may write: not a directory, in a folder we can create and write (named by its option)."""
+    from hsgon_local.cli import UserError
+
+    path = Path(path).expanduser()
+    if path.is_dir():
+        raise UserError(f"{option} {path} is a directory; give a file name inside it")
+    if path.exists() and not path.is_file():
+        raise UserError(f"{option} {path} is not a regular file")
+    _check_writable_folder(path.parent, option, path)
+    return path
+
+
+def check_output_dir(path: Path, option: str) -> Path:
+    """A folder we may write pictures or reports into (created if absent)."""
+    from hsgon_local.cli import UserError
+
+    path = Path(path).expanduser()
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{option} {path} is a file, not a folder; give a folder for the output")
+    _check_writable_folder(path, option, path)
+    return path
+
+
+def _check_writable_folder(folder: Path, option: str, target: Path) -> None:
+    from hsgon_local.cli import UserError
+
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"{option} {target}: {existing} is a file, so the folder can't be made")
+    if str(existing.resolve()).startswith(("/proc", "/sys")) or not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"{option} {target}: can't write in {existing} (permission denied or a system folder)")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write a whole file or nothing: a temporary file beside it, then a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()

@@ -5,69 +5,56 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from hsgon_local.backends import PERCEPTION, PROFILES, RANKERS, BackendOptions, make_backend
-from hsgon_local.cli.common import add_common, camera, emit_json, scenes_from
-from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.evaluation import SCAN_HORIZON, SETTINGS, EpisodeResult, EpisodeSpec, run_episode
-from hsgon_local.navigation import AgentConfig, HSGONAgent
+from hsgon_local.cli.common import check_output_dir, check_output_file, emit_json, write_atomic
+from hsgon_local.cli.run_options import add_run_options, episode_config
+from hsgon_local.evaluation import EpisodeResult, EpisodeSpec
 
+if TYPE_CHECKING:
+    from hsgon_local.navigation import HSGONAgent
 
-def add_backend_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=sorted(PROFILES), default="local", help="model profile (default local)")
-    parser.add_argument("--perception", choices=sorted(PERCEPTION), default="oracle",
-                        help="oracle: simulator masks; oracle-boxes: simulator boxes + the backend's LVLM")
-    parser.add_argument("--llm-model", metavar="GGUF",
-                        help="GGUF path or registry name for the local llm/likelihood rankers (default SmolLM2)")
-    parser.add_argument("--llm-threads", type=int, default=2)
-    parser.add_argument("--vlm-model", metavar="GGUF", help="local vision-language GGUF for --perception oracle-boxes")
-    parser.add_argument("--mmproj", metavar="GGUF", help="the VLM's multimodal projector")
-    parser.add_argument("--vlm-family", default="llava", help="chat handler family: llava, qwen2vl, ... (default llava)")
-    parser.add_argument("--lvlm-mode", choices=("per_object", "batched"), default="per_object",
-                        help="one LVLM query per object (the paper) or one per frame")
-    parser.add_argument("--openai-model", default="gpt-4o")
-    parser.add_argument("--base-url", help="OpenAI-compatible server (default $OPENAI_BASE_URL or api.openai.com)")
-    parser.add_argument("--cache-dir", help="on-disk response cache for the openai backend")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--width", type=int, default=224, help="camera image width (default 224)")
-    parser.add_argument("--height", type=int, default=224)
-    parser.add_argument("--horizon", type=float, default=SCAN_HORIZON, help="camera horizon while scanning")
-
-
-def backend_options(args: argparse.Namespace) -> BackendOptions:
-    return BackendOptions(llm_model=args.llm_model, llm_threads=args.llm_threads, openai_model=args.openai_model,
-                          base_url=args.base_url, cache_dir=args.cache_dir, seed=args.seed, vlm_model=args.vlm_model,
-                          mmproj=args.mmproj, vlm_family=args.vlm_family, lvlm_mode=args.lvlm_mode)
+MAX_TARGET = 100  # characters: AI2-THOR type names are short
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("episode", help="run one HSG-ON episode")
     parser.add_argument("--scene", required=True)
     parser.add_argument("--target", required=True, help="an object type of the scene, e.g. Bread")
-    parser.add_argument("--ranker", choices=RANKERS, default="semantic")
-    parser.add_argument("--setting", choices=sorted(SETTINGS), default="constrained")
-    parser.add_argument("--out", type=Path, help="write the result JSON (no wall times: byte-reproducible)")
+    parser.add_argument("--out", type=Path, help="write the result JSON with its provenance (no wall times: reproducible)")
     parser.add_argument("--viz", type=Path, metavar="DIR", help="write a top-down map and a graph picture")
-    add_backend_options(parser)
-    add_common(parser)
+    parser.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    add_run_options(parser)
     parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    scenes = scenes_from(args)
-    scene = scenes[args.scene]
-    backend = make_backend(args.backend, args.ranker, args.perception, backend_options(args))
-    env = OfflineEnvironment(scenes, camera(args.width, args.height))
-    agent = HSGONAgent(backend.perception, backend.ranker, AgentConfig())
-    spec = EpisodeSpec(scene.name, args.target, f"{scene.name}/{args.target}", seed=args.seed)
-    result = run_episode(env, agent, spec, SETTINGS[args.setting], scan_horizon=args.horizon)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result.to_json(with_timing=False), indent=2, sort_keys=True) + "\n")
-    if args.viz:
-        write_pictures(args.viz, scene, agent, result, env.trajectory)
+    from hsgon_local.backends import make_backend
+    from hsgon_local.cli import UserError
+    from hsgon_local.provenance import provenance
+    from hsgon_local.runs import make_agent, make_environment, run_configured_episode
+
+    if len(args.target) > MAX_TARGET or not args.target.strip():
+        raise UserError(f"--target must be an object type name of 1..{MAX_TARGET} characters (e.g. Bread)")
+    out = check_output_file(args.out, "--out") if args.out else None
+    viz = check_output_dir(args.viz, "--viz") if args.viz else None
+    config = episode_config(args)
+    record = provenance(config)  # resolves and hashes every model file before the episode starts
+    env = make_environment(config.environment)
+    scenes = getattr(env, "scenes", None)  # the offline world checks the name (and suggests) before models load
+    scene = scenes[args.scene] if scenes is not None else None
+    backend = make_backend(config)
+    agent = make_agent(backend)
+    name = scene.name if scene is not None else args.scene
+    spec = EpisodeSpec(name, args.target, f"{name}/{args.target}", seed=config.seed)
+    result = run_configured_episode(env, backend, spec, agent=agent)
+    if out:
+        body = {**result.to_json(with_timing=False), "provenance": record}
+        write_atomic(out, json.dumps(body, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    if viz and scene is not None:
+        write_pictures(viz, scene, agent, result, env.trajectory)  # type: ignore[attr-defined]
     if args.json:
-        emit_json({**result.to_json(), "backend": backend.describe()})
+        emit_json({**result.to_json(), "backend": backend.describe(), "provenance": record})
     else:
         print(story(result, backend.describe()))
     return 0
@@ -85,8 +72,8 @@ def write_pictures(folder: Path, scene, agent: HSGONAgent, result: EpisodeResult
 
 def story(result: EpisodeResult, backend: dict[str, str]) -> str:
     spec = result.spec
-    lines = [f"Looking for {spec.target} in {spec.scene} ({result.setting}, ranker {result.ranker}, "
-             f"backend {backend['profile']}: encoder {backend['text_encoder']}, perception {backend['detector']})."]
+    lines = [f"Looking for {spec.target} in {spec.scene} ({result.setting}, ranker {backend['ranker']}, "
+             f"backend {backend['profile']}: encoder {backend['text_encoder']}, perception {backend['perception']})."]
     for step in result.steps:
         goal = step["goal"]
         if step["kind"] == "explore":

@@ -1,4 +1,4 @@
-"""``hsgon scenes list | show SCENE | render SCENE``."""
+"""``hsgon scenes list | show SCENE | render SCENE | export --from-ai2thor SCENE... --out FILE``."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from hsgon_local.cli.common import add_common, camera, emit_json, parse_pose, scenes_from
+from hsgon_local.envs.ai2thor import Ai2ThorError, Ai2ThorOptions
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.scenes import Scene
 from hsgon_local.types import Pose
@@ -32,6 +33,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     render.add_argument("--out", required=True, type=Path, help="output folder")
     add_common(render)
     render.set_defaults(handler=render_scene)
+    export = actions.add_parser("export", help="write our scene file from a live AI2-THOR (iTHOR rooms, ProcTHOR houses)")
+    export.add_argument("--from-ai2thor", dest="from_ai2thor", nargs="*", default=[], metavar="SCENE",
+                        help="iTHOR scene names to read from the simulator, e.g. FloorPlan1 FloorPlan301")
+    export.add_argument("--house", action="append", default=[], type=Path, metavar="HOUSE.json",
+                        help="a ProcTHOR house file, exported as a scene named after the file (repeatable)")
+    export.add_argument("--out", required=True, type=Path, help="the scene file to write (.json or .json.gz)")
+    add_thor_options(export)
+    export.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    export.set_defaults(handler=export_scenes_command)
+
+
+def add_thor_options(parser: argparse.ArgumentParser) -> None:
+    """The ``--thor-*`` controller options (the same as ``--env ai2thor``'s)."""
+    group = parser.add_argument_group("AI2-THOR controller")
+    group.add_argument("--thor-attach", action="store_true",
+                       help="wait for a Unity editor/player you started to connect (no build is started)")
+    group.add_argument("--thor-port", type=int, default=None, metavar="P",
+                       help="port the controller listens on (attach: the port Unity connects to, default 8200)")
+    group.add_argument("--thor-platform", default=None, metavar="NAME",
+                       help="CloudRendering (headless, needs libvulkan1) or Linux64 (X server); default ai2thor's choice")
+    group.add_argument("--thor-build", default=None, metavar="PATH|COMMIT",
+                       help="a local Unity executable or an ai2thor commit id (default: the package's build)")
+    group.add_argument("--thor-timeout", type=float, default=300.0, metavar="S",
+                       help="seconds to wait for Unity to start or connect (default 300)")
+
+
+def thor_options(args: argparse.Namespace, width: int = 224, height: int = 224, fov: float = 90.0) -> Ai2ThorOptions:
+    """Ai2ThorOptions from the --thor-* arguments; a bad value is a user error naming the option."""
+    return Ai2ThorOptions(platform=args.thor_platform, build=args.thor_build, attach=args.thor_attach,
+                          port=args.thor_port, width=width, height=height, fov=fov, start_timeout=args.thor_timeout)
 
 
 def list_scenes(args: argparse.Namespace) -> int:
@@ -107,4 +138,40 @@ def render_scene(args: argparse.Namespace) -> int:
         print(f"{scene.name} from x={env.pose.x:.2f} z={env.pose.z:.2f} yaw={env.pose.yaw:.0f}:")
         for kind, path in files.items():
             print(f"  {kind:<9}{path}")
+    return 0
+
+
+def export_scenes_command(args: argparse.Namespace) -> int:
+    """Validate everything first (options, output path, houses), then read the scenes from the simulator."""
+    from hsgon_local.cli import UserError
+    from hsgon_local.envs.ai2thor import Ai2ThorEnvironment
+    from hsgon_local.envs.ai2thor_export import check_output_path, export_scenes, house_name, read_house, write_scene_file
+
+    try:
+        if not args.from_ai2thor and not args.house:
+            raise Ai2ThorError("nothing to export: name scenes after --from-ai2thor (e.g. FloorPlan1) or give --house FILE")
+        bad = [name for name in args.from_ai2thor if not name or not name.replace("_", "").isalnum()]
+        if bad:
+            raise Ai2ThorError(f"--from-ai2thor {bad[0]!r} is not an AI2-THOR scene name (e.g. FloorPlan1, FloorPlan301)")
+        options = thor_options(args, width=64, height=64)  # export reads metadata only: the smallest frames do
+        out = check_output_path(args.out)
+        houses = {house_name(path): read_house(path) for path in args.house}
+        if len(houses) != len(args.house) or set(houses) & set(args.from_ai2thor):
+            raise Ai2ThorError("--house: two scenes would get the same name; rename a house file")
+        names = [*args.from_ai2thor, *houses]
+        if len(set(names)) != len(names):
+            raise Ai2ThorError("--from-ai2thor: each scene can be exported once; drop the repeated names")
+        with Ai2ThorEnvironment(options, houses=houses) as env:
+            data = export_scenes(env, names)
+        write_scene_file(data, out)
+    except Ai2ThorError as exc:
+        raise UserError(str(exc)) from None
+    rows = [{"scene": s["scene"], "objects": len(s["objects"]), "reachable": len(s["reachable_positions"])}
+            for s in data["scenes"]]
+    if args.json:
+        emit_json({"out": str(out), "scenes": rows})
+    else:
+        print(f"wrote {len(rows)} scene(s) to {out}")
+        for row in rows:
+            print(f"  {row['scene']:<16}{row['objects']:>5} objects{row['reachable']:>6} reachable points")
     return 0

@@ -22,6 +22,8 @@ class OfflineEnvironment:
     """Environment over a SceneSet. Frames are cached by pose: rendering is pure, so a pose seen
     again (the start scan of every episode in a scene) costs nothing the second time."""
 
+    name = "offline"
+
     def __init__(self, scenes: SceneSet, intrinsics: Intrinsics | None = None, cache_frames: int = 512) -> None:
         self.scenes = scenes
         self.intrinsics = intrinsics or Intrinsics()

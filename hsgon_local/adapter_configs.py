@@ -1,0 +1,334 @@
+"""Every adapter's config, registered by name, and the profile / preset tables built from them.
+
+One frozen dataclass per adapter: its fields are what a user may set (the ``flag`` metadata makes the
+command-line option), ``build()`` imports the adapter and its heavy packages only when called, and
+model names go through ``hsgon_local.model_files.resolve_model`` (the registry) and nowhere else.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from hsgon_local.config import AdapterConfig, BuildContext, ConfigError, RunConfig, flag, register_adapter
+from hsgon_local.model_files import resolve_model
+
+DEFAULT_LOCAL_LLM = "smollm2-135m-instruct-q4_1"
+DEFAULT_OPENAI_MODEL = "gpt-4o"
+LVLM_MODES = ("per_object", "batched")
+
+
+def _fraction(value: float, where: str) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{where} must be in [0, 1], got {value}")
+
+
+def _threads(value: int, where: str) -> None:
+    if not 1 <= value <= 256:
+        raise ConfigError(f"{where} must be 1..256, got {value}")
+
+
+# ---------------------------------------------------------------- oracle perception (simulator truth)
+
+
+@register_adapter("oracle-detector", "detector")
+@dataclass(frozen=True)
+class OracleDetectorConfig(AdapterConfig):
+    miss_rate: float = 0.0  # seeded noise: share of instances not detected
+    min_pixels: int = 30
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.oracle import OracleDetector
+
+        _fraction(self.miss_rate, "detector.miss_rate")
+        return OracleDetector(min_pixels=self.min_pixels, miss_rate=self.miss_rate, seed=context.seed)
+
+
+@register_adapter("oracle-lvlm", "lvlm")
+@dataclass(frozen=True)
+class OracleLVLMConfig(AdapterConfig):
+    wrong_rate: float = 0.0  # seeded noise: share of workspace names replaced by a wrong one
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.oracle import OracleWorkspaceLVLM
+
+        _fraction(self.wrong_rate, "lvlm.wrong_rate")
+        return OracleWorkspaceLVLM(wrong_rate=self.wrong_rate, seed=context.seed)
+
+
+@register_adapter("oracle-segmenter", "segmenter")
+@dataclass(frozen=True)
+class OracleSegmenterConfig(AdapterConfig):
+    min_pixels: int = 30
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.oracle import OracleSegmenter
+
+        return OracleSegmenter(min_pixels=self.min_pixels)
+
+
+# ---------------------------------------------------------------- text encoders
+
+
+@register_adapter("minilm", "text_encoder")
+@dataclass(frozen=True)
+class MiniLMConfig(AdapterConfig):
+    threads: int = 1
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": ("minilm-l6-v2-int8", "text_encoder"), "tokenizer": ("minilm-l6-v2-tokenizer", "tokenizer")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.minilm import MiniLMTextEncoder
+
+        _threads(self.threads, "text_encoder.threads")
+        return MiniLMTextEncoder(threads=self.threads)
+
+
+# ---------------------------------------------------------------- rankers without a model
+
+
+@register_adapter("semantic", "ranker")
+@dataclass(frozen=True)
+class SemanticConfig(AdapterConfig):
+    workspace_weight: float = 1.0
+    object_weight: float = 1.0
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.selection import SemanticRanker
+
+        return SemanticRanker(context.text_encoder, self.workspace_weight, self.object_weight)
+
+
+@register_adapter("nonhier", "ranker")
+@dataclass(frozen=True)
+class NonHierarchicalConfig(AdapterConfig):
+    radius: float = 0.7  # the paper's ablation: objects within this many metres of object j
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.selection import NonHierarchicalRanker
+
+        return NonHierarchicalRanker(context.text_encoder, self.radius)
+
+
+@register_adapter("random", "ranker")
+@dataclass(frozen=True)
+class RandomConfig(AdapterConfig):
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.selection import RandomRanker
+
+        return RandomRanker(context.seed)
+
+
+@register_adapter("nearest", "ranker")
+@dataclass(frozen=True)
+class NearestConfig(AdapterConfig):
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.selection import NearestRanker
+
+        return NearestRanker()
+
+
+# ---------------------------------------------------------------- llama.cpp (local models)
+
+_LLM_MODEL = flag("--llm-model", f"GGUF path or registry name for the local LLM rankers (default {DEFAULT_LOCAL_LLM})",
+                  metavar="GGUF")
+_THREADS = flag("--llm-threads", "CPU threads for llama.cpp models (default 2)")
+
+
+@dataclass(frozen=True)
+class _LlamaCppRankerConfig(AdapterConfig):
+    model: str = field(default=DEFAULT_LOCAL_LLM, metadata=_LLM_MODEL)
+    threads: int = field(default=2, metadata=_THREADS)
+    # "longest": a decision reuses the KV cache of the episode's previous prompt (the graph grows at its end),
+    # which cut decisions from ~3-5 s to ~1-1.8 s here; the agent resets the ranker, and so the cache, at every
+    # episode start, so an answer depends only on its own episode.
+    prefix_cache: str = "longest"
+    is_model = True
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "llm")}
+
+    def llama_config(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp import LlamaCppConfig
+
+        _threads(self.threads, "--llm-threads")
+        path = resolve_model(self.model, "llm", "--llm-model", "gguf")
+        return LlamaCppConfig(model_path=str(path), n_threads=self.threads, seed=context.seed,
+                              prefix_cache=self.prefix_cache)
+
+
+@register_adapter("llamacpp-llm", "ranker")
+@dataclass(frozen=True)
+class LlamaCppLLMConfig(_LlamaCppRankerConfig):
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp import LlamaCppRanker
+
+        return LlamaCppRanker(self.llama_config(context))
+
+
+@register_adapter("llamacpp-likelihood", "ranker")
+@dataclass(frozen=True)
+class LlamaCppLikelihoodConfig(_LlamaCppRankerConfig):
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp import LlamaCppLikelihoodRanker
+
+        return LlamaCppLikelihoodRanker(self.llama_config(context))
+
+
+_LVLM_MODE = flag("--lvlm-mode", "one LVLM query per object (the paper) or one per frame", choices=LVLM_MODES)
+
+
+@register_adapter("llamacpp-vlm", "lvlm")
+@dataclass(frozen=True)
+class LlamaCppVLMConfig(AdapterConfig):
+    model: str | None = field(default=None, metadata=flag(
+        "--vlm-model", "local vision-language GGUF (path or registry name) for the llama.cpp LVLM", metavar="GGUF"))
+    mmproj: str | None = field(default=None, metadata=flag("--mmproj", "the VLM's multimodal projector", metavar="GGUF"))
+    family: str = field(default="llava", metadata=flag("--vlm-family", "chat handler family: llava, qwen2vl, ..."))
+    mode: str = field(default="per_object", metadata=_LVLM_MODE)
+    threads: int = field(default=2, metadata=_THREADS)
+    is_model = True
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model or "", "lvlm"), "mmproj": (self.mmproj or "", "mmproj")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM
+
+        if not self.model or not self.mmproj:
+            raise ConfigError(
+                "the local backend's workspace LVLM needs a vision-language GGUF and its projector: "
+                "--vlm-model PATH --mmproj PATH (e.g. Qwen2-VL-2B-Instruct or LLaVA-1.5; `hsgon models list` "
+                "says where to get them), or use --perception oracle"
+            )
+        _mode(self.mode)
+        _threads(self.threads, "--llm-threads")
+        model = resolve_model(self.model, "lvlm", "--vlm-model", "gguf")
+        mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
+        config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
+        return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode)
+
+
+def _mode(mode: str) -> None:
+    if mode not in LVLM_MODES:
+        raise ConfigError(f"--lvlm-mode must be one of {', '.join(LVLM_MODES)}, got {mode!r}")
+
+
+# ---------------------------------------------------------------- OpenAI-compatible servers
+
+_OPENAI_MODEL = flag("--openai-model", f"model name on the OpenAI-compatible server (default {DEFAULT_OPENAI_MODEL})")
+_BASE_URL = flag("--base-url", "OpenAI-compatible server (default $OPENAI_BASE_URL, else api.openai.com)", metavar="URL")
+_CACHE_DIR = flag("--cache-dir", "on-disk response cache for the openai backend", metavar="DIR")
+
+
+@dataclass(frozen=True)
+class _OpenAIConfig(AdapterConfig):
+    model: str = field(default=DEFAULT_OPENAI_MODEL, metadata=_OPENAI_MODEL)
+    base_url: str | None = field(default=None, metadata=_BASE_URL)
+    cache_dir: str | None = field(default=None, metadata=_CACHE_DIR)
+    timeout_s: float = 30.0
+    max_retries: int = 3
+    is_model = True
+
+    def client_config(self) -> Any:
+        from hsgon_local.adapters.openai import OpenAIClientConfig
+
+        check_url(self.base_url)
+        return OpenAIClientConfig(model=self.model, base_url=self.base_url, cache_dir=self.cache_dir,
+                                  timeout_s=self.timeout_s, max_retries=self.max_retries)
+
+
+def check_url(url: str | None) -> None:
+    from urllib.parse import urlsplit
+
+    if url is None:
+        return
+    parts = urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        raise ConfigError(f"--base-url must be an http(s) URL like http://127.0.0.1:8080/v1, got {redact_url(url)!r}")
+
+
+def redact_url(url: str | None) -> str | None:
+    """The URL without user name or password (what is printed and recorded anywhere)."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    if url is None:
+        return None
+    try:
+        parts = urlsplit(url)
+    except ValueError:
+        return "<unparseable URL>"
+    if "@" not in parts.netloc:
+        return url
+    host = parts.netloc.rsplit("@", 1)[1]
+    return urlunsplit((parts.scheme, host, parts.path, parts.query, parts.fragment))
+
+
+@register_adapter("openai-llm", "ranker")
+@dataclass(frozen=True)
+class OpenAILLMConfig(_OpenAIConfig):
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.openai import OpenAIRanker
+
+        return OpenAIRanker(self.client_config())
+
+
+@register_adapter("openai-lvlm", "lvlm")
+@dataclass(frozen=True)
+class OpenAILVLMConfig(_OpenAIConfig):
+    mode: str = field(default="per_object", metadata=_LVLM_MODE)
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.openai import OpenAIWorkspaceLVLM
+
+        _mode(self.mode)
+        return OpenAIWorkspaceLVLM(self.client_config(), mode=self.mode)
+
+
+# ---------------------------------------------------------------- the tables
+
+RankerTable = dict[str, AdapterConfig]
+
+
+def ranker_table(backend: str) -> RankerTable:
+    """Which adapter serves each ranker choice on a backend."""
+    common: RankerTable = {"semantic": SemanticConfig(), "nonhier": NonHierarchicalConfig(), "random": RandomConfig(),
+                           "nearest": NearestConfig()}
+    if backend == "local":
+        return {**common, "llm": LlamaCppLLMConfig(), "likelihood": LlamaCppLikelihoodConfig()}
+    if backend == "openai":
+        return {**common, "llm": OpenAILLMConfig()}
+    raise ConfigError(f"unknown backend {backend!r}")
+
+
+def profile_lvlm(backend: str) -> AdapterConfig:
+    """The model LVLM a backend names workspaces with (``--perception oracle-boxes``)."""
+    return {"local": LlamaCppVLMConfig(), "openai": OpenAILVLMConfig()}[backend]
+
+
+def _oracle(backend: str) -> dict[str, AdapterConfig | None]:
+    return {"detector": OracleDetectorConfig(), "lvlm": OracleLVLMConfig(), "segmenter": OracleSegmenterConfig()}
+
+
+def _oracle_boxes(backend: str) -> dict[str, AdapterConfig | None]:
+    # simulator boxes and masks, but the backend's own LVLM names the workspaces from the frame
+    return {"detector": OracleDetectorConfig(), "lvlm": None, "segmenter": OracleSegmenterConfig()}
+
+
+PERCEPTION_PRESETS: dict[str, Callable[[str], dict[str, AdapterConfig | None]]] = {
+    "oracle": _oracle,
+    "oracle-boxes": _oracle_boxes,
+}
+
+
+def _profile(backend: str) -> Callable[[], RunConfig]:
+    def make() -> RunConfig:
+        return RunConfig(backend=backend, perception="oracle", **_oracle(backend),  # type: ignore[arg-type]
+                         text_encoder=MiniLMConfig(), ranker=SemanticConfig(), ranker_choice="semantic")
+
+    return make
+
+
+PROFILES: dict[str, Callable[[], RunConfig]] = {"local": _profile("local"), "openai": _profile("openai")}
