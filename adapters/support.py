@@ -55,6 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hsgon_local.errors import UserError
 from hsgon_local.geometry import backproject, box_mask
 from hsgon_local.types import Detection, Observation
 
@@ -71,6 +72,10 @@ DESK_THINGS = frozenset({"laptop", "book", "keyboard", "mouse"})
 # Workspace names are spelled as the oracle LVLM spells them (natural names of AI2-THOR types), so a
 # graph built with this namer and one built with the oracle use the same words for the same furniture.
 WORKSPACE_WORD = {"refrigerator": "fridge", "couch": "sofa", "tv": "television"}
+
+
+class FrameError(UserError, ValueError):
+    """A frame the depth-based adapters cannot read (no (H, W) depth map matching the RGB frame)."""
 
 
 @dataclass(frozen=True)
@@ -143,19 +148,8 @@ class SupportWorkspaceNamer:
         return supports
 
     def _frame(self, observation: Observation) -> _Frame:
-        depth = np.asarray(observation.depth, dtype=np.float32)
-        height, width = depth.shape
-        valid = np.isfinite(depth) & (depth > 0)
-        if self.max_depth is not None:
-            valid &= depth <= self.max_depth
-        points = np.full((height, width, 3), np.nan)
-        # backproject returns the valid pixels in row-major order, which is how boolean indexing assigns them
-        points[valid] = backproject(depth, observation.pose, observation.intrinsics, valid)
-        prior = observation.pose.camera_position[1] - self.CAMERA_ABOVE_FLOOR
-        heights = points[valid][:, 1]
-        near = heights[np.abs(heights - prior) <= self.FLOOR_SEARCH]
-        floor = float(np.median(near)) if len(near) >= max(20, 0.02 * valid.size) else prior
-        return _Frame(points, valid, floor)
+        points, valid = world_points(observation, self.max_depth)
+        return _Frame(points, valid, estimate_floor(points, valid, observation, self.CAMERA_ABOVE_FLOOR, self.FLOOR_SEARCH))
 
     def _region(self, frame: _Frame, detection: Detection) -> np.ndarray:
         shape = frame.valid.shape
@@ -191,7 +185,7 @@ class SupportWorkspaceNamer:
         points = points[points[:, 1] > frame.floor + 0.1]
         if len(points) < 10:
             return None
-        top = _highest_plane(points[:, 1], self.BIN, self.PEAK_SHARE)
+        top = highest_plane(points[:, 1], self.BIN, self.PEAK_SHARE)
         plane = points[np.abs(points[:, 1] - top) <= self.PLANE_TOLERANCE]
         return top, plane, points
 
@@ -238,7 +232,7 @@ class SupportWorkspaceNamer:
         near = near[near[:, 1] <= bottom + 0.05]
         if len(near) < 5:
             return None
-        height = _highest_plane(near[:, 1], self.BIN, self.PEAK_SHARE)
+        height = highest_plane(near[:, 1], self.BIN, self.PEAK_SHARE)
         patch = _grow_patch(points, (x, z), height, self.PLANE_TOLERANCE, self.CELL, self.PATCH_RADIUS)
         if len(patch) == 0:
             patch = near[np.abs(near[:, 1] - height) <= self.PLANE_TOLERANCE]
@@ -249,6 +243,36 @@ class SupportWorkspaceNamer:
         ]
         name = name_surface(height - frame.floor, extent, standing, room)
         return Support(name, "surface", height, _centroid(patch), extent)
+
+
+# --------------------------------------------------------------------------------------------- frame geometry
+
+
+def world_points(observation: Observation, max_depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) world coordinates of every pixel (NaN without a valid depth) and the (H, W) validity mask."""
+    depth = np.asarray(observation.depth, dtype=np.float32)
+    frame_size = np.asarray(observation.rgb).shape[:2]
+    if depth.ndim != 2 or depth.shape != frame_size:
+        raise FrameError(
+            f"observation.depth must be an (H, W) map in metres the size of the RGB frame {frame_size}, got {depth.shape}"
+        )
+    valid = np.isfinite(depth) & (depth > 0)
+    if max_depth is not None:
+        valid &= depth <= max_depth
+    points = np.full((*depth.shape, 3), np.nan)
+    # backproject returns the valid pixels in row-major order, which is how boolean indexing assigns them
+    points[valid] = backproject(depth, observation.pose, observation.intrinsics, valid)
+    return points, valid
+
+
+def estimate_floor(
+    points: np.ndarray, valid: np.ndarray, observation: Observation, camera_above_floor: float, search: float
+) -> float:
+    """The floor's world height: the median of the points near the camera-height prior, else the prior."""
+    prior = observation.pose.camera_position[1] - camera_above_floor
+    heights = points[valid][:, 1]
+    near = heights[np.abs(heights - prior) <= search]
+    return float(np.median(near)) if len(near) >= max(20, 0.02 * valid.size) else prior
 
 
 # --------------------------------------------------------------------------------------------- naming
@@ -283,7 +307,7 @@ def _room_cue(labels: Sequence[str]) -> str:
 # --------------------------------------------------------------------------------------------- geometry
 
 
-def _highest_plane(heights: np.ndarray, bin_size: float, share: float) -> float:
+def highest_plane(heights: np.ndarray, bin_size: float, share: float) -> float:
     """Centre of the highest height bin holding at least ``share`` of the biggest bin's count."""
     low = float(heights.min())
     bins = np.floor((heights - low) / bin_size).astype(int)

@@ -1,0 +1,123 @@
+"""A CPU-cheap segmenter for robots: a named furniture's detection box cut down to its dominant horizontal plane.
+
+``DepthPlaneSegmenter`` (``name = "depth-plane"``) is a ``Segmenter`` with no segmentation model.
+For each requested workspace name it takes the boxes of that name among the current frame's
+detections, back-projects the box's depth pixels (``geometry.backproject``), builds a height
+histogram (``bin_size``, 2 cm) of the points more than ``floor_clearance`` above the floor (unless
+the name is "floor"), and keeps the pixels within ``plane_tolerance`` (3 cm) of the fullest bin's
+median height: a table's top without the floor seen under it, the wall behind or the clutter on
+it. A box whose fullest bin holds fewer than ``min_pixels`` points (a vertical front, no depth) yields
+no segment.
+
+Where the boxes come from (the ``Segmenter`` protocol passes only the frame and the names):
+
+- ``use_detections(detections)`` hands over the detector's detections of the frame about to be
+  segmented; the next ``segment`` call uses them and forgets them (one frame, never reused);
+- otherwise the ``detector`` given at construction is asked (``detector.detect(observation)``);
+- with neither, ``segment`` refuses with a ``SegmenterInputError``.
+
+Names match detection labels directly or through the oracle's spellings ("fridge" for
+"refrigerator", "sofa" for "couch", "television" for "tv"). It does not segment things a
+detector did not box, and it does not merge boxes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from hsgon_local.adapters.support import WORKSPACE_WORD, estimate_floor, world_points
+
+from hsgon_local.errors import UserError
+from hsgon_local.geometry import box_mask
+from hsgon_local.interfaces import Detector
+from hsgon_local.types import Detection, Observation, Segment
+
+CAMERA_ABOVE_FLOOR = 1.576  # metres: AI2-THOR's default agent; the floor prior (see adapters/support.py)
+
+
+class SegmenterInputError(UserError, ValueError):
+    """The depth-plane segmenter was given no boxes to refine, or an option out of range."""
+
+
+class DepthPlaneSegmenter:
+    """Segmenter: detection boxes of the asked-for names refined to their dominant horizontal plane."""
+
+    name = "depth-plane"
+
+    def __init__(
+        self,
+        detector: Detector | None = None,
+        bin_size: float = 0.02,
+        plane_tolerance: float = 0.03,
+        floor_clearance: float = 0.1,
+        min_pixels: int = 20,
+        max_depth: float | None = None,
+        camera_above_floor: float = CAMERA_ABOVE_FLOOR,
+    ) -> None:
+        if bin_size <= 0 or plane_tolerance <= 0 or floor_clearance < 0 or min_pixels < 1:
+            raise SegmenterInputError(
+                "depth-plane options: bin_size and plane_tolerance must be > 0, floor_clearance >= 0, min_pixels >= 1"
+            )
+        self.detector = detector
+        self.bin_size, self.plane_tolerance, self.floor_clearance = bin_size, plane_tolerance, floor_clearance
+        self.min_pixels, self.max_depth, self.camera_above_floor = min_pixels, max_depth, camera_above_floor
+        self._handed: list[Detection] | None = None
+
+    def use_detections(self, detections: Sequence[Detection]) -> None:
+        """The current frame's detections, for the next ``segment`` call only."""
+        self._handed = list(detections)
+
+    def segment(self, observation: Observation, names: Sequence[str]) -> list[Segment]:
+        detections = self._detections(observation)
+        wanted = {name: _labels_for(name) for name in dict.fromkeys(names)}
+        if not any(d.label in labels for d in detections for labels in wanted.values()):
+            return []
+        points, valid = world_points(observation, self.max_depth)
+        floor = estimate_floor(points, valid, observation, self.camera_above_floor, 0.25)
+        segments = []
+        for name, labels in wanted.items():
+            for detection in detections:
+                if detection.label in labels:
+                    mask = self._plane_mask(points, valid, detection.box, floor, keep_floor=name == "floor")
+                    if mask is not None:
+                        segments.append(Segment(name=name, box=_box_of(mask), mask=mask, score=detection.score))
+        return segments
+
+    def _detections(self, observation: Observation) -> list[Detection]:
+        if self._handed is not None:
+            handed, self._handed = self._handed, None
+            return handed
+        if self.detector is None:
+            raise SegmenterInputError(
+                "the depth-plane segmenter has no boxes: build it with detector=... or call use_detections(...) first"
+            )
+        return self.detector.detect(observation)
+
+    def _plane_mask(
+        self, points: np.ndarray, valid: np.ndarray, box: tuple[int, int, int, int], floor: float, keep_floor: bool
+    ) -> np.ndarray | None:
+        region = box_mask(valid.shape, box) & valid
+        heights = np.where(region, points[..., 1], np.nan)
+        if not keep_floor:
+            heights[heights <= floor + self.floor_clearance] = np.nan
+        chosen = np.isfinite(heights)
+        if chosen.sum() < self.min_pixels:
+            return None
+        values = heights[chosen]
+        bins = np.floor((values - values.min()) / self.bin_size).astype(int)
+        counts = np.bincount(bins)
+        if counts.max() < self.min_pixels:
+            return None
+        plane = float(np.median(values[bins == counts.argmax()]))
+        return chosen & (np.abs(np.nan_to_num(heights, nan=np.inf) - plane) <= self.plane_tolerance)
+
+
+def _labels_for(name: str) -> set[str]:
+    """Detector labels that answer a workspace name (COCO labels and the oracle's spellings of them)."""
+    return {name} | {label for label, word in WORKSPACE_WORD.items() if word == name}
+
+
+def _box_of(mask: np.ndarray) -> tuple[int, int, int, int]:
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return (int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1)
