@@ -36,9 +36,10 @@ cues: bed, laptop, book, clock, teddy bear, cell phone, keyboard, mouse):
 
 - h < 0.2 m: "floor";  h > 1.15 m: "shelf";
 - 0.8-1.15 m: a kitchen frame or a patch longer than 1.2 m: "countertop"; in a bedroom frame
-  "dresser" (h >= 0.9) or "desk";
+  "dresser" (h >= 0.9) or "desk"; with no room cue "table";
 - 0.6-0.8 m: in a kitchen frame "dining table"; in a bedroom frame "desk" when a laptop, book,
-  keyboard or mouse stands on the patch or it is longer than 1.0 m, else "side table";
+  keyboard or mouse stands on the patch or it is longer than 1.0 m, else "side table"; with no
+  room cue "table";
 - 0.2-0.6 m: "side table" in a bedroom frame, else "shelf".
 
 What it refuses to do: guess without depth (a frame with no valid depth under an object gets no
@@ -288,11 +289,15 @@ def name_surface(height_above_floor: float, extent: tuple[float, float], standin
     if h >= 0.8:
         if room == "kitchen" or longer > 1.2:
             return "countertop"
-        return "dresser" if h >= 0.9 else "desk"
+        if room == "bedroom":
+            return "dresser" if h >= 0.9 else "desk"
+        return "table"
     if h >= 0.6:
         if room == "kitchen":
             return "dining table"
-        return "desk" if DESK_THINGS & set(standing) or longer > 1.0 else "side table"
+        if room == "bedroom":
+            return "desk" if DESK_THINGS & set(standing) or longer > 1.0 else "side table"
+        return "table"
     return "side table" if room == "bedroom" else "shelf"
 
 
