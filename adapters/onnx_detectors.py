@@ -295,7 +295,7 @@ class NanoDetDetector(_OnnxDetector):
     def __init__(
         self,
         model_path: str | Path | None = None,
-        score_threshold: float = 0.3,
+        score_threshold: float = 0.25,
         nms_iou: float = 0.5,
         threads: int = 1,
         max_detections: int = 100,
@@ -427,6 +427,8 @@ class YoloOnnxDetector(_OnnxDetector):
         self.input_height = int(shape[2]) if isinstance(shape[2], int) else input_size
         self.input_width = int(shape[3]) if isinstance(shape[3], int) else input_size
         metadata = self._session.get_modelmeta().custom_metadata_map
+        if metadata.get("end2end", "False") == "True":
+            raise DetectorModelError(f"{self.model_path} is an end-to-end (NMS-free) export; export with end2end=False")
         if metadata.get("task", "detect") != "detect":
             raise DetectorModelError(f"{self.model_path} is a YOLO {metadata['task']!r} model; only 'detect' is supported")
         # The caller's labels win over the metadata; the output's width checks either.
