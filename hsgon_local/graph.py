@@ -22,9 +22,13 @@ each view (not the bounded sample kept for memory), any of these holds:
    near and far);
 4. **containment**: at least 90 % of the smaller cloud's voxels lie inside the other's
    bounding box (padded by one voxel): a sliver of a face the earlier views missed, or a full
-   view of what was only a sliver.
+   view of what was only a sliver;
+5. **stacked parts**: their footprints overlap by at least half of the smaller one's cells and
+   the vertical gap between them is at most the shorter part's own height and at most 0.5 m
+   (the lower and upper part of a fridge door with the middle occluded by a counter; a mug on
+   the shelf 25 cm above a 10 cm mug is not one).
 
-Rules 3 and 4 are what hold tall objects together: partial views at different heights, or of
+Rules 3-5 are what hold tall objects together: partial views at different heights, or of
 perpendicular faces, share few voxels and have centroids a metre apart, but they touch, and
 the oracle measurement over the benchmark's episodes (``benchmarks/association.py``) showed
 no split refrigerator after it. Two same-label objects that do not touch (stools side by
@@ -59,6 +63,7 @@ CONTACT_MIN_VOXELS = 3  # touching voxels needed for rule 3 (fewer when the smal
 CONTACT_VERTICAL_OVERLAP = 0.5  # share of the shorter vertical extent the two must share (rule 3)
 CONTACT_FOOTPRINT_OVERLAP = 0.5  # or: share of the smaller x-z footprint the two must share (rule 3)
 CONTAINED_SHARE = 0.9  # share of the smaller cloud's voxels inside the other's box (rule 4)
+STACKED_MAX_GAP = 0.5  # metres: the most a stacked part may float above the other (rule 5)
 _FIELD = (1 << 21) - 1  # one axis of a voxel code
 _Y_BITS = np.int64(_FIELD << 21)
 
@@ -322,18 +327,36 @@ def association_score(node: PointCloud, local: PointCloud) -> float | None:
     """How well a local view fits a same-label node (higher is better), or None when no rule of the
     module docstring says they are one object."""
     distance = math.dist(node.position, local.position)
-    if not _extents_touch(node.extent, local.extent):  # padded by a voxel: no overlap and no contact possible
-        return 1.0 - distance / OBJECT_MATCH_DISTANCE if distance <= OBJECT_MATCH_DISTANCE else None
     proximity = max(0.0, 1.0 - distance / OBJECT_MATCH_DISTANCE)
-    overlap = voxel_overlap(node.voxels, local.voxels)
-    if overlap >= OBJECT_MATCH_OVERLAP or distance <= OBJECT_MATCH_DISTANCE:
-        return overlap + proximity
-    smaller = min(len(node.voxels), len(local.voxels))
-    touching = voxel_contact(node.voxels, local.voxels)
-    if touching >= min(CONTACT_MIN_VOXELS, smaller) and _parts_fit(node, local):
-        return overlap + touching / smaller
-    contained = _contained_share(node, local)
-    return overlap + contained if contained >= CONTAINED_SHARE else None
+    overlap = 0.0
+    if _extents_touch(node.extent, local.extent):  # padded by a voxel: else no overlap, contact or containment
+        overlap = voxel_overlap(node.voxels, local.voxels)
+        if overlap >= OBJECT_MATCH_OVERLAP or distance <= OBJECT_MATCH_DISTANCE:
+            return overlap + proximity
+        smaller = min(len(node.voxels), len(local.voxels))
+        touching = voxel_contact(node.voxels, local.voxels)
+        if touching >= min(CONTACT_MIN_VOXELS, smaller) and _parts_fit(node, local):
+            return overlap + touching / smaller
+        contained = _contained_share(node, local)
+        if contained >= CONTAINED_SHARE:
+            return overlap + contained
+    elif distance <= OBJECT_MATCH_DISTANCE:
+        return proximity
+    if _footprints_touch(node.extent, local.extent) and _stacked(node.vertical, local.vertical):
+        footprint = voxel_overlap(footprint_keys(node.voxels), footprint_keys(local.voxels))
+        if footprint >= CONTACT_FOOTPRINT_OVERLAP:
+            return overlap + footprint
+    return None
+
+
+def _footprints_touch(a: tuple[list[float], list[float]], b: tuple[list[float], list[float]]) -> bool:
+    return a[0][0] <= b[1][0] and b[0][0] <= a[1][0] and a[0][2] <= b[1][2] and b[0][2] <= a[1][2]
+
+
+def _stacked(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Whether one height interval sits above the other with a gap no taller than the shorter part (<= 0.5 m)."""
+    gap = max(a[0], b[0]) - min(a[1], b[1])
+    return gap <= min(a[1] - a[0], b[1] - b[0], STACKED_MAX_GAP)
 
 
 def _contained_share(a: PointCloud, b: PointCloud) -> float:
@@ -473,7 +496,9 @@ class HierarchicalSceneGraph:
         for other in self.objects.values():
             if other is node or other.name != node.name or association_score(other.cloud, node.cloud) is None:
                 continue
-            if other.embedding is None or node.embedding is None or cosine(other.embedding, node.embedding) >= OBJECT_MATCH_COSINE:
+            if other.embedding is None or node.embedding is None:
+                return other
+            if cosine(other.embedding, node.embedding) >= OBJECT_MATCH_COSINE:
                 return other
         return None
 

@@ -1,12 +1,16 @@
-"""The hierarchical scene graph: local edges, the 0.5 m workspace merge, instance association, export."""
+"""The hierarchical scene graph: local edges, the 0.5 m workspace merge, instance association (one node per
+object: tall objects seen in parts, neighbours kept apart, on built clouds and real iTHOR episodes), export."""
 
 from __future__ import annotations
 
 import json
+import math
 import re
+from collections import defaultdict
 
 import numpy as np
 import pytest
+from conftest import skip_or_fail
 
 from hsgon_local.graph import (
     MAX_POINTS,
@@ -14,10 +18,14 @@ from hsgon_local.graph import (
     LocalObject,
     LocalSceneGraph,
     LocalWorkspace,
+    PointCloud,
     bound_points,
     build_local_graph,
+    detection_clouds,
     link_objects_to_workspaces,
     point_overlap,
+    voxel_contact,
+    voxel_keys,
 )
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose, Segment
 
@@ -344,3 +352,205 @@ def test_real_frames_give_graph_ids_never_derived_from_simulator_ids(ithor_scene
         assert all(graph.objects[o].workspace_id == w.id for o in w.object_ids)
     for o in graph.objects.values():
         assert o.workspace_id is None or o.id in graph.workspaces[o.workspace_id].object_ids
+
+
+# ---------------------------------------------------------------- one node per object (issue 12, item 4)
+
+
+def face(x: tuple[float, float], y: tuple[float, float], z: tuple[float, float], step: float = 0.02) -> np.ndarray:
+    """Points on an axis-aligned rectangle (one of the three ranges is a single value): a face of a box."""
+    axes = [np.arange(lo, hi + 1e-9, step) if hi > lo else np.array([lo]) for lo, hi in (x, y, z)]
+    grid = np.meshgrid(*axes, indexing="ij")
+    return np.stack([g.ravel() for g in grid], axis=1)
+
+
+def test_full_resolution_occupancy_survives_the_point_bound():
+    # a 1 m x 1.8 m fridge door at 2 cm spacing is 4,600 points; the bound keeps 1,500, the voxels keep all
+    door = face((0.0, 1.0), (0.0, 1.8), (0.0, 0.0))
+    cloud = PointCloud.of(door)
+    assert len(door) > MAX_POINTS and len(cloud.points) == MAX_POINTS
+    np.testing.assert_array_equal(cloud.voxels, voxel_keys(door))
+    assert cloud.extent[1][1] == pytest.approx(1.8 + 0.05)
+
+
+def test_voxel_contact_counts_neighbouring_cells_only():
+    a = voxel_keys(np.array([[0.01, 0.01, 0.01], [0.06, 0.01, 0.01]]))  # cells (0,0,0), (1,0,0)
+    touching = voxel_keys(np.array([[0.11, 0.06, 0.01]]))  # (2,1,0): a corner neighbour of (1,0,0)
+    apart = voxel_keys(np.array([[0.16, 0.01, 0.01]]))  # (3,0,0): one empty cell between
+    assert voxel_contact(a, touching) == 1
+    assert voxel_contact(a, apart) == 0
+    assert voxel_contact(a, np.empty(0, dtype=np.int64)) == 0
+
+
+def test_tall_object_seen_at_two_heights_merges():
+    # the door of a 1.9 m fridge: near, the camera sees its lower part; far, over a counter, its upper part
+    lower = face((0.0, 0.8), (0.0, 0.8), (0.0, 0.0))
+    upper = face((0.0, 0.8), (1.1, 1.9), (0.0, 0.0))
+    assert point_overlap(lower, upper) == 0.0 and math.dist(lower.mean(axis=0), upper.mean(axis=0)) > 1.0
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("refrigerator", lower)], []))
+    report = graph.merge(local([obj("refrigerator", upper)], []))
+    assert report.matched_objects == ["obj_0"] and list(graph.objects) == ["obj_0"]
+    assert graph.objects["obj_0"].views == 2
+
+
+def test_two_faces_of_one_tall_object_merge():
+    # the front (z = 0.57) and the side (x = -1.65) of the FloorPlan1 fridge, at different heights
+    side = face((-1.65, -1.65), (0.0, 1.8), (0.57, 1.58))
+    front = face((-2.3, -1.65), (0.0, 0.85), (0.57, 0.57))
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("refrigerator", side)], []))
+    assert graph.merge(local([obj("refrigerator", front)], [])).matched_objects == ["obj_0"]
+    assert list(graph.objects) == ["obj_0"]
+
+
+def test_a_sliver_inside_a_known_object_merges():
+    # FloorPlan1's third fridge node: a 3 cm strip near the top of the door, in a gap the earlier views
+    # left (they reached the top only at the door's far edge), touching nothing seen so far
+    body = np.concatenate([face((0.0, 0.8), (0.0, 1.8), (0.0, 0.0)), face((0.6, 0.8), (1.8, 1.96), (0.0, 0.0))])
+    sliver = face((0.2, 0.4), (1.92, 1.95), (0.0, 0.0))
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("refrigerator", body)], []))
+    assert voxel_contact(graph.objects["obj_0"].voxels, voxel_keys(sliver)) == 0
+    assert graph.merge(local([obj("refrigerator", sliver)], [])).matched_objects == ["obj_0"]
+    assert list(graph.objects) == ["obj_0"]
+
+
+def test_grown_node_fuses_with_the_node_an_earlier_partial_view_started():
+    graph = HierarchicalSceneGraph()
+    counter = ws("countertop", surface(0.4, -0.3, width=1.0))
+    graph.merge(local([obj("refrigerator", face((0.0, 0.3), (0.0, 0.5), (0.0, 0.0)), "countertop")], [counter]))
+    graph.merge(local([obj("refrigerator", face((0.5, 0.8), (1.4, 1.9), (0.0, 0.0)))], []))
+    assert list(graph.objects) == ["obj_0", "obj_1"]  # nothing yet says the two corners are one door
+    # a view of most of the door covers the first corner and reaches into the second
+    report = graph.merge(local([obj("refrigerator", face((0.0, 0.8), (0.0, 1.6), (0.0, 0.0)))], []))
+    assert list(graph.objects) == ["obj_0"]
+    assert report.fused_objects == {"obj_1": "obj_0"} and report.object_ids == ["obj_0"]
+    node = graph.objects["obj_0"]
+    assert node.views == 3 and node.workspace_id == "ws_0"
+    assert graph.workspaces["ws_0"].object_ids == ["obj_0"]
+    assert graph.to_paper_dict() == {"countertop(ws_0)": ["refrigerator(obj_0)"]}
+
+
+def stool(cx: float, cz: float, width: float = 0.35, height: float = 0.65) -> list[np.ndarray]:
+    """Two partial views of a box stool: its front face and its seat."""
+    half = width / 2
+    front = face((cx - half, cx + half), (0.0, height), (cz - half, cz - half))
+    seat = face((cx - half, cx + half), (height, height), (cz - half, cz + half))
+    return [front, seat]
+
+
+def test_two_stools_side_by_side_stay_two():
+    # centres 0.45 m apart: 10 cm of floor between two 35 cm stools
+    graph = HierarchicalSceneGraph()
+    for left, right in zip(stool(0.0, 0.0), stool(0.45, 0.0), strict=True):
+        graph.merge(local([obj("chair", left), obj("chair", right)], []))
+    assert list(graph.objects) == ["obj_0", "obj_1"]
+    assert [o.views for o in graph.objects.values()] == [2, 2]
+
+
+def test_two_mugs_30cm_apart_stay_two():
+    graph = HierarchicalSceneGraph()
+    for shift in (0.0, 0.02, -0.02):  # three views, a little depth noise each
+        mugs = [blob(x + shift, 0.95, 0.0, half=0.04) for x in (0.0, 0.3)]
+        graph.merge(local([obj("cup", m) for m in mugs], []))
+    assert list(graph.objects) == ["obj_0", "obj_1"]
+    assert [o.views for o in graph.objects.values()] == [3, 3]
+
+
+def test_mug_on_the_shelf_above_a_mug_stays_two():
+    # same footprint, 10 cm mugs, 25 cm of air between them: not the parts of one tall object
+    low, high = blob(0.0, 0.95, 0.0, half=0.05), blob(0.0, 1.30, 0.0, half=0.05)
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", low)], []))
+    graph.merge(local([obj("cup", high)], []))
+    assert list(graph.objects) == ["obj_0", "obj_1"]
+
+
+def test_embeddings_that_disagree_keep_touching_parts_apart():
+    lower = face((0.0, 0.8), (0.0, 0.9), (0.0, 0.0))
+    upper = face((0.0, 0.8), (0.9, 1.8), (0.0, 0.0))
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("refrigerator", lower, embedding=np.array([1.0, 0.0]))], []))
+    graph.merge(local([obj("refrigerator", upper, embedding=np.array([0.0, 1.0]))], []))
+    assert list(graph.objects) == ["obj_0", "obj_1"]
+
+
+class _TrueInstances:
+    """Which true instance each graph node was built from (the test reads the oracle's ground truth)."""
+
+    def __init__(self) -> None:
+        self.of_node: dict[str, set[str]] = defaultdict(set)
+
+    def record(self, observation: Observation, detections: list[Detection], clouds: list, report) -> None:
+        truth = observation.ground_truth
+        kept = [d for d, c in zip(detections, clouds, strict=True) if c is not None]
+        for detection, node_id in zip(kept, report.object_ids, strict=True):
+            values = truth.instance_mask[detection.mask]
+            values = values[values >= 0]
+            self.of_node[node_id].add(truth.object_ids[int(np.bincount(values).argmax())])
+        for drop, keep in report.fused_objects.items():
+            self.of_node[keep] |= self.of_node.pop(drop, set())
+
+
+def _scan(env, scene: str, pose: Pose, graph: HierarchicalSceneGraph, tally: _TrueInstances,
+          max_depth: float | None) -> None:
+    """A 360 degree scan (12 views) from ``pose``, merged into ``graph`` as the agent does."""
+    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+
+    detector, lvlm, segmenter = OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()
+    observation = env.reset(scene, pose)
+    for _ in range(12):
+        detections = detector.detect(observation)
+        names = lvlm.infer(observation, detections)
+        segments = segmenter.segment(observation, sorted(set(names.values())))
+        clouds = detection_clouds(observation, detections, max_depth)
+        report = graph.merge(build_local_graph(observation, detections, names, segments, max_depth, object_clouds=clouds))
+        tally.record(observation, detections, clouds, report)
+        observation = env.rotate(30.0)
+
+
+def test_real_fridge_is_one_node_in_the_floorplan1_kettle_episode(ithor_scenes):
+    """The issue's case: `hsgon episode --scene FloorPlan1 --target Kettle` made three refrigerator nodes."""
+    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+
+    from hsgon_local.envs.offline import OfflineEnvironment
+    from hsgon_local.evaluation import SETTINGS, EpisodeSpec, run_episode
+    from hsgon_local.navigation import HSGONAgent, Perception
+    from hsgon_local.selection import SemanticRanker
+
+    try:
+        from hsgon_local.adapters.minilm import MiniLMTextEncoder
+
+        encoder = MiniLMTextEncoder()
+    except Exception as exc:  # noqa: BLE001 - any missing runtime or model file: the semantic ranker can't run
+        skip_or_fail(f"the MiniLM text encoder is not available ({exc})")
+    agent = HSGONAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), SemanticRanker(encoder))
+    run_episode(OfflineEnvironment(ithor_scenes), agent, EpisodeSpec("FloorPlan1", "Kettle"), SETTINGS["constrained"])
+    fridges = [o for o in agent.graph.objects.values() if o.name == "refrigerator"]
+    assert len(fridges) == 1
+    assert fridges[0].views >= 10  # seen from many views, at many heights: the case that used to split
+    (truth,) = [o for o in ithor_scenes["FloorPlan1"].objects if o.type == "Fridge"]
+    x, _, z = fridges[0].position
+    low, high = truth.aabb_min, truth.aabb_max
+    assert low[0] - 0.1 <= x <= high[0] + 0.1 and low[2] - 0.1 <= z <= high[2] + 0.1
+
+
+def test_real_neighbouring_chairs_stay_apart(ithor_scenes):
+    """FloorPlan29: three chairs in a row at a table, 9 and 21 cm apart; scans from five points near them."""
+    from hsgon_local.envs.offline import OfflineEnvironment
+
+    env = OfflineEnvironment(ithor_scenes)
+    scene = ithor_scenes["FloorPlan29"]
+    chairs = {o.id for o in scene.objects if o.type == "Chair"}
+    assert len(chairs) == 3
+    graph, tally = HierarchicalSceneGraph(), _TrueInstances()
+    start = scene.agent_start
+    env.reset("FloorPlan29", Pose(start.x, start.y, start.z, 0.0, 30.0))  # the reachable grid comes with the scene
+    for x, z in [(1.0, 0.2), (1.57, 0.2), (0.34, 0.2), (1.25, -0.5), (0.3, -0.5)]:
+        px, pz = env.grid.nearest(x, z)
+        _scan(env, "FloorPlan29", Pose(px, start.y, pz, 0.0, 30.0), graph, tally, 1.2)
+    chair_nodes = [o.id for o in graph.objects.values() if o.name == "chair"]
+    seen = set().union(*(tally.of_node[i] for i in chair_nodes))
+    assert seen == chairs  # every chair was seen...
+    assert all(len(tally.of_node[i]) == 1 for i in chair_nodes)  # ...and no node holds two of them
