@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import re
+import socket
 import threading
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -133,14 +134,27 @@ def start_controller(options: Ai2ThorOptions, scene: str | dict[str, Any]) -> An
         arguments["server_class"] = ai2thor.wsgi_server.WsgiServer  # Unity connects to us over HTTP
     if options.platform is not None:
         arguments["platform"] = ai2thor.platform.STR_PLATFORM_MAP[options.platform]
+    if options.listen_port:
+        _check_port_free(options)
     try:
         return ai2thor.controller.Controller(scene=scene, **arguments)
+    except SystemExit as exc:  # werkzeug's make_server exits the process when the port is taken (a race)
+        raise _os_error(options, OSError(98, "address in use")) from exc
     except TimeoutError as exc:
         raise _start_timeout(options) from exc
     except OSError as exc:  # the port is taken, or the build can't be executed
         raise _os_error(options, exc) from exc
     except Exception as exc:  # ai2thor raises bare Exception/ValueError for build and platform problems
         raise _translate_start_error(options, exc) from exc
+
+
+def _check_port_free(options: Ai2ThorOptions) -> None:
+    """Fail with the option's name before ai2thor starts (werkzeug would print and exit instead)."""
+    with socket.socket() as probe:
+        try:
+            probe.bind((options.host, options.listen_port))
+        except OSError as exc:
+            raise _os_error(options, exc) from None
 
 
 def _start_timeout(options: Ai2ThorOptions) -> Ai2ThorError:
@@ -170,7 +184,7 @@ def _translate_start_error(options: Ai2ThorOptions, exc: Exception) -> Exception
         return Ai2ThorError(f"AI2-THOR can't render here ({_validation_reason(text)}): run under an X server "
                             "(set DISPLAY), or install libvulkan1 and pass --thor-platform CloudRendering")
     if "not contained in build" in text:
-        return Ai2ThorError(f"that scene is not in the AI2-THOR build: {first_line}")
+        return Ai2ThorError(f"{first_line} (`hsgon scenes list` names the iTHOR rooms; a ProcTHOR house needs --house)")
     return exc  # anything else is a bug or an unknown ai2thor failure: keep its traceback
 
 
@@ -244,7 +258,10 @@ class Ai2ThorEnvironment:
         if self._controller is None:
             self._controller = self._factory(self.options, target)
         else:
-            self._controller.reset(target)
+            try:
+                self._controller.reset(target)
+            except ValueError as exc:  # ai2thor: "Scene 'X' not contained in build ..."
+                raise _translate_start_error(self.options, exc) from exc
         reachable = self._step("GetReachablePositions")
         if not reachable.metadata["lastActionSuccess"]:
             raise Ai2ThorError(f"GetReachablePositions failed in {scene}: {reachable.metadata.get('errorMessage')}")

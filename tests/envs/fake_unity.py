@@ -359,7 +359,7 @@ def _rays(agent: AgentState, width: int, height: int, fov: float) -> tuple[np.nd
     local = np.stack(np.broadcast_arrays(cols[None, :], rows[:, None], np.ones((height, 1))), axis=-1)
     pitch, yaw = math.radians(agent.horizon), math.radians(agent.yaw)
     # Unity's Quaternion.Euler(horizon, yaw, 0): pitch about x (positive looks down), then yaw about y
-    pitch_x = np.array([[1, 0, 0], [0, math.cos(pitch), math.sin(pitch)], [0, -math.sin(pitch), math.cos(pitch)]])
+    pitch_x = np.array([[1, 0, 0], [0, math.cos(pitch), -math.sin(pitch)], [0, math.sin(pitch), math.cos(pitch)]])
     yaw_y = np.array([[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0], [-math.sin(yaw), 0, math.cos(yaw)]])
     world = local.reshape(-1, 3) @ (yaw_y @ pitch_x).T
     return np.array([agent.x, agent.y + CAMERA_ABOVE_AGENT, agent.z]), world
