@@ -3,10 +3,12 @@
 ``DepthPlaneSegmenter`` (``name = "depth-plane"``) is a ``Segmenter`` with no segmentation model.
 For each requested workspace name it takes the boxes of that name among the current frame's
 detections, back-projects the box's depth pixels (``geometry.backproject``), builds a height
-histogram (``bin_size``, 2 cm) of the points more than ``floor_clearance`` above the floor (unless
-the name is "floor"), and keeps the pixels within ``plane_tolerance`` (3 cm) of the fullest bin's
-median height: a table's top without the floor seen under it, the wall behind or the clutter on
-it. A box whose fullest bin holds fewer than ``min_pixels`` points (a vertical front, no depth) yields
+histogram (``bin_size``, 2 cm) of the points that face up (surface normal, from neighbouring
+points, within ``max_tilt_deg`` = 20 degrees of vertical: a wall or a box side crosses every
+height and would otherwise leave a stripe) and lie more than ``floor_clearance`` above the floor
+(unless the name is "floor"), and keeps those within ``plane_tolerance`` (3 cm) of the fullest
+bin's median height: a table's top without the floor seen under it, the wall behind or the
+clutter on it. A box whose fullest bin holds fewer than ``min_pixels`` points (a vertical front, no depth) yields
 no segment.
 
 Where the boxes come from (the ``Segmenter`` protocol passes only the frame and the names):
@@ -26,7 +28,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from hsgon_local.adapters.support import WORKSPACE_WORD, estimate_floor, world_points
+from hsgon_local.adapters.support import WORKSPACE_WORD, estimate_floor, horizontal_pixels, world_points
 
 from hsgon_local.errors import UserError
 from hsgon_local.geometry import box_mask
@@ -52,6 +54,7 @@ class DepthPlaneSegmenter:
         plane_tolerance: float = 0.03,
         floor_clearance: float = 0.1,
         min_pixels: int = 20,
+        max_tilt_deg: float = 20.0,
         max_depth: float | None = None,
         camera_above_floor: float = CAMERA_ABOVE_FLOOR,
     ) -> None:
@@ -62,6 +65,7 @@ class DepthPlaneSegmenter:
         self.detector = detector
         self.bin_size, self.plane_tolerance, self.floor_clearance = bin_size, plane_tolerance, floor_clearance
         self.min_pixels, self.max_depth, self.camera_above_floor = min_pixels, max_depth, camera_above_floor
+        self.max_tilt_deg = max_tilt_deg
         self._handed: list[Detection] | None = None
 
     def use_detections(self, detections: Sequence[Detection]) -> None:
@@ -75,6 +79,7 @@ class DepthPlaneSegmenter:
             return []
         points, valid = world_points(observation, self.max_depth)
         floor = estimate_floor(points, valid, observation, self.camera_above_floor, 0.25)
+        valid = valid & horizontal_pixels(points, self.max_tilt_deg)
         segments = []
         for name, labels in wanted.items():
             for detection in detections:

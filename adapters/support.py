@@ -266,6 +266,23 @@ def world_points(observation: Observation, max_depth: float | None = None) -> tu
     return points, valid
 
 
+def horizontal_pixels(points: np.ndarray, max_tilt_deg: float = 20.0) -> np.ndarray:
+    """(H, W) bool: pixels whose surface normal (from neighbouring points) is within ``max_tilt_deg`` of vertical.
+
+    A wall or the side of a box crosses every height, so a height band alone would keep a stripe of
+    it; the normal tells a horizontal surface from those. Pixels next to a depth edge or without
+    depth are False.
+    """
+    across = np.full(points.shape, np.nan)
+    down = np.full(points.shape, np.nan)
+    across[:, 1:-1] = points[:, 2:] - points[:, :-2]
+    down[1:-1] = points[2:] - points[:-2]
+    normal = np.cross(across, down)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        upright = np.abs(normal[..., 1]) / np.linalg.norm(normal, axis=-1)
+    return np.nan_to_num(upright, nan=0.0) >= np.cos(np.radians(max_tilt_deg))
+
+
 def estimate_floor(
     points: np.ndarray, valid: np.ndarray, observation: Observation, camera_above_floor: float, search: float
 ) -> float:
