@@ -375,8 +375,9 @@ def run_benchmark(
         return len(todo)
 
 
-def progress_bar(stream: Any = sys.stderr) -> Callable[[int, int, float], None]:
+def progress_bar(stream: Any = None) -> Callable[[int, int, float], None]:
     """A one-line progress bar with rate and ETA (a line per 5 % when not on a terminal)."""
+    stream = stream or sys.stderr  # looked up now, not at import: a test or a daemon may have replaced it
     state: dict[str, int] = {"last": -1}
 
     def show(done: int, total: int, elapsed: float) -> None:

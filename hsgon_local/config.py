@@ -421,3 +421,23 @@ def iter_model_files(config: RunConfig) -> Iterable[tuple[str, str, str]]:
         for name, (value, word) in adapter.model_files().items():
             if value:
                 yield f"{role}.{name}", value, word
+
+
+def with_options(config: RunConfig, **options: Any) -> RunConfig:
+    """Set flag-declared fields by their flag's name (``base_url=...`` for ``--base-url``) on every part of the
+    run that takes them; an option no part takes is an error, as on the command line."""
+    specs = {spec.flag.lstrip("-").replace("-", "_"): spec for spec in field_flags()}
+    for name, value in options.items():
+        if name not in specs:
+            raise ConfigError(f"unknown option {name!r}; options: {', '.join(sorted(specs))}")
+        config, used = apply_field_flag(config, specs[name], value)
+        if not used:
+            raise ConfigError(f"{specs[name].flag} is not used by this run's adapters")
+    return config.validated()
+
+
+def make_run_config(backend: str = "local", ranker: str = "semantic", perception: str = "oracle",
+                    **options: Any) -> RunConfig:
+    """A run from a profile, a ranker choice, a perception preset and flag options (the CLI's path, in code)."""
+    config = with_perception(profile(backend), perception).with_ranker(ranker)
+    return with_options(config, **options)

@@ -215,6 +215,7 @@ def _query_counts(timing: dict[str, dict[str, Any]]) -> dict[str, float]:
         "frames": ("detect", "frames"),
         "lvlm_objects": ("lvlm", "objects"),
         "lvlm_requests": ("lvlm", "requests"),
+        "lvlm_cache_hits": ("lvlm", "cache_hits"),
         "lvlm_prompt_tokens": ("lvlm", "prompt_tokens"),
         "lvlm_completion_tokens": ("lvlm", "completion_tokens"),
         "segment_queries": ("segment", "queries"),

@@ -60,7 +60,9 @@ def provenance(config: RunConfig) -> dict[str, Any]:
         "config": data,
         "models": models,
         "scenes": {"files": [{"file": f.name, "sha256": cached_sha256(f)} for f in scenes]},
-        "setting": {"name": setting.name, "max_step_metres": setting.max_step_metres, "depth_range": setting.depth_range},
+        # what the setting's name stands for, so a reader needs no code to know it
+        "derived": {"setting": {"name": setting.name, "max_step_metres": setting.max_step_metres,
+                                "depth_range": setting.depth_range}},
         "version": package_version(),
     }
 
@@ -77,6 +79,8 @@ def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         path = f"{prefix}.{key}" if prefix else key
         if isinstance(value, Mapping) and value:
             out.update(flatten(value, path))
+        elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
+            out.update(flatten({str(i): v for i, v in enumerate(value)}, path))
         else:
             out[path] = value
     return out
@@ -90,7 +94,17 @@ def unflatten(leaves: Iterable[Leaf]) -> dict[str, Any]:
         for part in parents:
             node = node.setdefault(part, {})
         node[last] = value
-    return out
+    return _lists_back(out)
+
+
+def _lists_back(tree: Any) -> Any:
+    """Tables whose keys are 0..n-1 were lists before ``flatten``."""
+    if not isinstance(tree, dict):
+        return tree
+    tree = {k: _lists_back(v) for k, v in tree.items()}
+    if tree and all(k.isdigit() for k in tree) and sorted(map(int, tree)) == list(range(len(tree))):
+        return [tree[str(i)] for i in range(len(tree))]
+    return tree
 
 
 def split_shared(records: list[Mapping[str, Any]]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -104,9 +118,10 @@ def split_shared(records: list[Mapping[str, Any]]) -> tuple[dict[str, Any], list
 
 
 def first_difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> tuple[str, Any, Any] | None:
-    """The first leaf (in sorted order) whose value differs between two provenances, or None."""
+    """The first leaf whose value differs between two provenances, or None: shallow fields first, so a changed
+    perception preset is named as ``config.perception``, not as one of the adapter fields it changed."""
     a, b = flatten(old), flatten(new)
-    for key in sorted(set(a) | set(b)):
+    for key in sorted(set(a) | set(b), key=lambda k: (k.count("."), k)):
         if a.get(key, "<absent>") != b.get(key, "<absent>"):
             return key, a.get(key, "<absent>"), b.get(key, "<absent>")
     return None

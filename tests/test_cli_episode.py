@@ -31,7 +31,8 @@ def test_episode_json(capsys):
     assert 0.0 <= record["spl"] <= 1.0
     assert 1 <= record["num_steps"] == len(record["steps"]) <= 5
     assert record["setting"] == "constrained" and record["ranker"] == "semantic"
-    assert record["backend"]["text_encoder"] == "minilm" and record["backend"]["detector"] == "oracle"
+    assert record["backend"]["text_encoder"] == "minilm" and record["backend"]["detector"] == "oracle-detector"
+    assert record["provenance"]["config"]["backend"] == "local"
     assert all(step["walked"] <= 1.2 + 1e-9 for step in record["steps"])
     if record["success"]:
         assert record["steps"][-1]["distance_to_target"] <= 1.2

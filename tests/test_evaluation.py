@@ -28,6 +28,7 @@ from hsgon_local.navigation import AgentConfig, HSGONAgent, Perception, Percepti
 from hsgon_local.planner import ReachableGrid
 from hsgon_local.scenes import SceneError
 from hsgon_local.selection import NearestRanker, NonHierarchicalRanker, RandomRanker, SemanticRanker
+from hsgon_local.truth import SceneTruth
 from hsgon_local.types import Pose, Ranking
 
 # (scene, target): kitchens and bedrooms, near and far targets, successes and failures
@@ -170,15 +171,18 @@ def test_settings_and_protocol_constants():
 
 def test_target_positions_are_the_instances_of_the_type(ithor_scenes):
     scene = ithor_scenes["FloorPlan1"]
-    np.testing.assert_allclose(target_positions(scene, "Pot"), my_targets(scene, "Pot"))
-    assert len(target_positions(scene, "Mug")) == len(my_targets(scene, "Mug"))
+    truth = SceneTruth.from_scene(scene)
+    np.testing.assert_allclose(target_positions(truth, "Pot"), my_targets(scene, "Pot"))
+    assert len(target_positions(truth, "Mug")) == len(my_targets(scene, "Mug"))
+    with pytest.raises(EpisodeError, match="did you mean 'Pot'"):
+        target_positions(truth, "pot ")
 
 
 def test_shortest_path_matches_our_dijkstra_over_all_scenes(ithor_scenes):
     compared = 0
     for name in ithor_scenes:
         scene = ithor_scenes[name]
-        stand_in = SimpleNamespace(grid=ReachableGrid(scene.reachable, scene.grid_size))
+        stand_in = ReachableGrid(scene.reachable, scene.grid_size)
         start = my_start(scene)
         for target in scene.types[::5]:
             targets = my_targets(scene, target)
@@ -387,13 +391,15 @@ def test_random_ranker_seed_comes_from_the_episode(ithor_scenes, encoder):
     assert len({tuple(v) for v in by_seed.values()}) > 1
 
 
-def test_runner_sets_the_agents_depth_range(ithor_scenes, encoder):
+def test_the_setting_reaches_the_agent_through_reset(ithor_scenes, encoder):
     env = shared_env(ithor_scenes)
-    agent = HSGONAgent(oracle(), RandomRanker(), AgentConfig(depth_range=3.0))
+    agent = HSGONAgent(oracle(), RandomRanker(), AgentConfig())
+    config_before = agent.config
     run_episode(env, agent, EpisodeSpec("FloorPlan5", "Pot"), SETTINGS["constrained"])
-    assert agent.config.depth_range == 1.2
+    assert agent.depth_range == 1.2
     run_episode(env, agent, EpisodeSpec("FloorPlan5", "Pot"), SETTINGS["unconstrained"])
-    assert agent.config.depth_range == SETTINGS["unconstrained"].depth_range
+    assert agent.depth_range == SETTINGS["unconstrained"].depth_range
+    assert agent.config is config_before  # the runner never writes the agent's config
 
 
 def test_timing_is_per_episode(ithor_scenes, encoder):

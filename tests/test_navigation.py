@@ -18,6 +18,7 @@ from hsgon_local.geometry import project_points
 from hsgon_local.graph import HierarchicalSceneGraph, WorkspaceNode
 from hsgon_local.navigation import AgentConfig, HSGONAgent, NavigateTo, Perception, PerceptionCache, Rotate
 from hsgon_local.planner import ReachableGrid
+from hsgon_local.protocol import Setting
 from hsgon_local.scenes import load_scenes
 from hsgon_local.selection import NearestRanker, RandomRanker, SemanticRanker
 from hsgon_local.types import Candidate, Detection, Intrinsics, Observation, Pose, Ranking, Segment
@@ -219,8 +220,8 @@ def test_depth_range_limits_what_is_perceived(ithor_scenes):
     for yaw in (0.0, 90.0, 180.0, 270.0):
         obs = env.reset("FloorPlan1", Pose(start.x, start.y, start.z, yaw, 30.0))
         for depth_range in counts:
-            agent = HSGONAgent(oracle(), RandomRanker(), AgentConfig(depth_range=depth_range))
-            agent.reset("pot", env.grid)
+            agent = HSGONAgent(oracle(), RandomRanker(), AgentConfig())
+            agent.reset("pot", env.grid, setting=Setting("test", None, depth_range))
             agent.integrate(obs)
             nodes = [*agent.graph.objects.values(), *agent.graph.workspaces.values()]
             counts[depth_range] += sum(len(node.points) for node in nodes)

@@ -8,8 +8,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
+from fakes import add_object, add_workspace
 
-from hsgon_local.graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
+from hsgon_local.graph import HierarchicalSceneGraph
 from hsgon_local.interfaces import Ranker, RankerError, TextEncoder
 from hsgon_local.selection import (
     FallbackRanker,
@@ -44,19 +45,6 @@ class FakeEncoder:
         self.calls.append(list(texts))
         rows = np.array([VECTORS[t] for t in texts], dtype=float)
         return rows / np.linalg.norm(rows, axis=1, keepdims=True)
-
-
-def add_workspace(graph: HierarchicalSceneGraph, node_id: str, name: str, position, objects=()) -> None:
-    graph.workspaces[node_id] = WorkspaceNode(node_id, name, (0, 0, 1, 1), np.array([position], dtype=float))
-    for obj_id, obj_name, obj_position in objects:
-        add_object(graph, obj_id, obj_name, obj_position, node_id)
-
-
-def add_object(graph: HierarchicalSceneGraph, node_id: str, name: str, position, workspace_id: str | None = None):
-    graph.objects[node_id] = ObjectNode(node_id, name, (0, 0, 1, 1), np.array([position], dtype=float),
-                                        workspace_id=workspace_id)
-    if workspace_id is not None:
-        graph.workspaces[workspace_id].object_ids.append(node_id)
 
 
 @pytest.fixture
@@ -234,17 +222,17 @@ def test_random_ranker_scores_and_visited():
     assert [c.score for c in ranking.candidates] == [1.0, 0.5]
 
 
-def test_nearest_ranker_uses_set_agent_pose():
+def test_nearest_ranker_uses_set_pose():
     graph = HierarchicalSceneGraph()
     add_workspace(graph, "ws_0", "countertop", (2.0, 0.9, 0.0))
     add_workspace(graph, "ws_1", "bed", (0.0, 5.0, 1.0))  # high up, but near on the floor
     add_workspace(graph, "ws_2", "desk", (-3.0, 0.9, -3.0))
     ranker = NearestRanker()
-    ranker.set_agent_pose(Pose(0.0, 0.9, 0.0))
+    ranker.set_pose(Pose(0.0, 0.9, 0.0))
     ranking = ranker.rank("bread", graph, set())
     assert order(ranking) == ["ws_1", "ws_0", "ws_2"]
     assert [c.score for c in ranking.candidates] == pytest.approx([-1.0, -2.0, -math.hypot(3, 3)])
-    ranker.set_agent_pose(Pose(-2.5, 0.9, -2.5))
+    ranker.set_pose(Pose(-2.5, 0.9, -2.5))
     assert order(ranker.rank("bread", graph, set())) == ["ws_2", "ws_1", "ws_0"]
     assert order(ranker.rank("bread", graph, {"ws_2"})) == ["ws_1", "ws_0"]
 
@@ -318,4 +306,6 @@ def test_fallback_forwards_reset_and_usage_to_the_primary():
     assert primary.seeds == [7]
     assert ranker.pop_usage() == {"requests": 1.0}
     plain = FallbackRanker(ReversingRanker(), SemanticRanker(FakeEncoder()))
-    assert getattr(plain, "reset", None) is None
+    plain.reset(3)  # declared on every FallbackRanker; a primary without state is simply not reset
+    assert plain.pop_usage() == {}
+    assert not hasattr(plain, "__getattr__")

@@ -7,12 +7,14 @@ GPT-4o names the workspaces of the simulator's boxes (``--perception oracle-boxe
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import re
 
 import pytest
 from fake_openai_server import FakeOpenAIServer, Scripted, completion_body
 
-from hsgon_local.backends import BackendOptions, make_backend
+from hsgon_local.backends import make_backend
+from hsgon_local.config import make_run_config
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation import SETTINGS, EpisodeSpec, run_episode
 from hsgon_local.navigation import HSGONAgent
@@ -43,9 +45,8 @@ def server(monkeypatch):
 
 def test_a_whole_episode_records_requests_and_tokens(server) -> None:
     scenes = load_scenes(None)
-    options = BackendOptions(base_url=server.base_url)
-    backend = make_backend("openai", "llm", "oracle-boxes", options)
-    assert backend.describe()["lvlm"] == "openai" and backend.describe()["ranker"] == "llm"
+    backend = make_backend(make_run_config("openai", "llm", "oracle-boxes", base_url=server.base_url))
+    assert backend.describe()["lvlm"] == "openai-lvlm (gpt-4o)" and backend.describe()["ranker"] == "llm (gpt-4o)"
     agent = HSGONAgent(backend.perception, backend.ranker)
     result = run_episode(OfflineEnvironment(scenes), agent, EpisodeSpec("DemoKitchen", "Bread"), SETTINGS["unconstrained"])
 
@@ -55,7 +56,9 @@ def test_a_whole_episode_records_requests_and_tokens(server) -> None:
     assert lvlm and ranking and len(lvlm) + len(ranking) == len(bodies)
     assert all(b["model"] == "gpt-4o" and b["temperature"] == 0 for b in bodies)
     queries = result.queries
-    assert queries["lvlm_requests"] == len(lvlm) == queries["lvlm_objects"]  # per-object mode: one query per object
+    # per-object mode through the shared instance cache: one request per object instance, not per sighting
+    assert queries["lvlm_requests"] == len(lvlm) < queries["lvlm_objects"]
+    assert queries["lvlm_requests"] + queries["lvlm_cache_hits"] == queries["lvlm_objects"]
     assert queries["llm_requests"] == len(ranking)
     assert queries["lvlm_prompt_tokens"] == 400 * len(lvlm) and queries["lvlm_completion_tokens"] == 2 * len(lvlm)
     assert queries["llm_prompt_tokens"] == 150 * len(ranking) and queries["llm_completion_tokens"] == 12 * len(ranking)
@@ -74,7 +77,8 @@ def test_a_broken_ranker_answer_falls_back_and_is_recorded(server) -> None:
         return Scripted(200, completion_body("I think the bread is probably somewhere nice."))
 
     server.responder = broken
-    backend = make_backend("openai", "llm", "oracle-boxes", BackendOptions(base_url=server.base_url))
+    config = make_run_config("openai", "llm", "oracle-boxes", base_url=server.base_url)
+    backend = make_backend(replace(config, on_model_failure="fallback"))
     agent = HSGONAgent(backend.perception, backend.ranker)
     result = run_episode(OfflineEnvironment(load_scenes(None)), agent, EpisodeSpec("DemoKitchen", "Bread"),
                          SETTINGS["unconstrained"])
