@@ -142,30 +142,27 @@ def render_scene(args: argparse.Namespace) -> int:
 
 
 def export_scenes_command(args: argparse.Namespace) -> int:
-    """Validate everything first (options, output path, houses), then read the scenes from the simulator."""
-    from hsgon_local.cli import UserError
+    """Validate everything first (options, output path, houses), then read the scenes from the simulator.
+    Every problem is an ``Ai2ThorError`` (a UserError: one line, exit 2) naming the option."""
     from hsgon_local.envs.ai2thor import Ai2ThorEnvironment
     from hsgon_local.envs.ai2thor_export import check_output_path, export_scenes, house_name, read_house, write_scene_file
 
-    try:
-        if not args.from_ai2thor and not args.house:
-            raise Ai2ThorError("nothing to export: name scenes after --from-ai2thor (e.g. FloorPlan1) or give --house FILE")
-        bad = [name for name in args.from_ai2thor if not name or not name.replace("_", "").isalnum()]
-        if bad:
-            raise Ai2ThorError(f"--from-ai2thor {bad[0]!r} is not an AI2-THOR scene name (e.g. FloorPlan1, FloorPlan301)")
-        options = thor_options(args, width=64, height=64)  # export reads metadata only: the smallest frames do
-        out = check_output_path(args.out)
-        houses = {house_name(path): read_house(path) for path in args.house}
-        if len(houses) != len(args.house) or set(houses) & set(args.from_ai2thor):
-            raise Ai2ThorError("--house: two scenes would get the same name; rename a house file")
-        names = [*args.from_ai2thor, *houses]
-        if len(set(names)) != len(names):
-            raise Ai2ThorError("--from-ai2thor: each scene can be exported once; drop the repeated names")
-        with Ai2ThorEnvironment(options, houses=houses) as env:
-            data = export_scenes(env, names)
-        write_scene_file(data, out)
-    except Ai2ThorError as exc:
-        raise UserError(str(exc)) from None
+    if not args.from_ai2thor and not args.house:
+        raise Ai2ThorError("nothing to export: name scenes after --from-ai2thor (e.g. FloorPlan1) or give --house FILE")
+    bad = [name for name in args.from_ai2thor if not name or not name.replace("_", "").isalnum()]
+    if bad:
+        raise Ai2ThorError(f"--from-ai2thor {bad[0]!r} is not an AI2-THOR scene name (e.g. FloorPlan1, FloorPlan301)")
+    options = thor_options(args, width=64, height=64)  # export reads metadata only: the smallest frames do
+    out = check_output_path(args.out)
+    houses = {house_name(path): read_house(path) for path in args.house}
+    if len(houses) != len(args.house) or set(houses) & set(args.from_ai2thor):
+        raise Ai2ThorError("--house: two scenes would get the same name; rename a house file")
+    names = [*args.from_ai2thor, *houses]
+    if len(set(names)) != len(names):
+        raise Ai2ThorError("--from-ai2thor: each scene can be exported once; drop the repeated names")
+    with Ai2ThorEnvironment(options, houses=houses) as env:
+        data = export_scenes(env, names)
+    write_scene_file(data, out)
     rows = [{"scene": s["scene"], "objects": len(s["objects"]), "reachable": len(s["reachable_positions"])}
             for s in data["scenes"]]
     if args.json:

@@ -78,8 +78,9 @@ class Ai2ThorOptions:
             raise Ai2ThorError(f"--fov must be in [1, 179) degrees, got {self.fov}")
         if not 0.05 <= self.grid_size <= 1.0:
             raise Ai2ThorError(f"the AI2-THOR grid size must be in 0.05..1.0 m, got {self.grid_size}")
-        if self.start_timeout <= 0 or self.action_timeout <= 0:
-            raise Ai2ThorError("AI2-THOR timeouts must be positive seconds")
+        if not (self.start_timeout > 0 and self.action_timeout > 0):  # also refuses NaN
+            raise Ai2ThorError(f"--thor-timeout must be positive seconds, got {self.start_timeout} "
+                               f"(action timeout {self.action_timeout})")
 
     @property
     def listen_port(self) -> int:
