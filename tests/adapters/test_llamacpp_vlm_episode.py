@@ -1,11 +1,6 @@
-"""A whole episode with the local VLM adapter (faked at the llama_cpp.Llama boundary): the agent's
-instance keys make each object instance cost one LVLM query; batched mode asks once per frame.
-
-For the lead: the adapter no longer caches answers per instance (no ``remember``, no
-``accepts_instance_keys``, no ``instance_keys`` argument); ``test_per_object_mode_asks_each_instance_once``
-holds only once the core's per-instance LVLM wrapper sits between the agent and the adapter, and the
-backend is built through the new run configuration (``BackendOptions``/``make_backend`` are going).
-"""
+"""A whole episode with the local VLM adapter (faked at the llama_cpp.Llama boundary): the core's
+per-instance LVLM cache, keyed by the agent's graph objects, makes each object instance cost one LVLM
+query; batched mode asks once per frame."""
 
 from __future__ import annotations
 
@@ -16,7 +11,9 @@ import pytest
 from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp import vlm as vlm_module
 
-from hsgon_local.backends import BackendOptions, make_backend
+from hsgon_local.backends import make_backend
+from hsgon_local.config import make_run_config
+from hsgon_local.errors import UserError
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation import SETTINGS, EpisodeSpec, run_episode
 from hsgon_local.navigation import HSGONAgent
@@ -42,13 +39,13 @@ def fake_vlm(monkeypatch, tmp_path):
     monkeypatch.setattr(runtime, "create_llama", lambda path, **kwargs: fake)
     monkeypatch.setattr(runtime, "make_grammar", lambda schema: ("grammar", schema))
     model = tmp_path / "vlm.gguf"
-    model.write_bytes(b"GGUF")
+    model.write_bytes(b"GGUF" + bytes(4096))
     return fake, str(model)
 
 
 def episode(model: str, mode: str):
-    options = BackendOptions(vlm_model=model, mmproj=model, lvlm_mode=mode)
-    backend = make_backend("local", "semantic", "oracle-boxes", options)
+    config = make_run_config("local", "semantic", "oracle-boxes", vlm_model=model, mmproj=model, lvlm_mode=mode)
+    backend = make_backend(config)
     agent = HSGONAgent(backend.perception, backend.ranker)
     result = run_episode(OfflineEnvironment(load_scenes(None)), agent, EpisodeSpec("DemoKitchen", "Egg"),
                          SETTINGS["unconstrained"])
@@ -80,8 +77,8 @@ def test_batched_mode_asks_once_per_frame_at_most(fake_vlm) -> None:
 
 
 def test_missing_vlm_files_give_one_clear_error(tmp_path) -> None:
-    with pytest.raises(LookupError, match="--vlm-model PATH --mmproj PATH"):
-        make_backend("local", "semantic", "oracle-boxes", BackendOptions())
-    with pytest.raises(FileNotFoundError, match="does not exist"):
-        make_backend("local", "semantic", "oracle-boxes",
-                     BackendOptions(vlm_model=str(tmp_path / "no.gguf"), mmproj=str(tmp_path / "no.gguf")))
+    with pytest.raises(UserError, match="--vlm-model PATH --mmproj PATH"):
+        make_backend(make_run_config("local", "semantic", "oracle-boxes"))
+    missing = str(tmp_path / "no.gguf")
+    with pytest.raises(UserError, match="--vlm-model: lvlm model file .*no.gguf does not exist"):
+        make_backend(make_run_config("local", "semantic", "oracle-boxes", vlm_model=missing, mmproj=missing))
