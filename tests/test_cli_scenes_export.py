@@ -149,3 +149,13 @@ def test_nobody_attached_is_exit_2_naming_the_port(thor, tmp_path, capsys):
             "--thor-port", str(port), "--thor-timeout", "1"]
     assert main(argv) == 2
     assert f"no Unity connected to 127.0.0.1:{port}" in capsys.readouterr().err
+
+
+def test_no_build_to_download_is_exit_2_naming_the_way_out(thor, tmp_path, capsys):
+    """The real ai2thor build lookup (a commit with no build: the same answer with or without network)."""
+    argv = ["scenes", "export", "--from-ai2thor", "FloorPlan1", "--out", str(tmp_path / "x.json.gz"),
+            "--thor-build", "0" * 40, "--thor-platform", "CloudRendering"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "no AI2-THOR Unity build" in err and "--thor-build" in err and "--thor-attach" in err
+    assert not (tmp_path / "x.json.gz").exists()
