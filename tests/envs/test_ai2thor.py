@@ -336,7 +336,8 @@ def _decisions(result) -> list[tuple]:
     return [(s["goal"]["name"], tuple(s["target_point"]), tuple(s["position"]), s["cut"]) for s in result.steps]
 
 
-def test_episode_through_ai2thor_decides_as_the_offline_world(thor, rooms, ithor_scenes, encoder):
+@pytest.mark.parametrize("setting,kinds", [("constrained", {"explore"}), ("unconstrained", {"explore", "workspace"})])
+def test_episode_through_ai2thor_decides_as_the_offline_world(thor, rooms, ithor_scenes, encoder, setting, kinds):
     """--env ai2thor --perception oracle, end to end through the real Controller.
 
     Against the offline world seeing the same (peer-rendered) frames, everything is identical: every
@@ -352,14 +353,15 @@ def test_episode_through_ai2thor_decides_as_the_offline_world(thor, rooms, ithor
     spec = EpisodeSpec("FloorPlan301", "Laptop")
     env, peer = attach(rooms, size)
     try:
-        live = run_episode(env, _agent(encoder), spec, SETTINGS["constrained"])
+        live = run_episode(env, _agent(encoder), spec, SETTINGS[setting])
     finally:
         env.close()
         peer.join(10)
     assert not peer.errors
     same_frames = run_episode(RayCastOfflineEnvironment(ithor_scenes, rooms, Intrinsics(size, size, 90.0)),
-                              _agent(encoder), spec, SETTINGS["constrained"])
-    assert live.steps and _decisions(live) == _decisions(same_frames)
+                              _agent(encoder), spec, SETTINGS[setting])
+    assert live.success and {s["kind"] for s in live.steps} == kinds  # not a vacuous match: it moved and decided
+    assert _decisions(live) == _decisions(same_frames)
     assert live.graph == same_frames.graph and live.success == same_frames.success
     assert live.path_length == pytest.approx(same_frames.path_length, abs=1e-3)  # reported positions, 0.1 mm
     assert live.spl == pytest.approx(same_frames.spl, abs=1e-3)
@@ -375,5 +377,5 @@ def test_episode_through_ai2thor_decides_as_the_offline_world(thor, rooms, ithor
     assert turns.count(("RotateRight", 30.0)) >= 11 * len(live.steps)
     assert {name for name, _ in turns} <= {"RotateRight", "RotateLeft"} and all(0 < d <= 180 for _, d in turns)
     plain = run_episode(OfflineEnvironment(ithor_scenes, Intrinsics(size, size, 90.0)), _agent(encoder), spec,
-                        SETTINGS["constrained"])
+                        SETTINGS[setting])
     assert plain.shortest_path == live.shortest_path and plain.spec == live.spec
