@@ -554,3 +554,115 @@ def test_real_neighbouring_chairs_stay_apart(ithor_scenes):
     seen = set().union(*(tally.of_node[i] for i in chair_nodes))
     assert seen == chairs  # every chair was seen...
     assert all(len(tally.of_node[i]) == 1 for i in chair_nodes)  # ...and no node holds two of them
+
+
+# ---------------------------------------------------------------- the spatial index (issue 15, item 3)
+
+
+def test_bad_points_are_refused_with_the_reason():
+    with pytest.raises(ValueError, match="non-empty"):
+        PointCloud.of(np.empty((0, 3)))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        PointCloud.of(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        PointCloud.of(np.array([[0.0, 0.9, 0.0], [np.nan, 0.9, 0.0]]))
+
+
+def test_index_follows_nodes_put_in_by_hand_moved_and_removed():
+    from hsgon_local.graph import ObjectNode
+
+    graph = HierarchicalSceneGraph()
+    graph.objects["mine"] = ObjectNode("mine", "cup", (0, 0, 1, 1), blob(5.0, 0.9, 5.0))
+    assert graph.match_object(obj("cup", blob(5.02, 0.9, 5.0))) is graph.objects["mine"]
+    graph.objects["mine"].points = blob(-3.0, 0.9, -3.0)  # a tool moves it: the index must follow
+    assert graph.match_object(obj("cup", blob(5.02, 0.9, 5.0))) is None
+    assert graph.match_object(obj("cup", blob(-3.02, 0.9, -3.0))) is graph.objects["mine"]
+    graph.objects["mine"] = ObjectNode("mine", "cup", (0, 0, 1, 1), blob(1.0, 0.9, 1.0))  # replaced under its key
+    assert graph.match_object(obj("cup", blob(-3.02, 0.9, -3.0))) is None
+    assert graph.match_object(obj("cup", blob(1.02, 0.9, 1.0))) is graph.objects["mine"]
+    del graph.objects["mine"]
+    assert graph.match_object(obj("cup", blob(1.02, 0.9, 1.0))) is None
+    graph.objects.update({"a": ObjectNode("a", "cup", (0, 0, 1, 1), blob(2.0, 0.9, 2.0))})
+    assert graph.match_object(obj("cup", blob(2.02, 0.9, 2.0))).id == "a"
+    assert graph.objects.pop("a").id == "a" and graph.match_object(obj("cup", blob(2.02, 0.9, 2.0))) is None
+
+
+def test_index_lists_candidates_in_creation_order_so_ties_go_to_the_older_node():
+    for spatial_index in (True, False):
+        graph = HierarchicalSceneGraph(spatial_index=spatial_index)
+        graph.merge(local([obj("cup", blob(0.0, 0.95, 0.0)), obj("cup", blob(3.0, 0.95, 0.0))], []))
+        graph.objects["obj_0"].points = blob(3.0, 0.95, 0.0)  # two identical nodes: the older must win
+        assert graph.match_object(obj("cup", blob(3.0, 0.95, 0.0))).id == "obj_0"
+
+
+def test_copies_and_pickles_keep_a_working_index():
+    import copy
+    import pickle
+
+    graph = HierarchicalSceneGraph()
+    graph.merge(local([obj("cup", blob(0, 0.95, 0), "countertop")], [ws("countertop", surface(0, 0))]))
+    for twin in (copy.deepcopy(graph), pickle.loads(pickle.dumps(graph))):
+        report = twin.merge(local([obj("cup", blob(0.02, 0.95, 0), "countertop")], [ws("countertop", surface(0.1, 0))]))
+        assert report.matched_objects == ["obj_0"] and report.merged_workspaces == ["ws_0"]
+        assert twin.objects["obj_0"].views == 2 and graph.objects["obj_0"].views == 1  # the original is untouched
+
+
+def test_index_and_full_scan_agree_on_a_dense_random_scene():
+    rng = np.random.default_rng(7)
+    graphs = [HierarchicalSceneGraph(spatial_index=True), HierarchicalSceneGraph(spatial_index=False)]
+    for _ in range(40):  # views of 6 objects each, scattered over 6 x 6 m, labels drawn from three
+        centres = rng.uniform(-3, 3, size=(6, 2))
+        objects = [obj(str(rng.choice(["cup", "bowl", "chair"])), blob(x, 0.9 + rng.uniform(0, 0.6), z,
+                                                                        half=float(rng.uniform(0.03, 0.1))))
+                   for x, z in centres]
+        workspaces = [ws("countertop", surface(*rng.uniform(-3, 3, size=2), width=float(rng.uniform(0.3, 2.0))))]
+        reports = [g.merge(local(objects, workspaces)) for g in graphs]
+        assert reports[0] == reports[1]
+    assert graphs[0].dumps() == graphs[1].dumps()
+    assert len(graphs[0].objects) > 100  # many nodes, some close: the search matters
+
+
+class _TwinGraph(HierarchicalSceneGraph):
+    """The agent's graph (with the index) that merges every frame into a full-scan twin too and checks both
+    give the same report and the same graph."""
+
+    def __init__(self) -> None:
+        super().__init__(spatial_index=True)
+        self.twin = HierarchicalSceneGraph(spatial_index=False)
+        self.frames = 0
+
+    def merge(self, local_graph: LocalSceneGraph):
+        report = super().merge(local_graph)
+        assert self.twin.merge(local_graph) == report
+        assert self.twin.to_paper_dict() == self.to_paper_dict() and self.twin.dumps() == self.dumps()
+        self.frames += 1
+        return report
+
+
+def test_index_gives_identical_merges_on_real_episodes(ithor_scenes):
+    """Every frame of 12 real iTHOR episodes (6 scenes, both settings), merged with and without the index."""
+    from pathlib import Path
+
+    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+
+    from hsgon_local.envs.offline import OfflineEnvironment
+    from hsgon_local.episodes import load_episodes
+    from hsgon_local.evaluation import SETTINGS, run_episode
+    from hsgon_local.navigation import HSGONAgent, Perception
+    from hsgon_local.selection import NearestRanker
+
+    class TwinAgent(HSGONAgent):
+        def reset(self, *args, **kwargs) -> None:
+            super().reset(*args, **kwargs)
+            self.graph = _TwinGraph()
+
+    episodes = load_episodes(Path(__file__).resolve().parents[1] / "benchmarks" / "episodes_ithor_v1.json")[::30]
+    env = OfflineEnvironment(ithor_scenes)
+    agent = TwinAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), NearestRanker())
+    frames = 0
+    for spec in episodes:
+        for setting in ("constrained", "unconstrained"):
+            run_episode(env, agent, spec, SETTINGS[setting])
+            frames += agent.graph.frames
+            assert agent.graph.objects and list(agent.graph.objects) == list(agent.graph.twin.objects)
+    assert len({spec.scene for spec in episodes}) == 6 and frames >= 12 * 12
