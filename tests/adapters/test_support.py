@@ -8,9 +8,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from hsgon_local.adapters.oracle import OracleDetector
-from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer, name_surface
+from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer, name_surface, world_points
 
 from hsgon_local.envs.offline import OfflineEnvironment
+from hsgon_local.geometry import backproject
 from hsgon_local.interfaces import WorkspaceLVLM
 from hsgon_local.render import Renderer
 from hsgon_local.scenes import Scene, parse_scene
@@ -157,3 +158,15 @@ def test_same_support_instance_as_the_oracle_on_the_real_scenes(ithor_scenes) ->
                     )
     assert judged > 500
     assert same_instance / judged >= 0.70, f"same-instance rate {same_instance / judged:.3f} over {judged} detections"
+
+
+def test_world_points_are_geometry_backproject_kept_image_shaped() -> None:
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 5.0, (50, 60)).astype(np.float32)
+    depth[3:7, 4:9] = 0.0
+    depth[10, 10] = np.nan
+    observation = Observation(np.zeros((50, 60, 3), np.uint8), depth, Pose(1.0, 0.9, 2.0, 37.0, 25.0), Intrinsics(60, 50, 80.0))
+    points, valid = world_points(observation)
+    assert valid.sum() == 50 * 60 - 21
+    assert np.abs(points[valid] - backproject(depth, observation.pose, observation.intrinsics)).max() < 1e-9
+    assert np.isnan(points[~valid]).all()

@@ -1,0 +1,182 @@
+"""Milliseconds per frame of the CPU perception adapters at 224x224 and 600x600 (median of N runs).
+
+Detectors: CenterNet and NanoDet (the real ONNX weights in ../shared/models/detectors/) on the three
+real AI2-THOR frames (600x600, and the same frames resized to 224x224), and a YOLOv8n ONNX export
+(``--yolo PATH``; without it a random-weights yolov8n is exported at 640 px by ultralytics in a temp
+folder when ultralytics is installed: random weights cost the same time as trained ones). Each at 1
+and 2 onnxruntime threads. The ``support`` namer and the ``depth-plane`` segmenter run on rendered
+frames of the real scenes with the oracle's boxes (their cost does not depend on who drew the boxes).
+
+Usage: python benchmarks/perception_speed.py [--runs 20] [--yolo yolov8n.onnx] [--out benchmarks/reports/perception_speed.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter
+from hsgon_local.adapters.onnx_detectors import CenterNetDetector, NanoDetDetector, YoloOnnxDetector
+from hsgon_local.adapters.oracle import OracleDetector
+from hsgon_local.adapters.support import SupportWorkspaceNamer
+from PIL import Image
+
+from hsgon_local.envs.offline import OfflineEnvironment
+from hsgon_local.scenes import load_scenes
+from hsgon_local.types import Intrinsics, Observation, Pose
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared"))
+SIZES = (224, 600)
+
+
+def real_frames(size: int) -> list[Observation]:
+    folder = SHARED / "ithor" / "frames"
+    index = json.loads((folder / "frames_index.json").read_text())
+    frames = []
+    for entry in index:
+        rgb = Image.open(folder / entry["file"]).convert("RGB")
+        rgb = np.asarray(rgb if rgb.size == (size, size) else rgb.resize((size, size), Image.BILINEAR))
+        frames.append(Observation(rgb, np.zeros((size, size), np.float32), Pose(0, 0, 0), Intrinsics(size, size, 90.0)))
+    return frames
+
+
+def rendered_frames(size: int) -> list[Observation]:
+    scenes = load_scenes(os.environ.get("HSGON_ITHOR_SCENES", SHARED / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz"))
+    env = OfflineEnvironment(scenes, Intrinsics(size, size, 90.0))
+    frames = []
+    for name in ("FloorPlan1", "FloorPlan2", "FloorPlan301"):
+        start = scenes[name].agent_start
+        frames += [env.reset(name, Pose(start.x, start.y, start.z, (start.yaw + yaw) % 360, 30.0)) for yaw in (0, 120, 240)]
+    return frames
+
+
+def median_ms(work: Callable[[Observation], object], frames: list[Observation], runs: int) -> float:
+    work(frames[0])  # warm-up: onnxruntime allocates its arena on the first run
+    times = []
+    for k in range(runs):
+        frame = frames[k % len(frames)]
+        started = time.perf_counter()
+        work(frame)
+        times.append((time.perf_counter() - started) * 1000.0)
+    return statistics.median(times)
+
+
+def yolo_export(folder: Path) -> Path | None:
+    try:
+        import torch
+        import ultralytics
+        import yaml
+    except ImportError:
+        return None
+    (folder / "Ultralytics").mkdir(exist_ok=True)
+    font = next(iter(Path("/usr/share/fonts").rglob("DejaVuSans.ttf")), None) if Path("/usr/share/fonts").exists() else None
+    if font is not None:
+        shutil.copy(font, folder / "Ultralytics" / "Arial.ttf")
+    os.environ.update(YOLO_OFFLINE="1", YOLO_AUTOINSTALL="0", YOLO_CONFIG_DIR=str(folder), HF_HUB_OFFLINE="1")
+    cwd = os.getcwd()
+    try:
+        os.chdir(folder)
+        torch.set_num_threads(1)
+        torch.manual_seed(0)
+        model = ultralytics.YOLO("yolov8n.yaml")
+        coco = Path(ultralytics.__file__).parent / "cfg" / "datasets" / "coco.yaml"
+        model.model.names = yaml.safe_load(coco.read_text())["names"]
+        return folder / Path(model.export(format="onnx", imgsz=640, simplify=False, verbose=False)).name
+    finally:
+        os.chdir(cwd)
+
+
+def detector_rows(runs: int, yolo: Path | None) -> list[str]:
+    models = SHARED / "models" / "detectors"
+    builders: list[tuple[str, Callable[[int], object]]] = [
+        ("CenterNet (512x512 input)", lambda t: CenterNetDetector(models / "centernet_coco80.onnx", threads=t)),
+        ("NanoDet (416x416 input)", lambda t: NanoDetDetector(models / "nanodet_coco80.onnx", threads=t)),
+    ]
+    if yolo is not None:
+        builders.append(("YOLOv8n ONNX (640x640 input, random weights)", lambda t: YoloOnnxDetector(yolo, threads=t)))
+    frames = {size: real_frames(size) for size in SIZES}
+    rows = []
+    for label, build in builders:
+        cells = []
+        for threads in (1, 2):
+            detector = build(threads)
+            cells += [f"{median_ms(detector.detect, frames[size], runs):.1f}" for size in SIZES]  # type: ignore[attr-defined]
+        rows.append(f"| {label} | real iTHOR frames | " + " | ".join(cells) + " |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+WORKSPACES = ["dining table", "bed", "sink", "refrigerator", "chair"]
+
+
+def depth_cells(size: int, runs: int) -> tuple[str, str]:
+    """(support namer ms, depth-plane ms) on rendered frames of one size, with the oracle's boxes."""
+    oracle, namer, segmenter = OracleDetector(), SupportWorkspaceNamer(), DepthPlaneSegmenter()
+    frames = rendered_frames(size)
+    boxes = {id(f): oracle.detect(f) for f in frames}
+
+    def segment(frame: Observation) -> object:
+        segmenter.use_detections(boxes[id(frame)])
+        return segmenter.segment(frame, WORKSPACES)
+
+    naming = median_ms(lambda f: namer.infer(f, boxes[id(f)]), frames, runs)
+    return f"{naming:.1f}", f"{median_ms(segment, frames, runs):.1f}"
+
+
+def depth_rows(runs: int) -> list[str]:
+    cells = [depth_cells(size, runs) for size in SIZES]
+    where = "rendered real scenes, oracle boxes"
+    rows = [
+        f"| support namer (numpy) | {where} | {cells[0][0]} | {cells[1][0]} | – | – |",
+        f"| depth-plane segmenter (numpy), 5 names | {where} | {cells[0][1]} | {cells[1][1]} | – | – |",
+    ]
+    for row in rows:
+        print(row, flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--yolo", type=Path, default=None, help="a YOLOv8/YOLO11 ONNX export (default: build one)")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reports" / "perception_speed.md")
+    args = parser.parse_args(argv)
+    header = [
+        "| adapter | frames | 224² 1 thread | 600² 1 thread | 224² 2 threads | 600² 2 threads |",
+        "|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as scratch:
+        yolo = args.yolo or yolo_export(Path(scratch))
+        print(*header, sep="\n")
+        rows = detector_rows(args.runs, yolo) + depth_rows(args.runs)
+    report = [
+        "# Perception speed on CPU (ms per frame, median)",
+        "",
+        f"Command: `python benchmarks/perception_speed.py --runs {args.runs}` on {platform.machine()}, "
+        f"{os.cpu_count()} cores shared with other work, Python {platform.python_version()}, "
+        f"{time.strftime('%Y-%m-%d', time.gmtime())}. Median of {args.runs} runs after one warm-up run; "
+        "the detectors resize every frame to their fixed input, so the frame size changes only the resize. "
+        "The support namer and depth-plane segmenter run in numpy (one thread) and take no thread option.",
+        "",
+        *header,
+        *rows,
+        "",
+    ]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(report), encoding="utf-8")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
