@@ -165,7 +165,8 @@ def test_world_points_are_geometry_backproject_kept_image_shaped() -> None:
     depth = rng.uniform(0.5, 5.0, (50, 60)).astype(np.float32)
     depth[3:7, 4:9] = 0.0
     depth[10, 10] = np.nan
-    observation = Observation(np.zeros((50, 60, 3), np.uint8), depth, Pose(1.0, 0.9, 2.0, 37.0, 25.0), Intrinsics(60, 50, 80.0))
+    pose, intrinsics = Pose(1.0, 0.9, 2.0, 37.0, 25.0), Intrinsics(60, 50, 80.0)
+    observation = Observation(np.zeros((50, 60, 3), np.uint8), depth, pose, intrinsics)
     points, valid = world_points(observation)
     assert valid.sum() == 50 * 60 - 21
     assert np.abs(points[valid] - backproject(depth, observation.pose, observation.intrinsics)).max() < 1e-9
