@@ -151,13 +151,25 @@ class BuildContext:
 
 @dataclass(frozen=True)
 class EnvironmentConfig:
-    type: str = "offline"
+    type: str = field(default="offline", metadata=flag(
+        "--env", "offline (the built-in box world) or ai2thor (the paper's simulator)", choices=("offline", "ai2thor")))
     scenes: str | None = field(default=None, metadata=flag(
         "--scenes", "scene file (.json/.json.gz); default $HSGON_ITHOR_SCENES, else the built-in scenes", metavar="PATH"))
     width: int = field(default=224, metadata=flag("--width", "camera image width in pixels (default 224)"))
     height: int = field(default=224, metadata=flag("--height", "camera image height in pixels (default 224)"))
     fov: float = field(default=90.0, metadata=flag("--fov", "vertical field of view in degrees (default 90)"))
     horizon: float = field(default=30.0, metadata=flag("--horizon", "camera horizon while scanning, degrees down"))
+    # --env ai2thor only: how to reach the simulator (see the README section "Running in AI2-THOR")
+    thor_platform: str | None = field(default=None, metadata=flag(
+        "--thor-platform", "CloudRendering (headless Vulkan) or Linux64 (X server); default ai2thor's", metavar="NAME"))
+    thor_build: str | None = field(default=None, metadata=flag(
+        "--thor-build", "a local Unity executable or an ai2thor commit id", metavar="PATH|COMMIT"))
+    thor_attach: bool = field(default=False, metadata=flag(
+        "--thor-attach", "wait for a Unity editor/player you started to connect (no build is started)"))
+    thor_port: int | None = field(default=None, metadata=flag(
+        "--thor-port", "port the controller listens on (attach: default 8200)", metavar="P"))
+    thor_timeout: float = field(default=300.0, metadata=flag(
+        "--thor-timeout", "seconds to wait for Unity to start or connect (default 300)", metavar="S"))
 
 
 @dataclass(frozen=True)
@@ -283,6 +295,13 @@ def validate_environment(env: EnvironmentConfig, where: str = "config") -> None:
         raise ConfigError(f"--fov must be in [1, 179) degrees, got {env.fov}")
     if not -90.0 <= env.horizon <= 90.0:
         raise ConfigError(f"--horizon must be in [-90, 90] degrees, got {env.horizon}")
+    thor = [name for name in ("thor_platform", "thor_build", "thor_attach", "thor_port")
+            if getattr(env, name) not in (None, False)]
+    if env.type != "ai2thor" and (thor or env.thor_timeout != 300.0):
+        flags = ", ".join("--" + n.replace("_", "-") for n in thor) or "--thor-timeout"
+        raise ConfigError(f"{flags} only apply to --env ai2thor (this run's environment is {env.type})")
+    if not (env.thor_timeout > 0 and math.isfinite(env.thor_timeout)):
+        raise ConfigError(f"--thor-timeout must be positive seconds, got {env.thor_timeout}")
 
 
 def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:

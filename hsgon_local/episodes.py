@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import random
 from collections import Counter
 from collections.abc import Callable
@@ -162,16 +163,46 @@ def load_episodes(path: Path) -> list[EpisodeSpec]:
     if not isinstance(content, dict) or content.get("format") != EPISODES_FORMAT:
         raise EpisodeFileError(f"{path}: field 'format' must be {EPISODES_FORMAT!r}")
     specs = []
+    seen: dict[str, int] = {}
     for i, entry in enumerate(content.get("episodes") or []):
-        try:
-            start = entry["start"]
-            specs.append(EpisodeSpec(
-                scene=entry["scene"], target=entry["target"], episode_id=entry["episode_id"],
-                start=Pose(float(start["x"]), float(start["y"]), float(start["z"]), float(start["yaw"]), 0.0),
-                category=entry.get("category", ""), seed=int(entry.get("seed", 0)),
-            ))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise EpisodeFileError(f"{path}: episodes[{i}]: missing or bad field ({exc})") from exc
+        spec = _episode_from(entry, f"{path}: episodes[{i}]")
+        if spec.episode_id in seen:
+            raise EpisodeFileError(f"{path}: episodes[{i}].episode_id {spec.episode_id[:80]!r} repeats episodes"
+                                   f"[{seen[spec.episode_id]}]: every episode needs its own id")
+        seen[spec.episode_id] = i
+        specs.append(spec)
     if not specs:
         raise EpisodeFileError(f"{path}: holds no episodes")
     return specs
+
+
+MAX_COORDINATE = 1000.0  # metres: no room is larger; a bigger number is a unit or sign mistake
+
+
+def _episode_from(entry: Any, where: str) -> EpisodeSpec:
+    if not isinstance(entry, dict):
+        raise EpisodeFileError(f"{where} must be an object with scene, target, episode_id and start")
+    for key in ("scene", "target", "episode_id"):
+        value = entry.get(key)
+        if not isinstance(value, str) or not value.strip() or len(value) > 200:
+            raise EpisodeFileError(f"{where}.{key} must be a non-empty string of at most 200 characters")
+    start = entry.get("start")
+    if not isinstance(start, dict):
+        raise EpisodeFileError(f"{where}.start must be an object with x, y, z, yaw")
+    values = {}
+    for key in ("x", "y", "z", "yaw"):
+        value = start.get(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise EpisodeFileError(f"{where}.start.{key} must be a finite number, got {value!r}")
+        if key != "yaw" and abs(value) > MAX_COORDINATE:
+            raise EpisodeFileError(f"{where}.start.{key} = {value} m is outside any room (|value| <= {MAX_COORDINATE})")
+        values[key] = float(value)
+    seed = entry.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise EpisodeFileError(f"{where}.seed must be a whole number, got {seed!r}")
+    category = entry.get("category", "")
+    if not isinstance(category, str):
+        raise EpisodeFileError(f"{where}.category must be a string")
+    return EpisodeSpec(scene=entry["scene"], target=entry["target"], episode_id=entry["episode_id"],
+                       start=Pose(values["x"], values["y"], values["z"], values["yaw"] % 360.0, 0.0),
+                       category=category, seed=seed)

@@ -29,6 +29,7 @@ __all__ = ["SETTINGS", "Setting", "EpisodeError", "EpisodeSpec", "EpisodeResult"
 
 SUCCESS_DISTANCE = 1.2
 MAX_STEPS = 5
+START_TOLERANCE = 1.0  # metres between an episode's start and the free-space point it snaps to
 SCAN_HORIZON = 30.0  # camera pitch while scanning: 30° down sees counter and table tops from 0.5 m on
 
 
@@ -129,6 +130,10 @@ def run_episode(
     truth = truth or _truth_of(env)
     targets = target_positions(truth, spec.target)
     start = env.pose.xz
+    if math.dist(start, start_pose.xz) > START_TOLERANCE:
+        raise EpisodeError(f"the start ({start_pose.x:.2f}, {start_pose.z:.2f}) of {spec.episode_id or spec.scene} lies "
+                           f"{math.dist(start, start_pose.xz):.2f} m from the free space of {spec.scene}: give a start "
+                           "inside the room")
     if distance_to_target(*start, targets) <= success_distance:
         raise EpisodeError(f"the start {start} is already within {success_distance} m of a {spec.target}")
     shortest = shortest_path_length(env.grid, start, targets, success_distance)

@@ -32,7 +32,14 @@ def make_environment(config: EnvironmentConfig) -> Environment:
         from hsgon_local.scenes import load_scenes
 
         return OfflineEnvironment(load_scenes(config.scenes), intrinsics)
-    raise UserError(f"--env {config.type!r} is not available in this build; use --env offline")
+    if config.type == "ai2thor":
+        from hsgon_local.envs.ai2thor import Ai2ThorEnvironment, Ai2ThorOptions
+
+        options = Ai2ThorOptions(platform=config.thor_platform, build=config.thor_build, attach=config.thor_attach,
+                                 port=config.thor_port, width=config.width, height=config.height, fov=config.fov,
+                                 start_timeout=config.thor_timeout)
+        return Ai2ThorEnvironment(options)
+    raise UserError(f"--env {config.type!r} is not an environment; use --env offline or --env ai2thor")
 
 
 def perception_is_deterministic(config: RunConfig) -> bool:

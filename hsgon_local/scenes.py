@@ -258,6 +258,11 @@ def parse_scene(raw: Any, source: str, index: int) -> Scene:
     bounds = where.require(raw, "scene_bounds", "scene_bounds")
     bounds_min = where.vec3(where.require(bounds, "min", "scene_bounds.min"), "scene_bounds.min")
     bounds_max = where.vec3(where.require(bounds, "max", "scene_bounds.max"), "scene_bounds.max")
+    for axis, lo, hi in zip("xyz", bounds_min, bounds_max, strict=True):
+        if lo >= hi:
+            raise where.error(f"scene_bounds.min.{axis}", f"{lo} is not below scene_bounds.max.{axis} = {hi}")
+        if max(abs(lo), abs(hi)) > 1000.0:
+            raise where.error(f"scene_bounds.max.{axis}", "beyond 1 km: a unit or sign mistake")
     start = _parse_start(where.require(raw, "agent_start", "agent_start"), where)
     return Scene(
         name=name,
@@ -360,8 +365,10 @@ def _parse_reachable(raw: Mapping[str, Any], where: _Where) -> tuple[np.ndarray,
             notes.append(f"dropped {int(suspect.sum())} reachable point(s) marked suspect")
             reachable = reachable[~suspect]
     grid = where.number(raw.get("grid_size", 0.25), "grid_size")
-    if grid <= 0:
-        raise where.error("grid_size", f"must be positive, got {grid}")
+    if not 0.01 <= grid <= 5.0:
+        raise where.error("grid_size", f"must be 0.01..5 m (AI2-THOR uses 0.25), got {grid}")
+    if len(reachable) > 1_000_000 or np.abs(reachable).max() > 1000.0:
+        raise where.error("reachable_positions", "more than a million points, or points beyond 1 km: not a room")
     reachable = np.unique(np.round(reachable / grid) * grid, axis=0)
     component = largest_component(reachable, grid)
     if len(component) < len(reachable):

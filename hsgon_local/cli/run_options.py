@@ -62,6 +62,10 @@ def add_run_options(parser: argparse.ArgumentParser, benchmark: bool = False) ->
     for spec in field_flags():
         if benchmark and spec.flag in BENCHMARK_ONLY_LISTS:
             continue
+        if "bool" in spec.hint:  # a switch: given means true
+            group.add_argument(spec.flag, dest=_dest(spec.flag), action="store_const", const=True, default=None,
+                               help=spec.help)
+            continue
         extra: dict[str, Any] = {"choices": spec.choices} if spec.choices else {}
         if spec.metavar:
             extra["metavar"] = spec.metavar
