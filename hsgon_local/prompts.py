@@ -62,11 +62,11 @@ DEFAULT_PROMPT_STYLE = "paper"  # chosen by measurement: benchmarks/reports/llm_
 PAPER_STATIC_END = "Scene graph: "  # the paper prompt is the same for every decision up to here
 
 COMPACT_INSTRUCTION = (
-    "A robot searches a home for an object. Each key below is a workspace it has not searched yet, "
-    "name(id), with the objects seen on or in it. "
-    'Answer as JSON {"ranking": [keys, most likely first]}.'
+    "A robot searches a home for an object. Each line is a workspace it has not searched yet, "
+    "name(id): the objects seen on or in it. "
+    'Answer as JSON {"ranking": [workspaces, most likely first]}.'
 )
-COMPACT_STATIC_END = "Answer as JSON {\"ranking\": [keys, most likely first]}."
+COMPACT_STATIC_END = 'Answer as JSON {"ranking": [workspaces, most likely first]}.'
 
 
 def grouped_objects(names: Iterable[str]) -> list[str]:
@@ -100,9 +100,23 @@ def compact_graph_dict(
     return nested
 
 
+def compact_lines(graph_dict: dict) -> list[str]:
+    """``countertop(ws_0): bowl x2, toaster`` per workspace (a third fewer tokens than the JSON); rooms,
+    when the dictionary nests them, as unindented headers with their workspaces indented below."""
+    lines: list[str] = []
+    for key, value in graph_dict.items():
+        if isinstance(value, dict):
+            lines.append(f"{key}:")
+            lines.extend("  " + line for line in compact_lines(value))
+        else:
+            lines.append(f"{key}: {', '.join(value)}" if value else f"{key}: nothing seen")
+    return lines
+
+
 def compact_ranking_prompt(target: str, graph_dict: dict) -> str:
-    """The compact user message: the instruction first (the same for every decision), then the graph and target."""
-    return f"{COMPACT_INSTRUCTION}\n{json.dumps(graph_dict, ensure_ascii=False)}\nObject: {target}"
+    """The compact user message: the instruction first (the same for every decision), then the
+    unvisited workspaces one per line, then the target (last, where a small model attends most)."""
+    return "\n".join([COMPACT_INSTRUCTION, *compact_lines(graph_dict), f"Object: {target}"])
 
 
 @dataclass(frozen=True)
@@ -131,6 +145,33 @@ def ranking_question(
         user = compact_ranking_prompt(target, compact_graph_dict(graph, skip))
         return RankingQuestion(RANKING_SYSTEM, user, keys, COMPACT_STATIC_END)
     raise ValueError(f"prompt style must be one of {PROMPT_STYLES}, got {style!r}")
+
+
+# ---------------------------------------------------------------- object choice (the LGX-style baseline)
+
+OBJECT_INSTRUCTION = (
+    "A robot searches a home for an object. These are the objects it has seen, name(id); it will walk to one "
+    'of them and look around it. Answer as JSON {"object": "name(id)"}.'
+)
+OBJECT_STATIC_END = OBJECT_INSTRUCTION[-20:]
+
+
+def object_question(target: str, keys: Sequence[str]) -> str:
+    """LGX's object-level question: which seen object to approach to find the target."""
+    return f"{OBJECT_INSTRUCTION}\n{', '.join(keys)}\nObject to find: {target}"
+
+
+def object_schema(keys: Sequence[str]) -> dict:
+    return {"type": "object", "properties": {"object": {"type": "string", "enum": list(keys)}}, "required": ["object"]}
+
+
+def parse_object(text: str, keys: Sequence[str]) -> str:
+    """The object id an answer names: ``{"object": "bowl(obj_3)"}`` or any text naming a known id."""
+    ids = {key_id(k) for k in keys}
+    for found in re.findall(r"\b(obj_\d+)\b", text):
+        if found in ids:
+            return found
+    raise AnswerParseError(f"answer names no known object: {text[:200]!r}")
 
 
 class AnswerParseError(ValueError):

@@ -68,3 +68,65 @@ def test_draw_boxes_marks_only_the_box_outline() -> None:
     assert not changed[12:18, 15:25].any()  # interior untouched
     assert not changed[30:, :].any() and not changed[:, 40:].any()  # outside untouched
     assert (image[changed] == [255, 0, 0]).all()
+
+
+# ---------------------------------------------------------------- the compact prompt
+
+
+def _graph():
+    from hsgon_local.graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
+
+    graph = HierarchicalSceneGraph()
+    spec = [("countertop", ["bowl", "toaster", "bowl"]), ("countertop", []), ("bed", ["pillow"]), ("sink", ["bowl"])]
+    for i, (name, objects) in enumerate(spec):
+        ws = WorkspaceNode(f"ws_{i}", name, (0, 0, 1, 1), np.array([[float(i), 0.9, 1.0]]))
+        graph.workspaces[ws.id] = ws
+        for label in objects:
+            obj_id = f"obj_{len(graph.objects)}"
+            graph.objects[obj_id] = ObjectNode(obj_id, label, (0, 0, 1, 1), np.array([[float(i), 1.0, 1.0]]),
+                                               workspace_id=ws.id)
+            ws.object_ids.append(obj_id)
+    return graph
+
+
+def test_compact_prompt_holds_every_unvisited_key_and_no_visited_one() -> None:
+    from hsgon_local.prompts import compact_graph_dict, ranking_question
+
+    graph = _graph()
+    visited = {"ws_0", "ws_3"}
+    question = ranking_question("bread", graph, visited, style="compact")
+    assert question.keys == ("countertop(ws_1)", "bed(ws_2)")
+    for ws_id, ws in graph.workspaces.items():
+        assert (ws.key in question.user) == (ws_id not in visited), ws.key
+    assert "obj_" not in question.user and "bowl" not in question.user  # the visited workspaces' objects went too
+    assert question.user.endswith("Object: bread") and question.static_end in question.user
+    assert compact_graph_dict(graph) == {"countertop(ws_0)": ["bowl x2", "toaster"], "countertop(ws_1)": [],
+                                         "bed(ws_2)": ["pillow"], "sink(ws_3)": ["bowl"]}
+    assert question.parse('{"ranking": ["bed(ws_2)", "countertop(ws_0)"]}') == ["ws_2"]  # a visited key is not an answer
+
+
+def test_compact_prompt_is_shorter_and_keeps_a_room_level() -> None:
+    from hsgon_local.prompts import compact_graph_dict, compact_ranking_prompt, ranking_question
+
+    graph = _graph()
+    paper, compact = ranking_question("bread", graph, style="paper"), ranking_question("bread", graph, style="compact")
+    assert paper.keys == compact.keys and len(compact.user) < 0.8 * len(paper.user)
+    nested = compact_graph_dict(graph, {"ws_3"}, rooms={"ws_0": "kitchen(room_0)", "ws_1": "kitchen(room_0)",
+                                                        "ws_2": "bedroom(room_1)"})
+    assert nested == {"kitchen(room_0)": {"countertop(ws_0)": ["bowl x2", "toaster"], "countertop(ws_1)": []},
+                      "bedroom(room_1)": {"bed(ws_2)": ["pillow"]}}
+    text = compact_ranking_prompt("bread", nested)
+    assert "\nkitchen(room_0):\n  countertop(ws_0): bowl x2, toaster\n" in text
+    with pytest.raises(ValueError, match="prompt style"):
+        ranking_question("bread", graph, style="verbose")
+
+
+def test_object_question_schema_and_parse() -> None:
+    from hsgon_local.prompts import object_question, object_schema, parse_object
+
+    keys = ["bowl(obj_0)", "toaster(obj_1)"]
+    assert object_question("bread", keys).endswith("bowl(obj_0), toaster(obj_1)\nObject to find: bread")
+    assert object_schema(keys)["properties"]["object"]["enum"] == keys
+    assert parse_object('{"object": "toaster(obj_1)"}', keys) == "obj_1"
+    with pytest.raises(AnswerParseError):
+        parse_object('{"object": "sofa(obj_9)"}', keys)

@@ -22,6 +22,7 @@ from hsgon_local.adapters.llamacpp.runtime import (
     Deadline,
     LlamaCppConfig,
     LlamaRuntime,
+    ModelAdapter,
     cached_prefix,
     id_order,
     unvisited_ids,
@@ -130,6 +131,15 @@ def score_continuations(
     return results, cached, decoded
 
 
+def _common_length(a: Sequence[int], b: Sequence[int]) -> int:
+    n = 0
+    for x, y in zip(a, b, strict=False):
+        if int(x) != int(y):
+            break
+        n += 1
+    return n
+
+
 def calibrated_scores(conditional: Sequence[float], unconditional: Sequence[float]) -> list[float]:
     """PMI: log P(key | target question) - log P(key | content-free question), per workspace."""
     return [float(c) - float(u) for c, u in zip(conditional, unconditional, strict=True)]
@@ -200,10 +210,11 @@ class LlamaCppLikelihoodRanker(PromptedRanker):
         start = time.perf_counter()
         model = self.runtime  # a missing model file or llama-cpp-python is fatal, not a fallback
         question = self._question(target, graph, visited)
-        conditional = self._score(model, question, check)
-        unconditional = None
         if self.calibration == "pmi":
-            unconditional = self._score(model, self._question(NO_TARGET, graph, visited), check)
+            blank = self._question(NO_TARGET, graph, visited)
+            unconditional, conditional = self._score(model, [blank, question], check)
+        else:
+            (conditional,), unconditional = self._score(model, [question], check), None
         check()
         seconds = time.perf_counter() - start
         names = [graph.workspaces[ws_id].name for ws_id in unvisited]
@@ -221,35 +232,53 @@ class LlamaCppLikelihoodRanker(PromptedRanker):
             raise RankerError(f"likelihood ranker: non-finite scores {scores}")
         return scores
 
-    def _score(self, model: LlamaRuntime, question: prompts.RankingQuestion, check: Callable[[], None]) -> dict:
+    def _score(
+        self, model: LlamaRuntime, questions: Sequence[prompts.RankingQuestion], check: Callable[[], None]
+    ) -> list[dict]:
+        """Score the keys after each question, in order. Questions after the first reuse the KV entries
+        of the tokens they share with the one before (the calibration question differs from the real
+        one only in its target, near the end), so the sequence of evaluations, and hence the scores,
+        is the same whatever the context held before."""
         mode = model.prompt_mode(self.config.chat_format)
+        results: list[dict] = []
+        previous: list[int] | None = None
         try:
             with model.lock:
-                prefix, text = model.render(mode, question.system, question.user, ANSWER_PREFIX)
-                tokenize = model.llama.tokenize
-                continuations = [tokenize(k.encode("utf-8"), add_bos=False, special=False) for k in question.keys]
-                if self.until_distinct:
-                    cuts = distinguishing_lengths(continuations)
-                    continuations = [c[:n] for c, n in zip(continuations, cuts, strict=True)]
-                longest = max(len(c) for c in continuations)
-                if len(prefix) + longest > self.config.n_ctx:
-                    raise RankerError(
-                        f"likelihood ranker: the prompt ({len(prefix)} tokens) plus a key ({longest}) exceeds n_ctx "
-                        f"({self.config.n_ctx})"
-                    )
-                static = model.static_length(prefix, text, mode, question.static_end)
-                keep, cached = model.prepare(prefix, static, self.config.prefix_cache)
-                self._usage.count("requests")
-                token_logprobs, _, decoded = score_continuations(model.llama, prefix, continuations, check, keep)
+                for question in questions:
+                    prefix, text = model.render(mode, question.system, question.user, ANSWER_PREFIX)
+                    continuations = self._continuations(model, question.keys)
+                    longest = max(len(c) for c in continuations)
+                    if len(prefix) + longest > self.config.n_ctx:
+                        raise RankerError(
+                            f"likelihood ranker: the prompt ({len(prefix)} tokens) plus a key ({longest}) exceeds n_ctx "
+                            f"({self.config.n_ctx})"
+                        )
+                    if previous is None:
+                        static = model.static_length(prefix, text, mode, question.static_end)
+                        keep, cached = model.prepare(prefix, static, self.config.prefix_cache)
+                    else:
+                        keep = cached = max(0, _common_length(previous, prefix) - 1)
+                    self._usage.count("requests")
+                    token_logprobs, _, decoded = score_continuations(model.llama, prefix, continuations, check, keep)
+                    scored = sum(len(c) for c in continuations)
+                    self._usage.count("prompt_tokens", len(prefix))
+                    self._usage.count("completion_tokens", scored)
+                    results.append({"token_logprobs": token_logprobs, "prompt_tokens": len(prefix), "cached": cached,
+                                    "decoded": decoded, "scored": scored})
+                    previous = [int(t) for t in prefix]
         except RankerError:
             raise
         except Exception as exc:
             raise RankerError(f"likelihood ranker: {type(exc).__name__}: {exc}") from exc
-        scored = sum(len(c) for c in continuations)
-        self._usage.count("prompt_tokens", len(prefix))
-        self._usage.count("completion_tokens", scored)
-        return {"token_logprobs": token_logprobs, "prompt_tokens": len(prefix), "cached": cached, "decoded": decoded,
-                "scored": scored}
+        return results
+
+    def _continuations(self, model: LlamaRuntime, keys: Sequence[str]) -> list[list[int]]:
+        tokenize = model.llama.tokenize
+        continuations = [tokenize(k.encode("utf-8"), add_bos=False, special=False) for k in keys]
+        if self.until_distinct:
+            cuts = distinguishing_lengths(continuations)
+            continuations = [c[:n] for c, n in zip(continuations, cuts, strict=True)]
+        return continuations
 
     def _ranking(
         self,
@@ -289,3 +318,84 @@ class LlamaCppLikelihoodRanker(PromptedRanker):
                 ws_id: float(sum(lp)) for ws_id, lp in zip(unvisited, unconditional["token_logprobs"], strict=True)
             }
         return Ranking(candidates, self.name, info=info)
+
+
+class LlamaCppCooccurrenceRanker(ModelAdapter):
+    """Ranker by how likely the model finds the target among each workspace's objects (beyond the paper).
+
+    For each unvisited workspace the model reads a plain sentence, ``Items on or in the countertop:
+    bowl x2, toaster,`` and the score is the log-probability of the target's name coming next
+    (`` bread``). A language model's co-occurrence knowledge is what a small model has most of; it
+    needs no instruction following, no JSON and no ids, so there is no first-key or format bias to
+    calibrate away (the target is the same continuation for every workspace). One short evaluation per
+    workspace, each reusing the KV entries of the words it shares with the one before, in graph order:
+    the same decision always runs the same evaluations, so its scores do not depend on what came before.
+    """
+
+    name = "cooccurrence"
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
+        unvisited = unvisited_ids(graph, visited)
+        if not unvisited:
+            return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
+        deadline = Deadline(self.config.timeout_s)
+
+        def check() -> None:
+            if deadline.expired():
+                raise RankerError(f"co-occurrence ranker: no answer within {self.config.timeout_s:g} s")
+
+        start = time.perf_counter()
+        model = self.runtime
+        scores, prompt_tokens, evaluated = self._scores(model, target, graph, unvisited, check)
+        seconds = time.perf_counter() - start
+        candidates = [
+            Candidate(ws_id, graph.workspaces[ws_id].name, score, graph.workspaces[ws_id].position)
+            for ws_id, score in zip(unvisited, scores, strict=True)
+        ]
+        candidates.sort(key=lambda c: (-c.score, id_order(c.node_id)))
+        info = {"raw": "", "prompt_tokens": prompt_tokens, "evaluated_tokens": evaluated, "completion_tokens": 0,
+                "cached_prompt_tokens": prompt_tokens - evaluated, "seconds": seconds, "model": self.model_name}
+        return Ranking(candidates, self.name, info=info)
+
+    def _scores(
+        self,
+        model: LlamaRuntime,
+        target: str,
+        graph: HierarchicalSceneGraph,
+        unvisited: list[str],
+        check: Callable[[], None],
+    ) -> tuple[list[float], int, int]:
+        scores: list[float] = []
+        prompt_tokens = evaluated = 0
+        previous: list[int] = []
+        try:
+            with model.lock:
+                model.reset()
+                tokenize = model.llama.tokenize
+                continuation = tokenize(f" {target}".encode(), add_bos=False, special=False)
+                for ws_id in unvisited:
+                    check()
+                    tokens = tokenize(workspace_sentence(graph, ws_id).encode(), add_bos=True, special=False)
+                    if len(tokens) + len(continuation) > self.config.n_ctx:
+                        raise RankerError(f"co-occurrence ranker: workspace {ws_id} needs more than n_ctx tokens")
+                    keep = max(0, _common_length(previous, tokens) - 1)
+                    self._usage.count("requests")
+                    (logprobs,), _, _ = score_continuations(model.llama, tokens, [continuation], check, keep)
+                    scores.append(float(sum(logprobs)))
+                    prompt_tokens += len(tokens)
+                    evaluated += len(tokens) - keep
+                    previous = [int(t) for t in tokens]
+                model.reset()  # the next user of this context finds it empty, as after any reset
+        except RankerError:
+            raise
+        except Exception as exc:
+            raise RankerError(f"co-occurrence ranker: {type(exc).__name__}: {exc}") from exc
+        self._usage.count("prompt_tokens", evaluated)
+        return scores, prompt_tokens, evaluated
+
+
+def workspace_sentence(graph: HierarchicalSceneGraph, ws_id: str) -> str:
+    """``Items on or in the countertop: bowl x2, toaster,`` (the target's name is scored after it)."""
+    objects = prompts.grouped_objects(o.name for o in graph.objects_in(ws_id))
+    listed = "".join(f" {name}," for name in objects)
+    return f"Items on or in the {graph.workspaces[ws_id].name}:{listed}"

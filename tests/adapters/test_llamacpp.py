@@ -446,3 +446,97 @@ def test_config_validation():
         LlamaCppLikelihoodRanker(LlamaCppConfig("x.gguf"), reduction="max")
     with pytest.raises(ValueError):
         LlamaCppRanker(LlamaCppConfig("x.gguf"), max_ranked=0)
+
+
+# ---------------------------------------------------------------- calibrated likelihood (PMI), co-occurrence, LGX
+
+
+def first_token_logprobs(llama, tokens, candidates) -> dict[int, float]:
+    """By hand: evaluate the whole prompt from an empty context and log-softmax its last logits."""
+    import llama_cpp
+
+    llama.reset()
+    llama.eval(list(tokens))
+    row = np.ctypeslib.as_array(llama_cpp.llama_get_logits_ith(llama.ctx, -1), shape=(llama.n_vocab(),)).astype(float)
+    log_total = row.max() + math.log(np.exp(row - row.max()).sum())
+    return {t: float(row[t] - log_total) for t in candidates}
+
+
+def test_calibrated_likelihood_matches_a_hand_computation(smol_config):
+    """Two workspaces with distinct names: each key is decided by its first token, so PMI is
+    log P(first token | question about bread) - log P(first token | question about "anything")."""
+    graph = build_graph([("countertop", ["toaster"]), ("bed", ["pillow"])])
+    ranker = LlamaCppLikelihoodRanker(smol_config, calibration="pmi", prompt_style="compact")
+    ranking = ranker.rank("bread", graph, set())
+    model = ranker.runtime
+    mode = model.prompt_mode(None)
+    keys = ["countertop(ws_0)", "bed(ws_1)"]
+    first = [model.llama.tokenize(k.encode(), add_bos=False, special=False)[0] for k in keys]
+    by_hand = {}
+    with model.lock:
+        for target in ("bread", likelihood.NO_TARGET):
+            question = prompts.ranking_question(target, graph, set(), style="compact")
+            tokens, _ = model.render(mode, question.system, question.user, ANSWER_PREFIX)
+            by_hand[target] = first_token_logprobs(model.llama, tokens, first)
+        model.reset()
+    for ws_id, token in zip(("ws_0", "ws_1"), first, strict=True):
+        expected = by_hand["bread"][token] - by_hand[likelihood.NO_TARGET][token]
+        score = next(c.score for c in ranking.candidates if c.node_id == ws_id)
+        assert math.isclose(score, ranking.info["logprobs"][ws_id] - ranking.info["unconditional"][ws_id])
+        assert abs(score - expected) < 0.3, (ws_id, score, expected)  # batch-split rounding only
+        assert abs(ranking.info["logprobs"][ws_id] - by_hand["bread"][token]) < 0.3
+    again = ranker.rank("bread", graph, set())
+    assert [(c.node_id, c.score) for c in again.candidates] == [(c.node_id, c.score) for c in ranking.candidates]
+    assert ranking.info["calibration"] == "pmi"
+    assert ranking.info["cached_prompt_tokens"] > 0  # the blank question's graph part was reused
+
+
+def test_calibration_arithmetic():
+    assert likelihood.calibrated_scores([-2.0, -5.0], [-1.0, -6.5]) == [-1.0, 1.5]
+    assert likelihood.instance_correction([-2.0, -2.0, -3.0], ["cabinet", "cabinet", "bed"]) == [
+        -2.0 + math.log(2), -2.0 + math.log(2), -3.0]
+    with pytest.raises(ValueError, match="calibration"):
+        LlamaCppLikelihoodRanker(FAKE_CONFIG, calibration="softmax")
+
+
+def test_cooccurrence_ranker_scores_the_target_after_each_workspace(smol_config):
+    from hsgon_local.adapters.llamacpp import LlamaCppCooccurrenceRanker
+
+    graph = build_graph(KITCHEN)
+    ranker = LlamaCppCooccurrenceRanker(smol_config)
+    first = ranker.rank("egg", graph, {"ws_1"})
+    assert sorted(c.node_id for c in first.candidates) == ["ws_0", "ws_2", "ws_3", "ws_4"]
+    assert all(math.isfinite(c.score) and c.score < 0 for c in first.candidates)
+    ranker.rank("book", build_graph(TWO_COUNTERS), set())
+    again = ranker.rank("egg", graph, {"ws_1"})
+    assert [(c.node_id, c.score) for c in again.candidates] == [(c.node_id, c.score) for c in first.candidates]
+    assert likelihood.workspace_sentence(graph, "ws_0") == "Items on or in the countertop: bread, knife,"
+    assert ranker.pop_usage()["requests"] == 4 + 3 + 4
+
+
+def test_lgx_baseline_approaches_the_object_the_model_names(fake):
+    from hsgon_local.adapters.llamacpp import LlamaCppObjectRanker
+
+    llama = fake('{"object": "laptop(obj_3)"}')
+    graph = build_graph(KITCHEN)
+    ranking = LlamaCppObjectRanker(FAKE_CONFIG).rank("mouse", graph, {"obj_0"})
+    assert ranking.ranker == "lgx" and ranking.best.node_id == "obj_3" and ranking.best.name == "laptop"
+    assert ranking.best.position == graph.objects["obj_3"].position and ranking.best.score == 1.0
+    assert [c.node_id for c in ranking.candidates] == ["obj_3", "obj_1", "obj_2", "obj_4", "obj_5"]
+    allowed = fake.schemas[-1]["properties"]["object"]["enum"]
+    assert "bread(obj_0)" not in allowed and "laptop(obj_3)" in allowed and len(allowed) == 5
+    text = bytes(t for t in llama.prompts[-1] if t > 1).decode()
+    assert "Object to find: mouse" in text and "ws_" not in text  # object level: no workspaces
+    fake('{"object": "sofa(obj_99)"}')
+    with pytest.raises(RankerError, match="no known object"):
+        LlamaCppObjectRanker(FAKE_CONFIG).rank("mouse", graph, set())
+    assert LlamaCppObjectRanker(FAKE_CONFIG).rank("mouse", graph, set(graph.objects)).candidates == []
+
+
+def test_lgx_baseline_on_the_real_model_names_a_seen_object(smol_config):
+    from hsgon_local.adapters.llamacpp import LlamaCppObjectRanker
+
+    graph = build_graph(KITCHEN)
+    ranking = LlamaCppObjectRanker(smol_config).rank("mouse", graph, set())
+    assert ranking.best.node_id in graph.objects and ranking.best.score == 1.0
+    assert prompts.parse_object(ranking.info["raw"], [o.key for o in graph.objects.values()]) == ranking.best.node_id
