@@ -83,8 +83,9 @@ def table(counts: dict[str, collections.Counter]) -> list[str]:
     rooms = {k: v for k, v in counts.items() if not k.startswith("parent ")}
     parents = sorted(((k, v) for k, v in counts.items() if k.startswith("parent ")), key=lambda kv: -kv[1]["judged"])
     total = sum(rooms.values(), collections.Counter())
+    off_floor = total - counts.get("parent Floor", collections.Counter())  # the floor is the easy case
     lines = ["| scene type | detections | same instance | same name | no answer |", "|---|---|---|---|---|"]
-    for room, tally in [*sorted(rooms.items()), ("all", total), *parents]:
+    for room, tally in [*sorted(rooms.items()), ("all", total), ("all but floor parents", off_floor), *parents]:
         n = max(1, tally["judged"])
         lines.append(
             f"| {room} | {tally['judged']} | {tally['same instance'] / n:.1%} | {tally['same name'] / n:.1%} "
@@ -119,6 +120,17 @@ def main(argv: list[str] | None = None) -> int:
         "See the benchmark's and `adapters/support.py`'s docstrings for the method.",
         "",
         *sections,
+        "Notes:",
+        "",
+        "- The namer's constants were chosen on these same frames (no held-out set): read the rates as a fit, "
+        "not a generalisation estimate.",
+        "- Objects on the floor (bed, chair, fridge, dining table themselves, things on the floor) are the easy "
+        "case; the row 'all but floor parents' leaves them out.",
+        "- Shelves and shelving units fail: the depth under a shelf item is the shelf board, but a box around it "
+        "also sees the board below and the floor, and a 2 cm board is hard to tell from what is under it.",
+        "- A sink basin's item is in the right place (same instance) but named 'countertop' most of the time: the "
+        "basin is rendered level with the counter around it once its contents clip it.",
+        "",
     ]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text("\n".join(report), encoding="utf-8")
