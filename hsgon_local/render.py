@@ -1,67 +1,21 @@
 """A box-world renderer: RGB, z-depth and an instance mask of a scene from a camera pose.
 
-Every object is a box: its oriented box where the scene gives one (``oobb``, 8 corner
-points; its centre and 3 axes are derived from the corners; one within 2 degrees of the
-world axes is drawn world-aligned), else its axis-aligned box; every box is at least 1 cm
-thick. The room shell is the scene bounds box seen from the inside (walls at the bounds,
-ceiling at ``bounds_max.y``) except for its floor, which sits at the top of the scene's
-``Floor`` object where there is one: the iTHOR bounds reach 6 cm to 1.2 m below the real
-floor. Shell pixels have instance -1. Objects of type ``Floor`` are not drawn (the shell's
-floor replaces them); wall-mounted things (windows, paintings, light switches, ...) are.
+What is drawn, as which boxes, and what shows through what (closed containers hide their
+contents, surfaces open up, guests show through hosts, walkable floor stays free, wall-mounted
+slabs, draw order, house walls with door openings) is decided once per scene by
+:mod:`hsgon_local.scene_prep`; this module rasterises that result and refuses to decide
+visibility itself. Shell pixels (walls, floor, ceiling, and a house's wall, floor and ceiling
+slabs) have instance -1.
 
 Conventions are those of :mod:`hsgon_local.geometry` and AI2-THOR: Unity left-handed,
 y up, yaw 0 looks to +z, yaw 90 to +x, a positive horizon looks down, the camera sits
 ``CAMERA_HEIGHT`` above the pose's y. Depth is the distance along the camera's forward
 axis (AI2-THOR's depth frame), which is the ray parameter of a camera ray with z = 1.
 
-Rules, chosen on and checked against the 60 real iTHOR scenes (tests/test_render.py):
-
-1. Closed containers hide their contents. A *closed container* is a receptacle that is
-   openable and not open (iTHOR: Cabinet, Drawer, Fridge, Microwave, Safe, LaundryHamper;
-   Box when shut). An object is *hidden* (never drawn; ``Renderer.hidden``) when a closed
-   container on its parent-receptacle chain (parents, their parents, ...) holds the
-   object's box centre, within 2 cm, and is bigger than the object. These tests guard
-   against bogus parent links: FloorPlan19's Fridge lists two Cabinets and a Drawer among
-   its parents, FloorPlan310's wall cabinets are each other's parents, and FloorPlan8's and
-   FloorPlan9's wall cabinets have the Mug or Cup inside them as parent (the chain never
-   returns to the object itself). A closed container is drawn as a solid box.
-2. Surfaces and shelving show what is on them: any other object R that isn't itself
-   pickupable has its box top lowered to the lowest bottom of its *contents* (kept at
-   least 2 mm tall; ``Renderer.clipped`` gives the drop in metres). R's contents are the
-   drawn objects that list R as a parent, or list another receptacle whose box centre lies
-   inside R's box (the SinkBasin in a Sink, the Shelf in a ShelvingUnit or Desk hutch),
-   counted where their x-z box overlaps R's footprint by 1 cm or more both ways and their
-   bottom is at most 2 cm below R's bottom (a thing resting on R can't reach under it:
-   FloorPlan19's Fridge, "on" a CounterTop, doesn't count). Thin CounterTop slabs barely
-   change; Sink, SinkBasin, ShelvingUnit, Bed (which loses its headboard), Desk, Dresser
-   and the like open up, so what sits on them is on top of the box that holds it. A Shelf's
-   box is the compartment above the board, so a Shelf is drawn as a 2 cm board at its
-   bottom even when empty. Vessels (pickupable receptacles: Pot, Bowl, Mug, Box, ...) keep
-   their shape: their contents show through them by rule 3. Oriented boxes tilted more
-   than 18 degrees are not clipped.
-3. Guests show through their hosts ("x-ray", ``Renderer.xray``: object -> hosts). What
-   still sits inside a bigger box after rule 2 is drawn in front of that box wherever a
-   ray hits both: a pickupable object whose centre lies inside (a DishSponge in a Sink
-   basin that the Cabinet below overlaps, desk items inside a tucked-in Chair's box, a
-   Dumbbell under a Desk), or any object whose whole box lies inside (within 2 cm): a
-   Drawer in its Dresser, a Shelf in its ShelvingUnit, a Cabinet under its Sink, Blinds in
-   their Window; such furniture-in-furniture shows through the host's sides only, so a
-   dresser's top stays the dresser's. The host is drawn everywhere else.
-4. Walkable floor is kept free. iTHOR gives L- and U-shaped counters (and some desks) one
-   box over the whole corner, which would put a slab over the floor the agent walks on.
-   A world-aligned box that starts below 1.8 m and has at least 2 reachable grid points
-   10 cm or more inside its footprint is split into pieces that leave free the 0.25 m grid
-   cell of every reachable point (``Renderer.carved``: object -> number of pieces). A
-   point is at least the agent's radius (~0.2 m) from any obstacle, so the cell (corner
-   0.18 m from the point) never cuts a real object. CounterTops also get a hole over each
-   SinkBasin, so what lies in the basin can be seen.
-5. A wall-mounted thing (Window, Painting, Mirror, Poster, LightSwitch, Blinds, Curtains)
-   whose box is more than 0.3 m deep both ways is cut to a slab at the box face nearest its
-   position (``Renderer.flattened``): some corner windows span the room (FloorPlan320).
-6. Otherwise the z-buffer decides; boxes are drawn biggest first and a later box wins a
-   tie, so a drawer front flush with its dresser or a picture flush with a wall shows. A
-   box that holds the camera is not drawn in that frame (one sees out of it, as in Unity,
-   which culls back faces).
+The z-buffer decides between boxes; boxes are drawn in the prepared order (biggest first) and a
+later box wins a tie, so a drawer front flush with its dresser or a picture flush with a wall
+shows; guests are drawn last, in front of their hosts. A box that holds the camera is not drawn
+in that frame (one sees out of it, as in Unity, which culls back faces).
 
 Speed: the shell is intersected analytically for all pixels; each box's 8 corners are
 projected (its edges clipped at a 1 cm near plane) to get its screen rectangle, and a
@@ -72,32 +26,28 @@ flat colour per object type (``type_colour``), shaded per face by a fixed light 
 from __future__ import annotations
 
 import colorsys
-import math
 import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from hsgon_local.geometry import camera_rotation, pixel_rays_camera, project_points
-from hsgon_local.scenes import Scene, SceneObject
+from hsgon_local.scene_prep import (  # re-exported: callers import the rules from here too
+    box_corners,
+    hidden_objects,
+    is_axis_aligned,
+    is_closed_container,
+    object_box,
+    prepare_scene,
+)
+from hsgon_local.scenes import Scene
 from hsgon_local.types import Intrinsics, Pose
 
+__all__ = ["DEFAULT_INTRINSICS", "Frame", "Renderer", "hidden_objects", "is_closed_container", "object_box",
+           "type_colour"]
+
 NEAR_PLANE = 0.01  # metres; box parts closer than this to the camera plane don't widen a rectangle
-MIN_THICKNESS = 0.01  # metres; boxes are at least this thick (1 cm) along every axis
-CONTAIN_TOLERANCE = 0.02  # metres, for "the centre lies inside the container"
-SNAP_COS = math.cos(math.radians(2.0))  # oriented boxes within 2 degrees of the world axes are drawn world-aligned
-WALL_MOUNTED = frozenset({"Window", "Painting", "Mirror", "Poster", "LightSwitch", "Blinds", "Curtains"})
-WALL_SLAB = 0.3  # metres; a wall-mounted box deeper than this both ways is cut to a slab at its wall
-GUEST_MARGIN = 0.0  # metres; a centre this far inside another box makes the object that box's guest
-CLIP_FLOOR = 0.002  # metres; a clipped box keeps at least this much height
-FOOTPRINT_OVERLAP = 0.01  # metres; contents overlapping a box's x-z footprint by less don't lower its top
-BOARD_TYPES = frozenset({"Shelf"})  # boxes that are compartments: drawn as a board at their bottom
-BOARD_THICKNESS = 0.02  # metres
-BASIN_TYPES = frozenset({"SinkBasin", "BathtubBasin"})  # countertops get a hole over these
 BATCH_AREA = 256  # pixels; boxes whose screen rectangle is at most this big are drawn in one batch
-AGENT_HEIGHT = 1.8  # metres; boxes whose bottom is higher than this above the floor are never carved
-CARVE_MARGIN = 0.1  # metres; reachable points this far inside a box's footprint count as inside it
-CARVE_MIN_POINTS = 2  # boxes with fewer reachable points inside are left whole
 LIGHT_DIRECTION = np.array([0.4, 1.0, 0.25]) / np.linalg.norm([0.4, 1.0, 0.25])  # towards the light
 AMBIENT, DIFFUSE = 0.7, 0.3  # intensity = AMBIENT + DIFFUSE * (normal . light), from 0.4 to 1.0
 WALL_COLOUR = (196, 188, 172)
@@ -105,8 +55,6 @@ FLOOR_COLOUR = (122, 96, 70)
 CEILING_COLOUR = (232, 232, 226)
 DEFAULT_INTRINSICS = Intrinsics()  # 224 x 224, vertical field of view 90 degrees
 
-# corner k of a box has the sign pattern of bit 0 (axis 0), bit 1 (axis 1), bit 2 (axis 2)
-_CORNER_SIGNS = np.array([[1.0 if k & (1 << a) else -1.0 for a in range(3)] for k in range(8)])
 _EDGES = np.array([(k, k | (1 << a)) for k in range(8) for a in range(3) if not k & (1 << a)])  # (12, 2)
 
 
@@ -125,106 +73,6 @@ def type_colour(object_type: str) -> tuple[int, int, int]:
     value = 0.6 + 0.35 * ((code >> 24) & 0xFF) / 255.0
     r, g, b = colorsys.hsv_to_rgb(hue, saturation, value)
     return (round(r * 255), round(g * 255), round(b * 255))
-
-
-def is_closed_container(obj: SceneObject) -> bool:
-    return obj.receptacle and obj.openable and not obj.is_open
-
-
-def object_box(obj: SceneObject) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The box an object is drawn as, before clipping: centre (3,), axes (3, 3) as columns, half sizes (3,).
-
-    The oriented box where ``oobb`` holds 8 usable corners, else the axis-aligned box; an
-    oriented box whose axes are the world axes comes back with identity axes.
-    """
-    if obj.oobb is not None:
-        box = _box_from_corners(np.asarray(obj.oobb, dtype=float))
-        if box is not None:
-            return box
-    return (np.asarray(obj.aabb_center, dtype=float), np.eye(3), np.maximum(np.asarray(obj.aabb_size) / 2.0, 0.0))
-
-
-def _box_from_corners(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    if corners.shape != (8, 3) or not np.all(np.isfinite(corners)):
-        return None
-    centre = corners.mean(axis=0)
-    edges = corners[1:] - corners[0]
-    lengths = np.sqrt((edges * edges).sum(axis=1))
-    order = [i for i in np.argsort(lengths).tolist() if lengths[i] > 1e-4]
-    if not order:
-        return None
-    first = edges[order[0]] / lengths[order[0]]
-    units = edges[order[1:]] / lengths[order[1:], None]
-    square = np.flatnonzero(np.abs(units @ first) < 0.05)
-    if not len(square):  # all corners on one line: give up on the oriented box
-        return None
-    second = units[square[0]] - (units[square[0]] @ first) * first
-    second /= np.sqrt(second @ second)
-    third = np.array([
-        first[1] * second[2] - first[2] * second[1],
-        first[2] * second[0] - first[0] * second[2],
-        first[0] * second[1] - first[1] * second[0],
-    ])
-    axes = np.stack([first, second, third], axis=1)
-    half = np.abs((corners - centre) @ axes).max(axis=0)
-    rebuilt = centre + (_CORNER_SIGNS * half) @ axes.T
-    gaps = corners[:, None, :] - rebuilt[None, :, :]
-    if np.sqrt((gaps * gaps).sum(axis=2)).min(axis=1).max() > 0.01:  # not a box
-        return None
-    magnitude = np.abs(axes)
-    if np.all(magnitude.max(axis=0) > SNAP_COS):  # (nearly) axis-aligned: the corners' world box
-        lo, hi = corners.min(axis=0), corners.max(axis=0)
-        return (lo + hi) / 2.0, np.eye(3), (hi - lo) / 2.0
-    # sort the axes so that axis k is the one closest to world axis k, keeping a proper frame
-    order = _closest_world_order(magnitude)
-    axes, half = axes[:, order], half[order]
-    for k in range(3):
-        if axes[k, k] < 0:
-            axes[:, k] = -axes[:, k]
-    return centre, axes, half
-
-
-def _closest_world_order(magnitude: np.ndarray) -> list[int]:
-    best, best_score = [0, 1, 2], -1.0
-    for perm in ([0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]):
-        score = sum(magnitude[world, axis] for world, axis in enumerate(perm))
-        if score > best_score:
-            best, best_score = perm, score
-    return best
-
-
-def _box_corners(centre: np.ndarray, axes: np.ndarray, half: np.ndarray) -> np.ndarray:
-    return centre + (_CORNER_SIGNS * half) @ axes.T
-
-
-def hidden_objects(scene: Scene) -> frozenset[int]:
-    """Indices of the objects shut inside a closed container (rule 1 of the module docstring)."""
-    index = {obj.id: i for i, obj in enumerate(scene.objects)}
-    hidden: set[int] = set()
-    for i, obj in enumerate(scene.objects):
-        centre = np.asarray(obj.aabb_center)
-        size = float(np.prod(obj.aabb_size))
-        seen: set[str] = {obj.id}  # parent links run in cycles (FloorPlan8: a Cabinet's parent is the Mug in it)
-        stack = list(obj.parent_receptacles)
-        while stack:
-            parent_id = stack.pop()
-            if parent_id in seen or parent_id not in index:
-                continue
-            seen.add(parent_id)
-            parent = scene.objects[index[parent_id]]
-            if (
-                is_closed_container(parent)
-                and float(np.prod(parent.aabb_size)) > size
-                and _inside(centre, parent.aabb_min, parent.aabb_max)
-            ):
-                hidden.add(i)
-                break
-            stack.extend(parent.parent_receptacles)
-    return frozenset(hidden)
-
-
-def _inside(point: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: float = CONTAIN_TOLERANCE) -> bool:
-    return bool(np.all(point >= lo - tol) and np.all(point <= hi + tol))
 
 
 @dataclass
@@ -257,48 +105,16 @@ class Renderer:
         self.intrinsics = intrinsics
         objects = scene.objects
         n = len(objects)
-        self.hidden: frozenset[int] = hidden_objects(scene)
-        drawn = [i for i, obj in enumerate(objects) if obj.type != "Floor" and i not in self.hidden]
-
-        boxes = {i: object_box(objects[i]) for i in drawn}
-        self.flattened: frozenset[int] = frozenset(
-            i for i in drawn if objects[i].type in WALL_MOUNTED and _flatten_to_wall(boxes, i, objects[i])
-        )
-        boxes = {i: (c, a, np.maximum(h, MIN_THICKNESS / 2.0)) for i, (c, a, h) in boxes.items()}
-        self.clipped: dict[int, float] = {}
-        self._clip_receptacles(boxes, drawn)
-
-        # room shell: walls at the bounds, ceiling at bounds_max.y, floor at the Floor object's top
-        floors = [obj for obj in objects if obj.type == "Floor"]
-        shell_min = np.array(scene.bounds_min, dtype=float)
-        shell_max = np.array(scene.bounds_max, dtype=float)
-        if floors:
-            floor_top = max(float(obj.aabb_max[1]) for obj in floors)
-            if shell_min[1] < floor_top < shell_max[1]:
-                shell_min[1] = floor_top
-        self._shell_min, self._shell_max = shell_min, shell_max
-
-        # the boxes actually drawn ("parts"): one per object, or several where carving split it
-        self.carved: dict[int, int] = {}
-        parts: list[tuple[int, tuple[np.ndarray, np.ndarray, np.ndarray]]] = []
-        basins = [np.array([lo[0], hi[0], lo[2], hi[2]]) for lo, hi in
-                  (_world_extent(*boxes[i]) for i in drawn if objects[i].type in BASIN_TYPES)]
-        for i in drawn:
-            holes = basins if objects[i].type == "CounterTop" else []
-            pieces = self._carve(boxes[i], shell_min[1], holes) if is_axis_aligned(boxes[i][1]) else None
-            if pieces is None:
-                parts.append((i, boxes[i]))
-            else:
-                self.carved[i] = len(pieces)
-                parts.extend((i, piece) for piece in pieces)
-        # draw order: biggest first, so that smaller boxes win ties on shared faces (drawer
-        # fronts on a dresser, pictures flush with a wall) and hosts come before their guests
-        volume: dict[int, float] = {}
-        for i, (_, _, half) in parts:
-            volume[i] = volume.get(i, 0.0) + float(np.prod(2.0 * half))
-        parts.sort(key=lambda part: (-volume[part[0]], part[0]))
+        prepared = prepare_scene(scene)
+        self.hidden: frozenset[int] = prepared.hidden
+        self.flattened: frozenset[int] = prepared.flattened
+        self.clipped: dict[int, float] = prepared.clipped
+        self.carved: dict[int, int] = prepared.carved
+        self.xray: dict[int, frozenset[int]] = prepared.xray
+        self._shell_min, self._shell_max = prepared.shell_min, prepared.shell_max
+        boxes = prepared.boxes
+        parts = prepared.parts
         self._parts = parts
-        self.xray: dict[int, frozenset[int]] = self._guests(parts, volume)
         self._part_hosts = [tuple(sorted(self.xray.get(i, ()))) for i, _ in parts]
         self._part_sides_only = [not objects[i].pickupable for i, _ in parts]
         self._part_object = [i for i, _ in parts]
@@ -317,7 +133,7 @@ class Renderer:
         self._obb_centre = np.array([c for c, _, _ in oriented]).reshape(-1, 3)
         self._obb_axes = np.array([a for _, a, _ in oriented]).reshape(-1, 3, 3)
         self._obb_half = np.array([h for _, _, h in oriented]).reshape(-1, 3)
-        self._corners = np.array([_box_corners(*box) for _, box in parts]).reshape(-1, 8, 3)
+        self._corners = np.array([box_corners(*box) for _, box in parts]).reshape(-1, 8, 3)
 
         # colour look-up: row = object index (n, n+1, n+2: wall, floor, ceiling), column = face code
         # face code 2k + s: axis k of the box; s = 1 when the ray runs along +axis k (it hits the
@@ -337,122 +153,6 @@ class Renderer:
 
         rays = pixel_rays_camera(intrinsics)  # (H, W, 3)
         self._rays = np.ascontiguousarray(rays.reshape(-1, 3).T, dtype=np.float32)  # (3, H*W)
-
-    # ------------------------------------------------------------ scene preparation
-
-    def _clip_receptacles(self, boxes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], drawn: list[int]) -> None:
-        objects = self.scene.objects
-        index = {obj.id: i for i, obj in enumerate(objects)}
-        drawn_set = set(drawn)
-        children: dict[int, list[int]] = {}
-        for i in drawn:
-            for parent_id in objects[i].parent_receptacles:
-                p = index.get(parent_id)
-                if p is not None and p != i:
-                    children.setdefault(p, []).append(i)
-        extent = {i: _world_extent(*boxes[i]) for i in drawn}
-        for r in drawn:
-            obj = objects[r]
-            if is_closed_container(obj) or obj.pickupable:  # vessels (Pot, Bowl, Mug, ...) keep their shape
-                continue
-            lo, hi = extent[r]
-            holders = [r] + [
-                s for s in children if s != r and s in drawn_set and _inside(boxes[s][0], lo, hi, tol=0.0)
-            ]
-            bottoms = []
-            for holder in holders:
-                for c in children.get(holder, ()):
-                    if c == r or c not in drawn_set:
-                        continue
-                    c_lo, c_hi = extent[c]
-                    overlap = np.minimum(hi, c_hi) - np.maximum(lo, c_lo)
-                    if overlap[0] < FOOTPRINT_OVERLAP or overlap[2] < FOOTPRINT_OVERLAP:
-                        continue
-                    if c_lo[1] < lo[1] - CONTAIN_TOLERANCE:
-                        continue
-                    bottoms.append(c_lo[1])
-            if obj.type in BOARD_TYPES:  # a shelf's box is its compartment: draw the board under it
-                bottoms.append(lo[1] + BOARD_THICKNESS)
-            if not bottoms:
-                continue
-            new_top = max(min(bottoms), lo[1] + CLIP_FLOOR)
-            drop = hi[1] - new_top
-            if drop <= 1e-4:
-                continue
-            clipped = _lower_top(*boxes[r], drop)
-            if clipped is not None:
-                boxes[r] = clipped
-                self.clipped[r] = float(drop)
-
-    def _carve(
-        self, box: tuple[np.ndarray, np.ndarray, np.ndarray], floor_y: float, holes: list[np.ndarray]
-    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
-        """Split a world-aligned box into pieces that leave free the reachable floor cells and the
-        given x-z holes (x0, x1, z0, z1); None: leave it whole."""
-        centre, _, half = box
-        lo, hi = centre - half, centre + half
-        points = self.scene.reachable.reshape(-1, 2)
-        cell = self.scene.grid_size / 2.0
-        m = CARVE_MARGIN
-        inside = (
-            (points[:, 0] > lo[0] + m) & (points[:, 0] < hi[0] - m) & (points[:, 1] > lo[2] + m) & (points[:, 1] < hi[2] - m)
-        )
-        rects = [h for h in holes if h[0] < hi[0] and h[1] > lo[0] and h[2] < hi[2] and h[3] > lo[2]]
-        if lo[1] < floor_y + AGENT_HEIGHT and int(inside.sum()) >= CARVE_MIN_POINTS:
-            near = (
-                (points[:, 0] + cell > lo[0]) & (points[:, 0] - cell < hi[0])
-                & (points[:, 1] + cell > lo[2]) & (points[:, 1] - cell < hi[2])
-            )
-            rects += [np.array([x - cell, x + cell, z - cell, z + cell]) for x, z in points[near]]
-        if not rects:
-            return None
-        free_rects = np.array(rects)  # (r, 4)
-        xs = np.unique(np.clip(np.concatenate([[lo[0], hi[0]], free_rects[:, 0], free_rects[:, 1]]), lo[0], hi[0]))
-        zs = np.unique(np.clip(np.concatenate([[lo[2], hi[2]], free_rects[:, 2], free_rects[:, 3]]), lo[2], hi[2]))
-        mx, mz = (xs[:-1] + xs[1:]) / 2.0, (zs[:-1] + zs[1:]) / 2.0
-        free = (
-            (mx[:, None, None] > free_rects[None, None, :, 0]) & (mx[:, None, None] < free_rects[None, None, :, 1])
-            & (mz[None, :, None] > free_rects[None, None, :, 2]) & (mz[None, :, None] < free_rects[None, None, :, 3])
-        ).any(axis=2)
-        pieces = []
-        for x0, x1, z0, z1 in _rectangles(~free):
-            a = np.array([xs[x0], lo[1], zs[z0]])
-            b = np.array([xs[x1], hi[1], zs[z1]])
-            if min(b[0] - a[0], b[2] - a[2]) < 1e-3:
-                continue
-            pieces.append(((a + b) / 2.0, np.eye(3), (b - a) / 2.0))
-        return pieces
-
-    def _guests(
-        self, parts: list[tuple[int, tuple[np.ndarray, np.ndarray, np.ndarray]]], volume: dict[int, float]
-    ) -> dict[int, frozenset[int]]:
-        """Object -> the bigger objects it sits inside: it is drawn in front of those ("x-ray").
-
-        A pickupable object sits inside a box that holds its centre; any other object, inside
-        a box that holds its whole box (within 2 cm): a Drawer in its Dresser, a Shelf in its
-        ShelvingUnit, a Cabinet under its Sink, Blinds in their Window.
-        """
-        objects = self.scene.objects
-        owners = np.array([i for i, _ in parts])
-        centres = np.array([c for _, (c, _, _) in parts]).reshape(-1, 3)
-        frames = np.array([a for _, (_, a, _) in parts]).reshape(-1, 3, 3)
-        halves = np.array([h for _, (_, _, h) in parts]).reshape(-1, 3)
-        sizes = np.array([volume[i] for i in owners])
-        corners: dict[int, list[np.ndarray]] = {}
-        for i, box in parts:
-            corners.setdefault(i, []).append(_box_corners(*box))
-        out: dict[int, set[int]] = {}
-        for i in volume:
-            if objects[i].pickupable:
-                points, margin = np.asarray(objects[i].aabb_center, dtype=float)[None, :], -GUEST_MARGIN
-            else:
-                points, margin = np.concatenate(corners[i]), CONTAIN_TOLERANCE
-            local = np.einsum("pnj,pjk->pnk", points[None, :, :] - centres[:, None, :], frames)
-            holds = np.all(np.abs(local) < halves[:, None, :] + margin, axis=(1, 2))
-            holds &= (owners != i) & (sizes > volume[i])
-            if holds.any():
-                out[i] = {int(j) for j in owners[holds]}
-        return {i: frozenset(hosts) for i, hosts in out.items()}
 
     # ------------------------------------------------------------ rendering
 
@@ -714,80 +414,3 @@ class Renderer:
         local = np.einsum("kji,kj->ki", self._obb_axes, origin - self._obb_centre)
         inside[self._oriented_parts] = np.all(np.abs(local) < self._obb_half, axis=1)
         return inside
-
-
-def _flatten_to_wall(boxes: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], i: int, obj: SceneObject) -> bool:
-    """Cut a deep world-aligned box of a wall-mounted thing to a slab at the face nearest its position.
-
-    iTHOR gives some corner windows one box that spans the room (FloorPlan320); the object's
-    position sits on the wall it belongs to.
-    """
-    centre, axes, half = boxes[i]
-    if not is_axis_aligned(axes) or min(half[0], half[2]) * 2.0 <= WALL_SLAB:
-        return False
-    lo, hi = centre - half, centre + half
-    position = np.asarray(obj.position, dtype=float)
-    gaps = [(abs(position[k] - lo[k]), k, 0) for k in (0, 2)] + [(abs(hi[k] - position[k]), k, 1) for k in (0, 2)]
-    _, k, side = min(gaps)
-    depth = min(max(2.0 * abs(position[k] - (hi[k] if side else lo[k])), MIN_THICKNESS), WALL_SLAB)
-    if side:
-        lo[k] = hi[k] - depth
-    else:
-        hi[k] = lo[k] + depth
-    boxes[i] = ((lo + hi) / 2.0, axes, (hi - lo) / 2.0)
-    return True
-
-
-def _world_extent(centre: np.ndarray, axes: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    reach = np.abs(axes) @ half
-    return centre - reach, centre + reach
-
-
-def _lower_top(
-    centre: np.ndarray, axes: np.ndarray, half: np.ndarray, drop: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """The box with its top face lowered by ``drop`` metres of world height; None for a tilted box."""
-    k = int(np.argmax(np.abs(axes[1])))
-    cos = abs(float(axes[1, k]))
-    if cos < math.cos(math.radians(18.0)):
-        return None
-    up = axes[:, k] * (1.0 if axes[1, k] > 0 else -1.0)
-    along = min(drop / cos, 2.0 * half[k] - CLIP_FLOOR)
-    if along <= 0:
-        return None
-    new_half = half.copy()
-    new_half[k] = half[k] - along / 2.0
-    return centre - up * (along / 2.0), axes, new_half
-
-
-def is_axis_aligned(axes: np.ndarray) -> bool:
-    return bool(np.array_equal(axes, np.eye(3)))
-
-
-def _rectangles(occupied: np.ndarray) -> list[tuple[int, int, int, int]]:
-    """Cover the true cells of a 2-D grid with disjoint rectangles (x0, x1, z0, z1), cell indices, ends exclusive.
-
-    Runs along the second axis, merged across consecutive rows that have the same run.
-    """
-    open_runs: dict[tuple[int, int], int] = {}  # (z0, z1) -> first row
-    out: list[tuple[int, int, int, int]] = []
-    rows = occupied.shape[0]
-    for x in range(rows + 1):
-        runs: set[tuple[int, int]] = set()
-        if x < rows:
-            row = occupied[x]
-            z = 0
-            while z < len(row):
-                if row[z]:
-                    start = z
-                    while z < len(row) and row[z]:
-                        z += 1
-                    runs.add((start, z))
-                else:
-                    z += 1
-        for run in list(open_runs):
-            if run not in runs:
-                out.append((open_runs.pop(run), x, run[0], run[1]))
-        for run in runs:
-            open_runs.setdefault(run, x)
-    return out
