@@ -130,6 +130,34 @@ class NearestConfig(AdapterConfig):
         return NearestRanker()
 
 
+@register_adapter("oracle", "ranker")
+@dataclass(frozen=True)
+class OracleRankerConfig(AdapterConfig):
+    """The upper bound (true distance to the target): it reads the evaluator's ground truth, so ``build()`` gives
+    only an empty slot that ``hsgon_local.runs.run_configured_episode`` fills for each episode it runs; ranking
+    with it anywhere else raises ``OracleOutsideRunnerError``."""
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.runs import OracleSlot
+
+        return OracleSlot()
+
+
+@register_adapter("vlfm", "ranker")
+@dataclass(frozen=True)
+class VLFMConfig(AdapterConfig):
+    """The VLFM-style baseline: frontiers of the observed grid, valued by a semantic value map (docs/protocol.md)."""
+
+    view_half_angle: float = 45.0  # degrees either side of the direction to an object that its value is painted on
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.frontier import FrontierRanker
+
+        if not 0.0 < self.view_half_angle <= 180.0:
+            raise ConfigError(f"ranker.view_half_angle must be in (0, 180] degrees, got {self.view_half_angle}")
+        return FrontierRanker(context.text_encoder, self.view_half_angle)
+
+
 # ---------------------------------------------------------------- llama.cpp (local models)
 
 _LLM_MODEL = flag("--llm-model", f"GGUF path or registry name for the local LLM rankers (default {DEFAULT_LOCAL_LLM})",
@@ -295,7 +323,7 @@ RankerTable = dict[str, AdapterConfig]
 def ranker_table(backend: str) -> RankerTable:
     """Which adapter serves each ranker choice on a backend."""
     common: RankerTable = {"semantic": SemanticConfig(), "nonhier": NonHierarchicalConfig(), "random": RandomConfig(),
-                           "nearest": NearestConfig()}
+                           "nearest": NearestConfig(), "oracle": OracleRankerConfig(), "vlfm": VLFMConfig()}
     if backend == "local":
         return {**common, "llm": LlamaCppLLMConfig(), "likelihood": LlamaCppLikelihoodConfig()}
     if backend == "openai":

@@ -19,7 +19,8 @@ from typing import Any, ClassVar, get_type_hints
 from hsgon_local.errors import UserError
 
 ROLES = ("detector", "lvlm", "segmenter", "text_encoder", "ranker")
-RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood")
+# oracle and random are the upper and lower bounds of every benchmark; vlfm is the VLFM-style frontier baseline
+RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood", "oracle", "vlfm")
 FAILURE_POLICIES = ("fail", "fallback")
 
 

@@ -140,6 +140,15 @@ class PoseAware(Protocol):
 
 
 @runtime_checkable
+class ExplorationAware(Protocol):
+    """Wants what the agent knows of free space before each decision (e.g. the VLFM-style frontier baseline):
+    its planning grid, the positions it has scanned from, and the setting's depth range (None: unlimited)."""
+
+    def set_exploration(self, grid: ReachableGrid, scan_positions: Sequence[tuple[float, float]],
+                        depth_range: float | None) -> None: ...
+
+
+@runtime_checkable
 class InstanceKeyed(Protocol):
     """An LVLM front that takes the graph object each detection matches and remembers answers per object."""
 

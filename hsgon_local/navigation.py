@@ -28,6 +28,7 @@ from hsgon_local.graph import (
 )
 from hsgon_local.interfaces import (
     Detector,
+    ExplorationAware,
     InstanceKeyed,
     PoseAware,
     Ranker,
@@ -51,7 +52,7 @@ class Rotate:
 class NavigateTo:
     point: tuple[float, float]  # the approach point on the reachable grid
     look_at: tuple[float, float]  # what to face on arrival
-    kind: str  # "workspace", "object" (non-hierarchical baseline) or "explore"
+    kind: str  # "workspace", "object" (non-hierarchical baseline), "frontier" (VLFM-style baseline) or "explore"
     node_id: str | None = None
     ranking: Ranking | None = None
 
@@ -119,6 +120,7 @@ class HSGONAgent:
         self._resettable = [a for a in (ranker, perception.detector, perception.lvlm, perception.segmenter)
                             if isinstance(a, Resettable)]
         self._pose_aware = ranker if isinstance(ranker, PoseAware) else None
+        self._exploration_aware = ranker if isinstance(ranker, ExplorationAware) else None
         self._keyed_lvlm = perception.lvlm if isinstance(perception.lvlm, InstanceKeyed) else None
 
     def reset(self, target: str, grid: ReachableGrid, setting: Setting | None = None, seed: int = 0) -> None:
@@ -237,6 +239,8 @@ class HSGONAgent:
         """The next place to go: the best unvisited candidate, else an exploration move."""
         if self._pose_aware is not None:
             self._pose_aware.set_pose(observation.pose)
+        if self._exploration_aware is not None:
+            self._exploration_aware.set_exploration(self.grid, tuple(self.scan_positions), self.depth_range)
         with self.timer.span("rank", self.ranker.name) as span:
             ranking = self.ranker.rank(self.target, self.graph, self.visited)
             span.add(decisions=1, **usage_of(self.ranker))
@@ -245,8 +249,10 @@ class HSGONAgent:
                 continue  # a ranker that ignores `visited` must not send us back
             point = self.grid.nearest(best.position[0], best.position[2])
             if math.dist(point, observation.pose.xz) > self.config.arrive_tolerance:
-                kind = "object" if best.node_id.startswith("obj_") else "workspace"
+                kind = _goal_kind(best.node_id)
                 look_at = (best.position[0], best.position[2])
+                if kind == "frontier":  # a frontier is a floor point: face onwards, into the unobserved side
+                    look_at = _beyond(observation.pose.xz, point)
                 return NavigateTo(point, look_at, kind, best.node_id, ranking)
             # Its approach point is where we stand and we have just scanned here: it is visited.
             self.visited.add(best.node_id)
@@ -258,3 +264,16 @@ class HSGONAgent:
         gaps = np.min(np.linalg.norm(self.grid.points[:, None, :] - scans[None, :, :], axis=2), axis=1)
         point = tuple(self.grid.points[int(np.argmax(gaps))])
         return NavigateTo(point, point, "explore")  # type: ignore[arg-type]
+
+
+def _goal_kind(node_id: str) -> str:
+    if node_id.startswith("obj_"):
+        return "object"
+    return "frontier" if node_id.startswith("frontier_") else "workspace"
+
+
+def _beyond(origin: tuple[float, float], point: tuple[float, float], metres: float = 1.0) -> tuple[float, float]:
+    """A floor point ``metres`` past ``point`` on the line from ``origin`` (what to face on arriving there)."""
+    dx, dz = point[0] - origin[0], point[1] - origin[1]
+    length = math.hypot(dx, dz) or 1.0
+    return (point[0] + metres * dx / length, point[1] + metres * dz / length)
