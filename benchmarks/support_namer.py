@@ -128,8 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         "case; the row 'all but floor parents' leaves them out.",
         "- Shelves and shelving units fail: the depth under a shelf item is the shelf board, but a box around it "
         "also sees the board below and the floor, and a 2 cm board is hard to tell from what is under it.",
-        "- A sink basin's item is in the right place (same instance) but named 'countertop' most of the time: the "
-        "basin is rendered level with the counter around it once its contents clip it.",
+        "- A sink basin's item is in the right place (same instance) but mostly named 'countertop': in several "
+        "scenes the SinkBasin box itself starts at the counter's height (FloorPlan4: basin from 0.918 m, items at "
+        "0.921 m), so the depth shows no basin below the rim and the inside-a-sink test can't fire.",
         "",
     ]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
