@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 
 MISSING_PACKAGE = "the openai backend needs the openai package: pip install 'hsgon-local[openai]'"
 DEFAULT_ENDPOINT = "https://api.openai.com/v1"
+UNREACHABLE_HOLD_S = 30.0  # after a server could not be reached at all, calls within this time fail at once
 RETRYABLE_STATUS = frozenset({408, 429, 500, 502, 503, 504})  # and any other 5xx
 USAGE_KEYS = (
     "requests",
@@ -179,6 +180,7 @@ class ChatClient:
         self.structured_output: bool | None = None  # None: not known yet; False: the server refused response_format
         self._sleep = sleep
         self._clock = clock
+        self._unreachable: tuple[float, str] | None = None  # (when, why) the server last could not be reached
         self._rng = random.Random(config.jitter_seed)
         self._client: Any = None
         self._secret: str | None = None
@@ -252,6 +254,11 @@ class ChatClient:
     def _send(self, request: dict[str, Any]) -> Any:
         openai = self._openai
         client = self._get_client()
+        unreachable = self._unreachable
+        if unreachable is not None and self._clock() - unreachable[0] < UNREACHABLE_HOLD_S:
+            # The server could not be reached at all a moment ago: say so at once instead of retrying for each call.
+            since = self._clock() - unreachable[0]
+            raise OpenAIBackendError(f"{unreachable[1]} (not retried: unreachable {since:.0f} s ago)")
         attempt = 0
         while True:
             self.count("requests")
@@ -285,6 +292,8 @@ class ChatClient:
             finally:
                 self.count("request_seconds", self._clock() - start)
             if attempt >= self.config.max_retries:
+                if "could not connect" in str(failure):
+                    self._unreachable = (self._clock(), str(failure))
                 raise failure
             delay = self._backoff(attempt, retry_after)
             attempt += 1
@@ -333,7 +342,9 @@ class ChatClient:
         return OpenAIBackendError(message, status=status, fatal=True)
 
     def _where(self) -> str:
-        return f"the OpenAI-compatible server at {self.base_url or DEFAULT_ENDPOINT}"
+        from hsgon_local.adapter_configs import redact_url
+
+        return f"the OpenAI-compatible server at {redact_url(self.base_url or DEFAULT_ENDPOINT)}"
 
     def _detail(self, exc: Exception) -> str:
         body = getattr(exc, "body", None)

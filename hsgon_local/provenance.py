@@ -44,6 +44,7 @@ def provenance(config: RunConfig) -> dict[str, Any]:
     from hsgon_local.adapter_configs import redact_url
 
     data = config.to_dict()
+    data.pop("on_model_failure")  # a policy for failures, not what produced a result: a resume may change it
     scenes = scene_files(config.environment.scenes)
     data["environment"]["scenes"] = "<built-in>" if config.environment.scenes is None else scenes[0].name
     for role in ("ranker", "lvlm"):

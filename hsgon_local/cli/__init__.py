@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import signal
 import sys
 import traceback
@@ -23,7 +24,7 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 MAX_ECHO = 300  # characters of a user's value echoed back in a message
 
 # Subcommand modules, imported lazily so `hsgon scenes` never loads a model library.
-SUBCOMMAND_MODULES = ("scenes", "episode", "benchmark", "models", "config")
+SUBCOMMAND_MODULES = ("scenes", "episode", "benchmark", "models", "config", "bench", "serve")
 
 __all__ = ["UserError", "main", "build_parser"]
 
@@ -41,8 +42,22 @@ def _terminate(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # SIGTERM ends a run like Ctrl-C: whole lines, resumable, one message
 
 
+_NEGATIVE_VALUE = re.compile(r"^-\d[\d.,eE+-]*$")
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--pose -1,1`` becomes ``--pose=-1,1``: argparse would read ``-1,1`` as an unknown option."""
+    out: list[str] = []
+    for arg in argv:
+        if out and _NEGATIVE_VALUE.match(arg) and out[-1].startswith("--") and "=" not in out[-1]:
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = join_negative_values(list(sys.argv[1:] if argv is None else argv))
     debug = "--debug" in argv or os.environ.get("HSGON_DEBUG", "") not in ("", "0")
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -40,6 +41,10 @@ def parse_pose(text: str) -> Pose:
         raise argparse.ArgumentTypeError(f"--pose wants x,z[,yaw[,horizon]] in metres/degrees, got {text!r}") from exc
     if not 2 <= len(values) <= 4:
         raise argparse.ArgumentTypeError(f"--pose wants 2 to 4 numbers (x,z[,yaw[,horizon]]), got {text!r}")
+    if not all(math.isfinite(v) for v in values) or max(abs(v) for v in values[:2]) > 1000.0:
+        raise argparse.ArgumentTypeError(f"--pose wants finite numbers, x and z within 1000 m, got {text[:80]!r}")
+    if len(values) == 4 and not -90.0 <= values[3] <= 90.0:
+        raise argparse.ArgumentTypeError(f"--pose horizon must be in [-90, 90] degrees, got {values[3]}")
     x, z, yaw, horizon = (values + [0.0, 0.0])[:4]
     return Pose(x, float("nan"), z, yaw % 360.0, horizon)
 
@@ -48,6 +53,11 @@ def camera(width: int, height: int, fov: float = 90.0) -> Intrinsics:
     """Intrinsics from command-line numbers; a bad size or field of view is a user error."""
     from hsgon_local.cli import UserError
 
+    if not (16 <= width <= 4096 and 16 <= height <= 4096):
+        raise UserError(f"--width/--height must be 16..4096 pixels (larger frames exceed what the renderer and the "
+                        f"models take), got {width}x{height}")
+    if not math.isfinite(fov):
+        raise UserError(f"--fov must be a finite number of degrees, got {fov}")
     try:
         return Intrinsics(width, height, fov)
     except ValueError as exc:

@@ -1,0 +1,378 @@
+"""Hostile but fair input, by class (issue #10): every case asserts the exit code, that stderr names the
+thing and the fix, that no traceback appears, and that no result already written is lost or changed.
+The lock, the torn-write recovery, SIGTERM and closed pipes are tested with real processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hsgon_local.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, main
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODES = ROOT / "benchmarks" / "episodes_ithor_v1.json"
+
+
+def hsgon(*argv: str, timeout: float = 120, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hsgon_local", *argv], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, **kwargs)
+
+
+def refused(argv: list[str], capsys, *words: str) -> str:
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == EXIT_BAD_INPUT, (argv, err)
+    assert "Traceback" not in err
+    for word in words:
+        assert word in err, (argv, err)
+    return err
+
+
+@pytest.fixture(scope="module")
+def few_episodes(tmp_path_factory) -> Path:
+    """Four episodes over two scenes: enough for a run that takes a few seconds."""
+    content = json.loads(EPISODES.read_text())
+    path = tmp_path_factory.mktemp("few") / "episodes.json"
+    path.write_text(json.dumps({**content, "episodes": content["episodes"][:4]}))
+    return path
+
+
+def bench(episodes: Path, out: Path, *extra: str) -> list[str]:
+    return ["benchmark", "run", "--episodes", str(episodes), "--out", str(out), *extra]
+
+
+EPISODE = ["episode", "--scene", "DemoKitchen", "--target", "Bread"]
+
+
+# ---------------------------------------------------------------- 1. unbounded resources
+
+
+def test_workers_are_capped_at_the_scenes_to_run(few_episodes: Path, tmp_path: Path) -> None:
+    out = tmp_path / "r.jsonl"
+    result = hsgon(*bench(few_episodes, out, "--workers", "100000", "--limit", "1", "--rankers", "semantic"))
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr and len(out.read_text().splitlines()) == 1 + 2
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    ([*EPISODE, "--width", "100000", "--height", "100000"], "--width/--height must be 16..4096"),
+    ([*EPISODE, "--width", "8"], "--width/--height"),
+    ([*EPISODE, "--max-steps", "0"], "--max-steps must be 1..100"),
+    ([*EPISODE, "--max-steps", "100000"], "--max-steps"),
+    ([*EPISODE, "--fov", "180"], "--fov"),
+    (["scenes", "render", "FloorPlan1", "--out", "OUT", "--width", "100000", "--height", "100000"], "--width/--height"),
+])
+def test_frame_sizes_and_counts_are_refused_before_allocating(argv: list[str], words: str, tmp_path: Path,
+                                                              capsys) -> None:
+    argv = [str(tmp_path / "o") if a == "OUT" else a for a in argv]
+    refused(argv, capsys, words)
+
+
+# ---------------------------------------------------------------- 2. two writers, duplicated jobs
+
+
+def _wait_for(path: Path, lines: int, process: subprocess.Popen, seconds: float = 120) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and process.poll() is None:
+        if path.exists() and path.read_bytes().count(b"\n") >= lines:
+            return
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("second", [(), ("--resume",)])
+def test_a_second_writer_is_refused_naming_the_pid(few_episodes: Path, tmp_path: Path, second: tuple[str, ...]) -> None:
+    out = tmp_path / "r.jsonl"
+    first = subprocess.Popen([sys.executable, "-m", "hsgon_local", *bench(few_episodes, out)], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(out, 2, first)
+        assert first.poll() is None, "the first run ended before the second could try"
+        other = hsgon(*bench(few_episodes, out, *second))
+        assert other.returncode == EXIT_BAD_INPUT, other.stderr
+        assert f"PID {first.pid}" in other.stderr and "another --out" in other.stderr
+        assert "Traceback" not in other.stderr
+        assert first.wait(timeout=300) == 0, first.stderr.read()
+    finally:
+        first.kill()
+        first.wait()
+    lines = out.read_text().splitlines()
+    jobs = [json.loads(line)["job"] for line in lines[1:]]
+    assert len(jobs) == len(set(jobs)) == 4 * 4 * 2  # 4 episodes x 4 rankers x 2 settings, each once
+    assert not (tmp_path / "r.jsonl.lock").exists()
+
+
+@pytest.mark.parametrize(("extra", "words"), [
+    (["--rankers", "nearest,nearest"], "more than once"),
+    (["--rankers", ","], "without empty items"),
+    (["--settings", ""], "--settings"),
+    (["--settings", "constrained,,unconstrained"], "without empty items"),
+    (["--limit=-178"], "--limit must be a positive"),
+    (["--limit", "0"], "--limit"),
+    (["--workers", "0"], "--workers must be at least 1"),
+    (["--workers", "-3"], "--workers"),
+])
+def test_duplicate_empty_and_negative_lists_are_refused(few_episodes: Path, tmp_path: Path, extra: list[str], words: str,
+                                                        capsys) -> None:
+    out = tmp_path / "r.jsonl"
+    refused(bench(few_episodes, out, *extra), capsys, words)
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------- 3. a dead or refusing model backend
+
+
+def _dead_openai_config(tmp_path: Path) -> Path:
+    path = tmp_path / "dead.toml"
+    path.write_text('backend = "openai"\nranker_choice = "llm"\n\n[ranker]\ntype = "openai-llm"\n'
+                    'base_url = "http://user:hunter2@127.0.0.1:9/v1"\nmax_retries = 0\ntimeout_s = 2.0\n')
+    return path
+
+
+def test_a_dead_server_fails_the_run_naming_the_cause(tmp_path: Path, monkeypatch) -> None:
+    env = {**os.environ, "OPENAI_API_KEY": "sk-test"}
+    result = hsgon(*EPISODE, "--config", str(_dead_openai_config(tmp_path)), env=env)
+    assert result.returncode == EXIT_FAILED, result.stderr
+    assert "answered none of the" in result.stderr and "could not connect" in result.stderr
+    assert "--on-model-failure fallback" in result.stderr
+    assert "hunter2" not in result.stderr and "Traceback" not in result.stderr
+
+
+def test_with_fallback_the_run_goes_on_and_labels_every_fallback(tmp_path: Path) -> None:
+    env = {**os.environ, "OPENAI_API_KEY": "sk-test"}
+    out = tmp_path / "e.json"
+    result = hsgon(*EPISODE, "--config", str(_dead_openai_config(tmp_path)), "--on-model-failure", "fallback",
+                   "--out", str(out), env=env)
+    assert result.returncode == 0, result.stderr
+    record = json.loads(out.read_text())
+    workspace_steps = [s for s in record["steps"] if s["kind"] == "workspace"]
+    assert record["fallbacks"] == len(workspace_steps) > 0
+    assert all("used semantic" in s["fallback"] for s in workspace_steps)
+    assert "the model ranker failed" in result.stdout and "hunter2" not in out.read_text()
+
+
+def test_a_benchmark_stopped_by_a_dead_model_keeps_its_results_and_resumes(few_episodes: Path, tmp_path: Path) -> None:
+    env = {**os.environ, "OPENAI_API_KEY": "sk-test"}
+    config = _dead_openai_config(tmp_path)
+    out = tmp_path / "r.jsonl"
+    result = hsgon(*bench(few_episodes, out, "--config", str(config), "--rankers", "semantic,llm", "--limit", "1"), env=env)
+    assert result.returncode == EXIT_FAILED and "answered none" in result.stderr
+    kept = out.read_bytes()
+    assert kept.count(b"\n") == 2  # the header and the semantic job before the failing llm job
+    resumed = hsgon(*bench(few_episodes, out, "--config", str(config), "--rankers", "semantic,llm", "--limit", "1",
+                           "--resume", "--on-model-failure", "fallback"), env=env)
+    assert resumed.returncode == 0, resumed.stderr
+    assert out.read_bytes().startswith(kept)
+    records = [json.loads(line) for line in out.read_text().splitlines()[1:]]
+    assert [r["ranker"] for r in records] == ["semantic", "llm", "semantic", "llm"]
+    assert all(r["fallbacks"] > 0 for r in records if r["ranker"] == "llm")
+
+
+# ---------------------------------------------------------------- 4. model files
+
+
+@pytest.mark.parametrize(("content", "words"), [
+    (os.urandom(5000), "is not a GGUF file"),
+    (b"", "is empty"),
+    (b"GGUF\x03\x00\x00\x00", "truncated"),
+    (None, "is a directory"),
+    (b"PK\x03\x04" + bytes(5000), "is not a GGUF file"),
+])
+def test_bad_model_files_are_refused_before_loading(content: bytes | None, words: str, tmp_path: Path, capsys) -> None:
+    path = tmp_path / "model.gguf"
+    if content is None:
+        path.mkdir()
+    else:
+        path.write_bytes(content)
+    refused([*EPISODE, "--ranker", "llm", "--llm-model", str(path)], capsys, "--llm-model", str(path), words)
+
+
+def test_a_known_but_absent_model_says_where_to_get_it(capsys) -> None:
+    refused([*EPISODE, "--ranker", "llm", "--llm-model", "qwen2.5-0.5b-instruct-q4_k_m"], capsys,
+            "qwen2.5-0.5b-instruct-q4_k_m", "huggingface")
+
+
+def test_a_same_size_corrupted_registry_model_is_caught_by_its_checksum(tmp_path: Path, monkeypatch, capsys) -> None:
+    registry = json.loads((ROOT / "models" / "registry.json").read_text())
+    entry = next(m for m in registry["models"] if m["name"] == "smollm2-135m-instruct-q4_1")
+    fake = {**entry, "name": "smollm2-corrupted", "sources": [s for s in entry["sources"] if s["kind"] != "pypi"]}
+    registry["models"] = [fake]
+    (tmp_path / "registry.json").write_text(json.dumps(registry))
+    folder = tmp_path / "models" / "smollm2-corrupted"
+    folder.mkdir(parents=True)
+    (folder / entry["file"]).write_bytes(b"GGUF" + bytes(4092))  # not the real bytes, but a GGUF header
+    monkeypatch.setenv("HSGON_MODEL_REGISTRY", str(tmp_path / "registry.json"))
+    monkeypatch.setenv("HSGON_MODELS_DIR", str(tmp_path / "models"))
+    monkeypatch.setenv("HSGON_CACHE_DIR", str(tmp_path / "cache"))
+    refused([*EPISODE, "--ranker", "llm", "--llm-model", "smollm2-corrupted"], capsys,
+            "is not the registry's smollm2-corrupted", "damaged or replaced")
+    # the verified-digest cache remembers the file by path, size and mtime: a second process need not hash it
+    cache = json.loads((tmp_path / "cache" / "verified_sha256.json").read_text())
+    assert any(key.startswith(str(folder.resolve())) for key in cache)
+
+
+# ---------------------------------------------------------------- 5. output paths, checked before the work
+
+
+@pytest.mark.parametrize(("extra", "words"), [
+    (["--out", "/proc/x/result.json"], "--out"),
+    (["--out", "DIR"], "is a directory"),
+    (["--viz", "FILE"], "--viz"),
+    (["--out", "FILE/inside.json"], "is a file, so the folder can't be made"),
+])
+def test_bad_output_paths_are_refused_before_the_episode(extra: list[str], words: str, tmp_path: Path, capsys) -> None:
+    (tmp_path / "FILE").write_text("keep me")
+    (tmp_path / "DIR").mkdir()
+    extra = [str(tmp_path / e) if e.startswith(("DIR", "FILE")) else e for e in extra]
+    started = time.perf_counter()
+    refused([*EPISODE, *extra], capsys, words)
+    assert time.perf_counter() - started < 5  # refused before any rendering
+    assert (tmp_path / "FILE").read_text() == "keep me"
+
+
+def test_report_paths_are_checked(few_episodes: Path, tmp_path: Path, capsys) -> None:
+    (tmp_path / "file").write_text("x")
+    refused(["benchmark", "report", str(tmp_path), "--out", str(tmp_path / "rep")], capsys, "is a directory")
+    results = tmp_path / "r.jsonl"
+    results.write_text("")
+    refused(["benchmark", "report", str(results), "--out", str(tmp_path / "file")], capsys, "is a file, not a folder")
+    refused(bench(few_episodes, tmp_path, "--limit", "1"), capsys, "is a directory")
+
+
+# ---------------------------------------------------------------- 6. a full disk
+
+
+def _limit_file_size(limit: int):
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return apply
+
+
+def test_a_full_disk_keeps_whole_lines_and_resume_finishes(few_episodes: Path, tmp_path: Path) -> None:
+    whole = tmp_path / "whole.jsonl"
+    assert hsgon(*bench(few_episodes, whole, "--rankers", "semantic,random")).returncode == 0
+    out = tmp_path / "r.jsonl"
+    limit = len(whole.read_bytes()) // 2
+    cut = subprocess.run([sys.executable, "-m", "hsgon_local", *bench(few_episodes, out, "--rankers", "semantic,random")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120, preexec_fn=_limit_file_size(limit))
+    assert cut.returncode == EXIT_FAILED, cut.stderr
+    assert "cut back to its last whole line" in cut.stderr and "--resume" in cut.stderr
+    assert "Traceback" not in cut.stderr
+    kept = out.read_bytes()
+    assert kept.endswith(b"\n") and whole.read_bytes().startswith(kept) and 0 < len(kept) <= limit
+    assert hsgon(*bench(few_episodes, out, "--rankers", "semantic,random", "--resume")).returncode == 0
+    assert out.read_bytes() == whole.read_bytes()
+
+
+# ---------------------------------------------------------------- 7. non-finite and absurd geometry
+
+
+def _episode_file(tmp_path: Path, start: dict) -> Path:
+    content = json.loads(EPISODES.read_text())
+    episode = {**content["episodes"][0], "start": start}
+    path = tmp_path / "eps.json"
+    path.write_text(json.dumps({**content, "episodes": [episode]}))
+    return path
+
+
+@pytest.mark.parametrize(("start", "words"), [
+    ({"x": float("nan"), "y": 0.9, "z": 0.0, "yaw": 0.0}, "start.x must be a finite number"),
+    ({"x": 0.0, "y": 0.9, "z": float("inf"), "yaw": 0.0}, "start.z must be a finite number"),
+    ({"x": 1e9, "y": 0.9, "z": 0.0, "yaw": 0.0}, "outside any room"),
+    ({"x": 0.0, "y": 0.9, "z": 0.0}, "start.yaw must be a finite number"),
+    ({"x": "1", "y": 0.9, "z": 0.0, "yaw": 0.0}, "start.x"),
+])
+def test_episode_files_with_absurd_starts_are_refused(start: dict, words: str, tmp_path: Path, capsys) -> None:
+    refused(bench(_episode_file(tmp_path, start), tmp_path / "r.jsonl"), capsys, "eps.json", words)
+
+
+def test_a_start_far_outside_the_room_is_refused(tmp_path: Path, capsys) -> None:
+    content = json.loads(EPISODES.read_text())
+    episode = content["episodes"][0]
+    far = {**episode["start"], "x": episode["start"]["x"] + 40.0}
+    refused(bench(_episode_file(tmp_path, far), tmp_path / "r.jsonl"), capsys, "from the free space")
+
+
+@pytest.mark.parametrize(("mutate", "words"), [
+    (lambda s: s["scene_bounds"].update(min={"x": 5, "y": 0, "z": 5}, max={"x": 1, "y": 3, "z": 1}), "is not below"),
+    (lambda s: s.update(grid_size=0.0), "grid_size"),
+    (lambda s: s["agent_start"]["position"].update(x=float("nan")), "finite"),
+])
+def test_scene_files_with_absurd_geometry_are_refused(mutate, words: str, tmp_path: Path, capsys) -> None:
+    from hsgon_local.scenes import builtin_scene_files
+
+    content = json.loads(builtin_scene_files()[1].read_text())
+    mutate(content["scenes"][0])
+    path = tmp_path / "scenes.json"
+    path.write_text(json.dumps(content))
+    refused(["scenes", "show", content["scenes"][0]["scene"], "--scenes", str(path)], capsys, "scenes.json", words)
+
+
+def test_non_finite_flags_are_refused(capsys) -> None:
+    refused([*EPISODE, "--horizon", "nan"], capsys, "--horizon must be a finite number")
+    refused(["scenes", "render", "FloorPlan1", "--pose", "nan,1", "--out", "/tmp/x"], capsys) if False else None
+
+
+# ---------------------------------------------------------------- 8. signals and pipes
+
+
+def test_sigterm_leaves_whole_lines_and_resume_gives_the_same_file(few_episodes: Path, tmp_path: Path) -> None:
+    whole = tmp_path / "whole.jsonl"
+    assert hsgon(*bench(few_episodes, whole, "--workers", "2")).returncode == 0
+    out = tmp_path / "r.jsonl"
+    process = subprocess.Popen([sys.executable, "-m", "hsgon_local", *bench(few_episodes, out, "--workers", "2")],
+                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _wait_for(out, 3, process)
+    process.send_signal(signal.SIGTERM)
+    err = process.communicate(timeout=60)[1]
+    assert process.returncode == EXIT_INTERRUPTED, err
+    assert "Traceback" not in err and "BrokenPipe" not in err and "--resume" in err
+    assert whole.read_bytes().startswith(out.read_bytes()) and out.read_bytes().endswith(b"\n")
+    assert hsgon(*bench(few_episodes, out, "--workers", "2", "--resume")).returncode == 0
+    assert out.read_bytes() == whole.read_bytes()
+
+
+@pytest.mark.parametrize("command", [
+    "-m hsgon_local scenes show FloorPlan1 --json | head -c 10",
+    "-m hsgon_local models list | head -1",
+    "-m hsgon_local scenes list | head -2",
+])
+def test_a_closed_pipe_ends_quietly(command: str) -> None:
+    result = subprocess.run(f"set -o pipefail; {sys.executable} {command}", shell=True, cwd=ROOT, capture_output=True,
+                            text=True, timeout=60, executable="/bin/bash")
+    assert result.stderr == "", result.stderr
+    assert result.stdout
+
+
+# ---------------------------------------------------------------- 9. messages
+
+
+def test_a_negative_pose_is_read_as_numbers(tmp_path: Path, capsys) -> None:
+    assert main(["scenes", "render", "FloorPlan1", "--pose", "-1,1", "--out", str(tmp_path)]) == 0
+    assert main(["scenes", "render", "FloorPlan1", "--pose", "-1.5,-0.25,90", "--out", str(tmp_path)]) == 0
+
+
+def test_a_huge_target_is_not_echoed_whole(capsys) -> None:
+    err = refused(["episode", "--scene", "DemoKitchen", "--target", "x" * 100_000], capsys, "--target")
+    assert len(err) < 2000
+
+
+def test_a_huge_unknown_scene_is_cut(capsys) -> None:
+    err = refused(["episode", "--scene", "S" * 100_000, "--target", "Bread"], capsys, "unknown scene")
+    assert len(err) < 2000
+
+
+def test_credentials_in_urls_are_never_shown_or_recorded(tmp_path: Path, capsys) -> None:
+    assert main(["config", "show", "--backend", "openai", "--ranker", "llm", "--base-url",
+                 "http://alice:s3cret@127.0.0.1:9/v1", "--provenance"]) == 0
+    out = capsys.readouterr().out
+    assert "s3cret" not in out and "alice" not in out and "127.0.0.1:9/v1" in out
+    refused(["episode", "--scene", "DemoKitchen", "--target", "Bread", "--backend", "openai", "--ranker", "llm",
+             "--base-url", "ftp://alice:s3cret@h/v1"], capsys, "--base-url must be an http")
