@@ -32,9 +32,10 @@ def require_path(env_var: str, default: Path, what: str) -> Path:
 
 @pytest.fixture(scope="session")
 def ithor_path() -> Path:
-    return require_path(
-        "HSGON_ITHOR_SCENES", SHARED / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz", "iTHOR scene file"
-    )
+    """The real iTHOR scene file: shipped as package data, so it is always there ($HSGON_ITHOR_SCENES overrides)."""
+    from hsgon_local.scenes import builtin_scene_files
+
+    return require_path("HSGON_ITHOR_SCENES", builtin_scene_files()[0], "iTHOR scene file")
 
 
 @pytest.fixture(scope="session")
