@@ -126,8 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         "not a generalisation estimate.",
         "- Objects on the floor (bed, chair, fridge, dining table themselves, things on the floor) are the easy "
         "case; the row 'all but floor parents' leaves them out.",
-        "- Shelves and shelving units fail: the depth under a shelf item is the shelf board, but a box around it "
-        "also sees the board below and the floor, and a 2 cm board is hard to tell from what is under it.",
+        "- Shelves and shelving units mostly fail (under 30 % same instance); why has not been analysed yet.",
         "- A sink basin's item is in the right place (same instance) but mostly named 'countertop': in several "
         "scenes the SinkBasin box itself starts at the counter's height (FloorPlan4: basin from 0.918 m, items at "
         "0.921 m), so the depth shows no basin below the rim and the inside-a-sink test can't fire.",
