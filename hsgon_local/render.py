@@ -116,7 +116,7 @@ class Renderer:
         parts = prepared.parts
         self._parts = parts
         self._part_hosts = [tuple(sorted(self.xray.get(i, ()))) for i, _ in parts]
-        self._part_sides_only = [not objects[i].pickupable for i, _ in parts]
+        self._part_sides_only = [i >= n or not objects[i].pickupable for i, _ in parts]
         self._part_object = [i for i, _ in parts]
         self._part_obb = [not is_axis_aligned(box[1]) for _, box in parts]
         aligned = [box for (_, box), obb in zip(parts, self._part_obb, strict=True) if not obb]

@@ -58,6 +58,13 @@ Rules, chosen on and checked against the 60 real iTHOR scenes (tests/test_render
 6. Draw order: biggest first (summed over an object's pieces), so that smaller boxes win ties on
    shared faces (drawer fronts on a dresser, pictures flush with a wall) and hosts come before
    their guests.
+7. Houses (a scene with a ``house`` layout, :mod:`hsgon_local.houses`) get a shell per room
+   (:func:`house_shell_parts`): four wall slabs just outside the room's bounds, ``WALL_THICKNESS``
+   (0.15 m) thick, from the floor to ``WALL_THICKNESS`` above the room's ceiling, and a ceiling slab
+   at the room's ``bounds_max.y``. A wall with a doorway fills the whole gap to the next room (the
+   doorway's ``wall`` extent) and has the door's opening (width x height, from the floor) cut out, so
+   a camera at a doorway sees both rooms. The scene's own shell (its bounds, widened by the walls)
+   stays behind them. Shell slabs are drawn first and show as wall or ceiling (instance -1).
 """
 
 from __future__ import annotations
@@ -84,6 +91,8 @@ AGENT_HEIGHT = 1.8  # metres; boxes whose bottom is higher than this above the f
 CARVE_MARGIN = 0.1  # metres; reachable points this far inside a box's footprint count as inside it
 CARVE_MIN_POINTS = 2  # boxes with fewer reachable points inside are left whole
 TILT_LIMIT_DEGREES = 18.0  # oriented boxes tilted more than this are never clipped
+WALL_THICKNESS = 0.15  # metres; house walls that don't face another room
+WALL, FLOOR, CEILING = 0, 1, 2  # shell rows after the objects: part index n + these
 
 Box = tuple[np.ndarray, np.ndarray, np.ndarray]  # centre (3,), axes (3, 3) as columns, half sizes (3,)
 Part = tuple[int, Box]  # (object index, one box it is drawn as)
@@ -102,7 +111,7 @@ class PreparedScene:
     carved: dict[int, int]  # rule 4: object -> number of pieces
     xray: dict[int, frozenset[int]]  # rule 3: guest -> hosts
     boxes: dict[int, Box]  # drawn object -> its box after rules 2 and 5 (before carving)
-    parts: list[Part]  # the boxes drawn, in draw order (rule 6)
+    parts: list[Part]  # the boxes drawn, in draw order (rules 6 and 7; house shell parts have index n + WALL/CEILING)
     shell_min: np.ndarray  # the room shell box, floor at the Floor object's top
     shell_max: np.ndarray
 
@@ -136,9 +145,62 @@ def prepare_scene(scene: Scene) -> PreparedScene:
     for i, (_, _, half) in parts:
         volume[i] = volume.get(i, 0.0) + float(np.prod(2.0 * half))
     parts.sort(key=lambda part: (-volume[part[0]], part[0]))
-    return PreparedScene(hidden=hidden, flattened=flattened, clipped=clipped, carved=carved,
-                         xray=guests(scene, parts, volume), boxes=boxes, parts=parts,
-                         shell_min=shell_min, shell_max=shell_max)
+    xray = guests(scene, parts, volume)
+    if scene.house is not None:
+        parts = house_shell_parts(scene, float(shell_min[1])) + parts
+        shell_min[[0, 2]] -= WALL_THICKNESS
+        shell_max[[0, 2]] += WALL_THICKNESS
+        shell_max[1] += WALL_THICKNESS
+    return PreparedScene(hidden=hidden, flattened=flattened, clipped=clipped, carved=carved, xray=xray, boxes=boxes,
+                         parts=parts, shell_min=shell_min, shell_max=shell_max)
+
+
+def house_shell_parts(scene: Scene, floor_y: float) -> list[Part]:
+    """Rule 7: each room's walls (with door openings) and ceiling as world-aligned boxes."""
+    assert scene.house is not None
+    n = len(scene.objects)
+    t = WALL_THICKNESS
+    parts: list[Part] = []
+    for room in scene.house.rooms:
+        lo, hi = np.array(room.bounds_min, dtype=float), np.array(room.bounds_max, dtype=float)
+        top = hi[1] + t
+        for axis in (0, 2):
+            other = 2 - axis
+            for sign in (-1, 1):
+                face = hi[axis] if sign > 0 else lo[axis]
+                doors = [d for d in scene.house.doorways if d.normal == "xz"[axis // 2] and room.name in d.rooms
+                         and abs((d.wall[0] if sign > 0 else d.wall[1]) - face) < 1e-6]
+                depth = doors[0].wall if doors else ((face, face + t) if sign > 0 else (face - t, face))
+                openings = [(d.center[other // 2] - d.width / 2.0, d.center[other // 2] + d.width / 2.0,
+                             floor_y + d.height) for d in doors]
+                for a, b in _wall_pieces((lo[other] - t, hi[other] + t), (floor_y, top), openings):
+                    box_lo, box_hi = np.zeros(3), np.zeros(3)
+                    box_lo[axis], box_hi[axis] = depth
+                    box_lo[other], box_hi[other] = a[0], b[0]
+                    box_lo[1], box_hi[1] = a[1], b[1]
+                    parts.append((n + WALL, ((box_lo + box_hi) / 2.0, np.eye(3), (box_hi - box_lo) / 2.0)))
+        ceiling_lo = np.array([lo[0] - t, hi[1], lo[2] - t])
+        ceiling_hi = np.array([hi[0] + t, top, hi[2] + t])
+        parts.append((n + CEILING, ((ceiling_lo + ceiling_hi) / 2.0, np.eye(3), (ceiling_hi - ceiling_lo) / 2.0)))
+    return parts
+
+
+def _wall_pieces(
+    along: tuple[float, float], height: tuple[float, float], openings: list[tuple[float, float, float]]
+) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+    """A wall (along x height) minus door openings (from, to, top; each from the floor): rectangles
+    ((along0, y0), (along1, y1))."""
+    pieces = []
+    start = along[0]
+    for a, b, top in sorted(openings):
+        if a > start:
+            pieces.append(((start, height[0]), (a, height[1])))
+        if top < height[1]:
+            pieces.append(((a, top), (b, height[1])))
+        start = b
+    if start < along[1]:
+        pieces.append(((start, height[0]), (along[1], height[1])))
+    return pieces
 
 
 def room_shell(scene: Scene) -> tuple[np.ndarray, np.ndarray]:

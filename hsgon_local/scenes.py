@@ -59,6 +59,47 @@ class SceneObject:
         return np.asarray(self.aabb_center) + np.asarray(self.aabb_size) / 2.0
 
 
+@dataclass(frozen=True)
+class HouseRoom:
+    """One room of a composed house: where its own coordinates moved to (``offset``) and its bounds in the house."""
+
+    name: str
+    room_type: str
+    offset: tuple[float, float, float]
+    bounds_min: tuple[float, float, float]
+    bounds_max: tuple[float, float, float]
+    start: Pose | None = None  # the room's own start pose, moved with the room
+
+    def holds(self, x: float, z: float, margin: float = 0.0) -> bool:
+        return (self.bounds_min[0] - margin <= x <= self.bounds_max[0] + margin
+                and self.bounds_min[2] - margin <= z <= self.bounds_max[2] + margin)
+
+
+@dataclass(frozen=True)
+class Doorway:
+    """An opening in the wall between two rooms: ``center`` (x, z) is the middle of the opening,
+    ``normal`` the axis crossing the wall ("x" or "z"), ``wall`` the wall's extent along that axis."""
+
+    rooms: tuple[str, str]
+    center: tuple[float, float]
+    normal: str
+    width: float
+    height: float
+    wall: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class HouseLayout:
+    """The rooms and doorways of a house (a Scene composed of rooms, ``hsgon_local.houses``)."""
+
+    rooms: tuple[HouseRoom, ...]
+    doorways: tuple[Doorway, ...]
+
+    def room_at(self, x: float, z: float) -> HouseRoom | None:
+        """The room whose bounds hold the point (rooms never overlap); None in a wall or a doorway."""
+        return next((room for room in self.rooms if room.holds(x, z)), None)
+
+
 @dataclass
 class Scene:
     name: str
@@ -70,6 +111,7 @@ class Scene:
     bounds_max: tuple[float, float, float]
     agent_start: Pose
     notes: list[str] = field(default_factory=list)  # what the loader changed, in words
+    house: HouseLayout | None = None  # the rooms and doorways, for a composed house only
     _by_id: dict[str, SceneObject] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -274,7 +316,83 @@ def parse_scene(raw: Any, source: str, index: int) -> Scene:
         bounds_max=bounds_max,
         agent_start=start,
         notes=notes,
+        house=_parse_house(raw["house"], where) if raw.get("house") is not None else None,
     )
+
+
+HOUSE_FIELD = "house"
+MAX_HOUSE_ROOMS = 64
+
+
+def _parse_house(raw: Any, where: _Where) -> HouseLayout:
+    """The optional ``house`` field: {rooms: [{name, room_type, offset, bounds{min,max}}], doorways: [{rooms,
+    center, normal, width, height, wall}]}."""
+    if not isinstance(raw, dict):
+        raise where.error("house", "expected an object with 'rooms' and 'doorways'")
+    raw_rooms = raw.get("rooms")
+    if not isinstance(raw_rooms, list) or not 1 <= len(raw_rooms) <= MAX_HOUSE_ROOMS:
+        raise where.error("house.rooms", f"expected a list of 1..{MAX_HOUSE_ROOMS} rooms")
+    rooms = []
+    for k, room in enumerate(raw_rooms):
+        at = f"house.rooms[{k}]"
+        if not isinstance(room, dict) or not isinstance(room.get("name"), str) or not room["name"]:
+            raise where.error(f"{at}.name", "missing")
+        bounds = where.require(room, "bounds", f"{at}.bounds")
+        lo = where.vec3(where.require(bounds, "min", f"{at}.bounds.min"), f"{at}.bounds.min")
+        hi = where.vec3(where.require(bounds, "max", f"{at}.bounds.max"), f"{at}.bounds.max")
+        if not all(a < b for a, b in zip(lo, hi, strict=True)):
+            raise where.error(f"{at}.bounds", f"min {lo} is not below max {hi}")
+        start = _parse_start(room["start"], where) if room.get("start") is not None else None
+        rooms.append(HouseRoom(room["name"], str(room.get("room_type", "Unknown")),
+                               where.vec3(where.require(room, "offset", f"{at}.offset"), f"{at}.offset"), lo, hi, start))
+    names = [room.name for room in rooms]
+    if len(set(names)) != len(names):
+        raise where.error("house.rooms", "two rooms share a name")
+    raw_doors = raw.get("doorways", [])
+    if not isinstance(raw_doors, list):
+        raise where.error("house.doorways", "expected a list")
+    return HouseLayout(tuple(rooms), tuple(_parse_doorway(door, where, k, names) for k, door in enumerate(raw_doors)))
+
+
+def _parse_doorway(raw: Any, where: _Where, k: int, names: list[str]) -> Doorway:
+    at = f"house.doorways[{k}]"
+    if not isinstance(raw, dict):
+        raise where.error(at, "expected an object")
+    pair = raw.get("rooms")
+    if not isinstance(pair, list) or len(pair) != 2 or not all(p in names for p in pair) or pair[0] == pair[1]:
+        raise where.error(f"{at}.rooms", f"expected two different room names from house.rooms, got {pair!r}")
+    center = raw.get("center")
+    if not isinstance(center, list) or len(center) != 2:
+        raise where.error(f"{at}.center", f"expected [x, z], got {center!r}")
+    normal = raw.get("normal")
+    if normal not in ("x", "z"):
+        raise where.error(f"{at}.normal", f"expected 'x' or 'z', got {normal!r}")
+    wall = raw.get("wall")
+    if not isinstance(wall, list) or len(wall) != 2:
+        raise where.error(f"{at}.wall", f"expected [from, to] along the normal, got {wall!r}")
+    lo, hi = (where.number(v, f"{at}.wall[{i}]") for i, v in enumerate(wall))
+    if not lo < hi:
+        raise where.error(f"{at}.wall", f"{lo} is not below {hi}")
+    size = {key: where.number(raw.get(key), f"{at}.{key}") for key in ("width", "height")}
+    if not all(0.0 < v <= 10.0 for v in size.values()):
+        raise where.error(f"{at}.width", f"width and height must be 0..10 m, got {size}")
+    middle = (where.number(center[0], f"{at}.center[0]"), where.number(center[1], f"{at}.center[1]"))
+    return Doorway((pair[0], pair[1]), middle, normal, size["width"], size["height"], (lo, hi))
+
+
+def house_to_json(layout: HouseLayout) -> dict[str, Any]:
+    """The ``house`` field of a scene (the inverse of ``_parse_house``)."""
+    return {
+        "rooms": [{"name": r.name, "room_type": r.room_type, "offset": list(r.offset),
+                   "bounds": {"min": list(r.bounds_min), "max": list(r.bounds_max)},
+                   **({"start": _start_to_json(r.start)} if r.start is not None else {})} for r in layout.rooms],
+        "doorways": [{"rooms": list(d.rooms), "center": list(d.center), "normal": d.normal, "width": d.width,
+                      "height": d.height, "wall": list(d.wall)} for d in layout.doorways],
+    }
+
+
+def _start_to_json(pose: Pose) -> dict[str, Any]:
+    return {"position": {"x": pose.x, "y": pose.y, "z": pose.z}, "rotation_y": pose.yaw, "horizon": pose.horizon}
 
 
 def _parse_start(raw: Any, where: _Where) -> Pose:
@@ -486,11 +604,7 @@ def scene_to_json(scene: Scene) -> dict[str, Any]:
         "scene": scene.name,
         "room_type": scene.room_type,
         "scene_bounds": {"min": list(scene.bounds_min), "max": list(scene.bounds_max)},
-        "agent_start": {
-            "position": {"x": scene.agent_start.x, "y": scene.agent_start.y, "z": scene.agent_start.z},
-            "rotation_y": scene.agent_start.yaw,
-            "horizon": scene.agent_start.horizon,
-        },
+        "agent_start": _start_to_json(scene.agent_start),
         "grid_size": scene.grid_size,
         "reachable_positions": scene.reachable.tolist(),
         "objects": [
@@ -506,4 +620,5 @@ def scene_to_json(scene: Scene) -> dict[str, Any]:
             }
             for o in scene.objects
         ],
+        **({HOUSE_FIELD: house_to_json(scene.house)} if scene.house is not None else {}),
     }
