@@ -79,7 +79,6 @@ class DepthPlaneSegmenter:
             return []
         points, valid = world_points(observation, self.max_depth)
         floor = estimate_floor(points, valid, observation, self.camera_above_floor, 0.25)
-        valid = valid & horizontal_pixels(points, self.max_tilt_deg)
         segments = []
         for name, labels in wanted.items():
             for detection in detections:
@@ -103,6 +102,15 @@ class DepthPlaneSegmenter:
         self, points: np.ndarray, valid: np.ndarray, box: tuple[int, int, int, int], floor: float, keep_floor: bool
     ) -> np.ndarray | None:
         region = box_mask(valid.shape, box) & valid
+        if not region.any():
+            return None
+        # normals only inside the box (plus a pixel so its rim has neighbours): the costly part
+        rows, cols = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+        top, bottom = max(0, rows[0] - 1), min(valid.shape[0], rows[-1] + 2)
+        left, right = max(0, cols[0] - 1), min(valid.shape[1], cols[-1] + 2)
+        upward = np.zeros_like(region)
+        upward[top:bottom, left:right] = horizontal_pixels(points[top:bottom, left:right], self.max_tilt_deg)
+        region &= upward
         heights = np.where(region, points[..., 1], np.nan)
         if not keep_floor:
             heights[heights <= floor + self.floor_clearance] = np.nan

@@ -319,9 +319,12 @@ def horizontal_pixels(points: np.ndarray, max_tilt_deg: float = 20.0) -> np.ndar
     down = np.full(points.shape, np.nan)
     across[:, 1:-1] = points[:, 2:] - points[:, :-2]
     down[1:-1] = points[2:] - points[:-2]
-    normal = np.cross(across, down)
+    ax, ay, az = across[..., 0], across[..., 1], across[..., 2]
+    bx, by, bz = down[..., 0], down[..., 1], down[..., 2]
+    # the cross product written out: only its y component and its length are needed
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
     with np.errstate(invalid="ignore", divide="ignore"):
-        upright = np.abs(normal[..., 1]) / np.linalg.norm(normal, axis=-1)
+        upright = np.abs(ny) / np.sqrt(nx * nx + ny * ny + nz * nz)
     return np.nan_to_num(upright, nan=0.0) >= np.cos(np.radians(max_tilt_deg))
 
 
