@@ -1,27 +1,22 @@
-"""Seconds per ranking decision of the local llama.cpp rankers, on real models and real iTHOR graphs.
+"""Seconds per ranking decision of the local llama.cpp rankers, on real models, real iTHOR graphs and
+one or more llama.cpp builds side by side.
 
-For each real model (SmolLM2-135M-Instruct; gemma-3-270m base when its packages are
-installed) and each ranker (``llm`` = HSG-ON-LLM with a grammar, ``likelihood``), one ranking
-decision on each of ~10 graphs built from real iTHOR scenes (furniture-level receptacles as
-workspaces, the objects on/in them as children, natural lower-case names; 4 to 24 workspaces;
-the target's own instances left out of the graph) is timed on N threads (default 2):
+The graphs are ``benchmarks/llm_quality.py``'s decisions (``hsgon_local.receptacles`` graphs of the
+real iTHOR scenes, 4 to 24 workspaces, the target's instances left out). For each build, model and
+ranker variant, every graph gets:
 
-- ``fresh``: the default ``prefix_cache="static"``; only the fixed instruction text before the
-  graph is reused from the decision before, the rest of the prompt is evaluated.
-- ``follow-up``: an episode's next decision with ``prefix_cache="longest"``: the graph has
-  grown by two workspaces (appended at the end, as new discoveries are) and the previous
-  decision's choice is visited; the KV cache of the previous prompt is reused.
+- ``fresh``: one decision with nothing of the episode in the KV cache (the ranker's default policy);
+- ``follow-up``: the episode's next decision with ``prefix_cache="longest"``: the graph has grown
+  by two workspaces (appended at the end, as discoveries are) and the previous choice is visited.
 
-Also reported: tokens prompted and generated (likelihood: scored) per decision, and whether
-the top-ranked workspace really holds a target instance (with the chance rate of a random
-pick): an indication on 10 decisions, not an evaluation.
+Besides seconds (wall and process CPU), it reports prompt tokens per decision, and per build the
+prompt evaluation speed (tokens/s on a fixed 400-token prompt from an empty context) and the CPU
+features llama.cpp reports it was built with. Each build runs in its own process (``--builds
+NAME=DIR,...``: DIR is put first on PYTHONPATH, empty for the virtualenv's own build), the builds
+alternating per variant so they share the machine's load.
 
-    .venv/bin/python benchmarks/llm_latency.py [--graphs 10] [--threads 2] [--out benchmarks/reports/llm_latency.md]
-
-Timings on a shared 2-core machine depend on what else runs: the report records the load
-average before and after each model's runs, OMP_WAIT_POLICY, and the process CPU seconds per
-decision beside the wall-clock seconds (CPU time hardly grows with contention when threads
-do not spin: run with OMP_WAIT_POLICY=PASSIVE on a busy machine).
+    .venv/bin/python benchmarks/llm_latency.py [--graphs 30] [--threads 2] [--models smollm2]
+        [--rankers llm-paper,llm-compact,cooc] [--builds portable=,avx512=/tmp/llama512] [--out REPORT.md --append]
 """
 
 from __future__ import annotations
@@ -30,139 +25,176 @@ import argparse
 import json
 import os
 import platform
-import random
 import statistics
+import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppLikelihoodRanker, LlamaCppRanker, runtime
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from llm_quality import DEFAULT_SCENES, SHORT_NAMES, Decision, build_decisions  # noqa: E402
 
-from hsgon_local.receptacles import receptacle_graph
-from hsgon_local.registry import ModelNotFoundError, load_registry
-from hsgon_local.scenes import load_scenes
-from hsgon_local.vocabulary import STRUCTURAL_TYPES, natural_name
+from hsgon_local.graph import HierarchicalSceneGraph  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SCENES = ROOT.parent / "shared" / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz"
-SIZES = (4, 6, 8, 10, 12, 14, 16, 18, 20, 24)
 PAPER_GPT4O_SECONDS = 6.683  # the paper's GPT-4o, per ranking query
+RANKERS = ("llm-paper", "llm-compact", "lik-compact", "pmi-compact", "cooc", "lgx")
 
 
-@dataclass
-class Case:
-    scene: str
-    target: str
-    size: int
-    graph: object
-    smaller: object  # the same graph two workspaces earlier (the follow-up's previous decision)
-    holders: set[str]  # graph workspace ids holding a target instance
+def smaller(graph: HierarchicalSceneGraph, drop: int = 2) -> HierarchicalSceneGraph:
+    """The same graph as it was ``drop`` discoveries earlier (its last workspaces not yet seen)."""
+    keep = list(graph.workspaces)[: max(1, len(graph.workspaces) - drop)]
+    earlier = HierarchicalSceneGraph(room=graph.room)
+    for ws_id in keep:
+        earlier.workspaces[ws_id] = graph.workspaces[ws_id]
+        for obj_id in graph.workspaces[ws_id].object_ids:
+            earlier.objects[obj_id] = graph.objects[obj_id]
+    return earlier
 
 
-@dataclass
-class Row:
-    model: str
-    ranker: str
-    setting: str
-    scene: str
-    target: str
-    workspaces: int
-    seconds: float
-    cpu_seconds: float
-    prompt_tokens: int
-    cached_tokens: int
-    output_tokens: int
-    best: str | None
-    hit: bool | None
-    chance: float
-    error: str | None = None
-    extra: dict = field(default_factory=dict)
+def make_ranker(variant: str, path: str, threads: int, policy: str):
+    from hsgon_local.adapters.llamacpp import (
+        LlamaCppConfig,
+        LlamaCppCooccurrenceRanker,
+        LlamaCppLikelihoodRanker,
+        LlamaCppObjectRanker,
+        LlamaCppRanker,
+    )
+
+    config = LlamaCppConfig(path, n_threads=threads, timeout_s=None, max_tokens=64, prefix_cache=policy)
+    if variant == "cooc":
+        return LlamaCppCooccurrenceRanker(config)
+    if variant == "lgx":
+        return LlamaCppObjectRanker(config)
+    kind, style = variant.split("-")
+    if kind == "llm":
+        return LlamaCppRanker(config, max_ranked=3, prompt_style=style)
+    return LlamaCppLikelihoodRanker(config, prompt_style=style, calibration="pmi" if kind == "pmi" else "none")
 
 
-def build_cases(scenes_path: Path, count: int, seed: int = 0) -> list[Case]:
-    scenes = load_scenes(scenes_path)
-    kitchens = [n for n in scenes if scenes[n].room_type.lower().startswith("kitchen")]
-    bedrooms = [n for n in scenes if scenes[n].room_type.lower().startswith("bedroom")]
-    picks: list[str] = []
-    for i in range(count):
-        pool = kitchens if i % 2 == 0 else bedrooms
-        picks.append(pool[(i // 2) * max(1, len(pool) // ((count + 1) // 2)) % len(pool)])
-    rng = random.Random(seed)
-    cases = []
-    for i, name in enumerate(picks):
-        scene = scenes[name]
-        size = SIZES[i % len(SIZES)]
-        types = sorted({o.type for o in scene.objects if o.pickupable and o.type not in STRUCTURAL_TYPES})
-        rng.shuffle(types)
-        for target_type in types:  # the first type whose instances sit on a workspace of the graph without them
-            ids: dict[str, str] = {}
-            graph = receptacle_graph(scene, max_workspaces=size, exclude_types=[target_type], source_ids=ids)
-            workspace_of = {scene_id: ws_id for ws_id, scene_id in ids.items() if ws_id.startswith("ws_")}
-            holders = {
-                workspace_of[p]
-                for obj in scene.objects
-                if obj.type == target_type
-                for p in obj.parent_receptacles
-                if p in workspace_of
-            }
-            if holders:
-                break
-        smaller = receptacle_graph(scene, max_workspaces=max(2, size - 2), exclude_types=[target_type])
-        cases.append(Case(name, natural_name(target_type), len(graph.workspaces), graph, smaller, holders))
-    return cases
-
-
-def decide(ranker, case: Case, graph, visited: set[str], model: str, setting: str) -> Row:
-    unvisited = [w for w in graph.workspaces if w not in visited]
-    chance = len(case.holders & set(unvisited)) / max(1, len(unvisited))
-    start, cpu_start = time.perf_counter(), time.process_time()
+def timed(ranker, decision: Decision, graph: HierarchicalSceneGraph, visited: set[str]) -> dict:
+    start, cpu = time.perf_counter(), time.process_time()
     try:
-        ranking = ranker.rank(case.target, graph, visited)
+        ranking = ranker.rank(decision.target, graph, visited)
+        best, info, error = (ranking.best.node_id if ranking.best else None), ranking.info, None
     except Exception as exc:  # noqa: BLE001 - a benchmark reports failures instead of stopping
-        return Row(model, ranker.name, setting, case.scene, case.target, len(graph.workspaces),
-                   time.perf_counter() - start, time.process_time() - cpu_start, 0, 0, 0, None, None, chance,
-                   error=f"{type(exc).__name__}: {exc}")
-    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
-    info = ranking.info
-    best = ranking.best.node_id if ranking.best else None
-    return Row(model, ranker.name, setting, case.scene, case.target, len(graph.workspaces), seconds, cpu_seconds,
-               int(info.get("prompt_tokens", 0)), int(info.get("cached_prompt_tokens", 0)),
-               int(info.get("completion_tokens", 0)), best, best in case.holders if best else None, chance,
-               extra={"raw": info.get("raw", "")[:200], "decoded": info.get("decoded_positions")})
+        best, info, error = None, {}, f"{type(exc).__name__}: {exc}"
+    return {"seconds": time.perf_counter() - start, "cpu_seconds": time.process_time() - cpu, "best": best,
+            "hit": best in decision.holders, "prompt_tokens": int(info.get("prompt_tokens", 0)),
+            "cached_tokens": int(info.get("cached_prompt_tokens", 0)), "error": error}
 
 
-def run_model(model: str, path: Path, cases: list[Case], threads: int, rankers: list[str]) -> tuple[list[Row], dict]:
-    rows: list[Row] = []
-    load_before = os.getloadavg()
-    started = time.perf_counter()
-    for ranker_name in rankers:
-        make = LlamaCppRanker if ranker_name == "llm" else LlamaCppLikelihoodRanker
-        fresh = make(LlamaCppConfig(str(path), n_threads=threads, timeout_s=None))
-        follow = make(LlamaCppConfig(str(path), n_threads=threads, timeout_s=None, prefix_cache="longest"))
-        warm = cases[0].smaller
-        fresh.rank("cup", warm, set())  # load the model, touch its pages, compile the grammar path
-        for case in cases:
-            rows.append(decide(fresh, case, case.graph, set(), model, "fresh"))
-            print(_line(rows[-1]), flush=True)
-        for case in cases:
-            previous = decide(follow, case, case.smaller, set(), model, "previous")
-            visited = {previous.best} if previous.best else set()
-            rows.append(decide(follow, case, case.graph, visited, model, "follow-up"))
-            print(_line(rows[-1]), flush=True)
+def prompt_speed(path: str, threads: int, decisions: list[Decision]) -> float:
+    """Prompt tokens per second: a fixed 400-token prompt evaluated from an empty context (median of 3)."""
+    from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig, LlamaRuntime, load_llama
+
+    from hsgon_local import prompts
+
+    model = LlamaRuntime(load_llama(LlamaCppConfig(path, n_threads=threads)))
+    biggest = max(decisions, key=lambda d: len(d.graph.workspaces))
+    question = prompts.ranking_question(biggest.target, biggest.graph, style="paper")
+    tokens, _ = model.render(model.prompt_mode(None), question.system, question.user)
+    tokens = (tokens * 2)[:400]
+    times = []
+    for _ in range(3):
+        model.llama.reset()
+        start = time.perf_counter()
+        model.llama.eval(tokens)
+        times.append(time.perf_counter() - start)
+    return len(tokens) / statistics.median(times)
+
+
+def worker(spec: dict) -> dict:
+    """One build, one model, one ranker variant: every graph fresh, then every graph as a follow-up."""
+    import llama_cpp
+
+    decisions = build_decisions(Path(spec["scenes"]), spec["graphs"])
+    path, threads, variant = spec["path"], spec["threads"], spec["variant"]
+    fresh = make_ranker(variant, path, threads, "static")
+    follow = make_ranker(variant, path, threads, "longest")
+    fresh.rank(decisions[0].target, decisions[0].graph, set())  # load the model, touch its pages
+    rows = [{"setting": "fresh", **timed(fresh, d, d.graph, set())} for d in decisions]
+    for d in decisions:
+        follow.reset(0)  # a new episode
+        previous = timed(follow, d, smaller(d.graph), set())
+        visited = {previous["best"]} if previous["best"] else set()
+        rows.append({"setting": "follow-up", **timed(follow, d, d.graph, visited)})
+    info = llama_cpp.llama_print_system_info().decode(errors="replace")
+    parts = [part for part in info.split("|") if part.strip().endswith("= 1")]
+    features = sorted({part.split("=")[0].split(":")[-1].strip() for part in parts})
+    return {"rows": rows, "features": features, "llama_cpp": llama_cpp.__file__,
+            "prompt_tokens_per_s": prompt_speed(path, threads, decisions) if spec.get("speed") else None}
+
+
+def run_worker(build_dir: str, spec: dict) -> dict:
+    env = dict(os.environ, OMP_WAIT_POLICY=os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
+    if build_dir:
+        env["PYTHONPATH"] = build_dir + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], env=env, capture_output=True,
+                         text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"worker for {build_dir or 'venv'} failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def summarise(rows: list[dict], setting: str) -> dict:
+    ok = [r for r in rows if r["setting"] == setting and r["error"] is None]
+    if not ok:
+        return {}
+    return {"median_s": statistics.median(r["seconds"] for r in ok),
+            "p90_s": sorted(r["seconds"] for r in ok)[int(0.9 * (len(ok) - 1))],
+            "median_cpu_s": statistics.median(r["cpu_seconds"] for r in ok),
+            "prompt_tokens": statistics.median(r["prompt_tokens"] for r in ok),
+            "cached": statistics.median(r["cached_tokens"] for r in ok),
+            "hit1": sum(r["hit"] for r in ok) / len(ok), "n": len(ok),
+            "failures": sum(1 for r in rows if r["setting"] == setting and r["error"])}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenes", type=Path, default=Path(os.environ.get("HSGON_ITHOR_SCENES") or DEFAULT_SCENES))
+    parser.add_argument("--graphs", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--models", default="smollm2")
+    parser.add_argument("--rankers", default="llm-paper,llm-compact,cooc")
+    parser.add_argument("--builds", default="venv=", help="NAME=DIR pairs; DIR goes first on PYTHONPATH (empty: the venv)")
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--append", action="store_true")
+    parser.add_argument("--label", default="")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    from hsgon_local.registry import load_registry
+
+    builds = dict(pair.split("=", 1) for pair in args.builds.split(",") if pair)
+    rankers = [r for r in args.rankers.split(",") if r]
+    unknown = [r for r in rankers if r not in RANKERS]
+    if unknown:
+        print(f"--rankers: unknown {unknown}; known {RANKERS}", file=sys.stderr)
+        return 2
+    load_before, started = os.getloadavg(), time.perf_counter()
+    results: dict[tuple[str, str, str], dict] = {}
+    for model in [m for m in args.models.split(",") if m]:
+        path = str(load_registry().get(SHORT_NAMES.get(model, model)).resolve())
+        for index, variant in enumerate(rankers):
+            order = list(builds.items()) if index % 2 == 0 else list(reversed(builds.items()))
+            for name, build_dir in order:
+                spec = {"scenes": str(args.scenes), "graphs": args.graphs, "path": path, "threads": args.threads,
+                        "variant": variant, "speed": index == 0}
+                results[(name, model, variant)] = result = run_worker(build_dir, spec)
+                for setting in ("fresh", "follow-up"):
+                    print(name, model, variant, setting, summarise(result["rows"], setting), flush=True)
     meta = {"load_before": load_before, "load_after": os.getloadavg(), "wall_s": time.perf_counter() - started}
-    return rows, meta
-
-
-def _line(row: Row) -> str:
-    status = row.error or f"best={row.best} hit={row.hit}"
-    return (f"{row.model:8} {row.ranker:10} {row.setting:9} {row.scene:13} ws={row.workspaces:2} "
-            f"{row.seconds:6.2f}s cpu={row.cpu_seconds:6.2f}s prompt={row.prompt_tokens} cached={row.cached_tokens} "
-            f"out={row.output_tokens} {status}")
-
-
-def median(values: list[float]) -> float:
-    return statistics.median(values) if values else float("nan")
+    section = report(results, builds, args, meta)
+    print(section)
+    if args.out:
+        if args.append and args.out.exists():
+            args.out.write_text(args.out.read_text().rstrip("\n") + "\n\n" + section)
+        else:
+            args.out.write_text(HEADER + "\n" + section)
+    return 0
 
 
 HEADER = f"""# Local LLM ranking latency (llama.cpp)
@@ -172,105 +204,31 @@ The paper's GPT-4o took {PAPER_GPT4O_SECONDS} s per ranking query.
 """
 
 
-def report(rows: list[Row], metas: dict[str, dict], args, models: dict[str, Path]) -> str:
-    import llama_cpp
-
-    lines = [
-        f"## {args.label + ', ' if args.label else ''}{args.threads} threads",
-        "",
-        f"- machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
-        f"{platform.python_version()}, llama-cpp-python {llama_cpp.__version__} (portable AVX2 build)",
-        f"- OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}; graphs: {len(set(r.scene for r in rows))} "
-        f"iTHOR scenes (kitchens and bedrooms alternating), {min(r.workspaces for r in rows)}-"
-        f"{max(r.workspaces for r in rows)} workspaces",
-        "- *fresh*: default `prefix_cache=\"static\"` (only the fixed instruction prefix is reused); "
-        "*follow-up*: `prefix_cache=\"longest\"`, the next decision of an episode after the graph grew by two "
-        "workspaces and the previous choice was visited.",
-        "- *hit@1*: the top workspace holds a target instance (target instances are not in the graph); "
-        "*chance*: the same for a uniformly random pick. 10 decisions: an indication only.",
-        "",
-    ]
-    for model, meta in metas.items():
-        lines.append(f"- {model} (`{models[model].name}`): load average {_load(meta['load_before'])} before, "
-                     f"{_load(meta['load_after'])} after; {meta['wall_s']:.0f} s for its runs")
-    lines += [
-        "",
-        "| model | ranker | setting | median s / decision | min-max s | median CPU s | median prompt tokens | "
-        "median cached | median generated (llm) / scored (likelihood) tokens | hit@1 | chance | failures |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for model in metas:
-        for ranker in args.rankers:
-            for setting in ("fresh", "follow-up"):
-                group = [r for r in rows if (r.model, r.ranker, r.setting) == (model, ranker, setting)]
-                ok = [r for r in group if r.error is None]
-                if not group:
-                    continue
-                seconds = [r.seconds for r in ok]
-                hits = [r.hit for r in ok if r.hit is not None]
-                lines.append(
-                    f"| {model} | {ranker} | {setting} | {median(seconds):.2f} | "
-                    f"{min(seconds, default=float('nan')):.2f}-{max(seconds, default=float('nan')):.2f} | "
-                    f"{median([r.cpu_seconds for r in ok]):.2f} | {median([r.prompt_tokens for r in ok]):.0f} | "
-                    f"{median([r.cached_tokens for r in ok]):.0f} | "
-                    f"{median([r.output_tokens for r in ok]):.0f} | {sum(hits)}/{len(hits)} | "
-                    f"{statistics.mean(r.chance for r in ok) if ok else float('nan'):.2f} | {len(group) - len(ok)} |"
-                )
-    lines += ["", "### Every decision", "",
-              "| model | ranker | setting | scene | target | workspaces | s | CPU s | prompt | cached | out | best | hit |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r.model} | {r.ranker} | {r.setting} | {r.scene} | {r.target} | {r.workspaces} | "
-                     f"{r.seconds:.2f} | {r.cpu_seconds:.2f} | {r.prompt_tokens} | {r.cached_tokens} | {r.output_tokens} | "
-                     f"{r.best or r.error} | {r.hit} |")
+def report(results: dict, builds: dict, args: argparse.Namespace, meta: dict) -> str:
+    lines = [f"## {args.label + ', ' if args.label else ''}{args.threads} threads, {args.graphs} graphs", "",
+             f"- machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; load average "
+             f"{'/'.join(f'{v:.1f}' for v in meta['load_before'])} before, "
+             f"{'/'.join(f'{v:.1f}' for v in meta['load_after'])} after ({meta['wall_s']:.0f} s)",
+             f"- command: `.venv/bin/python benchmarks/llm_latency.py --graphs {args.graphs} --threads {args.threads} "
+             f"--models {args.models} --rankers {args.rankers} --builds {args.builds}`"]
+    for name in builds:
+        first = next((r for (b, _, _), r in results.items() if b == name), None)
+        if first is None:
+            continue
+        speed = next((r["prompt_tokens_per_s"] for (b, _, _), r in results.items()
+                      if b == name and r["prompt_tokens_per_s"]), None)
+        lines.append(f"- build `{name}` ({first['llama_cpp']}): CPU features {', '.join(first['features'])}"
+                     + (f"; prompt evaluation {speed:.0f} tokens/s" if speed else ""))
+    lines += ["", "| build | model | ranker | setting | median s | p90 s | median CPU s | prompt tokens | cached | "
+              "hit@1 | n | failures |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (name, model, variant), result in results.items():
+        for setting in ("fresh", "follow-up"):
+            s = summarise(result["rows"], setting)
+            if s:
+                lines.append(f"| {name} | {model} | {variant} | {setting} | {s['median_s']:.2f} | {s['p90_s']:.2f} | "
+                             f"{s['median_cpu_s']:.2f} | {s['prompt_tokens']:.0f} | {s['cached']:.0f} | "
+                             f"{s['hit1']:.2f} | {s['n']} | {s['failures']} |")
     return "\n".join(lines) + "\n"
-
-
-def _load(values) -> str:
-    return "/".join(f"{v:.2f}" for v in values)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenes", type=Path,
-                        default=Path(os.environ.get("HSGON_ITHOR_SCENES") or DEFAULT_SCENES))
-    parser.add_argument("--graphs", type=int, default=10)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--models", default="smollm2,gemma")
-    parser.add_argument("--rankers", default="llm,likelihood")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reports" / "llm_latency.md")
-    parser.add_argument("--json", type=Path, default=None, help="also write every decision as JSON here")
-    parser.add_argument("--label", default="", help="a title for this run's section")
-    parser.add_argument("--append", action="store_true", help="add this run's section to an existing report")
-    args = parser.parse_args(argv)
-    args.rankers = [r for r in args.rankers.split(",") if r]
-    runtime.import_llama_cpp()
-    registry_names = {"smollm2": "smollm2-135m-instruct-q4_1", "gemma": "gemma3-270m-q4_k_m"}
-    models = {}
-    for name in args.models.split(","):
-        try:
-            models[name] = load_registry().get(registry_names.get(name, name)).resolve()
-        except ModelNotFoundError as exc:
-            print(f"{name}: not installed, skipped ({exc})", file=sys.stderr)
-    if not models:
-        print("no model installed: see models/README or install.sh local", file=sys.stderr)
-        return 2
-    cases = build_cases(args.scenes, args.graphs)
-    rows: list[Row] = []
-    metas: dict[str, dict] = {}
-    for name, path in models.items():
-        model_rows, metas[name] = run_model(name, path, cases, args.threads, args.rankers)
-        rows += model_rows
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    section = report(rows, metas, args, models)
-    if args.append and args.out.exists():
-        args.out.write_text(args.out.read_text().rstrip("\n") + "\n\n" + section)
-    else:
-        args.out.write_text(HEADER + "\n" + section)
-    if args.json:
-        args.json.write_text(json.dumps([r.__dict__ for r in rows], indent=1))
-    print(f"wrote {args.out}")
-    return 0
 
 
 if __name__ == "__main__":

@@ -365,33 +365,52 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
         unvisited: list[str],
         check: Callable[[], None],
     ) -> tuple[list[float], int, int]:
-        scores: list[float] = []
         prompt_tokens = evaluated = 0
+        by_id: dict[str, float] = {}
         previous: list[int] = []
         try:
             with model.lock:
                 model.reset()
                 tokenize = model.llama.tokenize
                 continuation = tokenize(f" {target}".encode(), add_bos=False, special=False)
-                for ws_id in unvisited:
+                sentences = {ws_id: tokenize(workspace_sentence(graph, ws_id).encode(), add_bos=True, special=False)
+                             for ws_id in unvisited}
+                # sorted by tokens: workspaces with the same name share their KV entries ("... the cabinet:")
+                for ws_id in sorted(unvisited, key=lambda w: (sentences[w], id_order(w))):
                     check()
-                    tokens = tokenize(workspace_sentence(graph, ws_id).encode(), add_bos=True, special=False)
-                    if len(tokens) + len(continuation) > self.config.n_ctx:
-                        raise RankerError(f"co-occurrence ranker: workspace {ws_id} needs more than n_ctx tokens")
-                    keep = max(0, _common_length(previous, tokens) - 1)
+                    tokens = sentences[ws_id] + continuation
+                    if len(tokens) > min(self.config.n_ctx, self.config.n_batch):
+                        raise RankerError(f"co-occurrence ranker: workspace {ws_id} needs more than n_batch tokens")
+                    keep = min(_common_length(previous, tokens), len(sentences[ws_id]) - 1)
                     self._usage.count("requests")
-                    (logprobs,), _, _ = score_continuations(model.llama, tokens, [continuation], check, keep)
-                    scores.append(float(sum(logprobs)))
-                    prompt_tokens += len(tokens)
-                    evaluated += len(tokens) - keep
-                    previous = [int(t) for t in tokens]
+                    by_id[ws_id] = score_tail(model.llama, tokens, len(continuation), keep)
+                    prompt_tokens += len(sentences[ws_id])
+                    evaluated += len(tokens) - 1 - keep
+                    previous = [int(t) for t in tokens[:-1]]
                 model.reset()  # the next user of this context finds it empty, as after any reset
         except RankerError:
             raise
         except Exception as exc:
             raise RankerError(f"co-occurrence ranker: {type(exc).__name__}: {exc}") from exc
         self._usage.count("prompt_tokens", evaluated)
-        return scores, prompt_tokens, evaluated
+        return [by_id[ws_id] for ws_id in unvisited], prompt_tokens, evaluated
+
+
+def score_tail(llama: Any, tokens: Sequence[int], n_tail: int, keep: int) -> float:
+    """log P(the last ``n_tail`` tokens | what precedes them), evaluating ``tokens[keep:-1]`` in one batch
+    on top of the first ``keep`` tokens already in the KV cache (llama-cpp-python 0.3.36 internals)."""
+    todo = [int(t) for t in tokens[keep:-1]]
+    n_vocab = llama.n_vocab()
+    llama._ctx.kv_cache_seq_rm(-1, keep, -1)
+    llama._batch.set_batch(batch=todo, n_past=keep, logits_all=True)
+    llama._ctx.decode(llama._batch)
+    rows = np.ctypeslib.as_array(llama._ctx.get_logits(), shape=(len(todo), n_vocab))
+    first = len(todo) - n_tail  # the row predicting the first tail token
+    total = 0.0
+    for j in range(n_tail):
+        token = int(tokens[len(tokens) - n_tail + j])
+        total += logprobs_of(rows[first + j], [token])[token]
+    return total
 
 
 def workspace_sentence(graph: HierarchicalSceneGraph, ws_id: str) -> str:
