@@ -37,16 +37,20 @@ Rules (every threshold is a constant below):
 
 from __future__ import annotations
 
+import gzip
+import json
 import math
 import random
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from hsgon_local.errors import UserError
 from hsgon_local.scenes import (
+    SCENES_FORMAT,
     Doorway,
     HouseLayout,
     HouseRoom,
@@ -54,6 +58,7 @@ from hsgon_local.scenes import (
     SceneObject,
     SceneSet,
     largest_component,
+    scene_to_json,
 )
 from hsgon_local.types import Pose
 
@@ -295,3 +300,18 @@ def room_of_object(scene: Scene, obj: SceneObject) -> str | None:
         return None
     room = scene.house.room_at(obj.aabb_center[0], obj.aabb_center[2])
     return room.name if room is not None else None
+
+
+def house_file_content(houses: list[Scene], generator: dict[str, object]) -> dict[str, object]:
+    """A scene file (``ithor_offline_scenes/v1``) holding the houses, with how they were made."""
+    return {"format": SCENES_FORMAT, "generator": generator, "scenes": [scene_to_json(house) for house in houses]}
+
+
+def write_house_file(content: dict[str, object], path: Path) -> None:
+    """JSON, or gzip-compressed JSON for ``.gz``; the same content gives the same bytes (gzip mtime 0)."""
+    text = json.dumps(content, separators=(",", ":")) + "\n"
+    if path.name.endswith(".gz"):
+        with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=9) as zipped:
+            zipped.write(text.encode("utf-8"))
+    else:
+        path.write_text(text, encoding="utf-8")

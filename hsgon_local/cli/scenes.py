@@ -1,4 +1,4 @@
-"""``hsgon scenes list | show SCENE | render SCENE | export --from-ai2thor SCENE... --out FILE``."""
+"""``hsgon scenes list | show SCENE | render SCENE | export --from-ai2thor SCENE... --out FILE | compose --out FILE``."""
 
 from __future__ import annotations
 
@@ -42,6 +42,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_thor_options(export)
     export.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     export.set_defaults(handler=export_scenes_command)
+    compose = actions.add_parser("compose", help="multi-room houses from the rooms of a scene file (doorways through "
+                                 "shared walls)")
+    compose.add_argument("--out", required=True, type=Path, help="the house file to write (.json or .json.gz)")
+    compose.add_argument("--rooms", default="2-4", metavar="A-B",
+                         help="rooms per house, 2..4, each room type at most once (default 2-4, capped by the types)")
+    compose.add_argument("--count", type=int, default=10, metavar="N", help="houses to compose (default 10)")
+    compose.add_argument("--seed", type=int, default=2024, metavar="S", help="random seed (default 2024)")
+    add_common(compose)
+    compose.set_defaults(handler=compose_houses_command)
 
 
 def add_thor_options(parser: argparse.ArgumentParser) -> None:
@@ -171,4 +180,48 @@ def export_scenes_command(args: argparse.Namespace) -> int:
         print(f"wrote {len(rows)} scene(s) to {out}")
         for row in rows:
             print(f"  {row['scene']:<16}{row['objects']:>5} objects{row['reachable']:>6} reachable points")
+    return 0
+
+
+def compose_houses_command(args: argparse.Namespace) -> int:
+    """Check every option and the output path, then compose. With no --scenes (and no $HSGON_ITHOR_SCENES) the
+    houses use only the built-in iTHOR rooms, never the demo rooms."""
+    from hsgon_local.cli.common import check_output_file
+    from hsgon_local.houses import (
+        MAX_COUNT,
+        ComposeError,
+        compose_houses,
+        house_file_content,
+        ithor_rooms,
+        parse_room_range,
+        write_house_file,
+    )
+    from hsgon_local.scenes import default_scenes_path
+
+    room_range = parse_room_range(args.rooms)
+    if not 1 <= args.count <= MAX_COUNT:
+        raise ComposeError(f"--count {args.count}: must be 1..{MAX_COUNT} houses")
+    if not -(2**63) <= args.seed < 2**63:
+        raise ComposeError(f"--seed {args.seed}: must fit in 64 bits")
+    if not (args.out.name.endswith(".json") or args.out.name.endswith(".json.gz")):
+        raise ComposeError(f"--out {args.out}: the house file must end in .json or .json.gz")
+    out = check_output_file(args.out, "--out")
+    scenes = scenes_from(args)
+    builtin = args.scenes is None and default_scenes_path() is None
+    rooms = ithor_rooms(scenes) if builtin else [scene for scene in scenes.values() if scene.house is None]
+    if not rooms:
+        raise ComposeError(f"--scenes {scenes.source}: holds no rooms to compose (only houses)")
+    houses = compose_houses(rooms, count=args.count, room_range=room_range, seed=args.seed)
+    generator = {"seed": args.seed, "rooms": list(room_range), "count": args.count,
+                 "scenes_source": Path(scenes.source).name, "command": "hsgon scenes compose"}
+    write_house_file(house_file_content(houses, generator), out)
+    rows = [{"scene": h.name, "rooms": [r.name for r in h.house.rooms] if h.house else [], "objects": len(h.objects),
+             "reachable": len(h.reachable)} for h in houses]
+    if args.json:
+        emit_json({"out": str(out), "houses": rows})
+    else:
+        print(f"wrote {len(rows)} house(s) to {out}")
+        for row in rows:
+            print(f"  {row['scene']:<10}{' + '.join(row['rooms']):<28}{row['objects']:>5} objects"
+                  f"{row['reachable']:>6} reachable points")
     return 0
