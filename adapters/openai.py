@@ -529,10 +529,9 @@ class OpenAIRanker:
         unvisited = [ws_id for ws_id in graph.workspaces if ws_id not in visited]
         if not unvisited:
             return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
-        messages = [
-            {"role": "system", "content": prompts.RANKING_SYSTEM},
-            {"role": "user", "content": prompts.ranking_prompt(target, graph_dict)},
-        ]
+        # the paper's prompt (whole graph, visited workspaces as context) from the shared builder
+        question = prompts.ranking_question(target, graph, style="paper")
+        messages = [{"role": "system", "content": question.system}, {"role": "user", "content": question.user}]
         response_format = json_schema_format("ranking", prompts.ranking_schema(keys)) if self.use_json_schema else None
         try:
             result = self.client.complete(messages, response_format=response_format)
