@@ -2,8 +2,10 @@
 
 They return only what a real model would (a label, a box, a mask, a workspace *name*), never
 a simulator id, so instance association, merging and edges run on geometry exactly as with
-real models. Optional seeded noise (missed detections, wrong workspace names) supports
-robustness studies.
+real models. Optional seeded noise (missed detections, box jitter, wrong workspace names)
+supports robustness studies (``--perception-noise``); the noise is reseeded at every episode
+start from the adapter's seed and the episode's, so a result never depends on which episodes a
+process ran before it (one worker or many give the same bytes).
 """
 
 from __future__ import annotations
@@ -54,12 +56,19 @@ class OracleDetector:
         min_pixels: int = 30,
         miss_rate: float = 0.0,
         seed: int = 0,
+        jitter: int = 0,
     ) -> None:
         if not 0.0 <= miss_rate <= 1.0:
             raise ValueError(f"miss_rate must be in [0, 1], got {miss_rate}")
+        if not 0 <= jitter <= 1000:
+            raise ValueError(f"jitter must be 0..1000 pixels, got {jitter}")
         self.vocabulary = dict(THOR_TO_COCO if vocabulary is None else vocabulary)
-        self.min_pixels, self.miss_rate = min_pixels, miss_rate
+        self.min_pixels, self.miss_rate, self.jitter = min_pixels, miss_rate, jitter
+        self._seed = seed
         self._rng = random.Random(seed)
+
+    def reset(self, seed: int) -> None:
+        self._rng = random.Random(f"oracle-detector:{self._seed}:{seed}")
 
     def detect(self, observation: Observation) -> list[Detection]:
         truth = _ground_truth(observation, "detector")
@@ -68,8 +77,19 @@ class OracleDetector:
             label = self.vocabulary.get(truth.object_types[index])
             if label is None or (self.miss_rate and self._rng.random() < self.miss_rate):
                 continue
-            detections.append(Detection(label=label, box=_box_of(mask), score=1.0, mask=mask))
+            if self.jitter:
+                # A jittered box, without the mask: what a box-only detector gives (its pixels bleed into the background).
+                detections.append(Detection(label=label, box=self._jittered(_box_of(mask), mask.shape), score=1.0))
+            else:
+                detections.append(Detection(label=label, box=_box_of(mask), score=1.0, mask=mask))
         return detections
+
+    def _jittered(self, box: tuple[int, int, int, int], shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+        height, width = shape[:2]
+        x1, y1, x2, y2 = (v + self._rng.randint(-self.jitter, self.jitter) for v in box)
+        x1, x2 = sorted((min(max(x1, 0), width - 1), min(max(x2, 1), width)))
+        y1, y2 = sorted((min(max(y1, 0), height - 1), min(max(y2, 1), height)))
+        return (x1, y1, max(x2, x1 + 1), max(y2, y1 + 1))
 
 
 class OracleWorkspaceLVLM:
@@ -81,7 +101,11 @@ class OracleWorkspaceLVLM:
         if not 0.0 <= wrong_rate <= 1.0:
             raise ValueError(f"wrong_rate must be in [0, 1], got {wrong_rate}")
         self.wrong_rate = wrong_rate
+        self._seed = seed
         self._rng = random.Random(seed)
+
+    def reset(self, seed: int) -> None:
+        self._rng = random.Random(f"oracle-lvlm:{self._seed}:{seed}")
 
     def infer(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
         truth = _ground_truth(observation, "LVLM")

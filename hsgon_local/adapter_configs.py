@@ -37,12 +37,16 @@ def _threads(value: int, where: str) -> None:
 class OracleDetectorConfig(AdapterConfig):
     miss_rate: float = 0.0  # seeded noise: share of instances not detected
     min_pixels: int = 30
+    jitter: int = 0  # seeded noise: box corners moved by up to this many pixels (and no mask)
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.oracle import OracleDetector
 
         _fraction(self.miss_rate, "detector.miss_rate")
-        return OracleDetector(min_pixels=self.min_pixels, miss_rate=self.miss_rate, seed=context.seed)
+        if not 0 <= self.jitter <= 1000:
+            raise ConfigError(f"detector.jitter must be 0..1000 pixels, got {self.jitter}")
+        return OracleDetector(min_pixels=self.min_pixels, miss_rate=self.miss_rate, seed=context.seed,
+                              jitter=self.jitter)
 
 
 @register_adapter("oracle-lvlm", "lvlm")

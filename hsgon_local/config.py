@@ -461,3 +461,29 @@ def make_run_config(backend: str = "local", ranker: str = "semantic", perception
     """A run from a profile, a ranker choice, a perception preset and flag options (the CLI's path, in code)."""
     config = with_perception(profile(backend), perception).with_ranker(ranker)
     return with_options(config, **options)
+
+
+NOISE_KEYS = {"miss": ("detector", "miss_rate"), "jitter": ("detector", "jitter"), "workspace": ("lvlm", "wrong_rate")}
+
+
+def with_perception_noise(config: RunConfig, text: str) -> RunConfig:
+    """``miss=0.3,workspace=0.2,jitter=4``: the oracle's seeded noise (missed detections, wrong workspace names,
+    box jitter in pixels), for perception-robustness studies. Only the oracle adapters take it."""
+    for item in (part.strip() for part in text.split(",")):
+        key, sep, raw = item.partition("=")
+        if not sep or key not in NOISE_KEYS:
+            raise ConfigError(f"--perception-noise wants key=value items from {', '.join(NOISE_KEYS)}, got {item!r}")
+        role, name = NOISE_KEYS[key]
+        adapter = getattr(config, role)
+        if not hasattr(adapter, name):
+            raise ConfigError(f"--perception-noise {key}= needs the oracle {role} (this run's is {adapter.type_name})")
+        try:
+            value: Any = int(raw) if name == "jitter" else float(raw)
+        except ValueError:
+            raise ConfigError(f"--perception-noise {key}= wants a number, got {raw!r}") from None
+        if name != "jitter" and not (math.isfinite(value) and 0.0 <= value <= 1.0):
+            raise ConfigError(f"--perception-noise {key}= is a rate in [0, 1], got {raw!r}")
+        if name == "jitter" and not 0 <= value <= 1000:
+            raise ConfigError(f"--perception-noise jitter= is 0..1000 pixels, got {raw!r}")
+        config = replace(config, **{role: adapter.with_field(name, value)})
+    return config

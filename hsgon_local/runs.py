@@ -55,7 +55,8 @@ def make_environment(config: EnvironmentConfig) -> Environment:
 def perception_is_deterministic(config: RunConfig) -> bool:
     """Oracle perception without noise gives the same local graph for the same frame: cacheable."""
     parts = (config.detector, config.lvlm, config.segmenter)
-    noisy = getattr(config.detector, "miss_rate", 0.0) or getattr(config.lvlm, "wrong_rate", 0.0)
+    noisy = (getattr(config.detector, "miss_rate", 0.0) or getattr(config.detector, "jitter", 0)
+             or getattr(config.lvlm, "wrong_rate", 0.0))
     return all(p.type_name.startswith("oracle") for p in parts) and not noisy
 
 

@@ -233,3 +233,32 @@ def test_labels_name_the_model() -> None:
     assert make_run_config("openai", "llm").ranker_label() == "llm (gpt-4o)"
     assert replace(make_run_config("local"), seed=1).ranker_label() == "semantic"
     assert loads('a = 1\n[b]\nc = "d"\n', "x") == {"a": 1, "b": {"c": "d"}}
+
+
+def test_perception_noise_is_seeded_per_episode_so_workers_give_the_same_bytes(tmp_path: Path, capsys) -> None:
+    content = json.loads((ROOT / "benchmarks" / "episodes_ithor_v1.json").read_text())
+    picked = [content["episodes"][0], content["episodes"][3], content["episodes"][6]]  # three scenes
+    episodes = tmp_path / "eps.json"
+    episodes.write_text(json.dumps({**content, "episodes": picked}))
+    noise = ["--perception-noise", "miss=0.3,workspace=0.3,jitter=6"]
+    runs = {}
+    for name, extra in (("one", ["--workers", "1"]), ("two", ["--workers", "2"]), ("clean", [])):
+        out = tmp_path / f"{name}.jsonl"
+        argv = ["benchmark", "run", "--episodes", str(episodes), "--out", str(out), "--rankers", "semantic",
+                "--settings", "constrained", *extra, *(noise if name != "clean" else [])]
+        assert main(argv) == 0
+        runs[name] = out.read_bytes()
+    capsys.readouterr()
+    assert runs["one"] == runs["two"]
+    noisy = [json.loads(line) for line in runs["one"].splitlines()[1:]]
+    clean = [json.loads(line) for line in runs["clean"].splitlines()[1:]]
+    assert [r["queries"]["lvlm_objects"] for r in noisy] != [r["queries"]["lvlm_objects"] for r in clean]
+    header = json.loads(runs["one"].splitlines()[0])["header"]["config"]
+    assert header["detector"]["miss_rate"] == 0.3 and header["detector"]["jitter"] == 6
+    assert header["lvlm"]["wrong_rate"] == 0.3
+
+
+def test_perception_noise_needs_the_oracle(capsys) -> None:
+    assert main(["episode", "--scene", "DemoKitchen", "--target", "Bread", "--backend", "openai", "--perception",
+                 "oracle-boxes", "--perception-noise", "workspace=0.2"]) == EXIT_BAD_INPUT
+    assert "needs the oracle lvlm (this run's is openai-lvlm)" in capsys.readouterr().err

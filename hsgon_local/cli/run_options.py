@@ -26,6 +26,7 @@ from hsgon_local.config import (
     profile_names,
     with_adapter,
     with_perception,
+    with_perception_noise,
 )
 from hsgon_local.errors import UserError
 
@@ -59,6 +60,8 @@ def add_run_options(parser: argparse.ArgumentParser, benchmark: bool = False) ->
                        help="fail (default): stop when a model ranker served none of an episode's decisions; "
                             "fallback: use the semantic score and label it")
     group.add_argument("--seed", type=int, help="seed of the episode and the seeded adapters (default 0)")
+    group.add_argument("--perception-noise", metavar="miss=R,workspace=R,jitter=PX",
+                       help="seeded oracle noise: missed detections, wrong workspace names, box jitter")
     for spec in field_flags():
         if benchmark and spec.flag in BENCHMARK_ONLY_LISTS:
             continue
@@ -84,6 +87,8 @@ def base_config(args: argparse.Namespace) -> RunConfig:
         config = profile(args.backend or "local")
     if args.perception:
         config = with_perception(config, args.perception)
+    if args.perception_noise:
+        config = with_perception_noise(config, args.perception_noise)
     for role in ROLES:
         name = getattr(args, role, None) if role != "ranker" else None
         if name:
