@@ -99,10 +99,10 @@ def as_pose(pose: Pose | Mapping[str, Any], field: str = "pose") -> Pose:
         raise RobotInputError(f"{field} must be an object with x, y, z[, yaw, horizon], got {type(pose).__name__}")
     missing = [k for k in ("x", "y", "z") if k not in values]
     if missing:
-        raise RobotInputError(f"{field} lacks {', '.join(f'{field}.{k}' for k in missing)} (metres)")
+        raise RobotInputError(f"{', '.join(f'{field}.{k}' for k in missing)} missing: {field} needs x, y, z in metres")
     unknown = sorted(set(values) - {"x", "y", "z", "yaw", "horizon"})
     if unknown:
-        raise RobotInputError(f"{field} has unknown field(s) {', '.join(unknown)}; it takes x, y, z, yaw, horizon")
+        raise RobotInputError(f"{field}.{unknown[0][:40]} is not a pose field; a pose takes x, y, z, yaw, horizon")
     x, y, z = (_finite(values[k], f"{field}.{k}") for k in ("x", "y", "z"))
     yaw = _finite(values.get("yaw", 0.0), f"{field}.yaw")
     horizon = _finite(values.get("horizon", 0.0), f"{field}.horizon")
@@ -132,7 +132,7 @@ def as_intrinsics(intrinsics: Intrinsics | Mapping[str, Any], field: str = "intr
             raise RobotInputError(f"{field}.fy must be positive pixels, got {fy}")
         vfov = math.degrees(2.0 * math.atan(height / 2.0 / fy))
     else:
-        raise RobotInputError(f"{field} lacks {field}.vfov_deg (or {field}.fy)")
+        raise RobotInputError(f"{field}.vfov_deg missing: {field} needs vfov_deg (or fy, the focal length in pixels)")
     if not 1.0 <= vfov < 179.0:
         raise RobotInputError(f"{field}.vfov_deg must be in [1, 179) degrees, got {vfov}")
     return Intrinsics(width, height, vfov)

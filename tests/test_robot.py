@@ -85,7 +85,7 @@ def test_reset_twice_starts_afresh(config, env) -> None:
     (lambda r, o: r.act(o.rgb, np.full_like(o.depth, np.nan), o.pose, o.intrinsics), "depth"),
     (lambda r, o: r.act(o.rgb, o.depth, {"x": 0.0, "z": 0.0}, o.intrinsics), "pose.y"),
     (lambda r, o: r.act(o.rgb, o.depth, {"x": float("nan"), "y": 0, "z": 0}, o.intrinsics), "pose.x"),
-    (lambda r, o: r.act(o.rgb, o.depth, {"x": 0, "y": 0, "z": 0, "pitch": 1}, o.intrinsics), "pitch"),
+    (lambda r, o: r.act(o.rgb, o.depth, {"x": 0, "y": 0, "z": 0, "pitch": 1}, o.intrinsics), "pose.pitch"),
     (lambda r, o: r.act(o.rgb, o.depth, o.pose, {"width": 224, "height": 224}), "intrinsics.vfov_deg"),
     (lambda r, o: r.act(o.rgb, o.depth, o.pose, {"width": 224, "height": 224, "fy": -3.0}), "intrinsics.fy"),
     (lambda r, o: r.act(o.rgb, o.depth, o.pose, {"width": 10**6, "height": 224, "vfov_deg": 90}), "intrinsics.width"),
