@@ -99,3 +99,15 @@ def test_cli_prints_the_cmake_args_and_records(tmp_path, capsys, monkeypatch):
     assert "-DGGML_AVX512=OFF" in capsys.readouterr().out
     assert main(["--record", str(tmp_path / "nope")]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_models_doctor_prints_the_recorded_build(tmp_path, capsys, monkeypatch):
+    from hsgon_local.cli import main
+
+    monkeypatch.setattr(cpu_features.sys, "prefix", str(tmp_path))
+    assert main(["models", "doctor"]) == 0
+    assert "not recorded" in capsys.readouterr().out
+    record(tmp_path, choose_build(parse_flags(cpuinfo(SAPPHIRE))))
+    assert main(["models", "doctor", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["llama_build"]["build"] == "avx512" and "-DGGML_AMX_INT8=OFF" in data["recommended"]

@@ -92,3 +92,24 @@ def test_user_registry_default_folder_and_refusals(user_dir):
     (user_dir / USER_REGISTRY_FILE).write_text(json.dumps({"models": []}))
     with pytest.raises(RegistryError, match="not a user model registry"):
         load_registry()
+
+
+def test_cli_quantize_and_its_bad_input(user_dir, capsys):
+    from hsgon_local.cli import main
+
+    assert main(["models", "quantize", "minilm-l6-v2-int8", "--type", "q4_0"]) == 2
+    assert "only GGUF language models" in capsys.readouterr().err
+    assert main(["models", "quantize", "no-such-model", "--type", "q4_0"]) == 2
+    with pytest.raises(SystemExit):
+        main(["models", "quantize", SMOLLM2, "--type", "q2_k"])  # argparse refuses the choice
+    try:
+        load_registry().get(SMOLLM2).resolve()
+        import llama_cpp  # noqa: F401
+    except (ImportError, ModelNotFoundError) as exc:
+        skip_or_fail(str(exc))
+    capsys.readouterr()
+    assert main(["models", "quantize", SMOLLM2, "--type", "q8_0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["name"] == copy_name(SMOLLM2, "q8_0") and out["source_type"] == "Q4_1"
+    assert main(["models", "path", copy_name(SMOLLM2, "q8_0"), "--verify"]) == 0
+    assert capsys.readouterr().out.strip() == out["path"]

@@ -1,4 +1,5 @@
-"""``hsgon models list|verify|path``: what model files are known, present, intact, and where.
+"""``hsgon models list|verify|path|quantize|doctor``: what model files are known, present, intact, and
+where; requantised copies; which llama.cpp build is installed.
 
 Exit codes: 0 done; 1 ``verify`` found a present file whose checksum is wrong; 2 bad input
 (unknown model name, malformed registry, ``path`` of a model that is not present).
@@ -52,6 +53,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     path.add_argument("name", metavar="NAME")
     path.add_argument("--verify", action="store_true", help="also check its sha256 (exit 1 on a mismatch)")
     path.set_defaults(handler=cmd_path)
+
+    quantize = sub.add_parser(
+        "quantize", parents=[common], help="write a q4_0/q8_0 copy of a GGUF LLM into the user's model folder"
+    )
+    quantize.add_argument("name", metavar="NAME")
+    quantize.add_argument("--type", dest="qtype", required=True, choices=("q4_0", "q8_0"))
+    quantize.add_argument("--folder", metavar="DIR", help="user model folder (default: $HSGON_MODELS_DIR, else "
+                          "~/.cache/hsgon/models)")
+    quantize.add_argument("--threads", type=int, default=2)
+    quantize.add_argument("--replace", action="store_true", help="overwrite a copy recorded before")
+    quantize.set_defaults(handler=cmd_quantize)
+
+    doctor = sub.add_parser("doctor", parents=[common], help="the llama.cpp build (CPU flags) and the registries in use")
+    doctor.set_defaults(handler=cmd_doctor)
 
 
 # --------------------------------------------------------------------------------------------- helpers
@@ -185,4 +200,50 @@ def cmd_path(args: argparse.Namespace) -> int:
         _print_json({"name": entry.name, "role": entry.role, "format": entry.format, "path": str(path)})
     else:
         print(path)
+    return EXIT_OK
+
+
+def cmd_quantize(args: argparse.Namespace) -> int:
+    from hsgon_local.quantize import quantize
+
+    if args.threads < 1:
+        raise UserError(f"--threads must be >= 1, got {args.threads}")
+    copy = quantize(args.name, args.qtype, registry=_registry(args), folder=args.folder, threads=args.threads,
+                    replace=args.replace)
+    if args.json:
+        _print_json({**copy.entry.to_dict(), "path": str(copy.path), "user_registry": str(copy.registry_path),
+                     "source_type": copy.source_type})
+    else:
+        print(f"{copy.entry.name}: {copy.path} ({_size(copy.entry.size_bytes)}, sha256 {copy.entry.sha256[:12]}..., "
+              f"requantised from {copy.source_type}); recorded in {copy.registry_path}")
+        print(f"use it with --llm-model {copy.entry.name}")
+    return EXIT_OK
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from hsgon_local.cpu_features import RECORD_FILE, detect, read_record
+
+    record = read_record()
+    report: dict[str, Any] = {"llama_build": record, "recommended": detect().cmake_args}
+    try:
+        import llama_cpp  # only to report what is installed
+
+        report["llama_cpp"] = {"version": llama_cpp.__version__,
+                               "system_info": llama_cpp.llama_print_system_info().decode(errors="replace").strip()}
+    except ImportError:
+        report["llama_cpp"] = None
+    report["registry"] = _registry(args).origin
+    if args.json:
+        _print_json(report)
+        return EXIT_OK
+    if record:
+        print(f"llama.cpp build: {record['build']} ({record['reason']})\n  CMAKE_ARGS: {record['cmake_args']}")
+    else:
+        print(f"llama.cpp build: not recorded ({sys.prefix}/{RECORD_FILE} missing: built outside install.sh)")
+    print(f"  this CPU's widest working build: {report['recommended']}")
+    if report["llama_cpp"]:
+        print(f"llama-cpp-python {report['llama_cpp']['version']}: {report['llama_cpp']['system_info']}")
+    else:
+        print("llama-cpp-python: not installed (pip install 'hsgon-local[llamacpp]' or ./install.sh local)")
+    print(f"registry: {report['registry']}")
     return EXIT_OK
