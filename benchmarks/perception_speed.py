@@ -158,13 +158,17 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as scratch:
         yolo = args.yolo or yolo_export(Path(scratch))
         print(*header, sep="\n")
+        load_before = os.getloadavg()[0]
         rows = detector_rows(args.runs, yolo) + depth_rows(args.runs)
+        load = (load_before + os.getloadavg()[0]) / 2
     report = [
         "# Perception speed on CPU (ms per frame, median)",
         "",
         f"Command: `python benchmarks/perception_speed.py --runs {args.runs}` on {platform.machine()}, "
         f"{os.cpu_count()} cores shared with other work, Python {platform.python_version()}, "
-        f"{time.strftime('%Y-%m-%d', time.gmtime())}. Median of {args.runs} runs after one warm-up run; "
+        f"{time.strftime('%Y-%m-%d', time.gmtime())}, 1-minute load average {load:.1f} during the run (other "
+        f"engineers' jobs: with a load above the core count, 2 threads can be slower than 1). "
+        f"Median of {args.runs} runs after one warm-up run; "
         "the detectors resize every frame to their fixed input, so the frame size changes only the resize. "
         "The support namer and depth-plane segmenter run in numpy (one thread) and take no thread option.",
         "",
