@@ -52,6 +52,13 @@ def make_environment(config: EnvironmentConfig) -> Environment:
     raise UserError(f"--env {config.type!r} is not an environment; use --env offline or --env ai2thor")
 
 
+def close_environment(env: Environment) -> None:
+    """Let a live simulator go (AI2-THOR's controller and its socket); the offline world holds nothing."""
+    close = getattr(env, "close", None)
+    if callable(close):
+        close()
+
+
 def perception_is_deterministic(config: RunConfig) -> bool:
     """Oracle perception without noise gives the same local graph for the same frame: cacheable."""
     parts = (config.detector, config.lvlm, config.segmenter)

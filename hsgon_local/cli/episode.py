@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     from hsgon_local.backends import make_backend
     from hsgon_local.cli import UserError
     from hsgon_local.provenance import provenance
-    from hsgon_local.runs import make_agent, make_environment, run_configured_episode
+    from hsgon_local.runs import close_environment, make_agent, make_environment, run_configured_episode
 
     if len(args.target) > MAX_TARGET or not args.target.strip():
         raise UserError(f"--target must be an object type name of 1..{MAX_TARGET} characters (e.g. Bread)")
@@ -41,13 +41,16 @@ def run(args: argparse.Namespace) -> int:
     config = episode_config(args)
     record = provenance(config)  # resolves and hashes every model file before the episode starts
     env = make_environment(config.environment)
-    scenes = getattr(env, "scenes", None)  # the offline world checks the name (and suggests) before models load
-    scene = scenes[args.scene] if scenes is not None else None
-    backend = make_backend(config)
-    agent = make_agent(backend)
-    name = scene.name if scene is not None else args.scene
-    spec = EpisodeSpec(name, args.target, f"{name}/{args.target}", seed=config.seed)
-    result = run_configured_episode(env, backend, spec, agent=agent)
+    try:
+        scenes = getattr(env, "scenes", None)  # the offline world checks the name (and suggests) before models load
+        scene = scenes[args.scene] if scenes is not None else None
+        backend = make_backend(config)
+        agent = make_agent(backend)
+        name = scene.name if scene is not None else args.scene
+        spec = EpisodeSpec(name, args.target, f"{name}/{args.target}", seed=config.seed)
+        result = run_configured_episode(env, backend, spec, agent=agent)
+    finally:
+        close_environment(env)
     if out:
         body = {**result.to_json(with_timing=False), "provenance": record}
         write_atomic(out, json.dumps(body, indent=2, sort_keys=True, allow_nan=False) + "\n")
