@@ -2,7 +2,8 @@
 # Regenerates the committed episode benchmark from scratch:
 #   benchmarks/episodes_ithor_v1.json, benchmarks/reports/ithor_oracle/{results.jsonl, report.*}
 # Needs the real iTHOR scene file (../shared/ithor or $HSGON_ITHOR_SCENES) and `./install.sh`.
-# RANKERS adds model rankers, e.g. RANKERS=semantic,nonhier,random,nearest,llm,likelihood (needs ./install.sh local).
+# RANKERS adds model rankers, e.g. RANKERS=oracle,semantic,nonhier,vlfm,random,nearest,llm,likelihood (needs ./install.sh local).
+# oracle (upper bound) and random (lower bound) always belong in the list: the report prints the headroom between them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export HSGON_ITHOR_SCENES="${HSGON_ITHOR_SCENES:-$(pwd)/../shared/ithor/ithor_kitchens_bedrooms_v1.json.gz}"
@@ -13,7 +14,7 @@ $hsgon benchmark episodes --out benchmarks/episodes_ithor_v1.json
 rm -f "$out/results.jsonl" "$out/results.timing.jsonl"
 start=$(date +%s)
 $hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$out/results.jsonl" \
-  --rankers "${RANKERS:-semantic,nonhier,random,nearest}" --settings constrained,unconstrained --workers "${WORKERS:-2}"
+  --rankers "${RANKERS:-oracle,semantic,nonhier,vlfm,random,nearest}" --settings constrained,unconstrained --workers "${WORKERS:-2}"
 echo "benchmark wall time: $(( $(date +%s) - start )) s (workers ${WORKERS:-2})"
 $hsgon benchmark report "$out/results.jsonl" --out "$out" > /dev/null
 echo "report: $out/report.md"

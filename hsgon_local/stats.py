@@ -168,9 +168,9 @@ def compare(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]], k: i
 def verdict(a: str, b: str, delta: float, interval: tuple[float, float], what: str = "SR") -> str:
     """A sentence that says "A beats B" only when the paired interval excludes 0."""
     low, high = interval
+    if high < 0:  # said from the winner's side: its difference and interval are positive
+        a, b, delta, low, high = b, a, -delta, -high, -low
     if low > 0:
         return f"{a} beats {b} on {what} ({delta:+.3f}, paired 95 % interval [{low:+.3f}, {high:+.3f}] excludes 0)."
-    if high < 0:
-        return f"{b} beats {a} on {what} ({delta:+.3f}, paired 95 % interval [{low:+.3f}, {high:+.3f}] excludes 0)."
     return (f"{a} and {b} are not told apart on {what} ({delta:+.3f}, paired 95 % interval "
             f"[{low:+.3f}, {high:+.3f}] includes 0).")

@@ -1,5 +1,6 @@
-"""The Table-3-shaped report, on a hand-made results file: SR/SPL computed directly, bootstrap
-intervals, the category split, the paper's numbers labelled, CSV, PNG, errors and the CLI."""
+"""The Table-3-shaped report, on hand-made results files: SR/SPL computed directly, bootstrap intervals, the
+category split, the paper's numbers labelled, the bounds and headroom, paired comparisons, SR@k / SPL@k against
+a hand count, the sentences, episode sets, CSV, PNGs, errors and the CLI."""
 
 from __future__ import annotations
 
@@ -22,6 +23,9 @@ from hsgon_local.report import (
     RANKER_LABELS,
     bar_chart,
     bootstrap_interval,
+    by_step_chart,
+    curve_colours,
+    findings,
     markdown,
     summarise,
     to_csv,
@@ -47,10 +51,16 @@ def make_records(seed: int = 3, episodes: int = 9) -> list[dict[str, Any]]:
 
 def _one(rng: random.Random, episode: str, ranker: str, setting: str, category: str) -> dict[str, Any]:
     success = rng.random() < (0.7 if ranker == "semantic" else 0.3)
+    num_steps = rng.randint(1, 5)
+    walked = [round(rng.uniform(0.2, 1.6), 6) for _ in range(num_steps)]
+    shortest = round(rng.uniform(0.2, 1.0), 6)
+    path = round(sum(walked), 6)
+    steps = [{"step": i + 1, "walked": w, "success": success and i == num_steps - 1} for i, w in enumerate(walked)]
     return {
         "job": f"{episode}|{setting}|{ranker}", "episode_id": episode, "ranker": ranker, "setting": setting,
-        "success": success, "spl": round(rng.uniform(0.2, 1.0), 6) if success else 0.0,
-        "num_steps": rng.randint(1, 5), "path_length": round(rng.uniform(0.5, 8.0), 6), "category": category,
+        "success": success, "spl": round(shortest / max(path, shortest), 6) if success else 0.0,
+        "shortest_path": shortest, "steps": steps,
+        "num_steps": num_steps, "path_length": path, "category": category,
         "fallbacks": rng.randint(0, 2),
     }
 
@@ -85,7 +95,7 @@ def test_sr_and_spl_equal_a_direct_computation(tmp_path: Path) -> None:
 
 def test_category_split_counts(tmp_path: Path) -> None:
     records = make_records()
-    records.append({**records[0], "job": "odd|constrained|semantic", "category": ""})  # neither category
+    records.append({**records[0], "job": "odd|constrained|semantic", "episode_id": "odd", "category": ""})  # neither
     for row in summarise(records):
         group = [r for r in records if (r["ranker"], r["setting"]) == (row["ranker"], row["setting"])]
         for category in (SMALL, LARGE):
@@ -141,8 +151,7 @@ def test_markdown_labels_the_paper_numbers_as_another_experiment() -> None:
     assert "different experiment" in text and "never as a reproduction" in text
     assert "| paper SR | paper SPL |" in text
     by_group = {(r["ranker"], r["setting"]): r for r in rows}
-    table = [line for line in text.splitlines() if line.startswith("| HSG-ON-") or line.startswith("| Random")]
-    assert len(table) == 2 * len(rows)  # the SR/SPL table and the category table
+    table = section(text, "## SR and SPL")
     for (ranker, setting), row in by_group.items():
         line = next(line for line in table if line.startswith(f"| {row['method']} | {setting} | {row['episodes']} |"))
         paper = PAPER_TABLE3.get((ranker, setting))
@@ -154,6 +163,12 @@ def test_markdown_labels_the_paper_numbers_as_another_experiment() -> None:
         assert f"{row['spl']:.4f}" in line
     assert "0.4326" in text and "0.6854" in text  # semantic constrained / unconstrained paper SR
     assert "VLFM 0.3833" in text
+
+
+def section(text: str, heading: str) -> list[str]:
+    """The table lines of one markdown section."""
+    lines = text.split(heading, 1)[1].split("\n## ", 1)[0].splitlines()
+    return [line for line in lines if line.startswith("| ") and not line.startswith("| **")]
 
 
 def test_csv_has_one_row_per_group() -> None:
@@ -193,7 +208,7 @@ def test_write_report_files(tmp_path: Path) -> None:
         "".join(json.dumps({"job": r["job"], "seconds": 1.5, "timing": {"rank": {"seconds": 0.5}}}) + "\n"
                 for r in records) + '{"job": "torn')
     paths = write_report(results, tmp_path / "report")
-    assert set(paths) == {"markdown", "csv", "json", "chart"}
+    assert set(paths) == {"markdown", "csv", "json", "chart", "by_step"}
     assert all(p.parent == tmp_path / "report" and p.exists() for p in paths.values())
     rows = json.loads(paths["json"].read_text())
     assert [(r["ranker"], r["setting"]) for r in rows] == list(GROUPS)
@@ -204,7 +219,7 @@ def test_write_report_files(tmp_path: Path) -> None:
         assert image.format == "PNG" and image.getextrema() != ((255, 255), (255, 255), (255, 255))
     again = tmp_path / "again"
     write_report(results, again)
-    for key in ("markdown", "csv", "json", "chart"):
+    for key in ("markdown", "csv", "json", "chart", "by_step"):
         assert (again / paths[key].name).read_bytes() == paths[key].read_bytes(), key  # reproducible
 
 
@@ -237,8 +252,157 @@ def test_cli_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["benchmark", "report", str(results), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "# HSG-ON benchmark report" in printed and "report.png" in printed
-    assert {p.name for p in out.iterdir()} == {"report.md", "report.csv", "report.json", "report.png"}
+    assert {p.name for p in out.iterdir()} == {"report.md", "report.csv", "report.json", "report.png",
+                                               "report_by_step.png"}
     assert main(["benchmark", "report", str(results), "--out", str(out), "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert Path(listed["chart"]) == out / "report.png"
     assert main(["benchmark", "report", str(tmp_path / "missing.jsonl"), "--out", str(out)]) == EXIT_BAD_INPUT
+
+
+# ---------------------------------------------------------------- bounds, paired comparisons, success by step
+
+
+def stepped(episode: str, ranker: str, setting: str, found_at: int | None, budget: int = 5,
+            label: str | None = None, **extra: Any) -> dict[str, Any]:
+    """A record that walks 1 m per movement and succeeds after movement ``found_at`` (None: never)."""
+    count = found_at or budget
+    steps = [{"step": i + 1, "walked": 1.0, "success": found_at == i + 1} for i in range(count)]
+    record = {"job": f"{episode}|{setting}|{ranker}", "episode_id": episode, "ranker": ranker, "setting": setting,
+              "label": label or ranker, "success": found_at is not None, "shortest_path": 1.0, "steps": steps,
+              "spl": 1.0 / count if found_at else 0.0, "num_steps": count, "path_length": float(count),
+              "category": SMALL, "fallbacks": 0, "max_steps": budget}
+    return {**record, **extra}
+
+
+def bounded_records(setting: str = "constrained") -> list[dict[str, Any]]:
+    """Oracle finds all 20 at step 1; semantic 12 at step 1 and 4 at step 3; random 2 at step 1, 10 at step 4."""
+    records = []
+    for e in range(20):
+        episode = f"S{e}/T"
+        records.append(stepped(episode, "oracle", setting, 1))
+        records.append(stepped(episode, "semantic", setting, 1 if e < 12 else (3 if e < 16 else None)))
+        records.append(stepped(episode, "random", setting, 1 if e < 2 else (4 if e < 12 else None)))
+    return records
+
+
+def test_sr_at_k_from_a_built_results_file_equals_a_hand_count(tmp_path: Path) -> None:
+    results = write_jsonl(tmp_path / "results.jsonl", bounded_records())
+    rows = {r["ranker"]: r for r in json.loads(write_report(results, tmp_path / "rep")["json"].read_text())}
+    assert rows["oracle"]["sr_at_k"] == pytest.approx([1.0] * 5)
+    assert rows["semantic"]["sr_at_k"] == pytest.approx([12 / 20, 12 / 20, 16 / 20, 16 / 20, 16 / 20])
+    assert rows["random"]["sr_at_k"] == pytest.approx([2 / 20, 2 / 20, 2 / 20, 12 / 20, 12 / 20])
+    # SPL@k: 1 m per movement, 1 m shortest: 1/step of the success
+    assert rows["semantic"]["spl_at_k"] == pytest.approx([12 / 20, 12 / 20, (12 + 4 / 3) / 20, (12 + 4 / 3) / 20,
+                                                          (12 + 4 / 3) / 20])
+    assert rows["random"]["spl_at_k"][-1] == pytest.approx((2 + 10 / 4) / 20) == rows["random"]["spl"]
+    text = (tmp_path / "rep" / "report.md").read_text()
+    sr_table = section(text, "## Success by step")
+    assert "| HSG-ON-semantic | 0.6000 | 0.6000 | 0.8000 | 0.8000 | 0.8000 |" in sr_table
+    assert "| Random workspace (lower bound) | 0.1000 | 0.1000 | 0.1000 | 0.6000 | 0.6000 |" in sr_table
+
+
+def test_headroom_and_paired_comparisons_are_the_paired_statistics() -> None:
+    from hsgon_local.stats import compare
+
+    records = bounded_records()
+    rows = {r["ranker"]: r for r in summarise(records)}
+    group = {name: [r for r in records if r["ranker"] == name] for name in ("oracle", "semantic", "random")}
+    expected = compare(group["oracle"], group["random"]).to_dict()
+    assert rows["oracle"]["comparisons"]["random"]["full"] == expected
+    assert expected["delta_sr"] == pytest.approx(1.0 - 12 / 20)
+    at_1 = rows["semantic"]["comparisons"]["random"]["at_1"]
+    assert at_1 == compare(group["semantic"], group["random"], k=1).to_dict()
+    assert at_1["delta_sr"] == pytest.approx(0.5) and (at_1["only_a"], at_1["only_b"]) == (10, 0)
+    assert at_1["mcnemar_p"] == pytest.approx(2 / 2**10)
+    assert set(rows["semantic"]["comparisons"]) == {"random"}  # not with itself
+    assert set(rows["oracle"]["comparisons"]) == {"random", "semantic"}
+    assert rows["random"]["comparisons"] == {}  # the reference: its pairs are already the others' rows
+    text = markdown(list(rows.values()), "r.jsonl")
+    headroom = section(text, "## Bounds and headroom")
+    line = next(line for line in headroom if line.startswith("| episodes | constrained | 20 |"))
+    assert f"| {expected['delta_sr']:+.3f} [{expected['sr_ci'][0]:+.3f}, {expected['sr_ci'][1]:+.3f}] |" in line
+    paired = section(text, "## Paired comparisons")
+    assert any(line.startswith("| HSG-ON-semantic | constrained | Random workspace (lower bound) | 20 | ")
+               and f"{at_1['delta_sr']:+.3f} [{at_1['sr_ci'][0]:+.3f}, {at_1['sr_ci'][1]:+.3f}]" in line
+               for line in paired)
+
+
+def test_bounds_are_labelled_in_every_table() -> None:
+    text = markdown(summarise(bounded_records() + bounded_records("unconstrained")), "r.jsonl")
+    for heading in ("## SR and SPL", "## Paired comparisons", "## Success by step", "## Small/movable"):
+        lines = section(text, heading)
+        named = [line for line in lines if "Oracle" in line or "Random" in line]
+        assert named, heading
+        for line in named:
+            assert ("Oracle workspace (upper bound)" in line) or ("Random workspace (lower bound)" in line), line
+    assert RANKER_LABELS["oracle"].endswith("(upper bound)") and RANKER_LABELS["random"].endswith("(lower bound)")
+
+
+def test_findings_say_beats_only_when_the_paired_interval_excludes_zero() -> None:
+    sentences = findings(summarise(bounded_records()))
+    headroom = next(s for s in sentences if "at most" in s)
+    assert "+0.400" in headroom and "SR@1 by +0.900" in headroom
+    semantic = next(s for s in sentences if s.startswith("HSG-ON-semantic:"))
+    assert "HSG-ON-semantic beats Random workspace (lower bound) on SR@1 (+0.500" in semantic
+    assert "lies inside random's 95 % interval [0.400, 0.800]" in semantic  # unpaired overlap, yet paired apart
+    assert "closes 56% of the SR@1 headroom" in semantic  # (0.6 - 0.1) / (1.0 - 0.1)
+    # two methods that never differ are "not told apart" and inside random's interval, never "beats"
+    same = [r for r in bounded_records() if r["ranker"] == "random"]
+    nearest = [{**r, "ranker": "nearest", "label": "nearest", "job": r["job"] + "n"} for r in same]
+    words = " ".join(findings(summarise(same + nearest)))
+    assert "beats" not in words and "not told apart" in words and "inside random's 95 % interval" in words
+    assert "no headroom is measured" in words
+
+
+def test_a_local_llm_row_is_named_after_its_model_never_the_papers_gpt4o_row() -> None:
+    local = [stepped(f"S{e}/T", "llm", "constrained", 1, label="llm (smollm2-135m-instruct-q4_1)") for e in range(3)]
+    cloud = [stepped(f"S{e}/T", "llm", "constrained", 2, label="llm (gpt-4o)", config_digest="other")
+             for e in range(3)]
+    rows = summarise(local + cloud)
+    assert [r["method"] for r in rows] == ["HSG-ON-LLM (smollm2-135m-instruct-q4_1)", "HSG-ON-LLM (gpt-4o)"]
+    assert rows[0]["paper_sr"] is None and rows[0]["paper_spl"] is None
+    assert (rows[1]["paper_sr"], rows[1]["paper_spl"]) == PAPER_TABLE3[("llm", "constrained")]
+    text = markdown(rows, "r.jsonl")
+    line = next(line for line in section(text, "## SR and SPL") if "smollm2" in line)
+    assert "| — | — |" in line and "0.4859" not in line
+    paper = section(text, "## The paper's Table 3")
+    assert "| HSG-ON-LLM (GPT-4o, paper) | constrained | 0.4859 | 0.4720 |" in paper
+
+
+def test_episode_sets_are_kept_apart_with_their_own_headroom(tmp_path: Path) -> None:
+    from hsgon_local.benchmark import RESULTS_FORMAT
+
+    files = []
+    for name, scenes in (("rooms.jsonl", "rooms.json.gz"), ("houses.jsonl", "houses.json.gz")):
+        header = {"format": RESULTS_FORMAT, "header": {"config": {"environment": {"scenes": scenes},
+                                                                  "protocol": {"max_steps": 7}}}}
+        records = [{**{k: v for k, v in r.items() if k != "max_steps"}, "job": f"{scenes}|{r['job']}",
+                    "config_digest": scenes} for r in bounded_records()]
+        files.append(tmp_path / name)
+        files[-1].write_text(json.dumps(header) + "\n" + "".join(json.dumps(r) + "\n" for r in records))
+    rows = json.loads(write_report(files, tmp_path / "rep")["json"].read_text())
+    assert {r["set"] for r in rows} == {"rooms.json.gz", "houses.json.gz"}
+    assert all(r["budget"] == 7 and len(r["sr_at_k"]) == 7 for r in rows)  # the header's budget, not the steps run
+    assert all(r["method"].startswith(("HSG-ON", "Oracle", "Random")) and "[config" not in r["method"] for r in rows)
+    text = (tmp_path / "rep" / "report.md").read_text()
+    headroom = section(text, "## Bounds and headroom")
+    assert sum(line.startswith("| rooms.json.gz | constrained | 20 |") for line in headroom) == 1
+    assert sum(line.startswith("| houses.json.gz | constrained | 20 |") for line in headroom) == 1
+
+
+def test_by_step_chart_draws_a_curve_per_method(tmp_path: Path) -> None:
+    rows = summarise(bounded_records() + bounded_records("unconstrained"))
+    colours = curve_colours(rows)
+    assert colours["Oracle workspace (upper bound)"] == (0, 0, 0)
+    assert colours["Random workspace (lower bound)"] == (150, 150, 150)
+    pixels = np.asarray(by_step_chart(rows).convert("RGB"))
+    for method, colour in colours.items():
+        assert (pixels == colour).all(axis=2).sum() > 200, method  # legend plus four curves
+
+
+def test_an_episode_twice_in_one_configuration_is_refused_by_name() -> None:
+    records = bounded_records()
+    records.append({**records[1], "job": "again"})  # semantic's first episode, a second time
+    with pytest.raises(ResultsFileError, match="S0/T"):
+        summarise(records)

@@ -126,7 +126,8 @@ def test_compare_pairs_by_episode_and_at_k() -> None:
 
 def test_verdict_says_beats_only_when_the_interval_excludes_zero() -> None:
     assert verdict("A", "B", 0.1, (0.02, 0.2)).startswith("A beats B")
-    assert verdict("A", "B", -0.1, (-0.2, -0.01)).startswith("B beats A")
+    assert verdict("A", "B", -0.1, (-0.2, -0.01)) == ("B beats A on SR (+0.100, paired 95 % interval [+0.010, +0.200] "
+                                                       "excludes 0).")
     text = verdict("A", "B", 0.05, (-0.01, 0.1))
     assert "beats" not in text and "not told apart" in text
     assert "beats" not in verdict("A", "B", 0.0, (0.0, 0.0))  # touching 0 is not excluding it

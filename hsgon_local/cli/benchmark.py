@@ -9,7 +9,8 @@ from pathlib import Path
 from hsgon_local.cli.common import add_common, check_output_dir, check_output_file, emit_json, scenes_from
 from hsgon_local.cli.run_options import add_run_options
 
-BENCHMARK_RANKERS = ("semantic", "nonhier", "random", "nearest")
+# oracle (upper bound) and random (lower bound) run with every benchmark: a report prints the headroom between them
+BENCHMARK_RANKERS = ("oracle", "semantic", "nonhier", "vlfm", "random", "nearest")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -19,7 +20,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     episodes = actions.add_parser("episodes", help="generate the episode set from a scene file")
     episodes.add_argument("--out", type=Path, required=True)
     episodes.add_argument("--seed", type=int, default=2024)
-    episodes.add_argument("--per-scene", type=int, default=3)
+    episodes.add_argument("--per-scene", type=int, default=3, help="targets drawn per scene (default 3)")
+    episodes.add_argument("--kind", default="room", help="room (default): the rooms of the scene file; house: its "
+                          "houses (from `hsgon scenes compose`), targets in one room, the start in another")
     add_common(episodes)
     episodes.set_defaults(handler=make_episodes)
 
@@ -27,7 +30,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--episodes", type=Path, required=True)
     run.add_argument("--out", type=Path, required=True, help="results JSONL (wall times go to *.timing.jsonl)")
     run.add_argument("--rankers", default=",".join(BENCHMARK_RANKERS),
-                     help="comma list of semantic, nonhier, random, nearest, llm, likelihood")
+                     help="comma list of oracle, semantic, nonhier, vlfm, random, nearest, llm, likelihood "
+                          "(default: all but the model rankers llm and likelihood)")
     run.add_argument("--settings", default="constrained,unconstrained")
     run.add_argument("--workers", type=int, default=1, help="worker processes (at most one per scene; default 1)")
     run.add_argument("--resume", action="store_true",
@@ -46,14 +50,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def make_episodes(args: argparse.Namespace) -> int:
-    from hsgon_local.episodes import generate_episodes, write_episodes
+    from hsgon_local.cli import UserError
+    from hsgon_local.episodes import KINDS, generate_episodes, write_episodes
 
+    if args.kind not in KINDS:
+        raise UserError(f"--kind {args.kind!r}: expected one of {', '.join(KINDS)}")
+    if not 1 <= args.per_scene <= 100:
+        raise UserError(f"--per-scene must be 1..100 targets per scene, got {args.per_scene}")
+    args.out = check_output_file(args.out, "--out")
     scenes = scenes_from(args)
 
     def progress(done: int, total: int) -> None:
         print(f"\rscenes {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    content = generate_episodes(scenes, seed=args.seed, per_scene=args.per_scene, progress=progress)
+    content = generate_episodes(scenes, seed=args.seed, per_scene=args.per_scene, progress=progress, kind=args.kind)
     write_episodes(content, args.out)
     if args.json:
         emit_json(content["summary"])
