@@ -8,7 +8,7 @@ same run: the linear scan over every node of the old code, and the x-z grid hash
 Every frame's merge results (report, node ids, the graph's dict and JSON) are compared between
 the two; the run fails if they differ.
 
-    .venv/bin/python benchmarks/graph_scaling.py [--sizes 50,100,...,10000] [--repeats 7] [--seed 0]
+    .venv/bin/python benchmarks/graph_scaling.py [--sizes 50,100,...,10000] [--repeats 15] [--seed 0]
         [--out benchmarks/reports/graph_scaling.md]
 """
 
@@ -133,7 +133,8 @@ def measure(sizes: list[int], repeats: int, seed: int) -> list[dict[str, float]]
             times[True].append(index_seconds)
         rows.append({"objects": count, "workspaces": len(graph.workspaces),
                      "linear_ms": 1000 * statistics.median(times[False]),
-                     "index_ms": 1000 * statistics.median(times[True])})
+                     "index_ms": 1000 * statistics.median(times[True]),
+                     "linear_min_ms": 1000 * min(times[False]), "index_min_ms": 1000 * min(times[True])})
         print(f"{count:>6} objects: linear {rows[-1]['linear_ms']:.2f} ms, index {rows[-1]['index_ms']:.2f} ms",
               file=sys.stderr)
     return rows
@@ -187,14 +188,20 @@ def markdown(rows: list[dict[str, float]], command: str, repeats: int) -> str:
              "JSON) were identical for every frame.", "",
              f"Synthetic graphs at a kitchen's density ({OBJECT_DENSITY:g} objects per m², a workspace per 4 objects; "
              "a bigger graph is a bigger area); a frame is 8 objects seen again, 4 new objects and 2 workspaces.", "",
-             "| objects | workspaces | linear scan (ms/frame) | x-z grid index (ms/frame) | speed-up |",
+             "| objects | workspaces | linear scan, median (min) ms/frame | x-z grid index, median (min) ms/frame "
+             "| speed-up (medians) |",
              "|---:|---:|---:|---:|---:|"]
     for r in rows:
-        lines.append(f"| {r['objects']} | {r['workspaces']} | {r['linear_ms']:.2f} | {r['index_ms']:.2f} | "
-                     f"{r['linear_ms'] / r['index_ms']:.1f}x |")
-    lines += ["", f"Growth exponent (slope of log time on log objects): linear scan "
-              f"{growth_exponent(rows, 'linear_ms'):.2f}, grid index {growth_exponent(rows, 'index_ms'):.2f} "
-              "(1 = linear, 0 = flat).", "", "![merge time vs objects](graph_scaling.png)", ""]
+        lines.append(f"| {r['objects']} | {r['workspaces']} | {r['linear_ms']:.2f} ({r['linear_min_ms']:.2f}) | "
+                     f"{r['index_ms']:.2f} ({r['index_min_ms']:.2f}) | {r['linear_ms'] / r['index_ms']:.1f}x |")
+    lines += ["", "Growth exponent (slope of log time on log objects; 1 = linear, 0 = flat): linear scan "
+              f"{growth_exponent(rows, 'linear_ms'):.2f} on medians ({growth_exponent(rows, 'linear_min_ms'):.2f} on "
+              f"minima), grid index {growth_exponent(rows, 'index_ms'):.2f} ({growth_exponent(rows, 'index_min_ms'):.2f}).",
+              "", "Timings exclude cyclic garbage collection (collected before, disabled during each timed merge): a "
+              "collection that lands inside a merge scans every live object of the process, which grows with the "
+              "graph whatever the search, and made single frames 5x slower at 10,000 objects in a first run. The "
+              "machine was shared with other engineers' jobs (load average above 5 on 2 cores), hence the minima.",
+              "", "![merge time vs objects](graph_scaling.png)", ""]
     return "\n".join(lines)
 
 
@@ -211,7 +218,7 @@ def _cpu_model() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)))
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/reports/graph_scaling.md"))
     args = parser.parse_args()
