@@ -59,7 +59,6 @@ name for it, as an LVLM that can't see it), or name an object's support from ano
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -172,7 +171,10 @@ class SupportWorkspaceNamer:
     def _frame(self, observation: Observation) -> _Frame:
         points, valid = world_points(observation, self.max_depth)
         floor = estimate_floor(points, valid, observation, self.CAMERA_ABOVE_FLOOR, self.FLOOR_SEARCH)
-        return _Frame(points, valid, floor, points[valid])
+        # Surfaces are fitted on every k-th pixel each way, k keeping about 300 pixels a side: a 600x600
+        # frame costs what a 300x300 one does, and a 5 cm patch grid needs no more.
+        step = max(1, round(max(valid.shape) / 300))
+        return _Frame(points, valid, floor, points[::step, ::step][valid[::step, ::step]])
 
     def _region(self, frame: _Frame, detection: Detection) -> np.ndarray:
         shape = frame.valid.shape
@@ -426,15 +428,21 @@ def _flood(occupied: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     if len(filled) == 0:
         return reached
     first = filled[np.argmin(np.abs(filled - np.asarray(start)).sum(axis=1))]
-    queue = deque([(int(first[0]), int(first[1]))])
     reached[first[0], first[1]] = True
-    size = occupied.shape[0]
-    while queue:
-        a, b = queue.popleft()
-        for da in (-2, -1, 0, 1, 2):
-            for db in (-2, -1, 0, 1, 2):
-                p, q = a + da, b + db
-                if 0 <= p < size and 0 <= q < size and occupied[p, q] and not reached[p, q]:
-                    reached[p, q] = True
-                    queue.append((p, q))
-    return reached
+    while True:  # grow by a 5x5 dilation restricted to occupied cells until nothing changes
+        grown = _dilate(reached, 2) & occupied
+        if (grown == reached).all():
+            return reached
+        reached = grown
+
+
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Square (2 radius + 1) dilation, separable: rows, then columns."""
+    padded = np.pad(mask, radius)
+    rows = np.zeros_like(padded)
+    for shift in range(2 * radius + 1):
+        rows[:, radius:-radius] |= padded[:, shift : shift + mask.shape[1]]
+    out = np.zeros_like(mask)
+    for shift in range(2 * radius + 1):
+        out |= rows[shift : shift + mask.shape[0], radius:-radius]
+    return out
