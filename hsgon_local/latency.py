@@ -293,13 +293,21 @@ def child_detect(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, An
 
 def child_lvlm(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]:
     items = [(frame, detections) for frame, detections, _ in inputs.perceived() if detections]
+    from hsgon_local.interfaces import usage_of
+
     cold, lvlm = _build(config, "lvlm")
-    first, warm = _calls(lambda item: lvlm.infer(*item), items, repeat)
-    objects = statistics.mean(len(d) for _, d in _cycle(items[1:] or items, repeat))
+    first, _ = timed(lambda: lvlm.infer(*items[0]))
+    usage_of(lvlm)  # the first call's requests are not the warm calls'
+    warm_items = _cycle(items[1:] or items, repeat)
+    warm = [timed(lambda item=item: lvlm.infer(*item))[0] for item in warm_items]
+    requests = usage_of(lvlm).get("requests", 0.0)
+    objects = sum(len(d) for _, d in warm_items)
     mode = config.lvlm.to_dict().get("mode", "per_object")
     return {"cold_s": cold, "first_call_s": first, "warm": summarise(warm), "adapter": config.lvlm.label(),
-            "per_call": f"one frame's detections ({objects:.1f} objects on average, {mode})",
-            "model_bytes": model_bytes(config.lvlm)}
+            "per_call": f"one frame's detections ({objects / len(warm_items):.1f} objects on average, {mode})",
+            "model_bytes": model_bytes(config.lvlm), "objects": objects, "requests": requests,
+            "per_request_s": round(sum(warm) / requests, 6) if requests else None,
+            "per_object_s": round(sum(warm) / objects, 6) if objects else None}
 
 
 def child_segment(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]:

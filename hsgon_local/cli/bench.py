@@ -81,5 +81,5 @@ def run_cost(args: argparse.Namespace) -> int:
     else:
         from hsgon_local.cost_model import markdown
 
-        print(text or markdown(report))
+        sys.stdout.write(text or markdown(report))
     return 0
