@@ -11,6 +11,18 @@ Rules, in the order they are applied to each (scene, object type):
    reachable point -> dropped ("invisible").
 Then up to 3 targets per scene are drawn with a seeded generator. A target is small/movable when
 any instance is pickupable, else large/stationary (AI2-THOR's flags, as in the paper's Tables 4-5).
+
+Houses (``--kind house``: scenes composed by ``hsgon scenes compose``, :mod:`hsgon_local.houses`)
+take the same rules with one more after rule 2: every instance of the target must lie in one room
+of the house (its box centre within that room's bounds), else -> dropped ("in several rooms"). The
+start is the own start pose of another room of the house (drawn with a seeded generator when there
+are more than two rooms), so rule 5 measures from that start, and each episode records its
+``target_room`` and ``start_room``. Room and house sets never mix: ``--kind room`` skips houses and
+``--kind house`` everything else.
+
+The protocol of a set is written with it (``protocol``: ``kind``, ``max_steps``): 5 movement steps for
+rooms (the paper's), 10 for houses (issue 11, fixed before any ranker ran on the set); the success
+distance and the constrained/unconstrained settings are the rooms'.
 """
 
 from __future__ import annotations
@@ -27,7 +39,8 @@ from typing import Any
 import numpy as np
 
 from hsgon_local.errors import UserError
-from hsgon_local.evaluation import SCAN_HORIZON, SUCCESS_DISTANCE, EpisodeSpec
+from hsgon_local.evaluation import MAX_STEPS, SCAN_HORIZON, SUCCESS_DISTANCE, EpisodeSpec
+from hsgon_local.houses import room_of_object
 from hsgon_local.render import Renderer
 from hsgon_local.scenes import Scene, SceneSet
 from hsgon_local.types import Intrinsics, Pose
@@ -38,6 +51,9 @@ TARGETS_PER_SCENE = 3
 DEFAULT_SEED = 2024
 VISIBILITY_INTRINSICS = Intrinsics(96, 96, 90.0)  # coarse but enough to tell seen from unseen
 DROP_REASONS = ("structural", "detectable", "inside closed container", "unreachable", "too close to start", "invisible")
+HOUSE_DROP_REASONS = (*DROP_REASONS[:2], "in several rooms", *DROP_REASONS[2:])
+KINDS = ("room", "house")
+MAX_STEPS_BY_KIND = {"room": MAX_STEPS, "house": 10}  # the house protocol: 10 movements (issue 11, item 7)
 
 
 def small_or_large(scene: Scene, target: str) -> str:
@@ -72,11 +88,56 @@ def scene_candidates(scene: Scene, drops: Counter[str]) -> list[str]:
     return kept
 
 
-def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarray) -> str | None:
+def target_room(scene: Scene, target: str) -> str | None:
+    """The one house room holding every instance of ``target``; None when they lie in several (or none)."""
+    rooms = {room_of_object(scene, obj) for obj in scene.objects_of_type(target)}
+    return next(iter(rooms)) if len(rooms) == 1 and None not in rooms else None
+
+
+def start_room(scene: Scene, target_room_name: str, seed: int, target: str) -> tuple[str, Pose]:
+    """The room the episode starts in (another room than the target's) and its own start pose."""
+    assert scene.house is not None
+    others = [room for room in scene.house.rooms if room.name != target_room_name and room.start is not None]
+    if not others:
+        raise EpisodeFileError(f"house {scene.name}: no other room with a start pose besides {target_room_name}")
+    room = random.Random(f"{seed}:{scene.name}:{target}:start").choice(others) if len(others) > 1 else others[0]
+    assert room.start is not None
+    return room.name, room.start
+
+
+def house_candidates(scene: Scene, drops: Counter[str], seed: int) -> list[tuple[str, str, str, Pose]]:
+    """(target, target room, start room, start pose) for every target type of a house that passes every rule."""
+    renderer = Renderer(scene, VISIBILITY_INTRINSICS)
+    kept = []
+    for target in scene.types:
+        reason = _kind_of_type(target)
+        room = None
+        if reason is None:
+            room = target_room(scene, target)
+            reason = "in several rooms" if room is None else None
+        if reason is None and room is not None:
+            start_name, start = start_room(scene, room, seed, target)
+            reason = _drop_reason(scene, renderer, target, np.array(start.xz))
+        if reason:
+            drops[reason] += 1
+        else:
+            assert room is not None
+            kept.append((target, room, start_name, start))
+    return kept
+
+
+def _kind_of_type(target: str) -> str | None:
     if target in STRUCTURAL_TYPES:
         return "structural"
     if is_detectable(target):
         return "detectable"
+    return None
+
+
+def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarray) -> str | None:
+    reason = _kind_of_type(target)
+    if reason:
+        return reason
     indices = [i for i, o in enumerate(scene.objects) if o.type == target and i not in renderer.hidden]
     if not indices:
         return "inside closed container"
@@ -92,47 +153,93 @@ def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarra
     return None
 
 
+class EpisodeKindError(UserError, ValueError):
+    """The scene file holds no scene of the asked kind (rooms or houses)."""
+
+
 def generate_episodes(
     scenes: SceneSet,
     seed: int = DEFAULT_SEED,
     per_scene: int = TARGETS_PER_SCENE,
     progress: Callable[[int, int], None] | None = None,
+    kind: str = "room",
 ) -> dict[str, Any]:
-    """The versioned episode file's content: episodes plus a summary of what each rule removed."""
+    """The versioned episode file's content: episodes plus a summary of what each rule removed.
+
+    ``kind`` "room" takes the scenes that are not houses; "house" the houses only.
+    """
+    if kind not in KINDS:
+        raise EpisodeKindError(f"--kind {kind!r}: expected one of {', '.join(KINDS)}")
+    chosen_scenes = [scene for scene in scenes.values() if (scene.house is not None) == (kind == "house")]
+    if not chosen_scenes:
+        hint = " (make houses with `hsgon scenes compose --out houses.json.gz`)" if kind == "house" else ""
+        raise EpisodeKindError(f"--kind {kind}: {scenes.source} holds no {kind}s{hint}")
+    reasons = HOUSE_DROP_REASONS if kind == "house" else DROP_REASONS
     drops: Counter[str] = Counter()
     episodes: list[dict[str, Any]] = []
     considered = 0
-    for n, scene in enumerate(scenes.values()):
+    for n, scene in enumerate(chosen_scenes):
         considered += len(scene.types)
-        candidates = scene_candidates(scene, drops)
-        rng = random.Random(f"{seed}:{scene.name}")
-        chosen = sorted(rng.sample(candidates, min(per_scene, len(candidates))))
-        for target in chosen:
-            start = scene.agent_start
-            episodes.append({
-                "episode_id": f"{scene.name}/{target}",
-                "scene": scene.name,
-                "target": target,
-                "category": small_or_large(scene, target),
-                "start": {"x": start.x, "y": start.y, "z": start.z, "yaw": start.yaw},
-                "seed": _episode_seed(seed, scene.name, target),
-            })
+        episodes.extend(_house_episodes(scene, drops, seed, per_scene) if kind == "house"
+                        else _room_episodes(scene, drops, seed, per_scene))
         if progress:
-            progress(n + 1, len(scenes))
+            progress(n + 1, len(chosen_scenes))
     return {
         "format": EPISODES_FORMAT,
-        "generator": {"seed": seed, "targets_per_scene": per_scene, "rules": list(DROP_REASONS),
+        "generator": {"seed": seed, "targets_per_scene": per_scene, "rules": list(reasons),
                       "success_distance": SUCCESS_DISTANCE, "scan_horizon": SCAN_HORIZON},
+        "protocol": {"kind": kind, "max_steps": MAX_STEPS_BY_KIND[kind]},
         "scenes_source": Path(scenes.source).name,
         "summary": {
-            "scenes": len(scenes),
+            "scenes": len(chosen_scenes),
             "types_considered": considered,
-            "dropped": {reason: drops.get(reason, 0) for reason in DROP_REASONS},
+            "dropped": {reason: drops.get(reason, 0) for reason in reasons},
             "episodes": len(episodes),
             "by_category": dict(sorted(Counter(e["category"] for e in episodes).items())),
         },
         "episodes": episodes,
     }
+
+
+def _room_episodes(scene: Scene, drops: Counter[str], seed: int, per_scene: int) -> list[dict[str, Any]]:
+    candidates = scene_candidates(scene, drops)
+    rng = random.Random(f"{seed}:{scene.name}")
+    chosen = sorted(rng.sample(candidates, min(per_scene, len(candidates))))
+    return [_episode(scene, target, scene.agent_start, seed) for target in chosen]
+
+
+def _house_episodes(scene: Scene, drops: Counter[str], seed: int, per_scene: int) -> list[dict[str, Any]]:
+    candidates = {c[0]: c for c in house_candidates(scene, drops, seed)}
+    rng = random.Random(f"{seed}:{scene.name}")
+    chosen = sorted(rng.sample(sorted(candidates), min(per_scene, len(candidates))))
+    episodes = []
+    for target in chosen:
+        _, room, start_name, start = candidates[target]
+        episodes.append({**_episode(scene, target, start, seed), "target_room": room, "start_room": start_name})
+    return episodes
+
+
+def _episode(scene: Scene, target: str, start: Pose, seed: int) -> dict[str, Any]:
+    return {
+        "episode_id": f"{scene.name}/{target}",
+        "scene": scene.name,
+        "target": target,
+        "category": small_or_large(scene, target),
+        "start": {"x": start.x, "y": start.y, "z": start.z, "yaw": start.yaw},
+        "seed": _episode_seed(seed, scene.name, target),
+    }
+
+
+def episode_set_max_steps(path: Path) -> int:
+    """The set's movement budget (``protocol.max_steps``); files written before the field existed are rooms: 5."""
+    content = json.loads(Path(path).read_text())
+    protocol = content.get("protocol") if isinstance(content, dict) else None
+    if protocol is None:
+        return MAX_STEPS
+    steps = protocol.get("max_steps") if isinstance(protocol, dict) else None
+    if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 100:
+        raise EpisodeFileError(f"{path}: protocol.max_steps must be a whole number 1..100, got {steps!r}")
+    return steps
 
 
 def _episode_seed(seed: int, scene: str, target: str) -> int:
