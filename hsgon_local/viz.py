@@ -1,11 +1,14 @@
 """Pictures for people: a top-down map of a scene (with an episode's path) and the scene graph.
 
-Pillow only. The map is drawn in metres: x to the right, z up (north), as seen from above.
+Pillow only. The map is drawn in metres: x to the right, z up (north), as seen from above. The target's
+instances are the evaluator's view (the scene file's truth, which the agent never had) and are labelled as
+such; each movement's goal is numbered in the order the agent chose it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -44,15 +47,22 @@ class _MapCanvas:
         self.draw.text(self.px(x, z), text, fill=fill)
 
 
+TARGET_COLOUR = (200, 0, 0)
+GOAL_COLOUR = (120, 0, 160)
+
+
 def scene_map(
     scene: Scene,
     path: Sequence[tuple[float, float]] = (),
     graph: HierarchicalSceneGraph | None = None,
     target: str | None = None,
     start: Pose | None = None,
+    steps: Sequence[Mapping[str, Any]] = (),
+    success_distance: float = 1.2,
 ) -> Image.Image:
-    """Top-down map: reachable grid, object boxes (labelled), the start, an optional path,
-    the graph's workspaces with their ids and the target's instances."""
+    """Top-down map: reachable grid, object boxes (labelled), the start, an optional path, the graph's
+    workspaces with their ids, the target's instances (the evaluator's view: a ring of the success distance
+    around each) and each step's goal numbered (``steps``: an episode result's step records)."""
     canvas = _MapCanvas(scene)
     bounds_min, bounds_max = scene.bounds_min, scene.bounds_max
     centre = ((bounds_min[0] + bounds_max[0]) / 2, (bounds_min[2] + bounds_max[2]) / 2)
@@ -77,12 +87,46 @@ def scene_map(
             canvas.label(ws.position[0] + 0.07, ws.position[2] + 0.1, ws.key, fill=(0, 110, 0))
     if len(path) > 1:
         canvas.draw.line([canvas.px(x, z) for x, z in path], fill=(230, 120, 0), width=3)
+    if target:
+        _mark_targets(canvas, scene, target, success_distance)
+    _number_goals(canvas, steps)
     start = start or scene.agent_start
     canvas.dot(start.x, start.z, 7, fill=(30, 90, 220))
     tip = (start.x + 0.3 * np.sin(np.radians(start.yaw)), start.z + 0.3 * np.cos(np.radians(start.yaw)))
     canvas.draw.line([canvas.px(start.x, start.z), canvas.px(*tip)], fill=(30, 90, 220), width=3)
     canvas.label(start.x + 0.1, start.z - 0.1, "start", fill=(30, 90, 220))
     return canvas.image
+
+
+def _mark_targets(canvas: _MapCanvas, scene: Scene, target: str, success_distance: float) -> None:
+    """Each instance of the target: a cross at its box centre (where success is measured) and the success ring."""
+    instances = scene.objects_of_type(target)
+    radius = success_distance * canvas.scale
+    for obj in instances:
+        u, v = canvas.px(obj.aabb_center[0], obj.aabb_center[2])
+        canvas.draw.ellipse([u - radius, v - radius, u + radius, v + radius], outline=(235, 150, 150), width=1)
+        canvas.draw.line([u - 7, v - 7, u + 7, v + 7], fill=TARGET_COLOUR, width=3)
+        canvas.draw.line([u - 7, v + 7, u + 7, v - 7], fill=TARGET_COLOUR, width=3)
+    note = (f"x = {target} ({len(instances)} instance{'s' if len(instances) != 1 else ''}): evaluator's view, "
+            f"not the agent's; ring = {success_distance:g} m success distance")
+    canvas.draw.text((MARGIN, 4), note, fill=TARGET_COLOUR)
+
+
+def _number_goals(canvas: _MapCanvas, steps: Sequence[Mapping[str, Any]]) -> None:
+    """Each movement's goal point with its step number; the goals' names listed along the bottom."""
+    names = []
+    for step in steps:
+        number = int(step["step"])
+        x, z = step["target_point"]
+        u, v = canvas.px(x, z)
+        canvas.draw.ellipse([u - 8, v - 8, u + 8, v + 8], fill=(255, 255, 255), outline=GOAL_COLOUR, width=2)
+        canvas.draw.text((u - 3 if number < 10 else u - 6, v - 6), str(number), fill=GOAL_COLOUR)
+        goal = step.get("goal") or {}
+        label = goal.get("name") or step.get("kind", "")
+        names.append(f"{number}: {label}" + (f" ({goal['id']})" if goal.get("id") else "")
+                     + (" - found" if step.get("success") else ""))
+    if names:
+        canvas.draw.text((MARGIN, canvas.image.height - 14), "goals: " + "; ".join(names)[:160], fill=GOAL_COLOUR)
 
 
 def graph_picture(graph: HierarchicalSceneGraph, title: str = "") -> Image.Image:
