@@ -501,7 +501,7 @@ class OpenAIWorkspaceLVLM:
 
 
 class OpenAIRanker:
-    """Ranker: the paper's HSG-ON-LLM query (DESIGN.md section 4).
+    """Ranker: the paper's HSG-ON-LLM query (docs/protocol.md section 5).
 
     The whole graph goes to the model as the paper's dictionary (workspaces with no objects
     included); the answer is restricted to its keys (JSON schema where the server supports

@@ -1,4 +1,4 @@
-"""The zero-shot episode set (DESIGN.md section 4, "Zero-shot split"), generated from a scene file.
+"""The zero-shot episode set (docs/protocol.md section 2, "Episode filters"), generated from a scene file.
 
 Rules, in the order they are applied to each (scene, object type):
 1. structural types (walls, counters, cabinets, ...) are not targets;

@@ -38,7 +38,7 @@ RANKING_FORMAT_EXPLANATION = (
 
 
 def ranking_prompt(target: str, graph_dict: dict[str, list[str]]) -> str:
-    """The user message of the ranking query (DESIGN.md section 4 / the paper's Figure 6)."""
+    """The user message of the ranking query (docs/protocol.md section 5 / the paper's Figure 6)."""
     return (
         f"{RANKING_FORMAT_EXPLANATION}\n\n"
         f"Scene graph: {json.dumps(graph_dict, ensure_ascii=False)}\n\n"

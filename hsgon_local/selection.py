@@ -1,6 +1,6 @@
 """Choosing where to go next: HSG-ON's semantic score, its ablation and two sanity baselines.
 
-* ``SemanticRanker`` (paper 4.2.1, DESIGN.md section 4): S_i = w_ws * s(workspace_i)
+* ``SemanticRanker`` (paper 4.2.1, docs/protocol.md section 5): S_i = w_ws * s(workspace_i)
   + w_obj * mean_k s(object_k), s = cosine(name embedding, target embedding); S_i = w_ws * s(ws_i)
   for an empty workspace.
 * ``NonHierarchicalRanker`` (the paper's ablation): the score of object j is the mean
