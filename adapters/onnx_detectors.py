@@ -168,17 +168,22 @@ def to_detections(
     width, height = frame_size
     if len(boxes) == 0:
         return []
-    boxes = boxes.astype(float).copy()
-    boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0.0, width)
-    boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0.0, height)
-    valid = (boxes[:, 2] - boxes[:, 0] >= 1.0) & (boxes[:, 3] - boxes[:, 1] >= 1.0) & (classes >= 0)
-    valid &= classes < len(labels)
-    boxes, scores, classes = boxes[valid], scores[valid], classes[valid]
+    valid = (classes >= 0) & (classes < len(labels))
+    boxes, scores, classes = boxes[valid].astype(float), scores[valid], classes[valid]
+    # NMS on the boxes as predicted, clipping after (as Ultralytics does): clipping first would make
+    # boxes that stick out of the frame overlap more and suppress each other.
+    clipped = boxes.copy()
+    clipped[:, [0, 2]] = np.clip(clipped[:, [0, 2]], 0.0, width)
+    clipped[:, [1, 3]] = np.clip(clipped[:, [1, 3]], 0.0, height)
     detections = []
-    for i in nms_per_class(boxes, scores, classes, nms_iou)[:max_detections]:
-        x1, y1, x2, y2 = boxes[i]
+    for i in nms_per_class(boxes, scores, classes, nms_iou):
+        x1, y1, x2, y2 = clipped[i]
         box = (int(math.floor(x1)), int(math.floor(y1)), int(math.ceil(x2)), int(math.ceil(y2)))
+        if box[2] - box[0] < 1 or box[3] - box[1] < 1:
+            continue  # wholly outside the frame
         detections.append(Detection(label=labels[int(classes[i])], box=box, score=float(scores[i])))
+        if len(detections) == max_detections:
+            break
     return detections
 
 

@@ -89,9 +89,12 @@ def assert_invariants(detections: list[Detection], width: int, height: int, thre
         assert 0 <= x1 < x2 <= width and 0 <= y1 < y2 <= height, d
         assert d.score > threshold and d.label in COCO80_CLASSES
     assert [d.score for d in detections] == sorted((d.score for d in detections), reverse=True)
-    for i, a in enumerate(detections):
-        for b in detections[i + 1 :]:
-            if a.label == b.label:  # NMS ran on float boxes; rounding outward to whole pixels adds a little
+    # NMS ran on the float boxes before clipping to the frame: check the boxes clipping didn't change,
+    # allowing for the outward rounding to whole pixels.
+    inside = [d for d in detections if d.box[0] > 0 and d.box[1] > 0 and d.box[2] < width and d.box[3] < height]
+    for i, a in enumerate(inside):
+        for b in inside[i + 1 :]:
+            if a.label == b.label:
                 assert box_iou(a.box, b.box) <= iou + 0.02, (a, b)
 
 
@@ -268,6 +271,31 @@ def test_yolo_random_weights_give_well_formed_detections(yolo_export: Path) -> N
     assert_invariants(found, 768, 576, 0.0, 0.45)
     again = detector.detect(observation)
     assert [(d.label, d.box, d.score) for d in found] == [(d.label, d.box, d.score) for d in again]
+
+
+def test_yolo_agrees_with_the_ultralytics_predictor_on_the_same_export(yolo_export: Path, monkeypatch) -> None:
+    """Ultralytics' own ONNX predictor (its letterbox, decoding, NMS and scaling back) on the same frames."""
+    for variable in ("YOLO_OFFLINE", "HF_HUB_OFFLINE"):
+        monkeypatch.setenv(variable, "1")
+    monkeypatch.setenv("YOLO_AUTOINSTALL", "0")
+    from ultralytics import YOLO
+
+    ours = YoloOnnxDetector(yolo_export, score_threshold=0.0001, nms_iou=0.45, max_detections=50, threads=1)
+    theirs = YOLO(str(yolo_export), task="detect")
+    for name in ("dog.jpg", "person.jpg"):
+        observation = photo(SHARED / "images" / "coco-samples" / name)
+        found = sorted((d.label, d.box, round(d.score, 6)) for d in ours.detect(observation))
+        bgr = observation.rgb[..., ::-1].copy()  # ultralytics takes numpy frames as OpenCV does, BGR
+        boxes = theirs.predict(bgr, imgsz=320, conf=0.0001, iou=0.45, max_det=50, verbose=False)[0].boxes
+        expected = sorted(
+            (COCO80_CLASSES[int(c)], tuple(float(v) for v in box), round(float(score), 6))
+            for box, c, score in zip(boxes.xyxy.numpy(), boxes.cls.numpy(), boxes.conf.numpy(), strict=True)
+        )
+        assert len(found) == len(expected) > 0
+        for (label, box, score), (their_label, their_box, their_score) in zip(found, expected, strict=True):
+            # x2/y2 here are whole pixels rounded outward (exclusive); theirs are floats
+            assert label == their_label and score == pytest.approx(their_score, abs=1e-6)
+            assert np.abs(np.asarray(box) - np.asarray(their_box)).max() <= 1.0, (box, their_box)
 
 
 def test_yolo_labels_can_be_overridden_but_must_fit_the_output(yolo_export: Path) -> None:
