@@ -22,8 +22,10 @@ coordinates (``(x1, y1, x2, y2)``, x2/y2 exclusive, clipped to the frame):
   ``names`` metadata. End-to-end exports (YOLOv10/26, [1, 300, 6]) and other tasks (segment, pose)
   are refused with a message that says so.
 
-All three apply a score threshold and greedy per-class NMS, report COCO names ("dining table",
-"refrigerator", as in ``hsgon_local.vocabulary.COCO80_CLASSES``) and cap the count at
+All three apply a score threshold and greedy per-class NMS (on the boxes as predicted; clipping to
+the frame comes after, as in Ultralytics, so boxes sticking out of the frame don't suppress each
+other), report COCO names ("dining table", "refrigerator", as in
+``hsgon_local.vocabulary.COCO80_CLASSES``) and cap the count at
 ``max_detections``. They refuse (``DetectorModelError``, a ``UserError`` naming the file) a missing
 file, a file onnxruntime cannot load, and an ONNX model whose inputs or outputs are not the
 expected detector's; and (``DetectorInputError``) a frame that is not an (H, W, 3) uint8 image.
