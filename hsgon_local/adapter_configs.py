@@ -319,6 +319,126 @@ class OpenAILVLMConfig(_OpenAIConfig):
         return OpenAIWorkspaceLVLM(self.client_config(), mode=self.mode)
 
 
+# ---------------------------------------------------------------- transformers and OpenCLIP models (torch)
+# LangSAM (GroundingDINO + SAM/SAM2), BLIP and OpenCLIP from local model folders (adapters/transformers_models.py,
+# adapters/openclip.py). A model is a registry name (its folder found by the registry) or a folder path; the
+# folder format "hf" lets resolve_model accept a directory. torch threads are process-wide (1 stays steady on a
+# busy 2-core machine).
+
+_TORCH_THREADS = flag("--torch-threads", "CPU threads for the torch models (LangSAM, BLIP, OpenCLIP; default 1)")
+_BLIP_MODEL = flag("--blip-model", "BLIP model folder (path or registry name; default blip-itm-base-coco)", metavar="DIR")
+_CLIP_MODEL = flag("--clip-model", "OpenCLIP model folder or checkpoint (path or registry name; default "
+                   "openclip-vit-b-32)", metavar="PATH")
+_CLIP_ARCH = flag("--clip-architecture", "OpenCLIP architecture of a bare checkpoint file (e.g. ViT-B-32); a "
+                  "folder with open_clip_config.json needs none", metavar="NAME")
+
+
+@register_adapter("langsam", "segmenter")
+@dataclass(frozen=True)
+class LangSamConfig(AdapterConfig):
+    grounding_model: str = field(default="grounding-dino-tiny", metadata=flag(
+        "--grounding-model", "GroundingDINO folder for the langsam segmenter (path or registry name)", metavar="DIR"))
+    sam_model: str = field(default="sam2-hiera-tiny", metadata=flag(
+        "--sam-model", "SAM or SAM2 folder for the langsam segmenter (path or registry name)", metavar="DIR"))
+    box_threshold: float = 0.3  # LangSAM's default box threshold
+    nms_iou: float = 0.5
+    max_instances: int = 16  # boxes sent to SAM per frame, best first: bounds the mask decoder's cost
+    threads: int = field(default=1, metadata=_TORCH_THREADS)
+    is_model = True
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"grounding_model": (self.grounding_model, "grounding"), "sam_model": (self.sam_model, "segmenter")}
+
+    def label(self) -> str:
+        names = (str(m).rstrip("/").rsplit("/", 1)[-1] for m in (self.grounding_model, self.sam_model))
+        return f"langsam ({' + '.join(names)})"
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.transformers_models import LangSamSegmenter
+
+        _fraction(self.box_threshold, "segmenter.box_threshold")
+        _fraction(self.nms_iou, "segmenter.nms_iou")
+        if not 1 <= self.max_instances <= 1000:
+            raise ConfigError(f"segmenter.max_instances must be 1..1000, got {self.max_instances}")
+        _threads(self.threads, "--torch-threads")
+        grounding = resolve_model(self.grounding_model, "grounding", "--grounding-model", "hf")
+        sam = resolve_model(self.sam_model, "segmenter", "--sam-model", "hf")
+        return LangSamSegmenter(grounding, sam, box_threshold=self.box_threshold, nms_iou=self.nms_iou,
+                                max_instances=self.max_instances, threads=self.threads)
+
+
+@register_adapter("blip-text", "text_encoder")
+@dataclass(frozen=True)
+class BlipTextConfig(AdapterConfig):
+    model: str = field(default="blip-itm-base-coco", metadata=_BLIP_MODEL)
+    threads: int = field(default=1, metadata=_TORCH_THREADS)
+    is_model = True
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "text_encoder")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.transformers_models import BlipTextEncoder
+
+        _threads(self.threads, "--torch-threads")
+        return BlipTextEncoder(resolve_model(self.model, "text_encoder", "--blip-model", "hf"), threads=self.threads)
+
+
+@register_adapter("openclip-text", "text_encoder")
+@dataclass(frozen=True)
+class OpenClipTextConfig(AdapterConfig):
+    model: str = field(default="openclip-vit-b-32", metadata=_CLIP_MODEL)
+    architecture: str | None = field(default=None, metadata=_CLIP_ARCH)
+    threads: int = field(default=1, metadata=_TORCH_THREADS)
+    is_model = True
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "text_encoder")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.openclip import OpenClipTextEncoder
+
+        _threads(self.threads, "--torch-threads")
+        path = resolve_model(self.model, "text_encoder", "--clip-model", "hf")
+        return OpenClipTextEncoder(path, architecture=self.architecture, threads=self.threads)
+
+
+# Image encoders are not a run role yet (config.ROLES has no "image_encoder"): these two build the adapters for
+# code and benchmarks (``BlipImageConfig().build(BuildContext())``) and are not registered.
+
+
+@dataclass(frozen=True)
+class BlipImageConfig(AdapterConfig):
+    model: str = "blip-itm-base-coco"
+    threads: int = 1
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "text_encoder")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.transformers_models import BlipImageEncoder
+
+        _threads(self.threads, "image_encoder.threads")
+        return BlipImageEncoder(resolve_model(self.model, "text_encoder", "image_encoder.model", "hf"), threads=self.threads)
+
+
+@dataclass(frozen=True)
+class OpenClipImageConfig(AdapterConfig):
+    model: str = "openclip-vit-b-32"
+    architecture: str | None = None
+    threads: int = 1
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "text_encoder")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.openclip import OpenClipImageEncoder
+
+        _threads(self.threads, "image_encoder.threads")
+        path = resolve_model(self.model, "text_encoder", "image_encoder.model", "hf")
+        return OpenClipImageEncoder(path, architecture=self.architecture, threads=self.threads)
+
+
 # ---------------------------------------------------------------- the tables
 
 RankerTable = dict[str, AdapterConfig]
