@@ -82,7 +82,7 @@ class _OpenClip:
             model, _, self.preprocess = open_clip.create_model_and_transforms(name, pretrained=checkpoint,
                                                                               load_weights=True)
             self.tokenizer = open_clip.get_tokenizer(name if checkpoint is None else architecture)
-        except (OSError, ValueError, KeyError, RuntimeError) as exc:
+        except (OSError, ValueError, KeyError, RuntimeError, AssertionError) as exc:  # open_clip asserts on shapes
             detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise OpenClipModelError(f"{what}: {path} could not be loaded ({detail[:300]})") from None
         self.torch, self.model = torch, model.eval()
