@@ -10,6 +10,7 @@ AVX2 set otherwise, and AMX never. It also records the choice beside the virtual
 It reads text and writes one small JSON file; it never runs a compiler or pip (install.sh does).
 
     python -m hsgon_local.cpu_features --cmake-args           # what install.sh passes as CMAKE_ARGS
+    python -m hsgon_local.cpu_features --smoke-test           # exit 1 when the installed build can't decode
     python -m hsgon_local.cpu_features --record VENV          # also write VENV/hsgon-llama-build.json
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import subprocess
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -117,13 +119,53 @@ def read_record(venv: Path | None = None) -> dict | None:
     return data if isinstance(data, dict) and data.get("schema") == RECORD_SCHEMA else None
 
 
+# Decodes a few tokens with the installed llama-cpp-python, in a child process: a build with a bad
+# kernel (the AMX crash) dies with a signal at the first decode, which must not take the caller with it.
+_SMOKE = """
+import sys
+import llama_cpp
+llama = llama_cpp.Llama(model_path=sys.argv[1], n_ctx=256, n_threads=2, n_threads_batch=2, verbose=False)
+out = llama.create_completion("The kitchen has a", max_tokens=4, temperature=0.0)
+assert out["choices"][0]["text"] is not None
+print("decoded", out["usage"]["completion_tokens"], "tokens")
+"""
+
+
+def smoke_test(model_path: str | Path | None = None, timeout_s: float = 300.0) -> tuple[bool | None, str]:
+    """(ok, detail): does the installed llama.cpp decode with a real GGUF? ``None`` when there is no
+    model to try (SmolLM2 from the registry unless a path is given)."""
+    if model_path is None:
+        from hsgon_local.registry import ModelError, load_registry
+
+        try:
+            model_path = load_registry().get("smollm2-135m-instruct-q4_1").resolve()
+        except ModelError as exc:
+            return None, f"no model to decode with ({exc})"
+    try:
+        done = subprocess.run([sys.executable, "-c", _SMOKE, str(model_path)], capture_output=True, text=True,
+                              timeout=timeout_s, check=False)
+    except subprocess.TimeoutExpired:
+        return False, f"no decode within {timeout_s:g} s"
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[-1]
+        return False, f"decode failed (exit status {done.returncode}): {last}"
+    return True, done.stdout.strip()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hsgon_local.cpu_features", description=__doc__.split("\n\n")[0])
     parser.add_argument("--cmake-args", action="store_true", help="print the CMAKE_ARGS for llama-cpp-python")
     parser.add_argument("--record", type=Path, metavar="VENV", help=f"write VENV/{RECORD_FILE}")
     parser.add_argument("--cpuinfo", type=Path, default=CPUINFO, help="read this file instead of /proc/cpuinfo")
     parser.add_argument("--portable", action="store_true", help="choose the portable AVX2 build whatever the CPU has")
+    parser.add_argument("--smoke-test", action="store_true",
+                        help="decode a few tokens with the installed llama-cpp-python (exit 1 when it fails)")
     args = parser.parse_args(argv)
+    if args.smoke_test:
+        ok, detail = smoke_test()
+        print(f"llama.cpp smoke test: {'ok' if ok else 'skipped' if ok is None else 'FAILED'}: {detail}",
+              file=sys.stderr if ok is False else sys.stdout)
+        return 1 if ok is False else 0
     choice = detect(args.cpuinfo)
     if args.portable and choice.build == "avx512":
         choice = choose_build(PORTABLE_NEEDS)

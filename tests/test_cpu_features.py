@@ -111,3 +111,15 @@ def test_models_doctor_prints_the_recorded_build(tmp_path, capsys, monkeypatch):
     assert main(["models", "doctor", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["llama_build"]["build"] == "avx512" and "-DGGML_AMX_INT8=OFF" in data["recommended"]
+
+
+def test_smoke_test_fails_on_a_bad_model_and_passes_on_the_real_one(tmp_path):
+    from hsgon_local.cpu_features import smoke_test
+
+    pytest.importorskip("llama_cpp")
+    bad = tmp_path / "broken.gguf"
+    bad.write_bytes(b"GGUF but not really")
+    ok, detail = smoke_test(bad)
+    assert ok is False and "decode failed" in detail
+    ok, detail = smoke_test()  # the registry's SmolLM2 when installed
+    assert ok in (True, None) and ("decoded" in detail if ok else "no model" in detail)
