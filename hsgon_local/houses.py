@@ -12,11 +12,12 @@ Rules (every threshold is a constant below):
    built-in scenes only the real iTHOR rooms (``FloorPlan*``), not the demo rooms. A house has 2 to 4
    rooms (``--rooms``), each room type at most once, drawn with a seeded generator; the same set of
    rooms in the same order is never drawn twice.
-2. Placement. The rooms stand in a row along x or along z (drawn). Each room is translated by a
-   whole number of grid steps (0.25 m) along x and z, so every reachable grid stays on one lattice, and
-   vertically so that its floor (the top of its ``Floor`` object) is at y = 0. The next room's near
-   wall stands at least ``MIN_WALL`` (0.1 m) beyond the previous room's far wall; the wall between
-   them fills that gap.
+2. Placement. The rooms form a chain: each stands beside the previous one, across one of its four
+   walls, never overlapping a room already placed (bounds at least ``MIN_WALL`` apart). Each room is
+   translated by a whole number of grid steps (0.25 m) along x and z, so every reachable grid stays on
+   one lattice, and vertically so that its floor (the top of its ``Floor`` object) is at y = 0. The new
+   room's near wall stands the fewest grid steps that leave at least ``MIN_WALL`` (0.1 m) beyond the
+   previous room's wall; the wall between them fills that gap.
 3. Doorways. A doorway is ``DOOR_WIDTH`` (0.9 m) wide and ``DOOR_HEIGHT`` (2.1 m) high, centred on a
    grid row that crosses both walls. A row can hold a door on a room's wall when (a) the room's
    reachable point on that row nearest the wall is within ``DOOR_REACH`` (0.25 m, one grid step) of
@@ -24,9 +25,9 @@ Rules (every threshold is a constant below):
    anywhere: the iTHOR scene bounds, where our walls stand, lie 0.3-1.5 m beyond the real walls) and
    within ``WALL_REACH`` (1.5 m) of the wall, (b) the door lies within the wall with ``JAMB`` (0.1 m) to spare at
    both ends, and (c) no object's box (other than the floor) enters the door's volume: the door
-   width, from that reachable point to the wall, floor to door height. The next room's offset
-   across the row is drawn among the offsets that give at least one row valid on both walls, then
-   the row among those.
+   width, from that reachable point to the wall, floor to door height. The side and the next room's
+   offset along the wall are drawn among those that give at least one row valid on both walls (and
+   no overlap), then the row among those.
 4. Joining. The grid points of the door's row between the two rooms' reachable points nearest the
    wall become reachable (a one-point-wide passage: the planner walks through it, and it is the
    narrow passage that room segmentation looks for). A house whose grid is not one 4-connected
@@ -127,10 +128,6 @@ def door_rows(scene: Scene, axis: int, sign: int) -> _Side:
     return _Side(wall=float(wall), rows=rows)
 
 
-def _grid_steps(value: float, grid: float) -> int:
-    return math.ceil(value / grid - 1e-9)
-
-
 @dataclass
 class _Placed:
     scene: Scene
@@ -140,45 +137,85 @@ class _Placed:
         x, y, z = point
         return (x + self.offset[0], y + self.offset[1], z + self.offset[2])
 
+    def extent(self, axis: int) -> tuple[float, float]:
+        return (self.scene.bounds_min[axis] + self.offset[axis], self.scene.bounds_max[axis] + self.offset[axis])
 
-def _place_row(
-    rooms: list[Scene], axis: int, rng: random.Random
+
+@dataclass(frozen=True)
+class _Attachment:
+    """One way to put the next room beside the previous one: across the previous room's wall facing
+    ``sign`` along ``axis``, shifted by ``shift`` grid rows along the other axis; ``rows`` can hold the door."""
+
+    axis: int
+    sign: int
+    steps_u: int
+    shift: int
+    rows: tuple[int, ...]
+
+
+def _attachments(prev: _Placed, room: Scene, placed: list[_Placed]) -> list[_Attachment]:
+    """Rule 2-3: every side, shift and door row that joins ``room`` to ``prev`` without overlapping a placed room."""
+    grid = room.grid_size
+    out = []
+    for axis in (0, 2):
+        other = 2 - axis
+        for sign in (1, -1):
+            far, near = door_rows(prev.scene, axis, sign), door_rows(room, axis, -sign)
+            prev_v = round(prev.offset[other] / grid)
+            wall = far.wall + prev.offset[axis]
+            if sign > 0:
+                steps_u = math.ceil((wall + MIN_WALL - near.wall) / grid - 1e-9)
+            else:
+                steps_u = math.floor((wall - MIN_WALL - near.wall) / grid + 1e-9)
+            shifts: dict[int, set[int]] = {}
+            for a in far.rows:
+                for b in near.rows:
+                    shifts.setdefault(a + prev_v - b, set()).add(a + prev_v)
+            for shift, rows in sorted(shifts.items()):
+                offset = [0.0, 0.0, 0.0]
+                offset[axis], offset[other] = steps_u * grid, shift * grid
+                candidate = _Placed(room, (offset[0], 0.0, offset[2]))
+                if not any(_overlap(candidate, other_room) for other_room in placed):
+                    out.append(_Attachment(axis, sign, steps_u, shift, tuple(sorted(rows))))
+    return out
+
+
+def _overlap(a: _Placed, b: _Placed) -> bool:
+    """Whether two rooms' x-z bounds come closer than a wall's thickness."""
+    return all(a.extent(k)[0] < b.extent(k)[1] + MIN_WALL - 1e-9 and b.extent(k)[0] < a.extent(k)[1] + MIN_WALL - 1e-9
+               for k in (0, 2))
+
+
+def _place_chain(
+    rooms: list[Scene], rng: random.Random
 ) -> tuple[list[_Placed], list[Doorway], list[tuple[float, float]]] | None:
-    """Rules 2-4: offsets, doorways and passage points for rooms in a row along ``axis``; None when a wall
-    pair has no common door row."""
+    """Rules 2-4: each room beside the previous one, through one doorway; None when some pair can't be joined."""
     grid = rooms[0].grid_size
-    other = 2 - axis
     placed = [_Placed(rooms[0], (0.0, -floor_top(rooms[0]), 0.0))]
     doors: list[Doorway] = []
     passage: list[tuple[float, float]] = []
     for room in rooms[1:]:
         prev = placed[-1]
-        far = door_rows(prev.scene, axis, 1)
-        near = door_rows(room, axis, -1)
-        prev_steps_v = round(prev.offset[other] / grid)
-        far_rows = {row + prev_steps_v: u + prev.offset[axis] for row, u in far.rows.items()}
-        choices: dict[int, list[int]] = {}
-        for a in far_rows:
-            for b in near.rows:
-                choices.setdefault(a - b, []).append(a)
-        if not choices:
+        options = _attachments(prev, room, placed)
+        if not options:
             return None
-        shift_v = rng.choice(sorted(choices))
-        row = rng.choice(sorted(set(choices[shift_v])))
-        wall_far = far.wall + prev.offset[axis]
-        steps_u = _grid_steps(wall_far + MIN_WALL - near.wall, grid)
+        pick = rng.choice(options)
+        row = rng.choice(pick.rows)
+        axis, other = pick.axis, 2 - pick.axis
         offset = [0.0, -floor_top(room), 0.0]
-        offset[axis], offset[other] = steps_u * grid, shift_v * grid
+        offset[axis], offset[other] = pick.steps_u * grid, pick.shift * grid
         current = _Placed(room, (offset[0], offset[1], offset[2]))
-        wall_near = near.wall + offset[axis]
-        u_from, u_to = far_rows[row], near.rows[row - shift_v] + offset[axis]
+        prev_near = door_rows(prev.scene, axis, pick.sign).rows[row - round(prev.offset[other] / grid)] + prev.offset[axis]
+        room_near = door_rows(room, axis, -pick.sign).rows[row - pick.shift] + offset[axis]
+        low, high = (prev, current) if pick.sign > 0 else (current, prev)
+        u_from, u_to = sorted((prev_near, room_near))
         v = row * grid
         for step in range(round(u_from / grid) + 1, round(u_to / grid)):
             passage.append((step * grid, v) if axis == 0 else (v, step * grid))
-        centre_u = (wall_far + wall_near) / 2.0
-        doors.append(Doorway(rooms=(prev.scene.name, room.name), center=(centre_u, v) if axis == 0 else (v, centre_u),
-                             normal="x" if axis == 0 else "z", width=DOOR_WIDTH, height=DOOR_HEIGHT,
-                             wall=(wall_far, wall_near)))
+        wall = (low.extent(axis)[1], high.extent(axis)[0])
+        centre_u = (wall[0] + wall[1]) / 2.0
+        doors.append(Doorway(rooms=(low.scene.name, high.scene.name), center=(centre_u, v) if axis == 0 else (v, centre_u),
+                             normal="x" if axis == 0 else "z", width=DOOR_WIDTH, height=DOOR_HEIGHT, wall=wall))
         placed.append(current)
     return placed, doors, passage
 
@@ -207,12 +244,12 @@ def _moved_pose(pose: Pose, place: _Placed) -> Pose:
     return Pose(x, y, z, pose.yaw, pose.horizon)
 
 
-def compose_house(name: str, rooms: list[Scene], axis: int, rng: random.Random) -> Scene | None:
-    """One house from rooms in a row along ``axis`` (0: x, 2: z); None when two neighbours have no common door row."""
+def compose_house(name: str, rooms: list[Scene], rng: random.Random) -> Scene | None:
+    """One house from rooms in this order, each beside the previous; None when two neighbours can't be joined."""
     grids = {room.grid_size for room in rooms}
     if len(grids) != 1:
         raise ComposeError(f"rooms {', '.join(r.name for r in rooms)} have different grid sizes {sorted(grids)}")
-    layout = _place_row(rooms, axis, rng)
+    layout = _place_chain(rooms, rng)
     if layout is None:
         return None
     placed, doors, passage = layout
@@ -238,8 +275,8 @@ def compose_house(name: str, rooms: list[Scene], axis: int, rng: random.Random) 
         bounds_min=tuple(float(v) for v in lows),  # type: ignore[arg-type]
         bounds_max=tuple(float(v) for v in highs),  # type: ignore[arg-type]
         agent_start=_moved_pose(rooms[0].agent_start, placed[0]),
-        notes=[f"composed from {' + '.join(f'{r.name} ({r.room_type})' for r in rooms)}, in a row along "
-               f"{'x' if axis == 0 else 'z'}"],
+        notes=[f"composed from {' + '.join(f'{r.name} ({r.room_type})' for r in rooms)}, each room beside the "
+               "previous one through a doorway"],
         house=HouseLayout(house_rooms, tuple(doors)),
     )
 
@@ -279,11 +316,10 @@ def compose_houses(rooms: list[Scene], count: int = DEFAULT_COUNT, room_range: t
         for _ in range(MAX_ATTEMPTS_PER_HOUSE):
             chosen_types = rng.sample(types, rng.randint(low, high))
             chosen = [rng.choice(by_type[t]) for t in chosen_types]
-            axis = rng.choice((0, 2))
-            key = (str(axis), *(room.name for room in chosen))
+            key = tuple(sorted(room.name for room in chosen))
             if key in used:
                 continue
-            house = compose_house(f"House{index:03d}", chosen, axis, rng)
+            house = compose_house(f"House{index:03d}", chosen, rng)
             if house is not None:
                 used.add(key)
                 break
