@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import platform
 import subprocess
 import sys
@@ -189,8 +190,8 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def markdown(results: dict[str, dict[str, Any]], command: str, seconds: dict[str, float], baseline: str) -> str:
     lines = ["# Instance association: graph object nodes vs true instances (oracle perception)", "",
              f"`{command}`", "",
-             f"Machine: {platform.machine()}, {platform.processor() or 'cpu'}, Python {platform.python_version()}; "
-             "seconds are wall time on a shared 2-core machine.", "",
+             f"Machine: {_cpu_model()}, {os.cpu_count()} cores shared with other jobs, Python "
+             f"{platform.python_version()}; seconds are wall time.", "",
              "Semantic ranker, oracle perception (COCO-80 types), the protocol's scans. A true instance counts as "
              "seen when a detection with depth was mostly its pixels; its nodes are the graph nodes those detections "
              "merged into. Each implementation drives its own episodes (its graph steers the agent).", "",
@@ -213,6 +214,16 @@ def markdown(results: dict[str, dict[str, Any]], command: str, seconds: dict[str
               "before but on full-resolution occupancy, plus contact of compatible parts, containment and stacked "
               "parts, and a grown node fused with any older node it now associates with).", ""]
     return "\n".join(lines) + "\n"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def main() -> None:

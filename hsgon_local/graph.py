@@ -28,15 +28,31 @@ each view (not the bounded sample kept for memory), any of these holds:
    (the lower and upper part of a fridge door with the middle occluded by a counter; a mug on
    the shelf 25 cm above a 10 cm mug is not one).
 
-Rules 3-5 are what hold tall objects together: partial views at different heights, or of
-perpendicular faces, share few voxels and have centroids a metre apart, but they touch, and
-the oracle measurement over the benchmark's episodes (``benchmarks/association.py``) showed
-no split refrigerator after it. Two same-label objects that do not touch (stools side by
-side, mugs 30 cm apart, a mug on the shelf above another) stay two nodes; two that touch and
-fit (stacked plates, books shoulder to shoulder) become one: geometry alone can't tell them
-apart, which is what the optional visual embedding is for. When both carry an embedding, the
-embeddings must also agree (cosine >= 0.75). The best match scores overlap + proximity, or
-overlap + the contact or contained share (+ similarity); ties go to the older node.
+Views arrive one at a time, so two partial views of one object can each start a node before a
+third view links them: whenever a node absorbs a view, it is tested against the other nodes of
+its label with the same rules, and any it now associates with is fused into it (the older id
+survives; ``MergeReport.fused_objects`` says which id went where). The best match for a view
+scores overlap + proximity, or overlap + the contact, contained or footprint share
+(+ similarity); ties go to the older node.
+
+Rules 3-5 and the fusion are what hold tall objects together: partial views at different
+heights, or of perpendicular faces, share few voxels and have centroids a metre apart, but they
+touch, or one lies in the other's box. Over the benchmark's 360 oracle episodes
+(``benchmarks/reports/association.md``) the duplicate rate (nodes per true instance - 1) fell
+from 0.147 to 0.022; the share of nodes holding two true instances rose from 0.7 % to 1.5 %.
+Two same-label objects that do not touch (stools side by side, mugs 30 cm apart, a mug on the
+shelf above another) stay two nodes; two that touch and fit become one (the merged pairs in the
+benchmark's constrained episodes all have boxes within 5 cm: vases side by side on a counter, a
+butter knife against a knife, two chairs whose boxes meet): geometry alone can't tell them apart,
+which is what the optional visual embedding is for. When both carry an embedding, the embeddings
+must also agree (cosine >= 0.75).
+
+Graph update at scale: the graph's node dicts index every node's x-z extent on a 1 m grid hash,
+so a merge compares a view only with the nodes whose extents come within the rules' reach
+(0.25 m for objects, 0.5 m for workspaces) instead of every node: about 1 ms per frame from 50
+to 10,000 objects (``benchmarks/reports/graph_scaling.md``), with results identical to the full
+scan (``spatial_index=False``). It refuses point clouds that are empty, not (N, 3), or hold NaN
+or infinite coordinates.
 """
 
 from __future__ import annotations
@@ -668,8 +684,8 @@ class HierarchicalSceneGraph:
         return None
 
     def match_object(self, local: LocalObject) -> ObjectNode | None:
-        """The global object this local one is another view of, if any: same name, one of the three
-        geometric rules of the module docstring, agreeing embeddings when both have one."""
+        """The global object this local one is another view of, if any: same name,
+        one of the five association rules of the module docstring, agreeing embeddings when both have one."""
         best, best_score = None, 0.0
         for node in self._objects_near(local):
             if node.name != local.name:
