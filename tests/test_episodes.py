@@ -17,17 +17,23 @@ from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.episodes import (
     DROP_REASONS,
     EPISODES_FORMAT,
+    HOUSE_DROP_REASONS,
     TARGETS_PER_SCENE,
     VISIBILITY_INTRINSICS,
     EpisodeFileError,
+    EpisodeKindError,
+    episode_set_max_steps,
     generate_episodes,
+    house_candidates,
     load_episodes,
     scene_candidates,
+    target_room,
     write_episodes,
 )
 from hsgon_local.evaluation import SCAN_HORIZON, SUCCESS_DISTANCE
+from hsgon_local.houses import house_file_content, room_of_object, write_house_file
 from hsgon_local.render import Renderer
-from hsgon_local.scenes import Scene, SceneObject, SceneSet
+from hsgon_local.scenes import Scene, SceneObject, SceneSet, load_scenes
 from hsgon_local.types import Pose
 from hsgon_local.vocabulary import STRUCTURAL_TYPES, is_detectable
 
@@ -330,3 +336,111 @@ def test_load_binary_file_is_an_episode_file_error(tmp_path: Path) -> None:
     path = tmp_path / "episodes.json.gz"
     path.write_bytes(gzip.compress(json.dumps(_good_content()).encode()))
     _expect_error(path)
+
+
+# ---------------------------------------------------------------- houses (--kind house)
+
+HOUSES = ROOT / "benchmarks" / "houses_v1.json.gz"
+HOUSE_EPISODES = ROOT / "benchmarks" / "episodes_houses_v1.json"
+HOUSE_CHECKED_SCENES = 4  # the first houses of the house file, regenerated and compared with the committed file
+
+
+@pytest.fixture(scope="module")
+def houses() -> SceneSet:
+    return load_scenes(HOUSES)
+
+
+def test_committed_house_set_follows_the_house_rules(houses: SceneSet) -> None:
+    content = json.loads(HOUSE_EPISODES.read_text())
+    assert content["protocol"] == {"kind": "house", "max_steps": 10}
+    assert episode_set_max_steps(HOUSE_EPISODES) == 10
+    assert content["generator"]["rules"] == list(HOUSE_DROP_REASONS)
+    assert content["scenes_source"] == HOUSES.name
+    episodes = content["episodes"]
+    assert len(episodes) >= 300 and content["summary"]["episodes"] == len(episodes)
+    assert content["summary"]["scenes"] == len(houses)
+    for e in episodes:
+        house = houses[e["scene"]]
+        layout = house.house
+        assert layout is not None
+        rooms = {r.name: r for r in layout.rooms}
+        assert e["target_room"] in rooms and e["start_room"] in rooms and e["target_room"] != e["start_room"]
+        instances = house.objects_of_type(e["target"])
+        assert instances and {room_of_object(house, o) for o in instances} == {e["target_room"]}, e["episode_id"]
+        start = rooms[e["start_room"]].start
+        assert e["start"] == {"x": start.x, "y": start.y, "z": start.z, "yaw": start.yaw}
+        assert layout.room_at(start.x, start.z).name == e["start_room"]
+        assert target_room(house, e["target"]) == e["target_room"]
+        assert e["target"] not in STRUCTURAL_TYPES and not is_detectable(e["target"])
+        xz = np.array([o.aabb_center for o in instances])[:, [0, 2]]
+        assert np.hypot(xz[:, 0] - start.x, xz[:, 1] - start.z).min() > SUCCESS_DISTANCE
+    assert len(load_episodes(HOUSE_EPISODES)) == len(episodes)
+
+
+def test_committed_house_set_matches_a_fresh_generation(houses: SceneSet) -> None:
+    committed = json.loads(HOUSE_EPISODES.read_text())
+    names = list(houses)[:HOUSE_CHECKED_SCENES]
+    fresh = generate_episodes(subset(houses, names), seed=committed["generator"]["seed"],
+                              per_scene=committed["generator"]["targets_per_scene"], kind="house")
+    assert fresh["generator"] == committed["generator"] and fresh["protocol"] == committed["protocol"]
+    assert fresh["episodes"] == [e for e in committed["episodes"] if e["scene"] in names]
+    assert generate_episodes(subset(houses, names), kind="house") == fresh  # deterministic
+
+
+def test_a_target_in_two_rooms_is_dropped(houses: SceneSet) -> None:
+    house = houses["House000"]
+    drops: Counter[str] = Counter()
+    kept = house_candidates(house, drops, seed=1)
+    in_two = [t for t in house.types if len({room_of_object(house, o) for o in house.objects_of_type(t)}) > 1
+              and t not in STRUCTURAL_TYPES and not is_detectable(t)]
+    assert in_two, "House000 should share some type between its rooms"
+    assert drops["in several rooms"] == len(in_two)
+    assert not {t for t, *_ in kept} & set(in_two)
+
+
+def test_room_sets_record_their_protocol_and_skip_houses(subset_scenes: SceneSet, houses: SceneSet,
+                                                         generated: dict[str, Any]) -> None:
+    assert generated["protocol"] == {"kind": "room", "max_steps": 5}
+    assert episode_set_max_steps(COMMITTED) == 5  # written before the field existed: rooms' 5
+    mixed = SceneSet([subset_scenes["FloorPlan1"], houses["House000"]], "mixed.json")
+    rooms_only = generate_episodes(mixed)
+    assert {e["scene"] for e in rooms_only["episodes"]} == {"FloorPlan1"} and rooms_only["summary"]["scenes"] == 1
+    with pytest.raises(EpisodeKindError, match="--kind house"):
+        generate_episodes(subset_scenes, kind="house")
+    with pytest.raises(EpisodeKindError, match="--kind"):
+        generate_episodes(subset_scenes, kind="flat")
+
+
+def test_bad_protocol_field_is_an_episode_file_error(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.json"
+    for steps in (0, 101, "ten", True, None):
+        path.write_text(json.dumps({**_good_content(), "protocol": {"kind": "house", "max_steps": steps}}))
+        with pytest.raises(EpisodeFileError, match="protocol.max_steps"):
+            episode_set_max_steps(path)
+
+
+@pytest.mark.parametrize(("args", "named"), [
+    (["--kind", "flat"], "--kind"),
+    (["--kind", "house"], "--kind house"),  # the built-in scenes hold no houses
+    (["--per-scene", "0"], "--per-scene"),
+    (["--per-scene", "-2"], "--per-scene"),
+])
+def test_cli_episodes_bad_options_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str],
+                                         named: str) -> None:
+    out = tmp_path / "episodes.json"
+    assert main(["benchmark", "episodes", "--out", str(out), *args]) == 2
+    assert named in capsys.readouterr().err
+    assert not out.exists()
+    assert main(["benchmark", "episodes", "--out", str(tmp_path), "--kind", "house", "--scenes", str(HOUSES)]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+def test_cli_house_episodes(tmp_path: Path, houses: SceneSet, capsys: pytest.CaptureFixture[str]) -> None:
+    small = tmp_path / "two_houses.json.gz"
+    write_house_file(house_file_content([houses["House000"], houses["House001"]], {"seed": 2024}), small)
+    out = tmp_path / "episodes.json"
+    assert main(["benchmark", "episodes", "--kind", "house", "--scenes", str(small), "--out", str(out), "--json"]) == 0
+    content = json.loads(out.read_text())
+    assert json.loads(capsys.readouterr().out) == content["summary"]
+    committed = json.loads(HOUSE_EPISODES.read_text())
+    assert content["episodes"] == [e for e in committed["episodes"] if e["scene"] in ("House000", "House001")]
