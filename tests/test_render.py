@@ -6,12 +6,15 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from hsgon_local import scene_prep
 from hsgon_local.geometry import backproject, camera_rotation, project_points
 from hsgon_local.render import DEFAULT_INTRINSICS, Frame, Renderer, hidden_objects, is_closed_container, type_colour
+from hsgon_local.scenes import Scene, SceneObject, load_scenes
 from hsgon_local.types import CAMERA_HEIGHT, Intrinsics, Pose
 
 YAWS = range(0, 360, 30)
@@ -439,3 +442,155 @@ def test_colours_come_per_type_and_faces_are_shaded(ithor_scenes, renderers):
     # the shell shows walls, floor and ceiling in different shades, and so does the bed's box
     assert len({tuple(p) for p in frame.rgb[frame.instance == -1]}) >= 4
     assert len({tuple(p) for p in frame.rgb[frame.instance == first(bedroom, "Bed")]}) >= 2
+
+
+# ------------------------------------------------------------------ scene preparation, one rule at a time (built scenes)
+
+
+def _box_object(object_id: str, kind: str, centre, size, **flags) -> SceneObject:
+    return SceneObject(id=object_id, type=kind, position=tuple(centre), rotation=(0.0, 0.0, 0.0),
+                       aabb_center=tuple(centre), aabb_size=tuple(size), **flags)
+
+
+def _built_scene(objects, reachable=None) -> Scene:
+    axis = np.arange(0.5, 3.51, 0.25)
+    points = np.array([(x, z) for x in axis for z in axis]) if reachable is None else np.asarray(reachable, float)
+    return Scene("Built", "Kitchen", tuple(objects), points, 0.25, (0.0, 0.0, 0.0), (4.0, 2.5, 4.0),
+                 Pose(2.0, 0.9, 2.0, 0.0, 0.0))
+
+
+def test_rule_1_a_closed_container_hides_what_it_holds():
+    fridge = _box_object("Fridge|1", "Fridge", (1.0, 0.9, 1.0), (0.7, 1.8, 0.7), receptacle=True, openable=True)
+    egg = _box_object("Egg|1", "Egg", (1.0, 0.9, 1.0), (0.06, 0.08, 0.06), pickupable=True,
+                      parent_receptacles=("Fridge|1",))
+    outside = _box_object("Egg|2", "Egg", (3.0, 0.9, 3.0), (0.06, 0.08, 0.06), pickupable=True,
+                          parent_receptacles=("Fridge|1",))  # a bogus parent link: not inside the fridge
+    assert scene_prep.hidden_objects(_built_scene([fridge, egg, outside])) == frozenset({1})
+    opened = _box_object("Fridge|1", "Fridge", (1.0, 0.9, 1.0), (0.7, 1.8, 0.7), receptacle=True, openable=True,
+                         is_open=True)
+    assert scene_prep.hidden_objects(_built_scene([opened, egg])) == frozenset()
+    # parent links in a cycle end
+    a = _box_object("Cabinet|a", "Cabinet", (1.0, 1.5, 1.0), (0.5, 0.5, 0.5), receptacle=True, openable=True,
+                    parent_receptacles=("Cabinet|b",))
+    b = _box_object("Cabinet|b", "Cabinet", (1.0, 1.5, 1.0), (0.5, 0.5, 0.5), receptacle=True, openable=True,
+                    parent_receptacles=("Cabinet|a",))
+    assert scene_prep.hidden_objects(_built_scene([a, b])) == frozenset()
+
+
+def test_rule_2_a_table_top_comes_down_to_what_stands_on_it():
+    table = _box_object("DiningTable|1", "DiningTable", (2.0, 0.5, 2.0), (1.0, 1.0, 1.0), receptacle=True)
+    apple = _box_object("Apple|1", "Apple", (2.0, 0.8, 2.0), (0.1, 0.1, 0.1), pickupable=True,
+                        parent_receptacles=("DiningTable|1",))
+    scene = _built_scene([table, apple], reachable=[(0.5, 0.5)])
+    boxes = {i: scene_prep.object_box(o) for i, o in enumerate(scene.objects)}
+    clipped = scene_prep.clip_receptacles(scene, boxes, [0, 1])
+    assert clipped == {0: pytest.approx(0.25)}  # top 1.0 -> the apple's bottom 0.75
+    centre, _, half = boxes[0]
+    assert centre[1] + half[1] == pytest.approx(0.75)
+    assert 1 not in clipped  # the apple is pickupable: it keeps its shape
+
+
+def test_rule_3_a_sponge_in_a_sink_is_its_guest():
+    sink = _box_object("Sink|1", "Sink", (2.0, 0.8, 2.0), (0.6, 0.3, 0.5), receptacle=True)
+    sponge = _box_object("DishSponge|1", "DishSponge", (2.0, 0.8, 2.0), (0.1, 0.04, 0.06), pickupable=True)
+    prepared = scene_prep.prepare_scene(_built_scene([sink, sponge], reachable=[(0.5, 0.5)]))
+    assert prepared.xray == {1: frozenset({0})}
+    assert [i for i, _ in prepared.parts] == [0, 1]  # the host first (biggest first: rule 6)
+
+
+def test_rule_4_a_corner_counter_over_the_walkway_is_carved():
+    counter = _box_object("CounterTop|1", "CounterTop", (2.0, 0.45, 2.0), (3.0, 0.9, 3.0), receptacle=True)
+    scene = _built_scene([counter], reachable=[(2.0, 2.0), (2.25, 2.0), (2.5, 2.0)])
+    pieces = scene_prep.carve(scene, scene_prep.object_box(counter), 0.0, [])
+    assert pieces is not None and len(pieces) >= 2
+    for x, z in scene.reachable:  # the cell of every reachable point is left free
+        for centre, _, half in pieces:
+            assert not (abs(x - centre[0]) < half[0] - 0.125 + 1e-9 and abs(z - centre[2]) < half[2] - 0.125 + 1e-9)
+    high = _box_object("Cabinet|1", "Cabinet", (2.0, 2.2, 2.0), (3.0, 0.5, 3.0), receptacle=True)
+    assert scene_prep.carve(scene, scene_prep.object_box(high), 0.0, []) is None  # above the agent: whole
+
+
+def test_rule_5_a_deep_window_box_becomes_a_slab_on_its_wall():
+    window = _box_object("Window|1", "Window", (2.0, 1.5, 2.0), (2.0, 1.0, 4.0))
+    window = type(window)(**{**window.__dict__, "position": (2.0, 1.5, 0.0)})  # it sits on the z = 0 wall
+    boxes = {0: scene_prep.object_box(window)}
+    assert scene_prep.flatten_to_wall(boxes, 0, window)
+    centre, _, half = boxes[0]
+    assert centre[2] - half[2] == pytest.approx(0.0) and 2.0 * half[2] <= scene_prep.WALL_SLAB + 1e-9
+
+
+# ------------------------------------------------------------------ houses (rule 7)
+
+
+@pytest.fixture(scope="module")
+def houses():
+    return load_scenes(Path(__file__).resolve().parents[1] / "benchmarks" / "houses_v1.json.gz")
+
+
+def _room_of_instance(house, index: int) -> str:
+    return house.objects[index].id.split("/")[0]
+
+
+def test_a_render_at_a_doorway_shows_both_rooms(houses):
+    for name in list(houses)[:15]:
+        house = houses[name]
+        renderer = Renderer(house, Intrinsics(96, 96))
+        door = house.house.doorways[0]
+        points = house.reachable
+        x, z = points[int(np.argmin(np.hypot(points[:, 0] - door.center[0], points[:, 1] - door.center[1])))]
+        towards_high = 90.0 if door.normal == "x" else 0.0
+        seen = {}
+        for yaw, room in ((towards_high, door.rooms[1]), ((towards_high + 180.0) % 360.0, door.rooms[0])):
+            frame = renderer.render(Pose(float(x), 0.9, float(z), yaw, 15.0))
+            rooms = {_room_of_instance(house, int(i)) for i in np.unique(frame.instance) if i >= 0}
+            seen[room] = rooms
+            assert room in rooms, f"{name}: from the doorway, facing {room}, saw {rooms}"
+        # one frame from a room, facing the door, sees into the other room too
+        low = next(r for r in house.house.rooms if r.name == door.rooms[0])
+        u = 0 if door.normal == "x" else 1
+        back = [door.center[0], door.center[1]]
+        back[u] = door.wall[0] - 0.6
+        frame = renderer.render(Pose(back[0], low.start.y, back[1], towards_high, 10.0))
+        rooms = {_room_of_instance(house, int(i)) for i in np.unique(frame.instance) if i >= 0}
+        assert door.rooms[1] in rooms, f"{name}: {rooms}"
+
+
+def test_house_walls_are_shell_and_rooms_render_as_before(houses, ithor_scenes):
+    house = houses["House000"]
+    renderer = Renderer(house, Intrinsics(64, 64))
+    n = len(house.objects)
+    shell = [i for i, _ in renderer._parts if i >= n]
+    walls_and_ceilings = 5 * len(house.house.rooms)  # at least 4 walls + 1 ceiling per room
+    assert len(shell) >= walls_and_ceilings
+    for room in house.house.rooms:  # looking at a wall from a room's start: shell pixels, instance -1
+        frame = renderer.render(Pose(room.start.x, room.start.y, room.start.z, 0.0, -60.0))
+        assert (frame.instance == -1).any()
+        assert frame.instance.min() >= -1 and frame.instance.max() < n
+    # a single room has no shell parts: its frames are the analytic shell's
+    single = Renderer(ithor_scenes["FloorPlan1"], Intrinsics(8, 8))
+    assert all(i < len(ithor_scenes["FloorPlan1"].objects) for i, _ in single._parts)
+
+
+def test_house_objects_render_where_their_room_put_them(houses, ithor_scenes):
+    """A room's object seen in its house from the moved pose is the same pixels as in the room alone, wherever the
+    other room can't be seen (looking away from the door)."""
+    house = houses["House001"]
+    room = house.house.rooms[0]
+    source = ithor_scenes[room.name]
+    intrinsics = Intrinsics(48, 48)
+    alone, together = Renderer(source, intrinsics), Renderer(house, intrinsics)
+    offset = np.array(room.offset)
+    matched = 0
+    for yaw in range(0, 360, 30):
+        s = source.agent_start
+        a = alone.render(Pose(s.x, s.y, s.z, float(yaw), 30.0))
+        b = together.render(Pose(s.x + offset[0], s.y + offset[1], s.z + offset[2], float(yaw), 30.0))
+        ids_a = np.where(a.instance >= 0, a.instance, -1)
+        mapped = np.array([-1] + [source.objects.index(source.object(house.objects[i].id.split("/", 1)[1]))
+                                  if house.objects[i].id.startswith(room.name + "/") else -2
+                                  for i in range(len(house.objects))])
+        ids_b = mapped[b.instance + 1]
+        same = ids_a == ids_b
+        matched += int(same.sum())
+        assert same.mean() > 0.9, yaw
+    assert matched > 0
