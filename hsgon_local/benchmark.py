@@ -213,9 +213,57 @@ def _scene_groups(jobs: Sequence[Job]) -> list[list[Job]]:
     return groups
 
 
-def _results_in_order(jobs: Sequence[Job], environment: EnvironmentConfig, workers: int) -> Iterator[tuple[str, str]]:
+EXECUTORS = ("local", "ray")
+
+
+_RAY_WORKER_ENVIRONMENT: list[EnvironmentConfig] = []  # what this Ray worker process's world was built for
+
+
+def _ray_scene(environment: EnvironmentConfig, jobs: list[Job]) -> list[tuple[str, str]]:
+    """A Ray task: one scene's jobs in a Ray worker process, whose world is built once and kept."""
+    if _WORKER is None or _RAY_WORKER_ENVIRONMENT != [environment]:
+        _init_worker(environment)
+        _RAY_WORKER_ENVIRONMENT[:] = [environment]
+    return _run_scene(jobs)
+
+
+def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, workers: int,
+                 address: str | None) -> Iterator[tuple[str, str]]:
+    """Result lines in job order from Ray tasks, one per scene; a scene's lines are yielded when it and every
+    scene before it are done (as the local pool does). Pending tasks are cancelled when the run stops."""
+    try:
+        import ray
+    except ImportError:
+        from hsgon_local.errors import missing_extra
+
+        raise missing_extra("ray", "ray", "--executor ray") from None
+    started_here = not ray.is_initialized()
+    if started_here:  # a cluster address, or a local one sized by --workers (every core when not given)
+        options = {"address": address} if address else {"num_cpus": workers if workers > 1 else os.cpu_count()}
+        ray.init(**options, include_dashboard=False, log_to_driver=False, configure_logging=False,
+                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    task = ray.remote(num_cpus=1, max_retries=0)(_ray_scene)
+    refs = [task.remote(environment, group) for group in groups]
+    done = 0
+    try:
+        for ref in refs:
+            lines = ray.get(ref)
+            done += 1
+            yield from lines
+    finally:
+        for ref in refs[done:]:  # a stopped run: the scenes not yet collected (never a finished task: Ray aborts)
+            ray.cancel(ref)
+        if started_here:
+            ray.shutdown()
+
+
+def _results_in_order(jobs: Sequence[Job], environment: EnvironmentConfig, workers: int, executor: str = "local",
+                      ray_address: str | None = None) -> Iterator[tuple[str, str]]:
     """Result lines in job order. One worker yields each job as it ends; several yield a scene's
-    jobs when that scene (and every scene before it) is done."""
+    jobs when that scene (and every scene before it) is done; Ray tasks take one scene each."""
+    if executor == "ray":
+        yield from _ray_results(_scene_groups(jobs), environment, workers, ray_address)
+        return
     if workers <= 1:
         _init_worker(environment)
         for job in jobs:
@@ -345,8 +393,13 @@ def run_benchmark(
     workers: int = 1,
     resume: bool = False,
     progress: Callable[[int, int, float], None] | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> int:
-    """Run the pending jobs, appending each result line as soon as it is in order; returns how many ran."""
+    """Run the pending jobs, appending each result line as soon as it is in order; returns how many ran.
+    ``executor="ray"`` runs each scene's jobs as a Ray task (a local cluster, or the one at ``ray_address``)."""
+    if executor not in EXECUTORS:
+        raise UserError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     out.parent.mkdir(parents=True, exist_ok=True)
     with ResultsLock(out):
         todo = pending_jobs(plan, out, resume)
@@ -360,7 +413,8 @@ def run_benchmark(
         try:
             if finished == 0 and os.fstat(results_fd).st_size == 0:
                 append_whole_line(results_fd, header_line(plan).encode(), out)
-            for record, timing in _results_in_order(todo, environment, min(workers, len(_scene_groups(todo)))):
+            lines = _results_in_order(todo, environment, min(workers, len(_scene_groups(todo))), executor, ray_address)
+            for record, timing in lines:
                 append_whole_line(results_fd, record.encode(), out)  # a kill leaves whole lines only
                 try:
                     append_whole_line(timing_fd, timing.encode(), timing_path(out))

@@ -36,6 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--workers", type=int, default=1, help="worker processes (at most one per scene; default 1)")
     run.add_argument("--resume", action="store_true",
                      help="continue a results file (a damaged file or another configuration is refused)")
+    run.add_argument("--executor", choices=("local", "ray"), default="local",
+                     help="local worker processes, or Ray tasks (one scene each; with ray, --workers > 1 sizes the "
+                          "local Ray cluster, default every core); the same result bytes either way")
+    run.add_argument("--ray-address", metavar="ADDR", help="an existing Ray cluster (auto, HOST:PORT or ray://HOST:PORT)")
     run.add_argument("--limit", type=int, help="only the first N episodes (smoke runs)")
     run.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     add_run_options(run, benchmark=True)
@@ -88,6 +92,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         raise UserError(f"--workers must be at least 1, got {args.workers}")
     if args.limit is not None and args.limit < 1:
         raise UserError(f"--limit must be a positive number of episodes, got {args.limit}")
+    check_executor(args)
     out = check_output_file(args.out, "--out")
     base = base_config(args)
     flags = given_field_flags(args)
@@ -101,12 +106,32 @@ def run_benchmark(args: argparse.Namespace) -> int:
     cores = os.cpu_count() or 1
     if workers > cores:
         print(f"hsgon: warning: {workers} workers on {cores} cores will run slower than {cores}", file=sys.stderr)
-    ran = run_jobs(plan, out, workers=workers, resume=args.resume, progress=progress_bar())
+    ran = run_jobs(plan, out, workers=workers, resume=args.resume, progress=progress_bar(), executor=args.executor,
+                   ray_address=args.ray_address)
     if args.json:
         emit_json({"jobs": len(plan.jobs), "ran": ran, "out": str(out)})
     else:
         print(f"{ran} episode(s) run, {len(plan.jobs)} in {out}")
     return 0
+
+
+def check_executor(args: argparse.Namespace) -> None:
+    """--executor ray needs the ray package; --ray-address only means something with it."""
+    import re
+
+    from hsgon_local.cli import UserError
+
+    if args.ray_address is not None and args.executor != "ray":
+        raise UserError("--ray-address needs --executor ray")
+    if args.ray_address is not None and not re.fullmatch(r"auto|(ray://)?[A-Za-z0-9_.\-\[\]:]+:\d{1,5}", args.ray_address):
+        raise UserError(f"--ray-address must be auto, HOST:PORT or ray://HOST:PORT, got {args.ray_address[:80]!r}")
+    if args.executor == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            from hsgon_local.errors import missing_extra
+
+            raise missing_extra("ray", "ray", "--executor ray") from None
 
 
 def make_report(args: argparse.Namespace) -> int:
