@@ -10,6 +10,10 @@ them). The constants were chosen on rendered frames of the 60 real iTHOR scenes,
 
 How the support is found, per detection:
 
+0. *Cut off by the frame's bottom edge*: a furniture detection whose box (or mask) reaches the last
+   row is answered "floor" with kind "assumed": what it stands on is out of view, and furniture
+   stands on the floor (a prior, not a measurement). Other cut-off objects go through 1-3 with the
+   lowest points in view.
 1. *The object's foot.* The bottom band of its pixels (the mask's lowest ``BAND`` fraction of rows
    when the detection has a mask, else the box's, central 60 % of columns) plus a strip just below
    the box (where the surface in front of the object shows) are back-projected. The foot is the
@@ -103,7 +107,7 @@ class Support:
     """What an object was found to stand on: a furniture detection or a fitted horizontal surface."""
 
     name: str
-    kind: str  # "furniture" (on or inside a detection) or "surface" (fitted in the depth)
+    kind: str  # "furniture" (on or inside a detection), "surface" (fitted in the depth) or "assumed" (see below)
     height: float  # world y of the supporting surface, metres
     centre: tuple[float, float, float]  # world centroid of the supporting plane's points
     extent: tuple[float, float]  # longer and shorter x-z size of that plane's points, metres
@@ -158,6 +162,10 @@ class SupportWorkspaceNamer:
         for i in range(len(detections)):
             foot = feet[i]
             if foot is None:
+                continue
+            if detection_cut_off_below(detections[i], frame.valid.shape) and detections[i].label in FURNITURE:
+                # What it stands on is out of view; furniture stands on the floor (a prior, not a measurement).
+                supports[i] = Support("floor", "assumed", frame.floor, (foot[0], frame.floor, foot[2]), (0.0, 0.0))
                 continue
             on_furniture = self._on_furniture(i, foot, tops, detections, frame.floor)
             if on_furniture is not None:
@@ -372,6 +380,13 @@ def _room_cue(labels: Sequence[str]) -> str:
 
 
 # --------------------------------------------------------------------------------------------- geometry
+
+
+def detection_cut_off_below(detection: Detection, shape: tuple[int, int]) -> bool:
+    """Whether the detection reaches the frame's bottom row (its lowest points may be out of view)."""
+    if detection.mask is not None and detection.mask.shape == shape:
+        return bool(detection.mask[-1].any())
+    return detection.box[3] >= shape[0]
 
 
 def highest_plane(heights: np.ndarray, bin_size: float, share: float) -> float:

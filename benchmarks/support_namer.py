@@ -74,6 +74,7 @@ def measure(scenes: SceneSet, use_masks: bool) -> dict[str, collections.Counter]
                     if support is None:
                         tally["no answer"] += 1
                         continue
+                    tally["assumed floor"] += support.kind == "assumed"
                     tally["same instance"] += inside_box(support.centre, parent.aabb_min, parent.aabb_max)
                     tally["same name"] += support.name == natural_name(parent.type)
     return counts
@@ -84,12 +85,15 @@ def table(counts: dict[str, collections.Counter]) -> list[str]:
     parents = sorted(((k, v) for k, v in counts.items() if k.startswith("parent ")), key=lambda kv: -kv[1]["judged"])
     total = sum(rooms.values(), collections.Counter())
     off_floor = total - counts.get("parent Floor", collections.Counter())  # the floor is the easy case
-    lines = ["| scene type | detections | same instance | same name | no answer |", "|---|---|---|---|---|"]
+    lines = [
+        "| scene type | detections | same instance | same name | no answer | assumed floor (cut off) |",
+        "|---|---|---|---|---|---|",
+    ]
     for room, tally in [*sorted(rooms.items()), ("all", total), ("all but floor parents", off_floor), *parents]:
         n = max(1, tally["judged"])
         lines.append(
             f"| {room} | {tally['judged']} | {tally['same instance'] / n:.1%} | {tally['same name'] / n:.1%} "
-            f"| {tally['no answer'] / n:.1%} |"
+            f"| {tally['no answer'] / n:.1%} | {tally['assumed floor'] / n:.1%} |"
         )
     return lines
 
@@ -124,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "- The namer's constants were chosen on these same frames (no held-out set): read the rates as a fit, "
         "not a generalisation estimate.",
+        "- 'assumed floor': furniture cut off by the frame's bottom edge, named 'floor' by a prior (see "
+        "`adapters/support.py`, step 0), counted in the rates like any answer.",
         "- Objects on the floor (bed, chair, fridge, dining table themselves, things on the floor) are the easy "
         "case; the row 'all but floor parents' leaves them out.",
         "- Shelves and shelving units mostly fail (under 30 % same instance); why has not been analysed yet.",

@@ -1,21 +1,27 @@
 """The ``support`` workspace namer: built depth frames (an object on a table, one on the floor),
-furniture tops, the rate against the oracle on rendered frames of the real iTHOR scenes, bad frames."""
+furniture tops, the rate against the oracle on rendered frames of the real iTHOR scenes, CenterNet's
+boxes on the real AI2-THOR frames with depth rendered from their poses, bad frames."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import SHARED, skip_or_fail
+from hsgon_local.adapters.onnx_detectors import CenterNetDetector
 from hsgon_local.adapters.oracle import OracleDetector
 from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer, name_surface, world_points
+from PIL import Image
 
 from hsgon_local.envs.offline import OfflineEnvironment
+from hsgon_local.errors import UserError
 from hsgon_local.geometry import backproject
 from hsgon_local.interfaces import WorkspaceLVLM
 from hsgon_local.render import Renderer
 from hsgon_local.scenes import Scene, parse_scene
-from hsgon_local.types import Detection, Intrinsics, Observation, Pose
+from hsgon_local.types import CAMERA_HEIGHT, Detection, Intrinsics, Observation, Pose
 
 GROW = 0.05  # metres around the parent's box: the instance test of benchmarks/support_namer.py
 
@@ -171,3 +177,41 @@ def test_world_points_are_geometry_backproject_kept_image_shaped() -> None:
     assert valid.sum() == 50 * 60 - 21
     assert np.abs(points[valid] - backproject(depth, observation.pose, observation.intrinsics)).max() < 1e-9
     assert np.isnan(points[~valid]).all()
+
+
+def test_cut_off_furniture_is_assumed_to_stand_on_the_floor() -> None:
+    observation, found = observe(built_scene())
+    x1, y1, x2, _ = found["DiningTable"].box
+    cut = Detection("dining table", (x1, y1, x2, observation.depth.shape[0]))
+    support = SupportWorkspaceNamer().support_of(observation, [cut])[0]
+    assert (support.name, support.kind) == ("floor", "assumed")
+
+
+def test_real_frames_with_centernet_boxes_and_rendered_depth(ithor_scenes) -> None:
+    """Real pixels end to end: CenterNet on the real frames, depth rendered from each frame's pose."""
+    try:
+        detector = CenterNetDetector(threads=1)
+    except UserError as exc:  # onnxruntime or the shared weights absent
+        skip_or_fail(f"CenterNet is not available: {exc}")
+    index = json.loads((SHARED / "ithor" / "frames" / "frames_index.json").read_text())
+    names: dict[str, dict[str, set[str]]] = {}
+    for entry in index:
+        camera = entry["camera_position"]
+        yaw, horizon = entry["camera_yaw_deg"], entry["camera_pitch_horizon_deg"]
+        pose = Pose(camera["x"], camera["y"] - CAMERA_HEIGHT, camera["z"], yaw, horizon)
+        intrinsics = Intrinsics(entry["width"], entry["height"], entry["vertical_fov_deg"])
+        rgb = np.asarray(Image.open(SHARED / "ithor" / "frames" / entry["file"]).convert("RGB"))
+        depth = Renderer(ithor_scenes[entry["scene"]], intrinsics).render(pose).depth
+        observation = Observation(rgb, depth, pose, intrinsics)
+        detections = detector.detect(observation)
+        answers = SupportWorkspaceNamer().infer(observation, detections)
+        names[entry["scene"]] = {}
+        for i, detection in enumerate(detections):
+            names[entry["scene"]].setdefault(detection.label, set()).add(answers.get(i, "-"))
+    # the fridge and the bed stand on the floor (the fridge's box is cut off by the frame's bottom)
+    assert names["FloorPlan1"]["refrigerator"] == {"floor"}
+    assert names["FloorPlan301"]["bed"] == {"floor"}
+    # every bowl and mug of FloorPlan2 is on its counter, and so are the ones CenterNet sees
+    kitchen = ithor_scenes["FloorPlan2"]
+    assert {kitchen.furniture_parent(o).type for t in ("Bowl", "Mug") for o in kitchen.objects_of_type(t)} == {"CounterTop"}
+    assert names["FloorPlan2"]["bowl"] == names["FloorPlan2"]["cup"] == {"countertop"}
