@@ -83,6 +83,8 @@ def resolve_model_path(model_path: str | Path | None, registry_name: str | None,
         except ModelError as exc:
             raise DetectorModelError(str(exc)) from None
     path = Path(model_path).expanduser()
+    if path.is_dir():
+        raise DetectorModelError(f"{what} model path {path} is a folder; give the .onnx file inside it")
     if not path.is_file():
         raise DetectorModelError(f"{what} model file {path} does not exist (give the path of an .onnx file)")
     return path

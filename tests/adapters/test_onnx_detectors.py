@@ -313,6 +313,11 @@ def test_a_missing_model_file_is_named(tmp_path: Path) -> None:
             build(missing)
 
 
+def test_a_folder_instead_of_a_file_is_named(tmp_path: Path) -> None:
+    with pytest.raises(DetectorModelError, match=f"{tmp_path} is a folder"):
+        NanoDetDetector(tmp_path)
+
+
 def test_a_file_that_is_not_onnx_is_named(tmp_path: Path, detectors_dir: Path) -> None:
     junk = tmp_path / "model.onnx"
     junk.write_bytes(b"<html>404 not found</html>" * 10)
