@@ -262,3 +262,16 @@ def test_perception_noise_needs_the_oracle(capsys) -> None:
     assert main(["episode", "--scene", "DemoKitchen", "--target", "Bread", "--backend", "openai", "--perception",
                  "oracle-boxes", "--perception-noise", "workspace=0.2"]) == EXIT_BAD_INPUT
     assert "needs the oracle lvlm (this run's is openai-lvlm)" in capsys.readouterr().err
+
+
+def test_the_episode_set_fixes_the_movement_budget(tmp_path: Path, capsys) -> None:
+    houses = ROOT / "benchmarks" / "episodes_houses_v1.json"
+    out = tmp_path / "h.jsonl"
+    argv = ["benchmark", "run", "--episodes", str(houses), "--scenes", str(ROOT / "benchmarks" / "houses_v1.json.gz"),
+            "--rankers", "random", "--settings", "constrained", "--limit", "1", "--out", str(out)]
+    assert main(argv) == 0
+    header = json.loads(out.read_text().splitlines()[0])["header"]
+    assert header["config"]["protocol"]["max_steps"] == 10  # houses: 10 movements
+    assert main([*argv[:-2], "--out", str(tmp_path / "h3.jsonl"), "--max-steps", "3"]) == 0
+    capsys.readouterr()
+    assert json.loads((tmp_path / "h3.jsonl").read_text().splitlines()[1])["num_steps"] <= 3
