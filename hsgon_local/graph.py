@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from hsgon_local.geometry import backproject, box_intersection, box_mask
+from hsgon_local.graph_index import IndexedNode, NodeTable
 from hsgon_local.types import Box2D, Detection, Observation, Segment
 
 MAX_POINTS = 1500  # points kept per node: enough for overlap tests, bounded memory
@@ -80,7 +81,6 @@ CONTACT_VERTICAL_OVERLAP = 0.5  # share of the shorter vertical extent the two m
 CONTACT_FOOTPRINT_OVERLAP = 0.5  # or: share of the smaller x-z footprint the two must share (rule 3)
 CONTAINED_SHARE = 0.9  # share of the smaller cloud's voxels inside the other's box (rule 4)
 STACKED_MAX_GAP = 0.5  # metres: the most a stacked part may float above the other (rule 5)
-INDEX_CELL = 1.0  # metres: the x-z grid of the node index (a few cells per node, a few nodes per cell)
 _FIELD = (1 << 21) - 1  # one axis of a voxel code
 _Y_BITS = np.int64(_FIELD << 21)
 
@@ -223,9 +223,9 @@ class _Geometry:
         return self.cloud.extent
 
 
-class _Node(_Geometry):
+class _Node(_Geometry, IndexedNode):
     """What object and workspace nodes share: a cloud whose replacement re-files the node in the
-    graph's spatial index (``_NodeTable``), whoever replaces it (a merge, a tool assigning ``points``)."""
+    graph's spatial index (``graph_index.NodeTable``), whoever replaces it (a merge, a tool assigning ``points``)."""
 
     id: str
     name: str
@@ -237,16 +237,7 @@ class _Node(_Geometry):
     @cloud.setter
     def cloud(self, value: PointCloud) -> None:
         self._cloud = value
-        for table, key in self.__dict__.get("_tables", ()):
-            table.refile(key, self)
-
-    def _watch(self, table: _NodeTable, key: str) -> None:
-        tables = self.__dict__.setdefault("_tables", [])
-        if not any(t is table and k == key for t, k in tables):
-            tables.append((table, key))
-
-    def _unwatch(self, table: _NodeTable, key: str) -> None:
-        self.__dict__["_tables"] = [(t, k) for t, k in self.__dict__.get("_tables", ()) if not (t is table and k == key)]
+        self._refile()
 
 
 class ObjectNode(_Node):
@@ -271,121 +262,6 @@ class WorkspaceNode(_Node):
     @property
     def key(self) -> str:
         return f"{self.name}({self.id})"
-
-
-# ---------------------------------------------------------------- the spatial index
-
-
-class _NodeTable(dict):  # type: ignore[type-arg]
-    """The graph's ``id -> node`` dict, which also files each node under the cells of an x-z grid
-    (``INDEX_CELL``) its extent covers, keyed by label for objects. ``near`` then finds the nodes a
-    view can possibly match without looking at the rest: per-frame merge cost stops growing with the
-    graph. Every way of changing the dict, and a node's cloud being replaced, keeps the cells current;
-    ``near`` lists nodes oldest first, the dict's own order, so a search through it decides exactly as
-    a scan of the whole dict does. It refuses nothing a dict accepts, but renaming a node in place is
-    not seen (labels never change in a merge)."""
-
-    def __init__(self, by_name: bool) -> None:
-        super().__init__()
-        self._by_name = by_name
-        self._cells: dict[tuple[str | None, int, int], set[str]] = {}
-        self._filed: dict[str, list[tuple[str | None, int, int]]] = {}
-        self._order: dict[str, int] = {}
-        self._sequence = 0
-
-    def __reduce__(self) -> tuple[Any, ...]:  # copies and pickles rebuild the cells from the nodes
-        return (self.__class__, (self._by_name,), None, None, iter(self.items()))
-
-    def __setitem__(self, key: str, node: Any) -> None:
-        if key in self:
-            self._unfile(key, dict.__getitem__(self, key))
-        else:
-            self._order[key] = self._sequence
-            self._sequence += 1
-        super().__setitem__(key, node)
-        self._file(key, node)
-
-    def __delitem__(self, key: str) -> None:
-        node = dict.__getitem__(self, key)
-        super().__delitem__(key)
-        self._unfile(key, node)
-        del self._order[key]
-
-    def pop(self, key: str, *default: Any) -> Any:
-        if key not in self:
-            if default:
-                return default[0]
-            raise KeyError(key)
-        node = dict.__getitem__(self, key)
-        del self[key]
-        return node
-
-    def popitem(self) -> tuple[str, Any]:
-        if not self:
-            raise KeyError("popitem(): the table is empty")
-        key = next(reversed(self))
-        return key, self.pop(key)
-
-    def clear(self) -> None:
-        for key in list(self):
-            del self[key]
-
-    def update(self, *args: Any, **kwargs: Any) -> None:
-        for key, node in dict(*args, **kwargs).items():
-            self[key] = node
-
-    def __ior__(self, other: Any) -> _NodeTable:
-        self.update(other)
-        return self
-
-    def setdefault(self, key: str, default: Any = None) -> Any:
-        if key not in self:
-            self[key] = default
-        return dict.__getitem__(self, key)
-
-    def refile(self, key: str, node: Any) -> None:
-        """The node's extent changed: move it to the cells of the new one."""
-        if key in self and dict.__getitem__(self, key) is node:
-            self._drop_cells(key)
-            self._add_cells(key, node)
-
-    def near(self, extent: tuple[list[float], list[float]], pad: float, name: str | None = None) -> list[Any]:
-        """The nodes (labelled ``name`` in a by-label table) filed in a cell that ``extent``, grown by
-        ``pad`` in x and z, covers: a superset of those whose extent comes that close. Oldest first."""
-        keys: set[str] = set()
-        for cell in _cells_of(extent, pad, name if self._by_name else None):
-            keys.update(self._cells.get(cell, ()))
-        return [dict.__getitem__(self, k) for k in sorted(keys, key=self._order.__getitem__)]
-
-    def _file(self, key: str, node: Any) -> None:
-        if isinstance(node, _Node):
-            node._watch(self, key)
-        self._add_cells(key, node)
-
-    def _unfile(self, key: str, node: Any) -> None:
-        if isinstance(node, _Node):
-            node._unwatch(self, key)
-        self._drop_cells(key)
-
-    def _add_cells(self, key: str, node: Any) -> None:
-        cells = _cells_of(node.extent, 0.0, node.name if self._by_name else None)
-        self._filed[key] = cells
-        for cell in cells:
-            self._cells.setdefault(cell, set()).add(key)
-
-    def _drop_cells(self, key: str) -> None:
-        for cell in self._filed.pop(key, ()):
-            members = self._cells[cell]
-            members.discard(key)
-            if not members:
-                del self._cells[cell]
-
-
-def _cells_of(extent: tuple[list[float], list[float]], pad: float, name: str | None) -> list[tuple[str | None, int, int]]:
-    (x0, _, z0), (x1, _, z1) = extent
-    xs = range(math.floor((x0 - pad) / INDEX_CELL), math.floor((x1 + pad) / INDEX_CELL) + 1)
-    zs = range(math.floor((z0 - pad) / INDEX_CELL), math.floor((z1 + pad) / INDEX_CELL) + 1)
-    return [(name, i, j) for i in xs for j in zs]
 
 
 # ---------------------------------------------------------------- the local graph of one frame
@@ -585,21 +461,21 @@ class HierarchicalSceneGraph:
     def __init__(self, room: str = "room", spatial_index: bool = True) -> None:
         self.room = room
         self.spatial_index = spatial_index
-        self.workspaces: dict[str, WorkspaceNode] = _NodeTable(by_name=False)
-        self.objects: dict[str, ObjectNode] = _NodeTable(by_name=True)
+        self.workspaces: dict[str, WorkspaceNode] = NodeTable(by_name=False)
+        self.objects: dict[str, ObjectNode] = NodeTable(by_name=True)
         self._next_ws = 0
         self._next_obj = 0
 
     def _workspaces_near(self, local: LocalWorkspace | WorkspaceNode) -> list[WorkspaceNode]:
         """Every workspace the 0.5 m or shared-surface test could accept (all of them without the index)."""
-        if self.spatial_index and isinstance(self.workspaces, _NodeTable):
+        if self.spatial_index and isinstance(self.workspaces, NodeTable):
             return self.workspaces.near(local.extent, WORKSPACE_MERGE_DISTANCE)
         return list(self.workspaces.values())
 
     def _objects_near(self, local: LocalObject | ObjectNode) -> list[ObjectNode]:
         """Every same-label object an association rule could accept: each needs the extents to touch,
         the footprints to touch or the centroids within 0.25 m, so nothing farther is listed."""
-        if self.spatial_index and isinstance(self.objects, _NodeTable):
+        if self.spatial_index and isinstance(self.objects, NodeTable):
             return self.objects.near(local.extent, OBJECT_MATCH_DISTANCE, local.name)
         return [node for node in self.objects.values() if node.name == local.name]
 
