@@ -348,7 +348,8 @@ def _method_sentences(row: dict[str, Any], random_row: dict[str, Any] | None,
         headroom = oracle["sr_at_k"][0] - random_row["sr_at_k"][0]
         if headroom > 0:
             share = (row["sr_at_k"][0] - random_row["sr_at_k"][0]) / headroom
-            out.append(f"{name} closes {share:.0%} of the SR@1 headroom between random and the oracle.")
+            out.append(f"{name} closes {share:.0%} of the SR@1 headroom between random and the oracle." if share >= 0 else
+                       f"{name} falls below random at SR@1, by {-share:.0%} of the headroom between random and the oracle.")
     return [" ".join(out)] if out else []
 
 
@@ -529,7 +530,7 @@ def read_many(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, dict[s
     first_file: dict[str, Path] = {}
     for path in paths:
         header, found = read_results_file(path)
-        shared = ((header or {}).get("header") or {}).get("config") or {}
+        shared = (header or {}).get("header") or {}
         for record in found:
             if record["job"] in first_file:
                 raise ResultsFileError(f"job {record['job']!r} is in both {first_file[record['job']]} and {path}: "
@@ -540,18 +541,24 @@ def read_many(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, dict[s
     return records, timings
 
 
-def _with_run_facts(record: dict[str, Any], shared: dict[str, Any]) -> dict[str, Any]:
-    own = (record.get("config") or {}).get("config") or {}
+def _with_run_facts(record: dict[str, Any], header: dict[str, Any]) -> dict[str, Any]:
+    own = record.get("config") or {}
 
-    def fact(section: str, key: str) -> Any:
-        for source in (own, shared):
-            value = (source.get(section) or {}).get(key)
+    def fact(*keys: str) -> Any:
+        for source in (own, header):
+            value: Any = source
+            for key in keys:
+                value = value.get(key) if isinstance(value, dict) else None
             if value is not None:
                 return value
         return None
 
-    extra = {"episode_set": record.get("episode_set") or fact("environment", "scenes"),
-             "max_steps": record.get("max_steps") or fact("protocol", "max_steps")}
+    scenes = fact("config", "environment", "scenes")
+    if scenes == "<built-in>":  # the package's own scene files: name them
+        files = [f.get("file") for f in fact("scenes", "files") or [] if isinstance(f, dict)]
+        scenes = f"built-in scenes ({', '.join(map(str, files))})" if files else "built-in scenes"
+    extra = {"episode_set": record.get("episode_set") or scenes,
+             "max_steps": record.get("max_steps") or fact("config", "protocol", "max_steps")}
     return {**record, **{k: v for k, v in extra.items() if v is not None}}
 
 

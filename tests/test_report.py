@@ -353,6 +353,10 @@ def test_findings_say_beats_only_when_the_paired_interval_excludes_zero() -> Non
     words = " ".join(findings(summarise(same + nearest)))
     assert "beats" not in words and "not told apart" in words and "inside random's 95 % interval" in words
     assert "no headroom is measured" in words
+    below = [r for r in bounded_records() if r["ranker"] != "semantic"]
+    below += [{**r, "ranker": "nearest", "label": "nearest", "job": r["job"] + "n", "steps": r["steps"][:0] + [
+        {**r["steps"][0], "success": False}] + r["steps"][1:]} for r in bounded_records() if r["ranker"] == "random"]
+    assert "Nearest workspace falls below random at SR@1" in " ".join(findings(summarise(below)))
 
 
 def test_a_local_llm_row_is_named_after_its_model_never_the_papers_gpt4o_row() -> None:
@@ -374,20 +378,21 @@ def test_episode_sets_are_kept_apart_with_their_own_headroom(tmp_path: Path) -> 
     from hsgon_local.benchmark import RESULTS_FORMAT
 
     files = []
-    for name, scenes in (("rooms.jsonl", "rooms.json.gz"), ("houses.jsonl", "houses.json.gz")):
+    for name, scenes in (("rooms.jsonl", "<built-in>"), ("houses.jsonl", "houses.json.gz")):
         header = {"format": RESULTS_FORMAT, "header": {"config": {"environment": {"scenes": scenes},
-                                                                  "protocol": {"max_steps": 7}}}}
+                                                                  "protocol": {"max_steps": 7}},
+                                                       "scenes": {"files": [{"file": "rooms.json.gz"}]}}}
         records = [{**{k: v for k, v in r.items() if k != "max_steps"}, "job": f"{scenes}|{r['job']}",
                     "config_digest": scenes} for r in bounded_records()]
         files.append(tmp_path / name)
         files[-1].write_text(json.dumps(header) + "\n" + "".join(json.dumps(r) + "\n" for r in records))
     rows = json.loads(write_report(files, tmp_path / "rep")["json"].read_text())
-    assert {r["set"] for r in rows} == {"rooms.json.gz", "houses.json.gz"}
+    assert {r["set"] for r in rows} == {"built-in scenes (rooms.json.gz)", "houses.json.gz"}  # built-in: its files
     assert all(r["budget"] == 7 and len(r["sr_at_k"]) == 7 for r in rows)  # the header's budget, not the steps run
     assert all(r["method"].startswith(("HSG-ON", "Oracle", "Random")) and "[config" not in r["method"] for r in rows)
     text = (tmp_path / "rep" / "report.md").read_text()
     headroom = section(text, "## Bounds and headroom")
-    assert sum(line.startswith("| rooms.json.gz | constrained | 20 |") for line in headroom) == 1
+    assert sum(line.startswith("| built-in scenes (rooms.json.gz) | constrained | 20 |") for line in headroom) == 1
     assert sum(line.startswith("| houses.json.gz | constrained | 20 |") for line in headroom) == 1
 
 
