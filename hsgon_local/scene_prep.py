@@ -63,7 +63,9 @@ Rules, chosen on and checked against the 60 real iTHOR scenes (tests/test_render
    (0.15 m) thick, from the floor to ``WALL_THICKNESS`` above the room's ceiling, and a ceiling slab
    at the room's ``bounds_max.y``. A wall with a doorway fills the whole gap to the next room (the
    doorway's ``wall`` extent) and has the door's opening (width x height, from the floor) cut out, so
-   a camera at a doorway sees both rooms. The scene's own shell (its bounds, widened by the walls)
+   a camera at a doorway sees both rooms; a wall with two doorways (to two rooms at different gaps)
+   stays thin and each door gets a reveal filling its own gap, ``JAMB_REVEAL`` (0.1 m) beside the
+   opening. The scene's own shell (its bounds, widened by the walls)
    stays behind them. Shell slabs are drawn first and show as wall or ceiling (instance -1).
 """
 
@@ -74,7 +76,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hsgon_local.scenes import Scene, SceneObject
+from hsgon_local.scenes import Doorway, Scene, SceneObject
 
 MIN_THICKNESS = 0.01  # metres; boxes are at least this thick (1 cm) along every axis
 CONTAIN_TOLERANCE = 0.02  # metres, for "the centre lies inside the container"
@@ -92,6 +94,7 @@ CARVE_MARGIN = 0.1  # metres; reachable points this far inside a box's footprint
 CARVE_MIN_POINTS = 2  # boxes with fewer reachable points inside are left whole
 TILT_LIMIT_DEGREES = 18.0  # oriented boxes tilted more than this are never clipped
 WALL_THICKNESS = 0.15  # metres; house walls that don't face another room
+JAMB_REVEAL = 0.1  # metres of wall beside a door's opening, filling the gap to its room, on a wall with two doors
 WALL, FLOOR, CEILING = 0, 1, 2  # shell rows after the objects: part index n + these
 
 Box = tuple[np.ndarray, np.ndarray, np.ndarray]  # centre (3,), axes (3, 3) as columns, half sizes (3,)
@@ -165,24 +168,40 @@ def house_shell_parts(scene: Scene, floor_y: float) -> list[Part]:
         lo, hi = np.array(room.bounds_min, dtype=float), np.array(room.bounds_max, dtype=float)
         top = hi[1] + t
         for axis in (0, 2):
-            other = 2 - axis
             for sign in (-1, 1):
                 face = hi[axis] if sign > 0 else lo[axis]
                 doors = [d for d in scene.house.doorways if d.normal == "xz"[axis // 2] and room.name in d.rooms
                          and abs((d.wall[0] if sign > 0 else d.wall[1]) - face) < 1e-6]
-                depth = doors[0].wall if doors else ((face, face + t) if sign > 0 else (face - t, face))
-                openings = [(d.center[other // 2] - d.width / 2.0, d.center[other // 2] + d.width / 2.0,
-                             floor_y + d.height) for d in doors]
-                for a, b in _wall_pieces((lo[other] - t, hi[other] + t), (floor_y, top), openings):
-                    box_lo, box_hi = np.zeros(3), np.zeros(3)
-                    box_lo[axis], box_hi[axis] = depth
-                    box_lo[other], box_hi[other] = a[0], b[0]
-                    box_lo[1], box_hi[1] = a[1], b[1]
+                for box_lo, box_hi in _room_wall(axis, sign, face, (lo[2 - axis] - t, hi[2 - axis] + t),
+                                                 (floor_y, top), doors):
                     parts.append((n + WALL, ((box_lo + box_hi) / 2.0, np.eye(3), (box_hi - box_lo) / 2.0)))
         ceiling_lo = np.array([lo[0] - t, hi[1], lo[2] - t])
         ceiling_hi = np.array([hi[0] + t, top, hi[2] + t])
         parts.append((n + CEILING, ((ceiling_lo + ceiling_hi) / 2.0, np.eye(3), (ceiling_hi - ceiling_lo) / 2.0)))
     return parts
+
+
+def _room_wall(axis: int, sign: int, face: float, along: tuple[float, float], height: tuple[float, float],
+               doors: list[Doorway]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One wall of a room (its face at ``face`` along ``axis``, facing ``sign``) as boxes (lo, hi), door openings cut."""
+    other = 2 - axis
+    openings = [(d.center[other // 2] - d.width / 2.0, d.center[other // 2] + d.width / 2.0, height[0] + d.height)
+                for d in doors]
+    if len(doors) == 1:  # the wall fills the gap to the next room
+        slabs = [(doors[0].wall, along)]
+    else:  # no door or several: a wall WALL_THICKNESS thick (thinner than any gap), each door's reveal filling its gap
+        thick = min([WALL_THICKNESS] + [d.wall[1] - d.wall[0] for d in doors])
+        slabs = [((face, face + thick) if sign > 0 else (face - thick, face), along)]
+        slabs += [(d.wall, (o[0] - JAMB_REVEAL, o[1] + JAMB_REVEAL)) for d, o in zip(doors, openings, strict=True)]
+    boxes = []
+    for depth, span in slabs:
+        for a, b in _wall_pieces(span, height, [o for o in openings if span[0] < o[0] < span[1]]):
+            box_lo, box_hi = np.zeros(3), np.zeros(3)
+            box_lo[axis], box_hi[axis] = depth
+            box_lo[other], box_hi[other] = a[0], b[0]
+            box_lo[1], box_hi[1] = a[1], b[1]
+            boxes.append((box_lo, box_hi))
+    return boxes
 
 
 def _wall_pieces(

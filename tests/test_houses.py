@@ -28,7 +28,7 @@ from hsgon_local.houses import (
 from hsgon_local.planner import ReachableGrid
 from hsgon_local.render import Renderer
 from hsgon_local.scenes import Scene, SceneError, SceneSet, largest_component, load_scenes, parse_scene_file, scene_to_json
-from hsgon_local.types import Pose
+from hsgon_local.types import Intrinsics, Pose
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "benchmarks" / "houses_v1.json.gz"
@@ -202,6 +202,7 @@ def test_more_room_types_give_bigger_houses(builtin: SceneSet) -> None:
             extra.append(Scene(f"{kind}{scene.name}", kind, scene.objects, scene.reachable, scene.grid_size,
                                scene.bounds_min, scene.bounds_max, scene.agent_start))
     made = compose_houses(rooms + extra, count=12, room_range=(4, 4), seed=1)
+    assert sum(len(h.house.rooms) for h in made) == 48  # type: ignore[union-attr]
     for house in made:
         layout = house.house
         assert layout is not None and len(layout.rooms) == 4 and len(layout.doorways) == 3
@@ -209,6 +210,13 @@ def test_more_room_types_give_bigger_houses(builtin: SceneSet) -> None:
         assert len(largest_component(house.reachable, house.grid_size)) == len(house.reachable)
         names = [r.name for r in layout.rooms]  # a chain: each room joined to the one before it
         assert [set(d.rooms) for d in layout.doorways] == [set(p) for p in zip(names, names[1:], strict=False)]
+        renderer = Renderer(house, Intrinsics(48, 48))
+        for door in layout.doorways:  # every door is open, also on a wall with two doors
+            u = 0 if door.normal == "x" else 1
+            point = [door.center[0], door.center[1]]
+            point[u] = door.wall[0] - 0.3
+            frame = renderer.render(Pose(point[0], 0.9, point[1], 90.0 if u == 0 else 0.0, 0.0))
+            assert frame.depth[24, 24] > door.wall[1] - door.wall[0] + 0.35, (house.name, door)
         for k, a in enumerate(layout.rooms):  # rooms never overlap
             for b in layout.rooms[k + 1:]:
                 assert any(a.bounds_max[i] + MIN_WALL - 1e-9 <= b.bounds_min[i] or
