@@ -98,7 +98,8 @@ SHAPES: dict[tuple[str, str], VLMShape] = {
     # >= 3 vision blocks: the converter maps the merger's mlp.2 through the block table
     ("qwen2vl", "tiny"): VLMShape("qwen2vl", "tiny", TextShape(64, 128, 2, 4, 2, rope_theta=1e6),
                                   VisionShape(32, 64, 3, 2, 0, 14, merge=2)),
-    ("smolvlm", "tiny"): VLMShape("smolvlm", "tiny", TextShape(64, 128, 2, 4, 2),
+    # tiny SmolVLM is wider than the others (96 vs 64): its projector fits neither of their text models
+    ("smolvlm", "tiny"): VLMShape("smolvlm", "tiny", TextShape(96, 192, 2, 4, 2),
                                   VisionShape(32, 64, 2, 2, 64, 16, merge=2, longest_edge=128)),
     ("smolvlm", "smolvlm-256m"): VLMShape(
         "smolvlm", "smolvlm-256m", TextShape(576, 1536, 30, 9, 3, vocab=49280, rope_theta=100000.0, tie_embeddings=True),
@@ -270,8 +271,8 @@ def _qwen2vl_checkpoint(vlm: VLMShape, vocab: int, tokenizer: Any, folder: Path,
                         dtype: Any) -> dict[str, Path]:
     text = _text_config(vlm.text, vocab, tokenizer, "qwen2vl")
     head_dim = vlm.text.hidden // vlm.text.heads
-    quarter = head_dim // 8  # Qwen2-VL splits the rotary half-dimension 2:3:3 over (time, height, width)
-    sections = [2 * quarter, 3 * quarter, 3 * quarter]
+    unit = head_dim // 16  # Qwen2-VL splits the rotary half-dimension 2:3:3 over (time, height, width): 16/24/24 of 64
+    sections = [2 * unit, 3 * unit, 3 * unit]
     text["rope_scaling"] = {"type": "mrope", "rope_type": "default", "mrope_section": sections}
     v = vlm.vision
     config = transformers.Qwen2VLConfig(

@@ -1,36 +1,47 @@
-"""The workspace LVLM on a LLaVA / Qwen-VL style GGUF plus its mmproj, through llama.cpp.
+"""The workspace LVLM on a vision-language GGUF plus its mmproj, through llama.cpp's multimodal (mtmd) code.
 
 ``per_object`` (the paper): one query per detection, the frame with only that box drawn in red and
-``prompts.workspace_question(label)``; the free answer is normalised. ``batched``: one query per
-frame, every box drawn and numbered, the answer constrained by a grammar from
-``prompts.batched_workspace_schema``. The adapter keeps no answer cache: caching answers per
-object instance is the core's job (it serves every LVLM alike).
+``prompts.workspace_question(label)``. ``batched``: one query per frame, every box drawn and numbered,
+one answer per box. With ``workspace_names`` (the default: common household workspaces) a grammar
+forces every answer onto one of those names, so any model, even one with random weights, gives a
+parseable answer and the batched mode names every box; ``workspace_names=None`` lets the model answer
+freely (normalised), as GPT-4o does in the paper. The adapter keeps no answer cache: caching answers
+per object instance is the core's job (``hsgon_local.lvlm_cache``).
 
-Tested only with a FAKE at the ``llama_cpp.Llama`` / chat-handler boundary: no vision-language GGUF
-with its mmproj can be had offline here. Whether a given VLM answers well, or a given handler
-class loads a given mmproj, is not tested.
+Families and llama-cpp-python 0.3.36 chat handlers, run for real on random-weight GGUFs built by
+``hsgon_local.vlm_builder`` (tests/adapters/test_llamacpp_vlm_real.py): ``llava`` (LLaVA-1.5,
+``Llava15ChatHandler``), ``qwen2vl`` (Qwen2-VL, ``Qwen25VLChatHandler``), ``smolvlm`` / ``mtmd``
+(SmolVLM and any GGUF carrying its own chat template, ``MTMDChatHandler``). The other names map to
+their handlers but were never run here. What it refuses, each as a one-line ``VLMFileProblem`` naming
+the file and the option: a missing or non-GGUF file, a projector given as the model or a language model
+given as the projector, and a projector llama.cpp can't attach to the model (another model's mmproj).
 """
 
 from __future__ import annotations
 
+import json
+import struct
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig, ModelAdapter
 
 from hsgon_local import prompts
+from hsgon_local.errors import UserError
+from hsgon_local.model_files import check_file
 from hsgon_local.types import Detection, Observation
 
 # family -> llama-cpp-python chat handler class (0.3.36). "mtmd" is the generic handler that
-# renders the GGUF's own chat template (SmolVLM, Gemma 3, newer Qwen-VL conversions).
+# renders the GGUF's own chat template (SmolVLM, Gemma 3, newer conversions).
 VLM_FAMILIES = {
     "llava": "Llava15ChatHandler",
     "llava15": "Llava15ChatHandler",
     "llava16": "Llava16ChatHandler",
     "qwen2vl": "Qwen25VLChatHandler",
     "qwen25vl": "Qwen25VLChatHandler",
+    "smolvlm": "MTMDChatHandler",
     "moondream": "MoondreamChatHandler",
     "nanollava": "NanoLlavaChatHandler",
     "minicpmv26": "MiniCPMv26ChatHandler",
@@ -38,30 +49,168 @@ VLM_FAMILIES = {
     "obsidian": "ObsidianChatHandler",
     "mtmd": "MTMDChatHandler",
 }
+# the projector types (clip.projector_type) a family's handler lays out correctly; absent: any
+FAMILY_PROJECTORS = {
+    "llava": ("mlp", "mlp_norm", "ldp", "ldpv2"),
+    "llava15": ("mlp", "mlp_norm", "ldp", "ldpv2"),
+    "llava16": ("mlp", "mlp_norm", "ldp", "ldpv2"),
+    "qwen2vl": ("qwen2vl_merger", "qwen2.5vl_merger"),
+    "qwen25vl": ("qwen2vl_merger", "qwen2.5vl_merger"),
+    "smolvlm": ("idefics3",),
+}
 VLM_USAGE_KEYS = ("requests", "prompt_tokens", "completion_tokens")
 LVLM_MODES = ("per_object", "batched")
+
+# What the grammar lets an answer be by default: the natural names of the AI2-THOR receptacle types
+# that are workspaces in the paper's sense (surfaces and containers objects sit on or in).
+DEFAULT_WORKSPACE_NAMES = (
+    "countertop", "dining table", "coffee table", "side table", "desk", "shelf", "shelving unit", "cabinet",
+    "drawer", "dresser", "sink", "fridge", "microwave", "stove", "toaster", "coffee machine", "sofa", "armchair",
+    "chair", "bed", "tv stand", "garbage can", "ottoman", "floor",
+)
+
+
+class VLMFileProblem(UserError, ValueError):
+    """A VLM model or projector file that can't be used; the message names it, the option and the fix."""
+
+
+# ---------------------------------------------------------------- GGUF metadata (header only)
+
+_SCALARS = {0: "<B", 1: "<b", 2: "<H", 3: "<h", 4: "<I", 5: "<i", 6: "<f", 7: "<?", 10: "<Q", 11: "<q", 12: "<d"}
+_STRING, _ARRAY = 8, 9
+
+
+def _read(handle: BinaryIO, fmt: str) -> Any:
+    size = struct.calcsize(fmt)
+    data = handle.read(size)
+    if len(data) != size:
+        raise EOFError("truncated GGUF header")
+    return struct.unpack(fmt, data)[0]
+
+
+def _string(handle: BinaryIO) -> str:
+    return handle.read(_read(handle, "<Q")).decode("utf-8", errors="replace")
+
+
+def _value(handle: BinaryIO, kind: int) -> Any:
+    if kind == _STRING:
+        return _string(handle)
+    if kind == _ARRAY:  # arrays (token lists) are skipped: nothing here needs them
+        item, count = _read(handle, "<I"), _read(handle, "<Q")
+        for _ in range(count):
+            _value(handle, item)
+        return None
+    return _read(handle, _SCALARS[kind])
+
+
+def gguf_metadata(path: str | Path) -> dict[str, Any]:
+    """A GGUF's scalar and string metadata, read from its header without loading tensors."""
+    with open(path, "rb") as handle:
+        if handle.read(4) != b"GGUF":
+            raise ValueError("not a GGUF file")
+        _read(handle, "<I")  # version
+        _read(handle, "<Q")  # tensor count
+        metadata: dict[str, Any] = {}
+        for _ in range(_read(handle, "<Q")):
+            key = _string(handle)
+            value = _value(handle, _read(handle, "<I"))
+            if value is not None:
+                metadata[key] = value
+        return metadata
+
+
+def check_vlm_files(model_path: str, mmproj_path: str, family: str) -> None:
+    """Refuse, before llama.cpp sees them, files that can't be a VLM and its projector."""
+    check_file(Path(model_path), "lvlm", "--vlm-model", "gguf")
+    if not Path(mmproj_path).exists():
+        raise VLMFileProblem(f"--mmproj: vision projector {mmproj_path} does not exist; give the mmproj GGUF that "
+                             "was released with --vlm-model")
+    check_file(Path(mmproj_path), "mmproj", "--mmproj", "gguf")
+    model_arch = gguf_metadata(model_path).get("general.architecture")
+    projector = gguf_metadata(mmproj_path)
+    if model_arch == "clip":
+        raise VLMFileProblem(f"--vlm-model: {model_path} is a vision projector (mmproj), not a language model; give "
+                             "it as --mmproj and the VLM's text GGUF as --vlm-model")
+    if projector.get("general.architecture") != "clip":
+        raise VLMFileProblem(f"--mmproj: {mmproj_path} is a {projector.get('general.architecture')} language model, "
+                             "not a vision projector; give the VLM's mmproj GGUF")
+    kind = projector.get("clip.projector_type") or projector.get("clip.vision.projector_type")
+    if family in FAMILY_PROJECTORS and kind and kind not in FAMILY_PROJECTORS[family]:
+        raise VLMFileProblem(f"--mmproj: {mmproj_path} is a {kind} projector, which --vlm-family {family} does not "
+                             f"lay out (it takes {', '.join(FAMILY_PROJECTORS[family])}); pick the family of the model "
+                             "(`hsgon models list` says which) or its own mmproj")
+
+
+def _mismatch(model_path: str, mmproj_path: str) -> VLMFileProblem:
+    model, projector = gguf_metadata(model_path), gguf_metadata(mmproj_path)
+    width = model.get(f"{model.get('general.architecture')}.embedding_length")
+    out = projector.get("clip.vision.projection_dim")
+    sizes = ""
+    if width and out and width != out:
+        sizes = f" (the model's embeddings are {width} wide, the projector's output {out})"
+    return VLMFileProblem(f"--mmproj: llama.cpp could not attach projector {mmproj_path} to --vlm-model "
+                          f"{model_path}{sizes}; give the mmproj released with that model")
+
+
+# ---------------------------------------------------------------- the handler and the adapter
+
+
+def _silence_mtmd(llama_cpp: Any) -> None:
+    """Route mtmd's own log (per-image lines on stderr) through llama-cpp-python's logger, which
+    prints only errors unless a Llama is verbose: a robot's log should not grow per query."""
+    from llama_cpp import _logger, mtmd_cpp
+
+    mtmd_cpp.mtmd_helper_log_set(_logger.llama_log_callback, None)
 
 
 def make_chat_handler(family: str, mmproj_path: str) -> Any:
     """The multimodal chat handler for a model family (tests replace this with a fake)."""
     if family not in VLM_FAMILIES:
         raise ValueError(f"unknown VLM family {family!r}; known: {', '.join(sorted(VLM_FAMILIES))}")
-    runtime.import_llama_cpp()
+    llama_cpp = runtime.import_llama_cpp()
     from llama_cpp import llama_chat_format
 
     handler_class = getattr(llama_chat_format, VLM_FAMILIES[family], None)
     if handler_class is None:
         raise ValueError(f"this llama-cpp-python has no {VLM_FAMILIES[family]} (family {family!r})")
     if not Path(mmproj_path).is_file():
-        raise FileNotFoundError(f"mmproj (vision projector) GGUF not found: {mmproj_path}")
+        raise VLMFileProblem(f"--mmproj: vision projector {mmproj_path} does not exist; give the mmproj GGUF that "
+                             "was released with --vlm-model")
+    _silence_mtmd(llama_cpp)
     return handler_class(clip_model_path=str(mmproj_path), verbose=False)
+
+
+def attach_projector(handler: Any, llama: Any, model_path: str, mmproj_path: str) -> None:
+    """Load the projector against the model now, so a wrong one fails at load with a one-line error
+    rather than inside the first query (the handlers otherwise load it lazily, on first use)."""
+    init = getattr(handler, "_init_mtmd_context", None)
+    if init is None:
+        return
+    try:
+        init(llama)
+    except ValueError:
+        raise _mismatch(model_path, mmproj_path) from None
+
+
+def workspace_choice_schema(names: Sequence[str]) -> dict[str, Any]:
+    return {"type": "string", "enum": list(names)}
+
+
+def batched_choice_schema(count: int, names: Sequence[str]) -> dict[str, Any]:
+    keys = [str(i + 1) for i in range(count)]
+    return {"type": "object", "properties": {k: workspace_choice_schema(names) for k in keys}, "required": keys}
+
+
+def choices_sentence(names: Sequence[str]) -> str:
+    return " Choose from: " + ", ".join(names) + "."
 
 
 class LlamaCppWorkspaceLVLM(ModelAdapter):
     """WorkspaceLVLM: ``infer(observation, detections) -> {detection index: workspace name}``.
 
     Answers that are empty after normalisation are left out. Images need room in the context
-    (LLaVA-1.5: 576 tokens per image; Qwen-VL: by size): give the config an ``n_ctx`` of 4096 or more.
+    (LLaVA-1.5: 576 tokens per image; Qwen-VL: by size; SmolVLM: 64 per 512 px tile plus a global
+    view): give the config an ``n_ctx`` of 4096 or more.
     """
 
     name = "llamacpp-vlm"
@@ -73,19 +222,29 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         family: str = "llava",
         mode: str = "per_object",
         max_answer_tokens: int = 16,
+        workspace_names: Sequence[str] | None = DEFAULT_WORKSPACE_NAMES,
     ) -> None:
         if mode not in LVLM_MODES:
             raise ValueError(f"mode must be 'per_object' or 'batched', got {mode!r}")
         if family not in VLM_FAMILIES:
             raise ValueError(f"unknown VLM family {family!r}; known: {', '.join(sorted(VLM_FAMILIES))}")
+        # names as the answers are normalised ("The Countertop" -> "countertop"), so a parsed answer matches one
+        names = None if workspace_names is None else [prompts.normalise_workspace_name(n) for n in workspace_names]
+        if names is not None and (not names or any(not n for n in names) or len(set(names)) != len(names)):
+            raise ValueError(f"workspace_names must be distinct non-empty names, got {workspace_names!r}")
         super().__init__(config, VLM_USAGE_KEYS)
         self.mmproj_path = str(mmproj_path)
         self.family = family
         self.mode = mode
         self.max_answer_tokens = max_answer_tokens
+        self.workspace_names = tuple(names) if names is not None else None
 
     def _load(self) -> Any:
-        return runtime.load_llama(self.config, chat_handler=make_chat_handler(self.family, self.mmproj_path))
+        check_vlm_files(self.config.model_path, self.mmproj_path, self.family)
+        handler = make_chat_handler(self.family, self.mmproj_path)
+        llama = runtime.load_llama(self.config, chat_handler=handler)
+        attach_projector(handler, llama, self.config.model_path, self.mmproj_path)
+        return llama
 
     def infer(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
         if not detections:
@@ -116,6 +275,7 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
                 repeat_penalty=1.0,
                 grammar=grammar,
             )
+            model.forget_prefix()  # the handler cleared and refilled the KV cache itself
         usage = out.get("usage") or {}
         self._usage.count("prompt_tokens", int(usage.get("prompt_tokens", 0)))
         self._usage.count("completion_tokens", int(usage.get("completion_tokens", 0)))
@@ -123,18 +283,39 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
 
     def _ask_one(self, observation: Observation, detection: Detection) -> str:
         image = prompts.draw_boxes(observation.rgb, [detection.box])
-        return prompts.normalise_workspace_name(self._chat(prompts.workspace_question(detection.label), image))
+        question = prompts.workspace_question(detection.label)
+        if self.workspace_names is None:
+            return prompts.normalise_workspace_name(self._chat(question, image))
+        grammar = runtime.make_grammar(workspace_choice_schema(self.workspace_names))
+        text = self._chat(question + choices_sentence(self.workspace_names), image, grammar=grammar,
+                          max_tokens=self._choice_tokens())
+        return self._parse_choice(text)
 
     def _ask_batched(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
         image = prompts.draw_boxes(observation.rgb, [d.box for d in detections], numbered=True)
-        grammar = runtime.make_grammar(prompts.batched_workspace_schema(len(detections)))
-        text = self._chat(
-            prompts.batched_workspace_question([d.label for d in detections]),
-            image,
-            grammar=grammar,
-            max_tokens=self.max_answer_tokens * len(detections) + 8,
-        )
+        question = prompts.batched_workspace_question([d.label for d in detections])
+        if self.workspace_names is None:
+            schema, per_box = prompts.batched_workspace_schema(len(detections)), self.max_answer_tokens
+        else:
+            schema, per_box = batched_choice_schema(len(detections), self.workspace_names), self._choice_tokens()
+            question += choices_sentence(self.workspace_names)
+        text = self._chat(question, image, grammar=runtime.make_grammar(schema),
+                          max_tokens=(per_box + 4) * len(detections) + 8)
         try:
-            return prompts.parse_batched_answer(text, len(detections))
+            answers = prompts.parse_batched_answer(text, len(detections))
         except prompts.AnswerParseError:
             return {}
+        if self.workspace_names is not None:
+            answers = {i: name for i, name in answers.items() if name in self.workspace_names}
+        return answers
+
+    def _choice_tokens(self) -> int:
+        """Room for the longest name under the grammar (a byte per token at worst) plus its quotes."""
+        return max(self.max_answer_tokens, max(len(n.encode()) for n in self.workspace_names or ("",)) + 4)
+
+    def _parse_choice(self, text: str) -> str:
+        try:
+            answer = json.loads(text)
+        except ValueError:
+            return ""  # cut off by max_tokens or the timeout
+        return answer if isinstance(answer, str) and answer in (self.workspace_names or ()) else ""

@@ -1,10 +1,11 @@
 """The llama.cpp workspace LVLM, with a FAKE at the llama_cpp.Llama / chat-handler boundary.
 
-No vision-language GGUF (with its mmproj) can be had offline here, so these tests check our
-side only: the messages (question text, the image with the right red boxes), the grammar of
-batched mode, parsing and normalisation, and the query counts (the adapter keeps no answer
-cache: that is the core's per-instance wrapper). One test runs the batched grammar for real on
-the text-only SmolLM2 (skipped if absent).
+These tests check our side only: the messages (question text, the image with the right red boxes),
+the grammars (a workspace-name choice by default, free answers with ``workspace_names=None``),
+parsing and normalisation, and the query counts (the adapter keeps no answer cache: that is the
+core's per-instance wrapper). The real multimodal path, on random-weight GGUFs of each family, is
+tests/adapters/test_llamacpp_vlm_real.py. One test here runs the batched grammar for real on the
+text-only SmolLM2 (skipped if absent).
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ def vlm(monkeypatch):
         return made["fake"]
 
     monkeypatch.setattr(vlm_module, "make_chat_handler", make_handler)
+    monkeypatch.setattr(vlm_module, "check_vlm_files", lambda model, mmproj, family: made["checked"].append(family))
+    made["checked"] = []
     monkeypatch.setattr(runtime, "create_llama", create)
     monkeypatch.setattr(runtime, "make_grammar", lambda schema: made["schemas"].append(schema) or ("grammar", schema))
 
@@ -100,7 +103,7 @@ def question_of(call: dict) -> str:
 
 
 def test_per_object_asks_once_per_detection_with_only_its_box(vlm):
-    adapter = vlm(lambda q: "On the Countertop." if "bread" in q else "the dining table")
+    adapter = vlm(lambda q: "On the Countertop." if "bread" in q else "the dining table", workspace_names=None)
     assert isinstance(adapter, WorkspaceLVLM) and isinstance(adapter, UsageReporting) and adapter.name == "llamacpp-vlm"
     answers = adapter.infer(frame(), [BREAD, CUP])
     assert answers == {0: "countertop", 1: "dining table"}
@@ -121,7 +124,7 @@ def test_per_object_asks_once_per_detection_with_only_its_box(vlm):
 
 
 def test_empty_answers_are_left_out(vlm):
-    adapter = vlm(lambda q: "..." if "bread" in q else "shelf")
+    adapter = vlm(lambda q: "..." if "bread" in q else "shelf", workspace_names=None)
     assert adapter.infer(frame(), [BREAD, CUP]) == {1: "shelf"}
     adapter.infer(frame(), [BREAD, CUP])
     assert usage_of(adapter)["requests"] == 4  # no cache here: every detection is asked about every time
@@ -137,7 +140,8 @@ def test_no_detections_no_query(vlm):
 
 
 def test_batched_one_query_per_frame_numbered_boxes_and_grammar(vlm):
-    adapter = vlm(lambda q: '{"1": "Countertop", "2": "the dining table", "3": "shelf"}', mode="batched")
+    adapter = vlm(lambda q: '{"1": "Countertop", "2": "the dining table", "3": "shelf"}', mode="batched",
+                  workspace_names=None)
     assert adapter.infer(frame(), [BREAD, CUP, BOOK]) == {0: "countertop", 1: "dining table", 2: "shelf"}
     (call,) = adapter.fake.calls
     assert question_of(call) == prompts.batched_workspace_question(["bread", "cup", "book"])
@@ -152,19 +156,58 @@ def test_batched_one_query_per_frame_numbered_boxes_and_grammar(vlm):
 
 
 def test_batched_unparsable_answer_names_nothing(vlm):
-    adapter = vlm(lambda q: "I cannot see any boxes", mode="batched")
+    adapter = vlm(lambda q: "I cannot see any boxes", mode="batched", workspace_names=None)
     assert adapter.infer(frame(), [BREAD, CUP]) == {}
 
 
 def test_batched_partial_answer_keeps_what_it_names(vlm):
-    adapter = vlm(lambda q: '{"2": "Desk", "7": "sofa"}', mode="batched")
+    adapter = vlm(lambda q: '{"2": "Desk", "7": "sofa"}', mode="batched", workspace_names=None)
     assert adapter.infer(frame(), [BREAD, CUP]) == {1: "desk"}
+
+
+# ---------------------------------------------------------------- answers forced onto workspace names
+
+
+def test_per_object_default_grammar_chooses_among_workspace_names(vlm):
+    adapter = vlm(lambda q: '"dining table"' if "bread" in q else '"shelf"')
+    assert adapter.infer(frame(), [BREAD, CUP]) == {0: "dining table", 1: "shelf"}
+    choice = vlm_module.workspace_choice_schema(vlm_module.DEFAULT_WORKSPACE_NAMES)
+    assert adapter.made["schemas"] == [choice, choice]
+    for call, label in zip(adapter.fake.calls, ("bread", "cup"), strict=True):
+        assert call["grammar"] == ("grammar", choice)
+        assert question_of(call).startswith(prompts.workspace_question(label))  # the paper's question, then the choices
+        assert "Choose from: countertop, dining table," in question_of(call)
+        assert call["max_tokens"] >= len("shelving unit") + 2  # room for the longest name a byte at a time
+    assert adapter.made["checked"] == ["llava"]  # the files were checked once, at load
+
+
+def test_per_object_answers_outside_the_names_or_cut_off_are_left_out(vlm):
+    answers = {"bread": '"garden"', "cup": '"dining ta', "book": '"desk"'}
+    adapter = vlm(lambda q: next(v for k, v in answers.items() if f"the {k}" in q), workspace_names=["Desk", "Shelf"])
+    assert adapter.workspace_names == ("desk", "shelf")
+    assert adapter.infer(frame(), [BREAD, CUP, BOOK]) == {2: "desk"}
+    assert "Choose from: desk, shelf." in question_of(adapter.fake.calls[0])
+
+
+def test_batched_grammar_offers_the_names_for_every_box(vlm):
+    adapter = vlm(lambda q: '{"1": "desk", "2": "shelf", "3": "sofa"}', mode="batched", workspace_names=["desk", "shelf"])
+    assert adapter.infer(frame(), [BREAD, CUP, BOOK]) == {0: "desk", 1: "shelf"}  # "sofa" was not offered
+    (schema,) = adapter.made["schemas"]
+    assert schema == vlm_module.batched_choice_schema(3, ["desk", "shelf"])
+    assert schema["required"] == ["1", "2", "3"]
+    assert schema["properties"]["2"] == {"type": "string", "enum": ["desk", "shelf"]}
+
+
+@pytest.mark.parametrize("names", [[], ["desk", ""], ["Desk", "desk"], ["...", "shelf"]])
+def test_bad_workspace_names_are_refused(names):
+    with pytest.raises(ValueError, match="workspace_names"):
+        LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, workspace_names=names)
 
 
 # ---------------------------------------------------------------- families, wiring, the real grammar
 
 
-@pytest.mark.parametrize("family", ["qwen2vl", "llava16", "mtmd"])
+@pytest.mark.parametrize("family", ["qwen2vl", "llava16", "mtmd", "smolvlm"])
 def test_family_picks_its_chat_handler(vlm, family):
     adapter = vlm(lambda q: "desk", family=family)
     adapter.infer(frame(), [BREAD])
@@ -184,7 +227,7 @@ def test_every_family_names_a_handler_this_llama_cpp_has():
 
     for family, class_name in vlm_module.VLM_FAMILIES.items():
         assert hasattr(llama_chat_format, class_name), family
-    with pytest.raises(FileNotFoundError, match="mmproj"):
+    with pytest.raises(vlm_module.VLMFileProblem, match="--mmproj"):
         vlm_module.make_chat_handler("llava", MMPROJ)
 
 
