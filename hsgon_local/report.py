@@ -201,6 +201,10 @@ def _delta(value: float, interval: tuple[float, float] | list[float]) -> str:
     return f"{value:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}]"
 
 
+def _p(value: float) -> str:
+    return f"{value:.4f}" if value >= 1e-4 else "<0.0001"
+
+
 def _sets(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
     return list(dict.fromkeys((r["set"], r["setting"]) for r in rows))
 
@@ -281,9 +285,9 @@ def _comparison_section(rows: list[dict[str, Any]]) -> list[str]:
         for comparison in r["comparisons"].values():
             full, first = comparison["full"], comparison["at_1"]
             lines.append(f"| {r['method']} | {r['setting']} | {comparison['method']} | {full['episodes']} | "
-                         f"{_delta(full['delta_sr'], full['sr_ci'])} | {full['mcnemar_p']:.4f} | "
+                         f"{_delta(full['delta_sr'], full['sr_ci'])} | {_p(full['mcnemar_p'])} | "
                          f"{_delta(full['delta_spl'], full['spl_ci'])} | {_delta(first['delta_sr'], first['sr_ci'])} | "
-                         f"{first['mcnemar_p']:.4f} |")
+                         f"{_p(first['mcnemar_p'])} |")
     return lines + [""]
 
 
