@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hsgon_local.planner import ReachableGrid
+
 MIN_DOOR_DEPTH = 2  # cells; a run of one-point-wide free space at least this long is a doorway candidate
 MIN_ROOM_AREA = 1.5  # square metres; smaller components are parts of a neighbouring room
 MIN_PEAK = 2.0  # cells; a component with no cell this far from the edge of free space is not a room
@@ -107,6 +109,17 @@ def segment_rooms(points: np.ndarray, grid_size: float) -> RoomSegmentation:
         for a, b, cell, depth in doorways
     }, key=lambda d: (d.rooms, d.point))
     return RoomSegmentation(labels, tuple(float(a) for a in areas), tuple(doors))
+
+
+def segment_grid(grid: ReachableGrid, observed: np.ndarray | None = None) -> RoomSegmentation:
+    """Segment the observed part of a reachable grid: ``observed`` is a boolean mask over ``grid.points``
+    (None: all of it); the labels follow the observed points in ``grid.points`` order."""
+    if observed is None:
+        return segment_rooms(grid.points, grid.grid_size)
+    mask = np.asarray(observed, dtype=bool)
+    if mask.shape != (len(grid.points),):
+        raise ValueError(f"observed must be a boolean mask over the grid's {len(grid.points)} points, not {mask.shape}")
+    return segment_rooms(grid.points[mask], grid.grid_size)
 
 
 def distance_transform(free: np.ndarray) -> np.ndarray:

@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from hsgon_local.houses import ithor_rooms
-from hsgon_local.rooms import MIN_DOOR_DEPTH, MIN_ROOM_AREA, distance_transform, door_candidates, segment_rooms
+from hsgon_local.planner import ReachableGrid
+from hsgon_local.rooms import (
+    MIN_DOOR_DEPTH,
+    MIN_ROOM_AREA,
+    distance_transform,
+    door_candidates,
+    segment_grid,
+    segment_rooms,
+)
 from hsgon_local.scenes import Scene, SceneSet, load_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,6 +92,19 @@ def test_a_doorway_seen_from_one_side_joins_nothing(houses: SceneSet, builtin: S
         others = set().union(*(cells for name, cells in own.items() if name != first))
         seen = np.array([p for p, k in zip(house.reachable, _keys(house.reachable), strict=True) if k not in others])
         assert segment_rooms(seen, house.grid_size).count == 1, house.name
+
+
+def test_segment_grid_takes_the_observed_part_of_a_reachable_grid(houses: SceneSet) -> None:
+    house = houses["House000"]
+    grid = ReachableGrid(house.reachable, house.grid_size)
+    whole = segment_grid(grid)
+    assert whole.count == 2
+    start = house.house.rooms[0].start  # type: ignore[union-attr]
+    observed = np.hypot(grid.points[:, 0] - start.x, grid.points[:, 1] - start.z) <= 1.5
+    part = segment_grid(grid, observed)
+    assert len(part.labels) == int(observed.sum()) and part.count == 1
+    with pytest.raises(ValueError, match="boolean mask"):
+        segment_grid(grid, np.ones(3, dtype=bool))
 
 
 def test_labels_do_not_depend_on_the_input_order(houses: SceneSet) -> None:
