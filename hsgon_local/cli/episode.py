@@ -68,7 +68,8 @@ def write_pictures(folder: Path, scene, agent: HSGONAgent, result: EpisodeResult
 
     folder.mkdir(parents=True, exist_ok=True)
     name = f"{result.spec.scene}_{result.spec.target}_{result.ranker}_{result.setting}"
-    scene_map(scene, path=trace, graph=agent.graph, target=result.spec.target).save(folder / f"{name}_map.png")
+    scene_map(scene, path=trace, graph=agent.graph, target=result.spec.target, steps=result.steps).save(
+        folder / f"{name}_map.png")
     title = f"{result.spec.target} in {result.spec.scene}: {'found' if result.success else 'not found'}"
     graph_picture(agent.graph, title).save(folder / f"{name}_graph.png")
 
