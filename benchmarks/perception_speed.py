@@ -60,15 +60,24 @@ def rendered_frames(size: int) -> list[Observation]:
     return frames
 
 
-def median_ms(work: Callable[[Observation], object], frames: list[Observation], runs: int) -> float:
+CPU_224: dict[str, float] = {}  # CPU ms per 224x224 frame at 1 thread, by adapter: for the per-scan estimate
+
+
+def cell(wall_and_cpu: tuple[float, float]) -> str:
+    return f"{wall_and_cpu[0]:.1f} / {wall_and_cpu[1]:.1f}"
+
+
+def median_ms(work: Callable[[Observation], object], frames: list[Observation], runs: int) -> tuple[float, float]:
+    """'wall / CPU' medians in ms: CPU time (all the process's threads) barely moves when the machine is busy."""
     work(frames[0])  # warm-up: onnxruntime allocates its arena on the first run
-    times = []
+    walls, cpus = [], []
     for k in range(runs):
         frame = frames[k % len(frames)]
-        started = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         work(frame)
-        times.append((time.perf_counter() - started) * 1000.0)
-    return statistics.median(times)
+        walls.append((time.perf_counter() - wall) * 1000.0)
+        cpus.append((time.process_time() - cpu) * 1000.0)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def yolo_export(folder: Path) -> Path | None:
@@ -107,19 +116,20 @@ def detector_rows(runs: int, yolo: Path | None) -> list[str]:
     frames = {size: real_frames(size) for size in SIZES}
     rows = []
     for label, build in builders:
-        cells = []
         for threads in (1, 2):
             detector = build(threads)
-            cells += [f"{median_ms(detector.detect, frames[size], runs):.1f}" for size in SIZES]  # type: ignore[attr-defined]
-        rows.append(f"| {label} | real iTHOR frames | " + " | ".join(cells) + " |")
-        print(rows[-1], flush=True)
+            cells = [median_ms(detector.detect, frames[size], runs) for size in SIZES]  # type: ignore[attr-defined]
+            if threads == 1:
+                CPU_224[label.split(" (")[0]] = cells[0][1]
+            rows.append(f"| {label} | real iTHOR frames | {threads} | " + " | ".join(cell(c) for c in cells) + " |")
+            print(rows[-1], flush=True)
     return rows
 
 
 WORKSPACES = ["dining table", "bed", "sink", "refrigerator", "chair"]
 
 
-def depth_cells(size: int, runs: int) -> tuple[str, str]:
+def depth_cells(size: int, runs: int) -> tuple[tuple[float, float], tuple[float, float]]:
     """(support namer ms, depth-plane ms) on rendered frames of one size, with the oracle's boxes."""
     oracle, namer, segmenter = OracleDetector(), SupportWorkspaceNamer(), DepthPlaneSegmenter()
     frames = rendered_frames(size)
@@ -129,20 +139,39 @@ def depth_cells(size: int, runs: int) -> tuple[str, str]:
         segmenter.use_detections(boxes[id(frame)])
         return segmenter.segment(frame, WORKSPACES)
 
-    naming = median_ms(lambda f: namer.infer(f, boxes[id(f)]), frames, runs)
-    return f"{naming:.1f}", f"{median_ms(segment, frames, runs):.1f}"
+    return median_ms(lambda f: namer.infer(f, boxes[id(f)]), frames, runs), median_ms(segment, frames, runs)
 
 
 def depth_rows(runs: int) -> list[str]:
     cells = [depth_cells(size, runs) for size in SIZES]
+    CPU_224["support"], CPU_224["depth-plane"] = cells[0][0][1], cells[0][1][1]
     where = "rendered real scenes, oracle boxes"
     rows = [
-        f"| support namer (numpy) | {where} | {cells[0][0]} | {cells[1][0]} | – | – |",
-        f"| depth-plane segmenter (numpy), 5 names | {where} | {cells[0][1]} | {cells[1][1]} | – | – |",
+        f"| support namer (numpy) | {where} | 1 | {cell(cells[0][0])} | {cell(cells[1][0])} |",
+        f"| depth-plane segmenter (numpy), 5 names | {where} | 1 | {cell(cells[0][1])} | {cell(cells[1][1])} |",
     ]
     for row in rows:
         print(row, flush=True)
     return rows
+
+
+def scan_budget() -> list[str]:
+    """What a 12-view scan at 224x224 costs a robot in CPU time, one thread, per detector + support + depth-plane."""
+    lines = ["## A 12-view scan at 224x224 on a robot (CPU time, 1 thread)", ""]
+    rest = CPU_224.get("support", 0.0) + CPU_224.get("depth-plane", 0.0)
+    for detector in ("CenterNet", "NanoDet", "YOLOv8n ONNX"):
+        if detector in CPU_224:
+            per_view = CPU_224[detector] + rest
+            lines.append(
+                f"- {detector} + support + depth-plane: {per_view:.0f} ms of CPU a view, {12 * per_view / 1000:.2f} s "
+                "a scan of 12 views, views one after another."
+            )
+    lines.append(
+        "- Not counted: the text encoder (MiniLM, ~15 ms for 10 texts), graph update and ranking. The paper's "
+        "perception ran on a GPU server; for comparison, GroundingDINO and SAM2 hiera-t cost 2.6 s and 1.7 s a "
+        "frame on these cores (random weights, ../shared/docs/ENVIRONMENT.md)."
+    )
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reports" / "perception_speed.md")
     args = parser.parse_args(argv)
     header = [
-        "| adapter | frames | 224² 1 thread | 600² 1 thread | 224² 2 threads | 600² 2 threads |",
-        "|---|---|---|---|---|---|",
+        "| adapter | frames | threads | 224² ms (wall / CPU) | 600² ms (wall / CPU) |",
+        "|---|---|---|---|---|",
     ]
     with tempfile.TemporaryDirectory() as scratch:
         yolo = args.yolo or yolo_export(Path(scratch))
@@ -170,10 +199,14 @@ def main(argv: list[str] | None = None) -> int:
         f"engineers' jobs: with a load above the core count, 2 threads can be slower than 1). "
         f"Median of {args.runs} runs after one warm-up run; "
         "the detectors resize every frame to their fixed input, so the frame size changes only the resize. "
-        "The support namer and depth-plane segmenter run in numpy (one thread) and take no thread option.",
+        "Each cell is wall-clock / CPU time (all threads of the process): on a busy machine the wall time "
+        "grows with the load and the CPU time stays near what the work costs; with 2 threads the CPU time "
+        "counts both. The support namer and depth-plane segmenter run in numpy (one thread).",
         "",
         *header,
         *rows,
+        "",
+        *scan_budget(),
         "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
