@@ -10,7 +10,8 @@ episodes really took (the results' ``.timing.jsonl``).
 
 How counts meet unit costs (``STAGES``): detect, graph and render cost per frame; the LVLM per model request
 where the report measured requests (a model LVLM), else per frame; a run with oracle perception made no LVLM
-requests, so its LVLM objects stand in (the paper's one query per object, no instance cache). The ranker costs
+requests, so the object instances of its final graph stand in (the instance cache asks once per instance;
+``lvlm_queries``), or, without a graph, every object seen (no cache). The ranker costs
 per decision; a model ranker's first decision of an episode at the report's "fresh" figure and the others at
 its "follow-up" figure. The planner costs one path per move. The text encoder is not a stage of its own: the
 semantic rankers call it inside ``rank``, so it is in that figure already.
@@ -70,12 +71,24 @@ def _lvlm_unit(report: dict[str, Any]) -> tuple[float, str]:
     return _median(report, "lvlm"), "frame"
 
 
-def _lvlm_count(queries: dict[str, Any], unit: str) -> tuple[float, str]:
+def _lvlm_count(record: dict[str, Any], unit: str) -> float:
+    queries = record.get("queries") or {}
     if unit == "frame":
-        return float(queries.get("frames", 0)), "frames"
+        return float(queries.get("frames", 0))
+    return lvlm_queries(record)
+
+
+def lvlm_queries(record: dict[str, Any]) -> float:
+    """Model LVLM queries of an episode: its requests when a model served it; else the object instances of its
+    final graph (the instance cache asks once per instance, as the run configuration does by default); else the
+    objects seen (one query per object in every frame, the cache off)."""
+    queries = record.get("queries") or {}
     if queries.get("lvlm_requests"):
-        return float(queries["lvlm_requests"]), "lvlm_requests"
-    return float(queries.get("lvlm_objects", 0)), "lvlm_objects (one query per object)"
+        return float(queries["lvlm_requests"])
+    graph = record.get("graph")
+    if isinstance(graph, dict) and graph:
+        return float(sum(len(objects) for objects in graph.values()))
+    return float(queries.get("lvlm_objects", 0))
 
 
 def episode_cost(record: dict[str, Any], report: dict[str, Any]) -> dict[str, float]:
@@ -84,7 +97,7 @@ def episode_cost(record: dict[str, Any], report: dict[str, Any]) -> dict[str, fl
     frames = float(queries.get("frames", 0))
     decisions = float(queries.get("rank_decisions", 0))
     lvlm_seconds, unit = _lvlm_unit(report)
-    lvlm_count, _ = _lvlm_count(queries, unit)
+    lvlm_count = _lvlm_count(record, unit)
     fresh = _median(report, "rank", "fresh")
     follow = _median(report, "rank", "follow_up")
     return {
@@ -101,7 +114,7 @@ def episode_cost(record: dict[str, Any], report: dict[str, Any]) -> dict[str, fl
 def paper_priced(record: dict[str, Any]) -> dict[str, float]:
     """The episode's model queries at the paper's GPT-4o latencies (one LVLM query per object without requests)."""
     queries = record.get("queries") or {}
-    lvlm = float(queries.get("lvlm_requests") or queries.get("lvlm_objects", 0))
+    lvlm = lvlm_queries(record)
     llm = float(queries.get("llm_requests") or queries.get("rank_decisions", 0))
     return {"lvlm": lvlm * PAPER["lvlm_seconds"], "llm": llm * PAPER["llm_seconds"]}
 
@@ -194,6 +207,12 @@ def markdown(report: dict[str, Any]) -> str:
         f"{paper['lvlm_seconds']} s = {paper['lvlm_total']:.2f} s and {paper['llm_queries']} LLM queries x "
         f"{paper['llm_seconds']} s = {paper['llm_total']:.2f} s (GPT-4o; these two alone sum to "
         f"{paper['lvlm_total'] + paper['llm_total']:.2f} s, a little over the measured total).",
+        "",
+        "An *expected* row prices a method's query counts with one latency report's adapters (named in the row): "
+        "a row of a method that used no model says what its frames and decisions would cost if that report's "
+        "models had served them. LVLM queries are the episode's model requests, else the object instances of its "
+        "final graph (one query per instance, the instance cache's count). *Measured* is the wall time the "
+        "episodes took when the results file was made (its `.timing.jsonl`), with whatever served them then.",
         "",
     ]
     for row in report["rows"]:

@@ -87,6 +87,17 @@ def test_model_requests_are_used_when_the_run_counted_them(files: dict[str, Path
     assert row["paper_priced"]["lvlm"] == pytest.approx(4 * 3.584) and row["measured"] is None
 
 
+def test_without_requests_the_graphs_instances_are_the_lvlm_queries(files: dict[str, Path], tmp_path: Path) -> None:
+    record = {"job": "y", "ranker": "semantic", "setting": "constrained", "success": True, "num_steps": 0,
+              "queries": {"frames": 12, "lvlm_objects": 30},
+              "graph": {"countertop(ws_0)": ["bread(obj_1)", "mug(obj_2)"], "sink(ws_1)": ["cup(obj_3)"], "bed(ws_2)": []}}
+    results = tmp_path / "graph.jsonl"
+    results.write_text(json.dumps(record) + "\n")
+    (row,) = cost_report(results, [load_latency(files["model"])])["rows"]
+    assert row["expected"]["openai (openai-lvlm, openai-ranker; 2 CPU)"]["stages"]["lvlm"] == pytest.approx(3 * 0.5)
+    assert row["paper_priced"]["lvlm"] == pytest.approx(3 * 3.584) and row["paper_priced"]["llm"] == 0.0
+
+
 def test_the_report_prints_the_paper_beside_the_model(files: dict[str, Path], tmp_path: Path) -> None:
     report = cost_report(files["results"], [load_latency(files["oracle"])])
     text = write_cost(report, tmp_path / "out")
