@@ -130,3 +130,44 @@ def test_cli_writes_the_three_files(tmp_path: Path) -> None:
     report = json.loads(result.stdout)
     assert report["components"]["plan"]["warm"]["n"] == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latency.json", "latency.md", "latency.png"]
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def test_sigterm_stops_the_run_and_its_measuring_process(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    process = subprocess.Popen([sys.executable, "-m", "hsgon_local", "bench", "latency", "--components", "encode,render",
+                                "--repeat", "1000", "--cpus", "1", "--out", str(tmp_path)], cwd=ROOT,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        children: list[int] = []
+        while not children and time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.1)
+            children = _children(process.pid)
+        assert children, "no measuring process started"
+        time.sleep(0.5)
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+    time.sleep(0.5)
+    assert not [c for c in children if Path(f"/proc/{c}").exists() and "Z" not in
+                Path(f"/proc/{c}/stat").read_text().rsplit(")", 1)[1].split()[0]], "the measuring process outlived the run"
+    assert not (tmp_path / "latency.json").exists()
