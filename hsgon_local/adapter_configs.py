@@ -98,11 +98,19 @@ class MiniLMConfig(AdapterConfig):
 class SemanticConfig(AdapterConfig):
     workspace_weight: float = 1.0
     object_weight: float = 1.0
+    # 1.0 weighs the room level as the other two (fixed a priori, not tuned on any episode set): selection.py
+    room_weight: float = field(default=1.0, metadata=flag(
+        "--room-weight", "weight of the room term in the semantic score (default 1.0; 0 = no room layer in the score)"))
 
     def build(self, context: BuildContext) -> Any:
+        import math
+
         from hsgon_local.selection import SemanticRanker
 
-        return SemanticRanker(context.text_encoder, self.workspace_weight, self.object_weight)
+        if not math.isfinite(self.room_weight) or self.room_weight < 0:
+            raise ConfigError(f"--room-weight (ranker.room_weight) must be a number >= 0 (0 turns the room term off), "
+                              f"got {self.room_weight}")
+        return SemanticRanker(context.text_encoder, self.workspace_weight, self.object_weight, self.room_weight)
 
 
 @register_adapter("nonhier", "ranker")

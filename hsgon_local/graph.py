@@ -81,6 +81,7 @@ CONTACT_VERTICAL_OVERLAP = 0.5  # share of the shorter vertical extent the two m
 CONTACT_FOOTPRINT_OVERLAP = 0.5  # or: share of the smaller x-z footprint the two must share (rule 3)
 CONTAINED_SHARE = 0.9  # share of the smaller cloud's voxels inside the other's box (rule 4)
 STACKED_MAX_GAP = 0.5  # metres: the most a stacked part may float above the other (rule 5)
+UNKNOWN_ROOM = "unknown room"  # where a workspace merged after the last room build is listed
 _FIELD = (1 << 21) - 1  # one axis of a voxel code
 _Y_BITS = np.int64(_FIELD << 21)
 
@@ -258,6 +259,21 @@ class WorkspaceNode(_Node):
         self.id, self.name, self.box = id, name, box
         self.cloud = points if isinstance(points, PointCloud) else PointCloud.of(points)
         self.embedding, self.object_ids, self.views = embedding, list(object_ids or []), views
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}({self.id})"
+
+
+@dataclass
+class RoomNode:
+    """A room of the agent's own segmentation of the floor it has observed (``navigation.build_rooms``):
+    never a scene label. ``name`` comes from its workspaces and objects (``"room"`` when nothing named it)."""
+
+    id: str  # room_k, numbered in the (x, z) order of the room's first observed grid point; renumbered per build
+    name: str
+    workspace_ids: list[str]
+    area: float  # square metres of observed free floor
 
     @property
     def key(self) -> str:
@@ -456,10 +472,15 @@ class HierarchicalSceneGraph:
     ``workspaces`` and ``objects`` are dicts that also index their nodes on an x-z grid, so a merge
     compares a view only with the nodes near it. ``spatial_index=False`` scans every node instead
     (the old way, kept to check the index against: the two give identical graphs).
+
+    ``rooms`` is the room layer, empty until the agent builds it (``set_rooms``) from the part of the floor it
+    has observed; ``room`` stays the name of the whole (one-room) graph for views that show a single root.
     """
 
     def __init__(self, room: str = "room", spatial_index: bool = True) -> None:
         self.room = room
+        self.rooms: dict[str, RoomNode] = {}
+        self._room_of: dict[str, str] = {}
         self.spatial_index = spatial_index
         self.workspaces: dict[str, WorkspaceNode] = NodeTable(by_name=False)
         self.objects: dict[str, ObjectNode] = NodeTable(by_name=True)
@@ -596,12 +617,60 @@ class HierarchicalSceneGraph:
     def workspace_key(self, workspace_id: str) -> str:
         return self.workspaces[workspace_id].key
 
+    # ------------------------------------------------------------ the room layer
+
+    def set_rooms(self, rooms: Sequence[RoomNode]) -> None:
+        """Replace the room layer. Every workspace must be in exactly one room: the builder assigns each one,
+        so a workspace left out or listed twice is a bug, refused here."""
+        owner: dict[str, str] = {}
+        for room in rooms:
+            for ws_id in room.workspace_ids:
+                if ws_id in owner:
+                    raise ValueError(f"workspace {ws_id} is in two rooms ({owner[ws_id]} and {room.id})")
+                if ws_id not in self.workspaces:
+                    raise ValueError(f"room {room.id} holds {ws_id}, which is not a workspace of the graph")
+                owner[ws_id] = room.id
+        missing = [ws_id for ws_id in self.workspaces if ws_id not in owner]
+        if rooms and missing:
+            raise ValueError(f"workspaces in no room: {missing}")
+        if len({room.id for room in rooms}) != len(rooms):
+            raise ValueError("two rooms share an id")
+        self.rooms = {room.id: room for room in rooms}
+        self._room_of = owner
+
+    def room_of(self, workspace_id: str) -> RoomNode | None:
+        """The room holding a workspace (None before the room layer is built)."""
+        room_id = self._room_of.get(workspace_id)
+        return self.rooms[room_id] if room_id is not None else None
+
+    def room_keys(self) -> dict[str, str] | None:
+        """Workspace id -> its room's key (``"kitchen(room_0)"``) when the graph has two rooms or more; None with
+        one room or none, where the room level says nothing and the flat dictionary stays the paper's."""
+        if len(self.rooms) < 2:
+            return None
+        return {ws_id: self.rooms[room_id].key for ws_id, room_id in self._room_of.items()}
+
+    def to_room_dict(self) -> dict[str, dict[str, list[str]]] | dict[str, list[str]]:
+        """The paper's dictionary with the room level, ``{"kitchen(room_0)": {"countertop(ws_0)": [...]}}``, when
+        there are two rooms or more (rooms in id order, workspaces in graph order); else ``to_paper_dict()``."""
+        keys = self.room_keys()
+        flat = self.to_paper_dict()
+        if keys is None:
+            return flat
+        nested: dict[str, dict[str, list[str]]] = {room.key: {} for room in self.rooms.values()}
+        for ws in self.workspaces.values():  # one merged after the last build has no room yet
+            nested.setdefault(keys.get(ws.id, UNKNOWN_ROOM), {})[ws.key] = flat[ws.key]
+        return {key: value for key, value in nested.items() if value}
+
     def to_json(self) -> dict[str, Any]:
         def position(node: ObjectNode | WorkspaceNode) -> list[float]:
             return [round(v, 4) for v in node.position]
 
+        rooms = {"rooms": [{"id": r.id, "name": r.name, "area": round(r.area, 4), "workspaces": list(r.workspace_ids)}
+                           for r in self.rooms.values()]} if self.rooms else {}
         return {
             "room": self.room,
+            **rooms,
             "workspaces": [
                 {"id": w.id, "name": w.name, "position": position(w), "points": len(w.points), "views": w.views,
                  "objects": list(w.object_ids)}

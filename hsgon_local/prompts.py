@@ -134,17 +134,37 @@ class RankingQuestion:
 
 
 def ranking_question(
-    target: str, graph: HierarchicalSceneGraph, visited: Iterable[str] = (), style: str = DEFAULT_PROMPT_STYLE
+    target: str, graph: HierarchicalSceneGraph, visited: Iterable[str] = (), style: str = DEFAULT_PROMPT_STYLE,
+    room_level: bool = True,
 ) -> RankingQuestion:
-    """The ranking query in a prompt style (see the module docstring) for the unvisited workspaces."""
+    """The ranking query in a prompt style (see the module docstring) for the unvisited workspaces; with
+    ``room_level`` and a graph of two rooms or more, the workspaces grouped by room (``room_ranking_prompt``).
+    The answer is still a ranking of workspaces."""
     skip = set(visited)
     keys = tuple(graph.workspace_key(ws_id) for ws_id in graph.workspaces if ws_id not in skip)
+    rooms = graph.room_keys() if room_level else None
     if style == "paper":
-        return RankingQuestion(RANKING_SYSTEM, ranking_prompt(target, graph.to_paper_dict()), keys, PAPER_STATIC_END)
+        user = ranking_prompt(target, graph.to_paper_dict()) if rooms is None else room_ranking_prompt(target, graph)
+        return RankingQuestion(RANKING_SYSTEM, user, keys, PAPER_STATIC_END)
     if style == "compact":
-        user = compact_ranking_prompt(target, compact_graph_dict(graph, skip))
+        user = compact_ranking_prompt(target, compact_graph_dict(graph, skip, rooms=rooms))
         return RankingQuestion(RANKING_SYSTEM, user, keys, COMPACT_STATIC_END)
     raise ValueError(f"prompt style must be one of {PROMPT_STYLES}, got {style!r}")
+
+
+# ---------------------------------------------------------------- the room level (issue 11, item 5)
+
+ROOM_LEVEL_EXPLANATION = (
+    "The workspaces are grouped by room: each top-level key is a room, name(id), named from what is in it, "
+    "and its value is that room's dictionary of workspaces."
+)
+
+
+def room_ranking_prompt(target: str, graph: HierarchicalSceneGraph) -> str:
+    """The paper prompt over the dictionary with the room level, ``{"kitchen(room_0)": {"countertop(ws_0)":
+    [...]}}`` (``HierarchicalSceneGraph.to_room_dict``), its format explanation saying so."""
+    prompt = ranking_prompt(target, graph.to_room_dict())  # type: ignore[arg-type]
+    return prompt.replace(RANKING_FORMAT_EXPLANATION, f"{RANKING_FORMAT_EXPLANATION} {ROOM_LEVEL_EXPLANATION}", 1)
 
 
 # ---------------------------------------------------------------- object choice (the LGX-style baseline)
