@@ -638,6 +638,10 @@ class _TwinGraph(HierarchicalSceneGraph):
         self.frames += 1
         return report
 
+    def set_rooms(self, rooms) -> None:  # the agent's room layer, mirrored so the two dumps stay comparable
+        super().set_rooms(rooms)
+        self.twin.set_rooms(rooms)
+
 
 def test_index_gives_identical_merges_on_real_episodes(ithor_scenes):
     """Every frame of 12 real iTHOR episodes (6 scenes, both settings), merged with and without the index."""
