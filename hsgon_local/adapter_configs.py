@@ -447,6 +447,95 @@ class OpenClipImageConfig(AdapterConfig):
         return OpenClipImageEncoder(path, architecture=self.architecture, threads=self.threads)
 
 
+# ---------------------------------------------------------------- perception models (real pixels)
+
+_DETECTOR_MODEL = flag("--detector-model", "ONNX detector weights: a registry name or a path", metavar="ONNX")
+_DETECTOR_THRESHOLD = flag("--detector-threshold", "detector score threshold (default 0.25)")
+_PERCEPTION_THREADS = flag("--perception-threads", "CPU threads for each ONNX perception model (default 1)")
+
+
+@dataclass(frozen=True)
+class _OnnxDetectorConfig(AdapterConfig):
+    model: str = ""
+    score_threshold: float = field(default=0.25, metadata=_DETECTOR_THRESHOLD)
+    nms_iou: float = 0.45
+    threads: int = field(default=1, metadata=_PERCEPTION_THREADS)
+    max_detections: int = 100
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "detector")}
+
+    def options(self) -> dict[str, Any]:
+        if not 0.0 < self.score_threshold < 1.0 or not 0.0 < self.nms_iou <= 1.0:
+            raise ConfigError("--detector-threshold must be in (0, 1) and detector.nms_iou in (0, 1]")
+        _threads(self.threads, "--perception-threads")
+        path = resolve_model(self.model, "detector", "--detector-model", "onnx")
+        return {"model_path": path, "score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
+                "threads": self.threads, "max_detections": self.max_detections}
+
+
+@register_adapter("centernet-onnx", "detector")
+@dataclass(frozen=True)
+class CenterNetConfig(_OnnxDetectorConfig):
+    model: str = field(default="centernet-coco80", metadata=_DETECTOR_MODEL)
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.onnx_detectors import CenterNetDetector
+
+        return CenterNetDetector(**self.options())
+
+
+@register_adapter("nanodet-onnx", "detector")
+@dataclass(frozen=True)
+class NanoDetConfig(_OnnxDetectorConfig):
+    model: str = field(default="nanodet-coco80", metadata=_DETECTOR_MODEL)
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.onnx_detectors import NanoDetDetector
+
+        return NanoDetDetector(**self.options())
+
+
+@register_adapter("yolo-onnx", "detector")
+@dataclass(frozen=True)
+class YoloOnnxConfig(_OnnxDetectorConfig):
+    """The paper's detector: an Ultralytics YOLOv8/YOLO11 ONNX export the user brings (no trained weights ship)."""
+
+    model: str = field(default="yolov8n", metadata=_DETECTOR_MODEL)
+    max_detections: int = 300
+    input_size: int = 640
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.onnx_detectors import YoloOnnxDetector
+
+        return YoloOnnxDetector(**self.options(), input_size=self.input_size)
+
+
+@register_adapter("support", "lvlm")
+@dataclass(frozen=True)
+class SupportNamerConfig(AdapterConfig):
+    """Workspace names from 3-D support in depth, no VLM (2 cores); the depth range comes from the setting."""
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.support import SupportWorkspaceNamer
+
+        return SupportWorkspaceNamer()
+
+
+@register_adapter("depth-plane", "segmenter")
+@dataclass(frozen=True)
+class DepthPlaneConfig(AdapterConfig):
+    """The named furniture's detection box cut down to its dominant horizontal plane in depth."""
+
+    plane_tolerance: float = 0.03
+    min_pixels: int = 20
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter
+
+        return DepthPlaneSegmenter(plane_tolerance=self.plane_tolerance, min_pixels=self.min_pixels)
+
+
 # ---------------------------------------------------------------- the tables
 
 RankerTable = dict[str, AdapterConfig]
@@ -477,9 +566,18 @@ def _oracle_boxes(backend: str) -> dict[str, AdapterConfig | None]:
     return {"detector": OracleDetectorConfig(), "lvlm": None, "segmenter": OracleSegmenterConfig()}
 
 
+def _models(backend: str) -> dict[str, AdapterConfig | None]:
+    """Real pixels: the paper's cloud stack (YOLO + GPT-4o + LangSAM) or an open one for 2 cores."""
+    if backend == "openai":
+        return {"detector": YoloOnnxConfig(), "lvlm": OpenAILVLMConfig(), "segmenter": LangSamConfig(),
+                "text_encoder": BlipTextConfig()}
+    return {"detector": CenterNetConfig(), "lvlm": SupportNamerConfig(), "segmenter": DepthPlaneConfig()}
+
+
 PERCEPTION_PRESETS: dict[str, Callable[[str], dict[str, AdapterConfig | None]]] = {
     "oracle": _oracle,
     "oracle-boxes": _oracle_boxes,
+    "models": _models,
 }
 
 

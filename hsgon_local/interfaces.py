@@ -159,6 +159,13 @@ class ExplorationAware(Protocol):
 
 
 @runtime_checkable
+class UsesDetections(Protocol):
+    """A segmenter that refines the frame's own detections (depth-plane) instead of detecting again."""
+
+    def use_detections(self, detections: Sequence[Detection]) -> None: ...
+
+
+@runtime_checkable
 class InstanceKeyed(Protocol):
     """An LVLM front that takes the graph object each detection matches and remembers answers per object."""
 

@@ -38,7 +38,7 @@ from __future__ import annotations
 import math
 import zlib
 from collections.abc import Hashable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -61,6 +61,7 @@ from hsgon_local.interfaces import (
     Ranker,
     Resettable,
     Segmenter,
+    UsesDetections,
     WorkspaceLVLM,
     usage_of,
 )
@@ -152,6 +153,7 @@ class HSGONAgent:
         self._pose_aware = ranker if isinstance(ranker, PoseAware) else None
         self._exploration_aware = ranker if isinstance(ranker, ExplorationAware) else None
         self._keyed_lvlm = perception.lvlm if isinstance(perception.lvlm, InstanceKeyed) else None
+        self._detections_to_segmenter = perception.segmenter if isinstance(perception.segmenter, UsesDetections) else None
         # Rooms are named by the namer given, else by a ranker that can name them (one with a text encoder).
         self._room_namer = room_namer or (ranker if isinstance(ranker, RoomNamer) else None)
 
@@ -229,6 +231,7 @@ class HSGONAgent:
 
     def _perceive(self, observation: Observation) -> tuple[LocalSceneGraph, dict[str, dict[str, float]]]:
         counters: dict[str, dict[str, float]] = {}
+        observation = self._within_range(observation)
         detector, lvlm, segmenter = self.perception.detector, self.perception.lvlm, self.perception.segmenter
         with self.timer.span("detect", detector.name) as span:
             detections = detector.detect(observation)
@@ -248,6 +251,8 @@ class HSGONAgent:
             counters["lvlm"] = dict(span.counters)
         segments = []
         if names:
+            if self._detections_to_segmenter is not None:
+                self._detections_to_segmenter.use_detections(detections)
             with self.timer.span("segment", segmenter.name) as span:
                 segments = segmenter.segment(observation, sorted(set(names.values())))
                 span.add(queries=len(set(names.values())), segments=len(segments), **usage_of(segmenter))
@@ -256,6 +261,14 @@ class HSGONAgent:
             local = build_local_graph(observation, detections, names, segments, self.depth_range,
                                       object_clouds=clouds)
         return local, counters
+
+    def _within_range(self, observation: Observation) -> Observation:
+        """The frame as the setting's sensor sees it: depth beyond the range reads 0 (no reading), for every
+        perception adapter alike (a depth-based namer must not see the far wall the graph may not use)."""
+        if self.depth_range is None or not (observation.depth > self.depth_range).any():
+            return observation
+        depth = np.where(observation.depth > self.depth_range, np.float32(0.0), observation.depth)
+        return replace(observation, depth=depth)
 
     def _instance_keys(self, detections: list, clouds: list[PointCloud | None]) -> list[str | None]:
         keys: list[str | None] = []
