@@ -131,7 +131,7 @@ def check_vlm_files(model_path: str, mmproj_path: str, family: str) -> None:
     if model_arch == "clip":
         raise VLMFileProblem(f"--vlm-model: {model_path} is a vision projector (mmproj), not a language model; give "
                              "it as --mmproj and the VLM's text GGUF as --vlm-model")
-    if projector.get("general.architecture") != "clip":
+    if projector.get("general.architecture", "clip") != "clip":
         raise VLMFileProblem(f"--mmproj: {mmproj_path} is a {projector.get('general.architecture')} language model, "
                              "not a vision projector; give the VLM's mmproj GGUF")
     kind = projector.get("clip.projector_type") or projector.get("clip.vision.projector_type")
@@ -316,6 +316,7 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
     def _parse_choice(self, text: str) -> str:
         try:
             answer = json.loads(text)
-        except ValueError:
-            return ""  # cut off by max_tokens or the timeout
-        return answer if isinstance(answer, str) and answer in (self.workspace_names or ()) else ""
+        except ValueError:  # cut off by max_tokens or the timeout, or a handler that ignored the grammar
+            answer = text
+        name = prompts.normalise_workspace_name(answer) if isinstance(answer, str) else ""
+        return name if name in (self.workspace_names or ()) else ""

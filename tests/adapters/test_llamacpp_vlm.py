@@ -182,7 +182,7 @@ def test_per_object_default_grammar_chooses_among_workspace_names(vlm):
 
 
 def test_per_object_answers_outside_the_names_or_cut_off_are_left_out(vlm):
-    answers = {"bread": '"garden"', "cup": '"dining ta', "book": '"desk"'}
+    answers = {"bread": '"garden"', "cup": '"sh', "book": '"desk"'}
     adapter = vlm(lambda q: next(v for k, v in answers.items() if f"the {k}" in q), workspace_names=["Desk", "Shelf"])
     assert adapter.workspace_names == ("desk", "shelf")
     assert adapter.infer(frame(), [BREAD, CUP, BOOK]) == {2: "desk"}
