@@ -15,10 +15,11 @@ timer: nothing leaks between episodes); its requests are served one at a time, e
 What it refuses, each with a JSON body ``{"error": message, "field": name}``: a missing or wrong token
 when one is set (401); an unknown path (404) or method (405); a body without Content-Length (411) or
 larger than the limit (413, refused before any of it is read); a body that is not the JSON or multipart
-the path wants (400/415), a missing or malformed field, images that disagree with the intrinsics (400);
-more open episodes than the cap (429); more connections at once than the cap (503). An error in our own
-code answers 500 with a one-line message and the server goes on. It binds to 127.0.0.1 unless told
-otherwise, and another address is only served with a token (``check_bind``).
+the path wants (400/415), a body shorter than its Content-Length (408), a missing or malformed field,
+images that disagree with the intrinsics (400); more open episodes than the cap (429); more connections at
+once than the cap (503). An error in our own code answers 500 with a one-line message and the server goes
+on. It binds to 127.0.0.1 unless told otherwise, and another address is only served with a token
+(``check_options``).
 """
 
 from __future__ import annotations
@@ -322,7 +323,15 @@ class Handler(BaseHTTPRequestHandler):
             self.close_connection = True  # refused before any of it is read: the connection is dropped after
             raise RequestError(413, f"the body is {length} bytes, more than the {self.server.options.max_body_bytes}-"
                                "byte limit (--max-body-mb)", "Content-Length")
-        return self.rfile.read(length)
+        try:
+            body = self.rfile.read(length)
+        except TimeoutError:
+            body = b""
+        if len(body) != length:
+            self.close_connection = True
+            raise RequestError(408, f"the body ended after {len(body)} of its {length} bytes (or the client stalled for "
+                               f"{SOCKET_TIMEOUT_S:.0f} s)", "Content-Length")
+        return body
 
     def _route(self, method: str, path: str) -> tuple[int, Any]:
         store = self.server.episodes
@@ -406,6 +415,11 @@ class AgentServer(ThreadingHTTPServer):
             self.shutdown_request(request)
             return
         super().process_request(request, client_address)
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A connection that broke outside a request (reset, timeout): one line, never a traceback."""
+        error = sys.exc_info()[1]
+        sys.stderr.write(f"hsgon serve: connection from {client_address[0]} dropped ({type(error).__name__})\n")
 
     def process_request_thread(self, request: Any, client_address: Any) -> None:
         try:

@@ -233,6 +233,8 @@ def _bad_requests(env: Any) -> list[tuple[str, Any, int, str | None]]:
         ("unknown path", lambda c, e: c.request("GET", "/admin"), 404, "path"),
         ("wrong method", lambda c, e: c.request("GET", "/episodes"), 405, "method"),
         ("no Content-Length", lambda c, e: _raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\n\r\n"), 411, "Content-Length"),
+        ("body cut short", lambda c, e: _raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\nContent-Length: 50\r\n\r\n{}"),
+         408, "Content-Length"),
     ]
 
 
