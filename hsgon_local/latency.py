@@ -84,6 +84,12 @@ def check_request(request: LatencyRequest) -> LatencyRequest:
     if request.config.environment.type != "offline":
         raise LatencyError("bench latency renders its inputs in the offline world: drop --env "
                            f"{request.config.environment.type}")
+    measured = {ROLE_OF[c] for c in request.components if c in ROLE_OF} | ({"text_encoder"} if "rank" in
+                                                                           request.components else set())
+    remote = [role for role in sorted(measured) if getattr(request.config, role).type_name.startswith("openai")]
+    if remote and not os.environ.get("OPENAI_API_KEY", "").strip():
+        raise LatencyError(f"the openai {', '.join(remote)} need(s) an API key and OPENAI_API_KEY is not set: export "
+                           "OPENAI_API_KEY=<your key> (a local OpenAI-compatible server accepts any value)")
     available = available_cpus()
     if request.cpus is not None and not 1 <= request.cpus <= len(available):
         raise LatencyError(f"--cpus must be 1..{len(available)} (the cores this process may use), got {request.cpus}")

@@ -123,6 +123,14 @@ def test_cli_refuses_before_measuring(args: list[str], word: str, tmp_path: Path
     assert not (tmp_path / "out" / "latency.json").exists()
 
 
+def test_openai_without_a_key_is_refused_before_measuring(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "OPENAI_API_KEY"}
+    result = subprocess.run([sys.executable, "-m", "hsgon_local", "bench", "latency", "--backend", "openai", "--ranker",
+                             "llm", "--components", "rank", "--out", str(tmp_path)], capture_output=True, text=True,
+                            timeout=120, cwd=ROOT, env=env)
+    assert result.returncode == 2 and "OPENAI_API_KEY" in result.stderr and "measuring" not in result.stderr
+
+
 def test_cli_writes_the_three_files(tmp_path: Path) -> None:
     result = _hsgon("bench", "latency", "--components", "plan", "--repeat", "2", "--cpus", "1", "--out",
                     str(tmp_path), "--json")
