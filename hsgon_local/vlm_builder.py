@@ -238,9 +238,15 @@ def write_checkpoint(vlm: VLMShape, seed: int, folder: Path) -> dict[str, Path]:
     if vocab < n_tokens:
         raise BuildError(f"{vlm.size}: vocabulary {vocab} < the tokenizer's {n_tokens}")
     torch.manual_seed(seed)
-    dtype = torch.float32 if vlm.size == "tiny" else torch.bfloat16  # real sizes: half the memory, as released
+    # real sizes are made in bf16 from the start (as released; a 2B model in fp32 would need 9 GB more)
+    dtype = torch.float32 if vlm.size == "tiny" else torch.bfloat16
     builder = {"llava": _llava_checkpoint, "qwen2vl": _qwen2vl_checkpoint, "smolvlm": _smolvlm_checkpoint}[vlm.family]
-    return builder(vlm, vocab, tokenizer, folder, transformers, torch, dtype)
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        return builder(vlm, vocab, tokenizer, folder, transformers, torch, dtype)
+    finally:
+        torch.set_default_dtype(default)
 
 
 def _llava_checkpoint(vlm: VLMShape, vocab: int, tokenizer: Any, folder: Path, transformers: Any, torch: Any,

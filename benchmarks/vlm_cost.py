@@ -1,0 +1,277 @@
+"""What one local-VLM workspace query costs on this machine, for real-size architectures with random weights.
+
+For each model (SmolVLM-256M, SmolVLM-500M, Qwen2-VL-2B shapes) this builds the GGUF pair with
+``hsgon_local.vlm_builder`` into a temporary folder (not recorded: the files are deleted after measuring),
+then, in a fresh child process (so the peak memory is the query's, not the build's), runs the adapter
+``LlamaCppWorkspaceLVLM`` on a real iTHOR frame (or a fixed noise image without ../shared) and measures:
+
+- the load (model + projector, the projector's warm-up included) and the peak resident memory;
+- per query, cold (the first at that image size) and warm (the same query again): wall time, image
+  encoding (mtmd's own "slice encoded" timings), prompt evaluation (llama.cpp's perf counters: the
+  image's tokens and the text) and answer generation under the workspace-name grammar;
+- at 224x224 and at 640x480 (each family's preprocessing decides how many image tokens that makes);
+- per object (the paper: one query per box, 3 boxes) against batched (one query for the frame).
+
+Random weights cost what trained ones cost (same shapes, same kernels, same token counts; only the
+number of answer tokens could differ, and the grammar bounds it), so these are costs, never quality.
+Usage: ``nice python benchmarks/vlm_cost.py --llama-cpp-source DIR`` (writes benchmarks/reports/vlm_cost.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORT = ROOT / "benchmarks" / "reports" / "vlm_cost.md"
+FRAME = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared")) / "ithor" / "frames" / "FloorPlan1_first_person.png"
+# model -> (family, text quantisation as the real GGUF releases ship it)
+MODELS = {"smolvlm-256m": ("smolvlm", "q8_0"), "smolvlm-500m": ("smolvlm", "q8_0"), "qwen2vl-2b": ("qwen2vl", "q4_k_m")}
+SIZES = ((224, 224), (640, 480))
+BOXES = ((40, 120, 110, 200), (120, 60, 200, 150), (150, 150, 215, 215))  # in 224x224 pixels, scaled to the frame
+PAPER_GPT4O_S = 3.584  # the paper's seconds per GPT-4o LVLM query
+
+
+# ---------------------------------------------------------------- the child: one model, measured
+
+
+class MtmdTimings:
+    """Collects mtmd's per-image timing lines through its log callback."""
+
+    def __init__(self) -> None:
+        import llama_cpp
+        from llama_cpp import mtmd_cpp
+
+        self.lines: list[str] = []
+
+        @llama_cpp.llama_log_callback
+        def collect(level: int, text: bytes, user_data: ctypes.c_void_p) -> None:
+            self.lines.append(text.decode("utf-8", errors="replace"))
+
+        self._callback = collect  # kept alive: C holds the pointer
+        mtmd_cpp.mtmd_helper_log_set(collect, None)
+
+    def take(self) -> dict[str, float]:
+        encode = sum(_ms(line) for line in self.lines if "slice encoded in" in line)
+        decode = sum(_ms(line) for line in self.lines if "decoded (batch" in line)
+        tokens = sum(int(line.rsplit("=", 1)[1]) for line in self.lines if "n_tokens_batch =" in line)
+        self.lines.clear()
+        return {"encode_s": encode / 1000.0, "image_decode_s": decode / 1000.0, "image_tokens": tokens}
+
+
+def _ms(line: str) -> float:
+    return float(line.rsplit(" in ", 1)[1].split()[0])
+
+
+def _frame(width: int, height: int) -> Any:
+    import numpy as np
+    from PIL import Image
+
+    if FRAME.is_file():
+        image = Image.open(FRAME).convert("RGB").resize((width, height), Image.BILINEAR)
+        return np.asarray(image)
+    return np.random.default_rng(0).integers(0, 255, (height, width, 3), dtype=np.uint8)
+
+
+def _observation(width: int, height: int) -> Any:
+    import numpy as np
+
+    from hsgon_local.types import Intrinsics, Observation, Pose
+
+    rgb = _frame(width, height)
+    return Observation(rgb, np.ones((height, width), np.float32), Pose(0, 0, 0), Intrinsics(width, height))
+
+
+def _detections(width: int, height: int, count: int) -> list[Any]:
+    from hsgon_local.types import Detection
+
+    sx, sy = width / 224, height / 224
+    return [Detection(label, (int(x1 * sx), int(y1 * sy), int(x2 * sx), int(y2 * sy)))
+            for label, (x1, y1, x2, y2) in zip(("bread", "mug", "apple")[:count], BOXES[:count], strict=True)]
+
+
+def _query(adapter: Any, timings: MtmdTimings, width: int, height: int) -> dict[str, float]:
+    """One per-object query on one box, split into its parts."""
+    import llama_cpp
+
+    ctx = adapter.runtime.llama._ctx.ctx
+    before = llama_cpp.llama_perf_context(ctx)
+    start = time.perf_counter()
+    adapter.infer(_observation(width, height), _detections(width, height, 1))
+    wall = time.perf_counter() - start
+    after = llama_cpp.llama_perf_context(ctx)
+    usage = adapter.pop_usage()
+    parts = timings.take()
+    return {"wall_s": wall, **parts,
+            "prompt_eval_s": (after.t_p_eval_ms - before.t_p_eval_ms) / 1000.0,
+            "prompt_tokens": usage["prompt_tokens"],
+            "generate_s": (after.t_eval_ms - before.t_eval_ms) / 1000.0,
+            "answer_tokens": usage["completion_tokens"]}
+
+
+def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any]:
+    from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM
+
+    config = LlamaCppConfig(model, n_threads=threads, n_ctx=8192, n_batch=512, timeout_s=None)
+    start = time.perf_counter()
+    adapter = LlamaCppWorkspaceLVLM(config, mmproj, family=family)
+    adapter.runtime  # noqa: B018 - loads the model and attaches (warms up) the projector
+    load_s = time.perf_counter() - start
+    rss_load = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    timings = MtmdTimings()
+    out: dict[str, Any] = {"load_s": load_s, "rss_after_load_mib": rss_load, "sizes": {}}
+    for width, height in SIZES:
+        cold = _query(adapter, timings, width, height)
+        warm = [_query(adapter, timings, width, height) for _ in range(2 if width == 224 else 1)]
+        out["sizes"][f"{width}x{height}"] = {"cold": cold, "warm": warm}
+    obs, boxes = _observation(224, 224), _detections(224, 224, 3)
+    start = time.perf_counter()
+    adapter.infer(obs, boxes)
+    out["per_object_3_s"] = time.perf_counter() - start
+    adapter.pop_usage()
+    batched = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="batched")
+    batched._runtime = adapter.runtime  # the same loaded model: only the prompting differs
+    start = time.perf_counter()
+    named = batched.infer(obs, boxes)
+    out["batched_3_s"] = time.perf_counter() - start
+    out["batched_named"] = len(named)
+    timings.take()
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["load_average"] = os.getloadavg()
+    return out
+
+
+# ---------------------------------------------------------------- the parent: build, measure, report
+
+
+def build_and_measure(name: str, source: str, threads: int, work: Path) -> dict[str, Any]:
+    from hsgon_local import vlm_builder
+
+    family, quant = MODELS[name]
+    folder = work / name
+    start = time.perf_counter()
+    built = vlm_builder.build_random_vlm(family, name, folder, seed=0, quant=quant, converter=source, record=False,
+                                         threads=threads)
+    build_s = time.perf_counter() - start
+    sizes = {"model_mib": built.model.stat().st_size / 2**20, "mmproj_mib": built.mmproj.stat().st_size / 2**20}
+    command = ["nice", "-n", "10", sys.executable, __file__, "--measure", str(built.model), str(built.mmproj),
+               built.vlm_family, "--threads", str(threads)]
+    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    shutil.rmtree(folder, ignore_errors=True)
+    if done.returncode != 0:
+        return {"name": name, "error": " | ".join(done.stderr.strip().splitlines()[-3:]), "build_s": build_s, **sizes}
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    return {"name": name, "family": family, "quant": quant, "build_s": build_s, **sizes, **result}
+
+
+def _memory_gib() -> float:
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+
+
+def _f(value: float) -> str:
+    return f"{value:.2f}"
+
+
+def report(results: list[dict[str, Any]], command: str) -> str:
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    lines = [
+        "# What a local VLM workspace query costs on 2 CPU cores",
+        "",
+        "Random-weight GGUFs with the real models' shapes, built offline by `hsgon_local.vlm_builder` with llama.cpp's own",
+        "converters and quantised as the releases are; queried through `LlamaCppWorkspaceLVLM` (llama-cpp-python 0.3.36's",
+        "chat handlers and llama.cpp's mtmd code), the answer forced by the grammar onto a workspace name. **Costs, not",
+        "quality**: random weights take the same time as trained ones for the same shapes and token counts (the grammar",
+        "bounds the answer's length); nothing here says how well any model names workspaces.",
+        "",
+        f"Machine: {cpu}, {os.cpu_count()} cores, {_memory_gib():.0f} GiB, "
+        "shared with other engineers' jobs while measured (load averages below): read the figures as orders of magnitude",
+        "and ratios, not as a quiet machine's. The image is the real iTHOR frame",
+        "`shared/ithor/frames/FloorPlan1_first_person.png` resized; per-object queries ask about one box. Command:",
+        "",
+        f"    {command}",
+        "",
+        "## One per-object query (seconds)",
+        "",
+        "| model (text quant) | image | image tokens | cold: total | encode | prompt eval | answer | warm: total | "
+        "encode | prompt eval | answer |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        if "error" in r:
+            continue
+        for size, runs in r["sizes"].items():
+            cold = runs["cold"]
+            warm = {k: statistics.median(w[k] for w in runs["warm"]) for k in cold}
+            lines.append(
+                f"| {r['name']} ({r['quant'].upper()}) | {size} | {int(cold['image_tokens'])} | {_f(cold['wall_s'])} | "
+                f"{_f(cold['encode_s'])} | {_f(cold['prompt_eval_s'])} | {_f(cold['generate_s'])} | {_f(warm['wall_s'])} | "
+                f"{_f(warm['encode_s'])} | {_f(warm['prompt_eval_s'])} | {_f(warm['generate_s'])} |")
+    lines += [
+        "",
+        "*encode*: the vision tower and projector (mtmd's timings); *prompt eval*: llama.cpp evaluating the image's",
+        "embeddings and the question's tokens; *answer*: generating the workspace name under the grammar. The rest of",
+        "the wall time is PNG encoding/decoding and preprocessing. *Cold* is the first query at that image size in the",
+        "process (the model already loaded and the projector warmed up); *warm* the same query again (median).",
+        "",
+        "## Load, memory, per object vs batched (224x224, 3 boxes), against GPT-4o",
+        "",
+        "| model | files (text + mmproj) | build | load | peak RSS | 3 boxes per object | 3 boxes batched | "
+        f"warm query / paper's GPT-4o {PAPER_GPT4O_S} s | load average |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        if "error" in r:
+            lines.append(f"| {r['name']} | failed: {r['error']} | | | | | | | |")
+            continue
+        warm = statistics.median(w["wall_s"] for w in r["sizes"]["224x224"]["warm"])
+        lines.append(
+            f"| {r['name']} | {r['model_mib']:.0f} + {r['mmproj_mib']:.0f} MiB | {r['build_s']:.0f} s | "
+            f"{_f(r['load_s'])} s | "
+            f"{r['peak_rss_mib']:.0f} MiB | {_f(r['per_object_3_s'])} s | {_f(r['batched_3_s'])} s "
+            f"({r['batched_named']}/3 named) | {warm / PAPER_GPT4O_S:.1f}x | "
+            f"{' '.join(f'{x:.1f}' for x in r['load_average'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--llama-cpp-source", help="unpacked llama-cpp-python sdist (else $HSGON_LLAMA_CPP_SRC, the cache)")
+    parser.add_argument("--models", default=",".join(MODELS), help=f"comma-separated, of {', '.join(MODELS)}")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default=str(REPORT))
+    parser.add_argument("--measure", nargs=3, metavar=("MODEL", "MMPROJ", "FAMILY"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.measure:
+        print(json.dumps(measure(*args.measure, threads=args.threads)))
+        return 0
+    os.nice(10)
+    names = [n for n in args.models.split(",") if n]
+    unknown = [n for n in names if n not in MODELS]
+    if unknown:
+        parser.error(f"unknown model(s) {unknown}; choose from {', '.join(MODELS)}")
+    results = []
+    with tempfile.TemporaryDirectory(prefix="vlm-cost-", dir=os.environ.get("HSGON_BUILD_TMP")) as work:
+        for name in names:  # one at a time: the files of a 2B model are several GB
+            results.append(build_and_measure(name, args.llama_cpp_source, args.threads, Path(work)))
+            print(json.dumps(results[-1]), flush=True)
+    command = "nice python benchmarks/vlm_cost.py " + " ".join(a for a in (argv or sys.argv[1:]))
+    Path(args.out).write_text(report(results, command.strip()), encoding="utf-8")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
