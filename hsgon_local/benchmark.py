@@ -224,7 +224,19 @@ def _ray_scene(environment: EnvironmentConfig, jobs: list[Job]) -> list[tuple[st
     if _WORKER is None or _RAY_WORKER_ENVIRONMENT != [environment]:
         _init_worker(environment)
         _RAY_WORKER_ENVIRONMENT[:] = [environment]
+    for job in {job.digest: job for job in jobs}.values():
+        _check_same_files(job)
     return _run_scene(jobs)
+
+
+def _check_same_files(job: Job) -> None:
+    """A Ray node must run a job with the model and scene files the driver hashed (same sha256), or its
+    results would carry a configuration digest they were not made with."""
+    import socket
+
+    if digest(provenance(job.config)) != job.digest:
+        raise ResultsWriteError(f"Ray node {socket.gethostname()} has other model or scene files than the driver for "
+                                f"job {job.key}: install the same files (same sha256) on every node")
 
 
 def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, workers: int,
