@@ -58,7 +58,7 @@ def ranking_schema(keys: Sequence[str]) -> dict:
 
 
 PROMPT_STYLES = ("paper", "compact")
-DEFAULT_PROMPT_STYLE = "paper"  # chosen by measurement: benchmarks/reports/llm_quality.md
+DEFAULT_PROMPT_STYLE = "compact"  # as good as "paper" and ~45 % fewer tokens: benchmarks/reports/llm_quality.md
 PAPER_STATIC_END = "Scene graph: "  # the paper prompt is the same for every decision up to here
 
 COMPACT_INSTRUCTION = (
