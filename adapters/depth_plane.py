@@ -19,16 +19,33 @@ Where the boxes come from (the ``Segmenter`` protocol passes only the frame and 
 - with neither, ``segment`` refuses with a ``SegmenterInputError``.
 
 Names match detection labels directly or through the oracle's spellings ("fridge" for
-"refrigerator", "sofa" for "couch", "television" for "tv"). It does not segment things a
-detector did not box, and it does not merge boxes.
+"refrigerator", "sofa" for "couch", "television" for "tv").
+
+Surfaces no detector boxes (``surfaces``): a COCO detector has no countertop, shelf or desk, the
+names the ``support`` namer gives most. Built with ``surfaces=`` a ``SurfaceSource`` (the support
+namer: ``SupportWorkspaceNamer.surfaces_in``), the segmenter also returns one segment per surface
+that source fitted under the frame's detections whose name is asked for: its mask is the fitted
+plane's pixels (adapters/support.py), its score the best score of the detections standing on it.
+Handed the same namer object the agent names workspaces with, nothing is fitted twice; another
+instance fits the frame again (same constants, same answer; about 15 ms a 224 x 224 frame).
+
+It does not segment things neither a detector boxed nor a surface source fitted, and it does not
+merge boxes.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
-from hsgon_local.adapters.support import WORKSPACE_WORD, estimate_floor, horizontal_pixels, world_points
+from hsgon_local.adapters.support import (
+    WORKSPACE_WORD,
+    FittedSurface,
+    estimate_floor,
+    horizontal_pixels,
+    world_points,
+)
 
 from hsgon_local.errors import UserError
 from hsgon_local.geometry import box_mask
@@ -40,6 +57,12 @@ CAMERA_ABOVE_FLOOR = 1.576  # metres: AI2-THOR's default agent; the floor prior 
 
 class SegmenterInputError(UserError, ValueError):
     """The depth-plane segmenter was given no boxes to refine, or an option out of range."""
+
+
+class SurfaceSource(Protocol):
+    """What fits horizontal surfaces under a frame's detections (``SupportWorkspaceNamer``)."""
+
+    def surfaces_in(self, observation: Observation, detections: Sequence[Detection]) -> Sequence[FittedSurface]: ...
 
 
 class DepthPlaneSegmenter:
@@ -57,6 +80,7 @@ class DepthPlaneSegmenter:
         max_tilt_deg: float = 20.0,
         max_depth: float | None = None,
         camera_above_floor: float = CAMERA_ABOVE_FLOOR,
+        surfaces: SurfaceSource | None = None,
     ) -> None:
         if bin_size <= 0 or plane_tolerance <= 0 or floor_clearance < 0 or min_pixels < 1:
             raise SegmenterInputError(
@@ -66,6 +90,7 @@ class DepthPlaneSegmenter:
         self.bin_size, self.plane_tolerance, self.floor_clearance = bin_size, plane_tolerance, floor_clearance
         self.min_pixels, self.max_depth, self.camera_above_floor = min_pixels, max_depth, camera_above_floor
         self.max_tilt_deg = max_tilt_deg
+        self.surfaces = surfaces
         self._handed: list[Detection] | None = None
 
     def use_detections(self, detections: Sequence[Detection]) -> None:
@@ -75,6 +100,14 @@ class DepthPlaneSegmenter:
     def segment(self, observation: Observation, names: Sequence[str]) -> list[Segment]:
         detections = self._detections(observation)
         wanted = {name: _labels_for(name) for name in dict.fromkeys(names)}
+        segments = self._from_boxes(observation, detections, wanted)
+        if self.surfaces is not None and detections and wanted:
+            segments += self._from_surfaces(observation, detections, wanted)
+        return segments
+
+    def _from_boxes(
+        self, observation: Observation, detections: Sequence[Detection], wanted: dict[str, set[str]]
+    ) -> list[Segment]:
         if not any(d.label in labels for d in detections for labels in wanted.values()):
             return []
         points, valid = world_points(observation, self.max_depth)
@@ -86,6 +119,16 @@ class DepthPlaneSegmenter:
                     mask = self._plane_mask(points, valid, detection.box, floor, keep_floor=name == "floor")
                     if mask is not None:
                         segments.append(Segment(name=name, box=_box_of(mask), mask=mask, score=detection.score))
+        return segments
+
+    def _from_surfaces(
+        self, observation: Observation, detections: Sequence[Detection], wanted: dict[str, set[str]]
+    ) -> list[Segment]:
+        assert self.surfaces is not None
+        segments = []
+        for surface in self.surfaces.surfaces_in(observation, detections):
+            if surface.name in wanted and int(surface.mask.sum()) >= self.min_pixels:
+                segments.append(Segment(surface.name, _box_of(surface.mask), surface.mask.copy(), surface.score))
         return segments
 
     def _detections(self, observation: Observation) -> list[Detection]:

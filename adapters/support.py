@@ -55,6 +55,18 @@ laptop, book, clock, teddy bear, cell phone, keyboard, mouse, remote; a tie is n
 Workspace words are the oracle's (natural names of AI2-THOR types: "fridge", "sofa", "television"
 for a furniture detection labelled refrigerator, couch, tv), so graphs built by either compare.
 
+Fitted surfaces as workspace segments (``surfaces_in`` / ``surfaces_of_last_frame``): a COCO detector
+boxes no countertop, shelf or desk, so a segmenter that refines detection boxes has nothing to cut
+for the names step 3 gives. The namer keeps, for the last frame it measured, every surface it
+fitted (``FittedSurface``: name, height, the pixel region of the plane and the detections on it),
+and ``adapters/depth_plane.py`` returns a workspace segment for each one whose name is asked for.
+The pixel region is the frame's pixels on the fitted plane's height (+-3 cm), facing up (normal
+within 20 degrees of vertical: a wall crossing that height is not the surface) and inside the
+patch's x-z cells; surfaces of one name at one height whose regions touch are one surface (three
+mugs on a counter give one countertop). ``surfaces_in(observation, detections)`` answers from the
+last measurement when it was of this very frame (the same objects, as the agent hands them to the
+namer and then to the segmenter), else measures the frame again.
+
 What it refuses to do: guess without depth (a frame with no valid depth under an object gets no
 name for it, as an LVLM that can't see it), or name an object's support from another frame.
 ``support_of`` returns the whole measurement (``Support``), which the benchmark
@@ -114,6 +126,37 @@ class Support:
     furniture: int | None = None  # index of the furniture detection, for kind "furniture"
 
 
+@dataclass(frozen=True, eq=False)
+class FittedSurface:
+    """A horizontal surface fitted under detected objects, as a workspace segment needs it."""
+
+    name: str
+    height: float  # world y of the plane, metres
+    mask: np.ndarray  # (H, W) bool: the frame's pixels on the plane
+    detections: tuple[int, ...]  # indices of the detections it supports
+    score: float  # the highest score among those detections
+
+
+@dataclass(frozen=True)
+class _Patch:
+    """The x-z cells a fitted plane was grown over: ``reached[i, j]`` covers ``origin + (i, j) * cell``."""
+
+    height: float
+    origin: tuple[float, float]
+    reached: np.ndarray  # (n, n) bool
+
+
+@dataclass
+class _LastFrame:
+    """What ``support_of`` measured last: the frame (by identity), its points and the fitted patches."""
+
+    observation: Observation
+    detections: list[Detection]
+    frame: _Frame
+    supports: dict[int, Support]
+    patches: dict[int, _Patch]
+
+
 @dataclass
 class _Frame:
     """Per-frame world coordinates of every pixel (NaN where the depth is invalid) and the floor."""
@@ -144,11 +187,59 @@ class SupportWorkspaceNamer:
 
     def __init__(self, max_depth: float | None = None) -> None:
         self.max_depth = max_depth
+        self._last: _LastFrame | None = None
 
     # -- WorkspaceLVLM ----------------------------------------------------------------------------
 
     def infer(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
         return {i: support.name for i, support in self.support_of(observation, detections).items()}
+
+    # -- fitted surfaces as workspace segments ------------------------------------------------------
+
+    def surfaces_in(self, observation: Observation, detections: Sequence[Detection]) -> list[FittedSurface]:
+        """The surfaces fitted under ``detections`` in ``observation``: the last measurement's when it was of
+        these very objects (no second fit), else the frame is measured now."""
+        last = self._last
+        same = (last is not None and last.observation is observation and len(last.detections) == len(detections)
+                and all(a is b for a, b in zip(last.detections, detections, strict=True)))
+        if not same:
+            self.support_of(observation, detections)
+        return self.surfaces_of_last_frame()
+
+    def surfaces_of_last_frame(self) -> list[FittedSurface]:
+        """Every surface fitted in the last frame ``support_of`` measured, one per name, height and region."""
+        last = self._last
+        if last is None:
+            return []
+        surfaces: list[FittedSurface] = []
+        for index, patch in sorted(last.patches.items()):
+            mask = self._patch_pixels(last.frame, patch)
+            if not mask.any():
+                continue
+            score = float(last.detections[index].score)
+            fitted = FittedSurface(last.supports[index].name, patch.height, mask, (index,), score)
+            surfaces = _merge_surface(surfaces, fitted, self.PLANE_TOLERANCE)
+        return surfaces
+
+    def _patch_pixels(self, frame: _Frame, patch: _Patch) -> np.ndarray:
+        """(H, W) bool: pixels on the patch's plane, facing up, inside its reached x-z cells."""
+        on_plane = frame.valid & (np.abs(np.nan_to_num(frame.points[..., 1], nan=np.inf) - patch.height)
+                                  <= self.PLANE_TOLERANCE)
+        size = patch.reached.shape[0]
+        cells = np.floor((frame.points[..., [0, 2]] - np.asarray(patch.origin)) / self.CELL)
+        inside = on_plane & np.all((cells >= 0) & (cells < size), axis=-1)
+        rows, cols = np.nonzero(inside)
+        reached = np.zeros_like(inside)
+        cell = cells[rows, cols].astype(int)
+        reached[rows, cols] = patch.reached[cell[:, 0], cell[:, 1]]
+        if not reached.any():
+            return reached
+        # normals only inside the region's bounding box (plus a pixel of rim): the costly part
+        top, bottom = max(0, rows.min() - 1), min(inside.shape[0], rows.max() + 2)
+        left, right = max(0, cols.min() - 1), min(inside.shape[1], cols.max() + 2)
+        upward = np.zeros_like(inside)
+        upward[top:bottom, left:right] = horizontal_pixels(frame.points[top:bottom, left:right])
+        return reached & upward
 
     # -- measurement ------------------------------------------------------------------------------
 
@@ -159,6 +250,7 @@ class SupportWorkspaceNamer:
         feet = {i: self._foot(frame, d) for i, d in enumerate(detections)}
         room = _room_cue([d.label for d in detections])
         supports: dict[int, Support] = {}
+        patches: dict[int, _Patch] = {}
         for i in range(len(detections)):
             foot = feet[i]
             if foot is None:
@@ -171,9 +263,10 @@ class SupportWorkspaceNamer:
             if on_furniture is not None:
                 supports[i] = on_furniture
                 continue
-            surface = self._fitted_surface(frame, foot, detections, feet, room)
-            if surface is not None:
-                supports[i] = surface
+            fitted = self._fitted_surface(frame, foot, detections, feet, room)
+            if fitted is not None:
+                supports[i], patches[i] = fitted
+        self._last = _LastFrame(observation, list(detections), frame, supports, patches)
         return supports
 
     def _frame(self, observation: Observation) -> _Frame:
@@ -269,7 +362,7 @@ class SupportWorkspaceNamer:
         detections: Sequence[Detection],
         feet: dict[int, tuple[float, float, float] | None],
         room: str,
-    ) -> Support | None:
+    ) -> tuple[Support, _Patch] | None:
         x, bottom, z = foot
         points = frame.flat
         # a cheap square cut first: the rest of the work then runs on the patch's surroundings only
@@ -279,16 +372,17 @@ class SupportWorkspaceNamer:
         if len(near) < 5:
             return None
         height = highest_plane(near[:, 1], self.BIN, self.PEAK_SHARE)
-        patch = _grow_patch(points, (x, z), height, self.PLANE_TOLERANCE, self.CELL, self.PATCH_RADIUS)
+        patch, cells = _grow_patch(points, (x, z), height, self.PLANE_TOLERANCE, self.CELL, self.PATCH_RADIUS)
         if len(patch) == 0:
             patch = near[np.abs(near[:, 1] - height) <= self.PLANE_TOLERANCE]
+            cells = _cells_of(patch, (x, z), self.CELL, self.PATCH_RADIUS)
         extent = _extent(patch)
         standing = [
             d.label for d, f in zip(detections, (feet[k] for k in range(len(detections))), strict=True)
             if f is not None and abs(f[1] - height) <= self.ON_TOLERANCE and _inside_xz(patch, f[0], f[2], self.CELL)
         ]
         name = name_surface(height - frame.floor, extent, standing, room)
-        return Support(name, "surface", height, _centroid(patch), extent)
+        return Support(name, "surface", height, _centroid(patch), extent), _Patch(height, *cells)
 
 
 # --------------------------------------------------------------------------------------------- frame geometry
@@ -421,19 +515,44 @@ def _extent(points: np.ndarray) -> tuple[float, float]:
 
 def _grow_patch(
     points: np.ndarray, seed: tuple[float, float], height: float, tolerance: float, cell: float, radius: float
-) -> np.ndarray:
-    """Points at ``height`` connected to ``seed`` on an x-z grid of ``cell`` (8-connected, one-cell gaps bridged)."""
+) -> tuple[np.ndarray, tuple[tuple[float, float], np.ndarray]]:
+    """Points at ``height`` connected to ``seed`` on an x-z grid of ``cell`` (8-connected, one-cell gaps bridged),
+    and the grid: (its origin, the reached cells)."""
     on_plane = points[(np.abs(points[:, 1] - height) <= tolerance)]
     on_plane = on_plane[np.hypot(on_plane[:, 0] - seed[0], on_plane[:, 2] - seed[1]) <= radius]
-    if len(on_plane) == 0:
-        return on_plane
     size = int(np.ceil(2 * radius / cell)) + 1
-    cells = np.floor((on_plane[:, [0, 2]] - (np.asarray(seed) - radius)) / cell).astype(int).clip(0, size - 1)
+    origin = (seed[0] - radius, seed[1] - radius)
+    if len(on_plane) == 0:
+        return on_plane, (origin, np.zeros((size, size), dtype=bool))
+    cells = np.floor((on_plane[:, [0, 2]] - np.asarray(origin)) / cell).astype(int).clip(0, size - 1)
     occupied = np.zeros((size, size), dtype=bool)
     occupied[cells[:, 0], cells[:, 1]] = True
     start = (min(size - 1, int(radius / cell)), min(size - 1, int(radius / cell)))
     reached = _flood(occupied, start)
-    return on_plane[reached[cells[:, 0], cells[:, 1]]]
+    return on_plane[reached[cells[:, 0], cells[:, 1]]], (origin, reached)
+
+
+def _cells_of(
+    points: np.ndarray, seed: tuple[float, float], cell: float, radius: float
+) -> tuple[tuple[float, float], np.ndarray]:
+    """The grid ``_grow_patch`` uses, with the cells ``points`` fall in marked (no growing)."""
+    size = int(np.ceil(2 * radius / cell)) + 1
+    origin = (seed[0] - radius, seed[1] - radius)
+    occupied = np.zeros((size, size), dtype=bool)
+    if len(points):
+        cells = np.floor((points[:, [0, 2]] - np.asarray(origin)) / cell).astype(int).clip(0, size - 1)
+        occupied[cells[:, 0], cells[:, 1]] = True
+    return origin, occupied
+
+
+def _merge_surface(surfaces: list[FittedSurface], new: FittedSurface, tolerance: float) -> list[FittedSurface]:
+    """``surfaces`` with ``new`` added, or united with the one of its name and height whose region it touches."""
+    for k, old in enumerate(surfaces):
+        if old.name == new.name and abs(old.height - new.height) <= tolerance and (_dilate(old.mask, 1) & new.mask).any():
+            united = FittedSurface(old.name, old.height, old.mask | new.mask, old.detections + new.detections,
+                                   max(old.score, new.score))
+            return [*surfaces[:k], united, *surfaces[k + 1 :]]
+    return [*surfaces, new]
 
 
 def _flood(occupied: np.ndarray, start: tuple[int, int]) -> np.ndarray:

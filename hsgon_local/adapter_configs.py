@@ -525,15 +525,23 @@ class SupportNamerConfig(AdapterConfig):
 @register_adapter("depth-plane", "segmenter")
 @dataclass(frozen=True)
 class DepthPlaneConfig(AdapterConfig):
-    """The named furniture's detection box cut down to its dominant horizontal plane in depth."""
+    """The named furniture's detection box cut down to its dominant horizontal plane in depth, and (with
+    ``fitted_surfaces``) a segment for each surface the support namer fits under the frame's detections:
+    COCO boxes no countertop, shelf or desk, the names the support namer gives most."""
 
     plane_tolerance: float = 0.03
     min_pixels: int = 20
+    fitted_surfaces: bool = True
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter
+        from hsgon_local.adapters.support import SupportWorkspaceNamer
 
-        return DepthPlaneSegmenter(plane_tolerance=self.plane_tolerance, min_pixels=self.min_pixels)
+        # Its own namer (the same constants as the ``support`` LVLM, so the same surfaces and names): the
+        # roles are built one by one, so fitting a frame costs twice (~15 ms at 224 x 224) unless a caller
+        # hands the LVLM's namer over (``segmenter.surfaces = lvlm``).
+        surfaces = SupportWorkspaceNamer() if self.fitted_surfaces else None
+        return DepthPlaneSegmenter(plane_tolerance=self.plane_tolerance, min_pixels=self.min_pixels, surfaces=surfaces)
 
 
 # ---------------------------------------------------------------- the tables
