@@ -317,9 +317,16 @@ def child_lvlm(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]
 
 
 def child_segment(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]:
-    items = [(frame, sorted(set(names.values()))) for frame, _, names in inputs.perceived() if names]
+    items = [(frame, detections, sorted(set(names.values()))) for frame, detections, names in inputs.perceived() if names]
     cold, segmenter = _build(config, "segmenter")
-    first, warm = _calls(lambda item: segmenter.segment(*item), items, repeat)
+
+    def segment(item: tuple[Any, list, list[str]]) -> Any:
+        frame, detections, names = item
+        if hasattr(segmenter, "use_detections"):
+            segmenter.use_detections(detections)  # as the agent hands them over (a segmenter refining boxes)
+        return segmenter.segment(frame, names)
+
+    first, warm = _calls(segment, items, repeat)
     return {"cold_s": cold, "first_call_s": first, "warm": summarise(warm), "adapter": config.segmenter.label(),
             "per_call": "one frame's workspace names", "model_bytes": model_bytes(config.segmenter)}
 

@@ -31,6 +31,7 @@ import record_sequence  # noqa: E402
 from hsgon_local.robot import RobotAction, RobotAgent, depth_to_mm, encode_png  # noqa: E402
 from hsgon_local.runs import make_environment  # noqa: E402
 from hsgon_local.serve import ServeError, ServeOptions, check_options, check_servable, make_server  # noqa: E402
+from tests.conftest import skip_or_fail  # noqa: E402
 
 SCENE = "FloorPlan1"
 TOKEN = "t0ken-for-the-tests-0123456789"
@@ -348,7 +349,7 @@ def _hsgon(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.parametrize(("args", "word"), [
-    (["serve", "--port", "0"], "oracle"),
+    (["serve", "--perception", "oracle", "--port", "0"], "oracle"),
     (["serve", "--host", "0.0.0.0", "--port", "0"], "--token"),
     (["serve", "--port", "-5"], "--port"),
     (["serve", "--max-body-mb", "nan"], "--max-body-mb"),
@@ -360,34 +361,61 @@ def test_cli_refuses_before_binding(args: list[str], word: str) -> None:
     assert word in result.stderr and "Traceback" not in result.stderr
 
 
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _wait_for_health(port: int, process: subprocess.Popen) -> dict:
+    import time
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and process.poll() is None:
+        try:
+            connection = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+            connection.request("GET", "/health")
+            body = json.loads(connection.getresponse().read())
+            connection.close()
+            return body
+        except OSError:
+            time.sleep(0.2)
+    pytest.fail("hsgon serve did not answer within 60 s")
+
+
+def test_cli_default_is_model_perception(tmp_path: Path) -> None:
+    import signal
+
+    from hsgon_local.config import perception_presets
+
+    if "models" not in perception_presets():
+        skip_or_fail("no models perception preset in this checkout")
+    port = _free_port()
+    process = subprocess.Popen([sys.executable, "-m", "hsgon_local", "serve", "--port", str(port)], cwd=ROOT,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        health = _wait_for_health(port, process)
+    finally:
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=30)
+    assert health["config"]["perception"] == "models", stderr
+    assert process.returncode == 0 and "Traceback" not in stderr
+
+
 def test_cli_serves_with_a_plugin_and_stops_on_sigterm(tmp_path: Path) -> None:
     """The real command: a plugin registers the adapters, a config file names them, SIGTERM ends it with 0."""
     import signal
-    import time
 
     from hsgon_local.toml_io import config_to_toml
 
     config_file = tmp_path / "run.toml"
     config_file.write_text(config_to_toml(fcp.flat_colour_config(SCENE)))
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = _free_port()
     process = subprocess.Popen([sys.executable, "-m", "hsgon_local", "serve", "--port", str(port), "--plugin",
                                 str(ROOT / "examples" / "flat_colour_perception.py"), "--config", str(config_file)],
                                cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                connection = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
-                connection.request("GET", "/health")
-                body = json.loads(connection.getresponse().read())
-                connection.close()
-                break
-            except OSError:
-                time.sleep(0.2)
-        else:
-            pytest.fail("hsgon serve did not answer within 60 s")
+        body = _wait_for_health(port, process)
         assert body["config"]["detector"] == "flat-colour-detector"
     finally:
         process.send_signal(signal.SIGTERM)

@@ -1,7 +1,8 @@
 """``hsgon serve``: the agent behind a local HTTP/JSON service (``hsgon_local.serve``).
 
-Everything is checked before the port is bound: the run configuration (flags or ``--config``), that its
-perception can serve real frames (no oracle), the address and token rule, the limits. Ctrl-C or SIGTERM
+Everything is checked before the port is bound: the run configuration (flags or ``--config``; without
+either, the ``local`` profile with ``--perception models``), that its perception can serve real frames (no
+oracle), the address and token rule, the limits. Ctrl-C or SIGTERM
 stops the service (open episodes end with it) and exits 0.
 """
 
@@ -13,6 +14,7 @@ import sys
 from pathlib import Path
 
 from hsgon_local.cli.run_options import add_run_options, episode_config
+from hsgon_local.config import perception_presets
 
 TOKEN_ENV = "HSGON_SERVE_TOKEN"
 
@@ -68,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         max_body_bytes=int(args.max_body_mb * 2**20), max_episodes=args.max_episodes,
         max_connections=args.max_connections))
     load_plugins(args.plugin)
+    if not args.config and not args.perception and "models" in perception_presets():
+        args.perception = "models"  # robot frames carry no simulator truth: the default is model perception
     config = episode_config(args)
     check_servable(config)
     try:
