@@ -1,5 +1,7 @@
 """The depth-plane segmenter: a built frame with a table top, clutter on it, the floor and a wall
-inside the table's (loose) detection box; the mask keeps the top's pixels and nothing else."""
+inside the table's (loose) detection box; the mask keeps the top's pixels and nothing else. With a
+surface source (the support namer) it also segments the surfaces fitted under boxed objects, which a
+COCO detector never boxes, and the local scene graph links the objects to them."""
 
 from __future__ import annotations
 
@@ -8,9 +10,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter, SegmenterInputError
-from hsgon_local.adapters.support import FrameError
+from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer
 
 from hsgon_local.geometry import backproject, box_mask
+from hsgon_local.graph import build_local_graph
 from hsgon_local.interfaces import Segmenter
 from hsgon_local.render import Renderer
 from hsgon_local.scenes import parse_scene
@@ -139,3 +142,75 @@ def test_bad_depth_and_options_are_refused(table_frame) -> None:
         segmenter.segment(replace(observation, depth=observation.depth[:, :50]), ["dining table"])
     with pytest.raises(SegmenterInputError, match="bin_size"):
         DepthPlaneSegmenter(bin_size=0.0)
+
+
+# ---------------------------------------------------------------- fitted surfaces (no furniture box)
+
+
+def cups(clutter: dict[str, np.ndarray]) -> list[Detection]:
+    """What a COCO detector boxes here without the table: the mug (as a cup) and the book (as a bottle: no room cue)."""
+    return [Detection("cup", loose_box(clutter["mug"], 2), 0.9), Detection("bottle", loose_box(clutter["book"], 2), 0.5)]
+
+
+def test_a_fitted_surface_under_boxed_objects_is_a_segment(table_frame) -> None:
+    observation, table, clutter = table_frame
+    namer = SupportWorkspaceNamer()
+    detections = cups(clutter)
+    names = namer.infer(observation, detections)
+    assert set(names.values()) == {"table"}  # 0.75 m, no room cue: the namer's rule
+    segmenter = DepthPlaneSegmenter(surfaces=namer)
+    segmenter.use_detections(detections)
+    (segment,) = segmenter.segment(observation, sorted(set(names.values())))
+    assert (segment.name, segment.score) == ("table", 0.9)  # one table for both, the best detection's score
+    heights = backproject(observation.depth, observation.pose, INTRINSICS, segment.mask)[:, 1]
+    assert np.abs(heights - TOP).max() <= 0.03
+    assert (segment.mask & table).sum() >= 0.99 * segment.mask.sum()
+    assert not (segment.mask & (clutter["mug"] | clutter["shell"])).any()
+    x1, y1, x2, y2 = segment.box
+    assert mask_box_holds(segment.mask, (x1, y1, x2, y2))
+    graph = build_local_graph(observation, detections, names, [segment])
+    assert [w.name for w in graph.workspaces] == ["table"]
+    assert graph.edges == {0: 0, 1: 0}  # both objects on the table workspace
+
+
+def mask_box_holds(mask: np.ndarray, box: tuple[int, int, int, int]) -> bool:
+    x1, y1, x2, y2 = box
+    return bool(mask[y1:y2, x1:x2].sum() == mask.sum() and mask[y1].any() and mask[y2 - 1].any())
+
+
+def test_fitted_surfaces_of_names_not_asked_for_are_not_segmented(table_frame) -> None:
+    observation, _, clutter = table_frame
+    segmenter = DepthPlaneSegmenter(surfaces=SupportWorkspaceNamer())
+    segmenter.use_detections(cups(clutter))
+    assert segmenter.segment(observation, ["countertop", "shelf"]) == []
+    segmenter.use_detections(cups(clutter))
+    assert segmenter.segment(observation, []) == []
+
+
+def test_without_a_surface_source_only_boxes_are_refined(table_frame) -> None:
+    observation, _, clutter = table_frame
+    segmenter = DepthPlaneSegmenter()
+    segmenter.use_detections(cups(clutter))
+    assert segmenter.segment(observation, ["table"]) == []
+
+
+def test_the_source_measures_the_frame_when_the_namer_did_not(table_frame) -> None:
+    """A segmenter with its own namer (how adapter_configs builds it) gives what a shared one gives."""
+    observation, _, clutter = table_frame
+    detections = cups(clutter)
+    shared = SupportWorkspaceNamer()
+    shared.infer(observation, detections)
+    answers = []
+    for source in (shared, SupportWorkspaceNamer()):
+        segmenter = DepthPlaneSegmenter(surfaces=source)
+        segmenter.use_detections(detections)
+        answers.append(segmenter.segment(observation, ["table"]))
+    (a,), (b,) = answers
+    assert (a.name, a.box, a.score) == (b.name, b.box, b.score) and (a.mask == b.mask).all()
+
+
+def test_a_surface_smaller_than_min_pixels_is_dropped(table_frame) -> None:
+    observation, _, clutter = table_frame
+    segmenter = DepthPlaneSegmenter(surfaces=SupportWorkspaceNamer(), min_pixels=224 * 224)
+    segmenter.use_detections(cups(clutter))
+    assert segmenter.segment(observation, ["table"]) == []

@@ -215,3 +215,73 @@ def test_real_frames_with_centernet_boxes_and_rendered_depth(ithor_scenes) -> No
     kitchen = ithor_scenes["FloorPlan2"]
     assert {kitchen.furniture_parent(o).type for t in ("Bowl", "Mug") for o in kitchen.objects_of_type(t)} == {"CounterTop"}
     assert names["FloorPlan2"]["bowl"] == names["FloorPlan2"]["cup"] == {"countertop"}
+
+
+# --------------------------------------------------------------------------------------------- fitted surfaces
+
+
+def table_instance(scene: Scene) -> np.ndarray:
+    frame = Renderer(scene, Intrinsics(224, 224, 90.0)).render(scene.agent_start)
+    return frame.instance == next(i for i, o in enumerate(scene.objects) if o.type == "DiningTable")
+
+
+def test_the_fitted_surface_of_the_last_frame_is_the_table_top() -> None:
+    scene = built_scene()
+    observation, found = observe(scene)
+    namer = SupportWorkspaceNamer()
+    assert namer.surfaces_of_last_frame() == []  # nothing measured yet
+    assert namer.infer(observation, [found["Mug"]]) == {0: "table"}
+    (surface,) = namer.surfaces_of_last_frame()
+    assert (surface.name, surface.detections, surface.score) == ("table", (0,), 1.0)
+    assert surface.height == pytest.approx(0.75, abs=0.03)
+    heights = backproject(observation.depth, observation.pose, observation.intrinsics, surface.mask)[:, 1]
+    assert np.abs(heights - surface.height).max() <= SupportWorkspaceNamer.PLANE_TOLERANCE + 1e-6
+    table = table_instance(scene)
+    table_heights = np.full(table.shape, np.nan)
+    table_heights[table] = backproject(observation.depth, observation.pose, observation.intrinsics, table)[:, 1]
+    top_face = table & (np.abs(np.nan_to_num(table_heights, nan=-9.0) - 0.75) <= 0.01)
+    assert (surface.mask & table).sum() >= 0.99 * surface.mask.sum()  # the table, not the floor, mug or wall
+    assert (surface.mask & top_face).sum() >= 0.85 * top_face.sum()
+
+
+def test_objects_on_one_surface_share_one_fitted_surface() -> None:
+    observation, found = observe(built_scene())
+    mug = found["Mug"]
+    twin = Detection("cup", mug.box, 0.4)  # a second cup (no room cue) in the same place
+    namer = SupportWorkspaceNamer()
+    namer.infer(observation, [replace(mug, score=0.6), twin])
+    (surface,) = namer.surfaces_of_last_frame()
+    assert (surface.name, surface.detections, surface.score) == ("table", (0, 1), 0.6)
+
+
+def test_an_object_on_detected_furniture_fits_no_surface() -> None:
+    observation, found = observe(built_scene())
+    namer = SupportWorkspaceNamer()
+    assert namer.infer(observation, [found["Mug"], found["DiningTable"]]) == {0: "dining table", 1: "floor"}
+    # the mug's workspace is the table detection's box (the segmenter cuts it); the table's own, a fitted floor
+    surfaces = namer.surfaces_of_last_frame()
+    assert [(s.name, s.detections) for s in surfaces] == [("floor", (1,))]
+    floor_heights = backproject(observation.depth, observation.pose, observation.intrinsics, surfaces[0].mask)[:, 1]
+    assert np.abs(floor_heights).max() <= 0.03
+
+
+def test_surfaces_in_measures_a_frame_once() -> None:
+    observation, found = observe(built_scene())
+
+    class Counting(SupportWorkspaceNamer):
+        calls = 0
+
+        def support_of(self, observation, detections):
+            Counting.calls += 1
+            return super().support_of(observation, detections)
+
+    namer = Counting()
+    detections = [found["Mug"]]
+    namer.infer(observation, detections)
+    first = namer.surfaces_in(observation, detections)
+    assert Counting.calls == 1  # the frame the namer just measured
+    # another frame object (even with the same pixels) or other detections: measured again, same answer
+    again = namer.surfaces_in(replace(observation), [replace(found["Mug"])])
+    assert Counting.calls == 2
+    assert [(s.name, s.height) for s in again] == [(s.name, s.height) for s in first]
+    assert all((a.mask == b.mask).all() for a, b in zip(again, first, strict=True))
