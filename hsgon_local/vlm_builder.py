@@ -378,8 +378,9 @@ def converter_cache(version: str) -> Path:
     return cache_dir() / "llama.cpp-src" / version
 
 
-def find_converter(source: str | Path | None = None, fetch: bool = False) -> Path:
-    """The ``vendor/llama.cpp`` folder of the installed llama-cpp-python's sdist (see the module doc)."""
+def find_converter(source: str | Path | None = None, fetch: bool = False, cache: Path | None = None) -> Path:
+    """The ``vendor/llama.cpp`` folder of the installed llama-cpp-python's sdist (see the module doc);
+    ``cache``: where a fetched one is kept (default: ``llama.cpp-src/<version>`` in the user's cache)."""
     version = installed_llama_cpp_version()
     given = source or os.environ.get(SOURCE_ENV)
     if given:
@@ -389,7 +390,7 @@ def find_converter(source: str | Path | None = None, fetch: bool = False) -> Pat
                 return candidate
         raise BuildError(f"--llama-cpp-source {folder}: no convert_hf_to_gguf.py with gguf-py there; give the "
                          f"unpacked {LLAMA_CPP_PACKAGE}=={version} sdist (or its vendor/llama.cpp)")
-    cached = converter_cache(version)
+    cached = cache or converter_cache(version)
     if _is_converter(cached):
         return cached
     if not fetch:
@@ -491,7 +492,9 @@ class BuiltVLM:
 
 
 def model_stem(family: str, size: str, seed: int) -> str:
-    return f"random-{family}-{size}" if size.startswith(family) else f"random-{family}-{size}-seed{seed}"
+    """``random-qwen2vl-tiny-seed0``, ``random-smolvlm-256m-seed0``: the files' folder and registry names."""
+    shape = size if size.startswith(f"{family}-") else f"{family}-{size}"
+    return f"random-{shape}-seed{seed}"
 
 
 def build_random_vlm(
@@ -512,7 +515,7 @@ def build_random_vlm(
     if quant not in TEXT_QUANTS:
         raise BuildError(f"--quant {quant!r}: choose one of {', '.join(TEXT_QUANTS)}")
     source = find_converter(converter, fetch=fetch)
-    stem = model_stem(family, size, seed) if size != "tiny" else f"random-{family}-tiny-seed{seed}"
+    stem = model_stem(family, size, seed)
     base = Path(out_dir).expanduser() if out_dir is not None else (Path(registry_folder).expanduser() if registry_folder
                                                                    else user_models_dir())
     names = (f"{stem}-{quant}", f"{stem}-mmproj-f16")

@@ -192,13 +192,30 @@ def attach_projector(handler: Any, llama: Any, model_path: str, mmproj_path: str
         raise _mismatch(model_path, mmproj_path) from None
 
 
-def workspace_choice_schema(names: Sequence[str]) -> dict[str, Any]:
-    return {"type": "string", "enum": list(names)}
+# The choice grammars are written in GBNF rather than derived from a JSON schema: llama.cpp's schema
+# grammars allow up to ~20 whitespace characters at every separator, which a weak (or random) model
+# fills until max_tokens cuts the JSON off; these accept exactly one JSON text and nothing else.
 
 
-def batched_choice_schema(count: int, names: Sequence[str]) -> dict[str, Any]:
-    keys = [str(i + 1) for i in range(count)]
-    return {"type": "object", "properties": {k: workspace_choice_schema(names) for k in keys}, "required": keys}
+def _literal(text: str) -> str:
+    return json.dumps(text)  # a GBNF string literal: JSON's escapes are GBNF's
+
+
+def workspace_choice_gbnf(names: Sequence[str]) -> str:
+    """Exactly one JSON string out of ``names``: ``"countertop"``."""
+    return "root ::= name\nname ::= " + " | ".join(_literal(json.dumps(n)) for n in names) + "\n"
+
+
+def batched_choice_gbnf(count: int, names: Sequence[str]) -> str:
+    """Exactly ``{"1": "<name>", ..., "<count>": "<name>"}``: every box named, in order."""
+    pairs = ' ", " '.join(f"{_literal(json.dumps(str(i + 1)) + ': ')} name" for i in range(count))
+    return f'root ::= "{{" {pairs} "}}"\n' + workspace_choice_gbnf(names).split("\n", 1)[1]
+
+
+def make_gbnf_grammar(text: str) -> Any:
+    """A llama.cpp grammar from GBNF text (tests replace this)."""
+    llama_cpp = runtime.import_llama_cpp()
+    return llama_cpp.LlamaGrammar.from_string(text, verbose=False)
 
 
 def choices_sentence(names: Sequence[str]) -> str:
@@ -246,6 +263,14 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         attach_projector(handler, llama, self.config.model_path, self.mmproj_path)
         return llama
 
+    def close(self) -> None:
+        """Free the model, its context and the projector now (a robot switching models should not wait for GC)."""
+        if self._runtime is not None:
+            close = getattr(self._runtime.llama, "close", None)
+            if close is not None:
+                close()
+            self._runtime = None
+
     def infer(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
         if not detections:
             return {}
@@ -286,7 +311,7 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         question = prompts.workspace_question(detection.label)
         if self.workspace_names is None:
             return prompts.normalise_workspace_name(self._chat(question, image))
-        grammar = runtime.make_grammar(workspace_choice_schema(self.workspace_names))
+        grammar = make_gbnf_grammar(workspace_choice_gbnf(self.workspace_names))
         text = self._chat(question + choices_sentence(self.workspace_names), image, grammar=grammar,
                           max_tokens=self._choice_tokens())
         return self._parse_choice(text)
@@ -295,12 +320,14 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         image = prompts.draw_boxes(observation.rgb, [d.box for d in detections], numbered=True)
         question = prompts.batched_workspace_question([d.label for d in detections])
         if self.workspace_names is None:
-            schema, per_box = prompts.batched_workspace_schema(len(detections)), self.max_answer_tokens
+            grammar = runtime.make_grammar(prompts.batched_workspace_schema(len(detections)))
+            per_box = self.max_answer_tokens
         else:
-            schema, per_box = batched_choice_schema(len(detections), self.workspace_names), self._choice_tokens()
+            grammar = make_gbnf_grammar(batched_choice_gbnf(len(detections), self.workspace_names))
+            per_box = self._choice_tokens()
             question += choices_sentence(self.workspace_names)
-        text = self._chat(question, image, grammar=runtime.make_grammar(schema),
-                          max_tokens=(per_box + 4) * len(detections) + 8)
+        # per box: the name, its key, quotes and separators, a byte per token at worst
+        text = self._chat(question, image, grammar=grammar, max_tokens=(per_box + 8) * len(detections) + 8)
         try:
             answers = prompts.parse_batched_answer(text, len(detections))
         except prompts.AnswerParseError:

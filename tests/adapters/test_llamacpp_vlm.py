@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 
 import numpy as np
 import pytest
@@ -65,6 +66,8 @@ def vlm(monkeypatch):
     made["checked"] = []
     monkeypatch.setattr(runtime, "create_llama", create)
     monkeypatch.setattr(runtime, "make_grammar", lambda schema: made["schemas"].append(schema) or ("grammar", schema))
+    monkeypatch.setattr(vlm_module, "make_gbnf_grammar", lambda text: made["gbnf"].append(text) or ("gbnf", text))
+    made["gbnf"] = []
 
     def build(answer, **kwargs) -> LlamaCppWorkspaceLVLM:
         made["fake"] = FakeVLM(answer)
@@ -171,10 +174,11 @@ def test_batched_partial_answer_keeps_what_it_names(vlm):
 def test_per_object_default_grammar_chooses_among_workspace_names(vlm):
     adapter = vlm(lambda q: '"dining table"' if "bread" in q else '"shelf"')
     assert adapter.infer(frame(), [BREAD, CUP]) == {0: "dining table", 1: "shelf"}
-    choice = vlm_module.workspace_choice_schema(vlm_module.DEFAULT_WORKSPACE_NAMES)
-    assert adapter.made["schemas"] == [choice, choice]
+    choice = vlm_module.workspace_choice_gbnf(vlm_module.DEFAULT_WORKSPACE_NAMES)
+    assert adapter.made["gbnf"] == [choice, choice] and adapter.made["schemas"] == []
+    assert choice.startswith("root ::= name\n") and '"\\"dining table\\""' in choice
     for call, label in zip(adapter.fake.calls, ("bread", "cup"), strict=True):
-        assert call["grammar"] == ("grammar", choice)
+        assert call["grammar"] == ("gbnf", choice)
         assert question_of(call).startswith(prompts.workspace_question(label))  # the paper's question, then the choices
         assert "Choose from: countertop, dining table," in question_of(call)
         assert call["max_tokens"] >= len("shelving unit") + 2  # room for the longest name a byte at a time
@@ -192,10 +196,20 @@ def test_per_object_answers_outside_the_names_or_cut_off_are_left_out(vlm):
 def test_batched_grammar_offers_the_names_for_every_box(vlm):
     adapter = vlm(lambda q: '{"1": "desk", "2": "shelf", "3": "sofa"}', mode="batched", workspace_names=["desk", "shelf"])
     assert adapter.infer(frame(), [BREAD, CUP, BOOK]) == {0: "desk", 1: "shelf"}  # "sofa" was not offered
-    (schema,) = adapter.made["schemas"]
-    assert schema == vlm_module.batched_choice_schema(3, ["desk", "shelf"])
-    assert schema["required"] == ["1", "2", "3"]
-    assert schema["properties"]["2"] == {"type": "string", "enum": ["desk", "shelf"]}
+    (gbnf,) = adapter.made["gbnf"]
+    assert gbnf == vlm_module.batched_choice_gbnf(3, ["desk", "shelf"])
+    assert gbnf.splitlines() == ['root ::= "{" "\\"1\\": " name ", " "\\"2\\": " name ", " "\\"3\\": " name "}"',
+                                 'name ::= "\\"desk\\"" | "\\"shelf\\""']
+    assert adapter.fake.calls[0]["max_tokens"] >= 3 * (len('"1": "shelf", ') + 2)
+
+
+def test_choice_grammars_compile_in_llama_cpp_and_escape_names():
+    """The GBNF texts compile in llama.cpp; a name with quotes is written as its JSON string."""
+    llama_cpp = pytest.importorskip("llama_cpp")
+    names = ["desk", "tv stand", 'odd "quoted" name']
+    for text in (vlm_module.workspace_choice_gbnf(names), vlm_module.batched_choice_gbnf(2, names)):
+        assert llama_cpp.LlamaGrammar.from_string(text, verbose=False)._grammar  # parses
+    assert json.loads('"odd \\"quoted\\" name"') in names  # the escaped literal is the JSON of the name
 
 
 @pytest.mark.parametrize("names", [[], ["desk", ""], ["Desk", "desk"], ["...", "shelf"]])

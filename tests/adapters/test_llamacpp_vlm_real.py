@@ -28,12 +28,16 @@ from hsgon_local.adapter_configs import LlamaCppVLMConfig
 from hsgon_local.config import BuildContext
 from hsgon_local.errors import MissingDependencyError, UserError
 from hsgon_local.interfaces import usage_of
-from hsgon_local.model_files import resolve_model
+from hsgon_local.model_files import cache_dir, resolve_model
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose
 
 FAMILIES = ("llava", "qwen2vl", "smolvlm")
+OPENED: list[LlamaCppWorkspaceLVLM] = []
 NAMES = ("countertop", "dining table", "shelf", "sofa")
 BOXES = [Detection("bread", (10, 20, 50, 60)), Detection("cup", (90, 30, 140, 80)), Detection("book", (60, 85, 100, 115))]
+
+
+USER_CACHE = cache_dir()  # read before the tests point HSGON_CACHE_DIR elsewhere: a fetched converter is kept here
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -41,7 +45,7 @@ def offline(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setenv("HF_HUB_OFFLINE", "1")
     mp.setenv("TRANSFORMERS_OFFLINE", "1")
-    mp.setenv("HSGON_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))  # digests; the converter cache stays the user's
+    mp.setenv("HSGON_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))  # verified digests of the files built here
     yield
     mp.undo()
 
@@ -51,12 +55,19 @@ def converter() -> Path:
     try:
         for module in ("torch", "transformers", "tokenizers", "llama_cpp"):
             __import__(module)
-    except ImportError as exc:
-        skip_or_fail(f"random VLMs need torch, transformers, tokenizers and llama-cpp-python: {exc}")
-    try:
-        return vlm_builder.find_converter(fetch=True)
-    except (UserError, MissingDependencyError) as exc:
-        skip_or_fail(str(exc))
+        version = vlm_builder.installed_llama_cpp_version()
+        return vlm_builder.find_converter(fetch=True, cache=USER_CACHE / "llama.cpp-src" / version)
+    except (ImportError, UserError, MissingDependencyError) as exc:
+        skip_or_fail(f"random VLMs need torch, transformers, tokenizers, llama-cpp-python and its sdist: {exc}")
+
+
+@pytest.fixture(autouse=True)
+def close_adapters():
+    """Close every Llama a test opened (else llama-cpp-python frees the projector at exit, after pytest
+    closed the streams its handler writes to, and prints a traceback)."""
+    yield
+    while OPENED:
+        OPENED.pop().close()
 
 
 @pytest.fixture(scope="session")
@@ -82,7 +93,13 @@ def frame() -> Observation:
 
 def adapter_for(built: vlm_builder.BuiltVLM, **kwargs) -> LlamaCppWorkspaceLVLM:
     config = LlamaCppConfig(str(built.model), n_ctx=4096, n_threads=1, timeout_s=None)
-    return LlamaCppWorkspaceLVLM(config, str(built.mmproj), family=built.vlm_family, workspace_names=NAMES, **kwargs)
+    return opened(LlamaCppWorkspaceLVLM(config, str(built.mmproj), family=built.vlm_family, workspace_names=NAMES,
+                                        **kwargs))
+
+
+def opened(adapter: LlamaCppWorkspaceLVLM) -> LlamaCppWorkspaceLVLM:
+    OPENED.append(adapter)
+    return adapter
 
 
 def one_line_error(exc: pytest.ExceptionInfo, *needles: str) -> None:
@@ -126,7 +143,7 @@ def test_the_run_configuration_builds_it_by_registry_name(models, monkeypatch):
     built = models("smolvlm")
     monkeypatch.setenv("HSGON_MODELS_DIR", str(models.folder))
     config = LlamaCppVLMConfig(model=built.names[0], mmproj=built.names[1], family="smolvlm", mode="batched", threads=1)
-    adapter = config.build(BuildContext(seed=0))
+    adapter = opened(config.build(BuildContext(seed=0)))
     answers = adapter.infer(frame(), BOXES[:2])
     assert set(answers) == {0, 1} and all(isinstance(name, str) and name for name in answers.values())
 
