@@ -1,7 +1,9 @@
 """The latency figures of issue 15: ``hsgon bench latency`` for the local and the openai backends at --cpus 2,
 the episode cost model beside the paper's 73.32 s, and benchmark throughput with the local and Ray executors.
 
-The openai backend talks to a loopback fake OpenAI server (``tests/adapters/fake_openai_server.py``) that
+The local backend runs the models preset (CenterNet ONNX detector, the support-surface namer as LVLM, the
+depth-plane segmenter), MiniLM and the SmolLM2-135M ranker. The openai backend (simulator boxes, GPT-4o as
+LVLM and ranker) talks to a loopback fake OpenAI server (``tests/adapters/fake_openai_server.py``) that
 answers at once: its figures are our client's own cost (request building, PNG and base64 encoding of the
 frame, HTTP on 127.0.0.1, parsing), not GPT-4o's; the cost model prices GPT-4o with the paper's latencies.
 
@@ -47,7 +49,7 @@ def hsgon(*args: str, env: dict | None = None) -> None:
 
 def latency(repeat: int) -> None:
     common = ["bench", "latency", "--cpus", "2", "--repeat", str(repeat), "--out", str(OUT.relative_to(ROOT))]
-    hsgon(*common, "--name", "local", "--backend", "local", "--ranker", "llm")
+    hsgon(*common, "--name", "local", "--backend", "local", "--perception", "models", "--ranker", "llm")
     with FakeOpenAIServer() as server:
         server.responder = answer
         env = {**os.environ, "OPENAI_API_KEY": "fake-key-for-the-loopback-server"}
