@@ -108,13 +108,13 @@ def _query(adapter: Any, timings: MtmdTimings, width: int, height: int) -> dict[
 
     ctx = adapter.runtime.llama._ctx.ctx
     before = llama_cpp.llama_perf_context(ctx)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     adapter.infer(_observation(width, height), _detections(width, height, 1))
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     after = llama_cpp.llama_perf_context(ctx)
     usage = adapter.pop_usage()
     parts = timings.take()
-    return {"wall_s": wall, **parts,
+    return {"wall_s": wall, "cpu_s": cpu, **parts,
             "prompt_eval_s": (after.t_p_eval_ms - before.t_p_eval_ms) / 1000.0,
             "prompt_tokens": usage["prompt_tokens"],
             "generate_s": (after.t_eval_ms - before.t_eval_ms) / 1000.0,
@@ -137,15 +137,15 @@ def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any
         warm = [_query(adapter, timings, width, height) for _ in range(2 if width == 224 else 1)]
         out["sizes"][f"{width}x{height}"] = {"cold": cold, "warm": warm}
     obs, boxes = _observation(224, 224), _detections(224, 224, 3)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     adapter.infer(obs, boxes)
-    out["per_object_3_s"] = time.perf_counter() - start
+    out["per_object_3_s"], out["per_object_3_cpu_s"] = time.perf_counter() - start, time.process_time() - cpu
     adapter.pop_usage()
     batched = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="batched")
     batched._runtime = adapter.runtime  # the same loaded model: only the prompting differs
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     named = batched.infer(obs, boxes)
-    out["batched_3_s"] = time.perf_counter() - start
+    out["batched_3_s"], out["batched_3_cpu_s"] = time.perf_counter() - start, time.process_time() - cpu
     out["batched_named"] = len(named)
     timings.take()
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -166,8 +166,9 @@ def build_and_measure(name: str, source: str, threads: int, work: Path) -> dict[
                                          threads=threads)
     build_s = time.perf_counter() - start
     sizes = {"model_mib": built.model.stat().st_size / 2**20, "mmproj_mib": built.mmproj.stat().st_size / 2**20}
-    command = ["nice", "-n", "10", sys.executable, __file__, "--measure", str(built.model), str(built.mmproj),
-               built.vlm_family, "--threads", str(threads)]
+    # the child inherits this process's niceness (10): niced further it got a fifth of a core here
+    command = [sys.executable, __file__, "--measure", str(built.model), str(built.mmproj), built.vlm_family,
+               "--threads", str(threads)]
     done = subprocess.run(command, capture_output=True, text=True, check=False)
     shutil.rmtree(folder, ignore_errors=True)
     if done.returncode != 0:
@@ -178,6 +179,11 @@ def build_and_measure(name: str, source: str, threads: int, work: Path) -> dict[
 
 def _memory_gib() -> float:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+
+
+def _parts(run: dict[str, float]) -> str:
+    keys = ("wall_s", "cpu_s", "encode_s", "prompt_eval_s", "generate_s")
+    return " | ".join(_f(run[k]) for k in keys)
 
 
 def _f(value: float) -> str:
@@ -205,9 +211,9 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         "",
         "## One per-object query (seconds)",
         "",
-        "| model (text quant) | image | image tokens | cold: total | encode | prompt eval | answer | warm: total | "
-        "encode | prompt eval | answer |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| model (text quant) | image | image tokens | cold: wall | CPU | encode | prompt eval | answer | warm: wall | "
+        "CPU | encode | prompt eval | answer |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if "error" in r:
@@ -216,11 +222,12 @@ def report(results: list[dict[str, Any]], command: str) -> str:
             cold = runs["cold"]
             warm = {k: statistics.median(w[k] for w in runs["warm"]) for k in cold}
             lines.append(
-                f"| {r['name']} ({r['quant'].upper()}) | {size} | {int(cold['image_tokens'])} | {_f(cold['wall_s'])} | "
-                f"{_f(cold['encode_s'])} | {_f(cold['prompt_eval_s'])} | {_f(cold['generate_s'])} | {_f(warm['wall_s'])} | "
-                f"{_f(warm['encode_s'])} | {_f(warm['prompt_eval_s'])} | {_f(warm['generate_s'])} |")
+                f"| {r['name']} ({r['quant'].upper()}) | {size} | {int(cold['image_tokens'])} | {_parts(cold)} | "
+                f"{_parts(warm)} |")
     lines += [
         "",
+        "*wall*: the query's elapsed seconds on the shared machine; *CPU*: the CPU-seconds the process spent on it",
+        "(all threads): with both threads busy, a quiet 2-core machine needs about CPU / 2 wall seconds.",
         "*encode*: the vision tower and projector (mtmd's timings); *prompt eval*: llama.cpp evaluating the image's",
         "embeddings and the question's tokens; *answer*: generating the workspace name under the grammar. The rest of",
         "the wall time is PNG encoding/decoding and preprocessing. *Cold* is the first query at that image size in the",
@@ -229,18 +236,19 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         "## Load, memory, per object vs batched (224x224, 3 boxes), against GPT-4o",
         "",
         "| model | files (text + mmproj) | build | load | peak RSS | 3 boxes per object | 3 boxes batched | "
-        f"warm query / paper's GPT-4o {PAPER_GPT4O_S} s | load average |",
+        f"warm query (CPU/2) / paper's GPT-4o {PAPER_GPT4O_S} s | load average |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if "error" in r:
             lines.append(f"| {r['name']} | failed: {r['error']} | | | | | | | |")
             continue
-        warm = statistics.median(w["wall_s"] for w in r["sizes"]["224x224"]["warm"])
+        warm = statistics.median(w["cpu_s"] for w in r["sizes"]["224x224"]["warm"]) / 2  # a quiet machine's wall
         lines.append(
             f"| {r['name']} | {r['model_mib']:.0f} + {r['mmproj_mib']:.0f} MiB | {r['build_s']:.0f} s | "
             f"{_f(r['load_s'])} s | "
-            f"{r['peak_rss_mib']:.0f} MiB | {_f(r['per_object_3_s'])} s | {_f(r['batched_3_s'])} s "
+            f"{r['peak_rss_mib']:.0f} MiB | {_f(r['per_object_3_s'])} s ({_f(r['per_object_3_cpu_s'])} CPU) | "
+            f"{_f(r['batched_3_s'])} s ({_f(r['batched_3_cpu_s'])} CPU) "
             f"({r['batched_named']}/3 named) | {warm / PAPER_GPT4O_S:.1f}x | "
             f"{' '.join(f'{x:.1f}' for x in r['load_average'])} |")
     return "\n".join(lines) + "\n"
