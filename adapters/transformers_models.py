@@ -10,7 +10,8 @@
   often repeat one object), and at most ``max_instances`` boxes (best first) go to SAM. A mask is kept only
   inside its own box: a box-prompted mask that leaks out of its box is a SAM failure, and its pixels would
   pull another surface's depth into the workspace. A box whose mask is empty keeps the box as its mask
-  (counted as ``box_fallbacks`` in ``pop_usage``).
+  (counted as ``box_fallbacks`` in ``pop_usage``). A SAM/SAM2 folder without processor files (the hub's
+  ``facebook/sam2-hiera-tiny-hf`` has only config.json and weights) gets the model's default processor.
 - ``BlipTextEncoder`` (``TextEncoder``, ``name = "blip"``) and ``BlipImageEncoder`` (``ImageEncoder``,
   ``name = "blip-image"``): the image-text retrieval towers of ``BlipForImageTextRetrieval`` (the [CLS]
   state through ``text_proj`` / ``vision_proj``, as BLIP's retrieval does) or ``BlipModel``'s
@@ -41,6 +42,7 @@ EXTRA = "transformers"
 CROP_CONTEXT = 0.1  # share of the box's size added on each side of an image crop: a little surrounding helps
 TEXT_MAX_TOKENS = 64  # object and workspace names are a few words; BLIP was trained on captions of <= 35 tokens
 BATCH = 16  # crops or texts per forward pass: bounds memory on a robot
+PROCESSOR_FILES = ("processor_config.json", "preprocessor_config.json")
 
 
 class TransformersModelError(UserError, ValueError):
@@ -190,6 +192,17 @@ def clean_names(names: Sequence[str]) -> list[str]:
     return cleaned
 
 
+def default_sam_processor(transformers: Any, kind: str, config: Any) -> Any:
+    """SAM's or SAM2's default processor (ImageNet normalisation) sized to the model's own input."""
+    if kind == "sam":
+        side = int(config.vision_config.image_size)
+        images = transformers.SamImageProcessor(size={"longest_edge": side}, pad_size={"height": side, "width": side})
+        return transformers.SamProcessor(image_processor=images)
+    height, width = (int(v) for v in config.vision_config.backbone_config.image_size)
+    return transformers.Sam2Processor(image_processor=transformers.Sam2ImageProcessor(size={"height": height,
+                                                                                             "width": width}))
+
+
 class LangSamSegmenter:
     """Segmenter: names -> GroundingDINO boxes -> SAM/SAM2 masks, one ``Segment`` per instance (best first)."""
 
@@ -227,7 +240,10 @@ class LangSamSegmenter:
             raise TransformersModelError(f"{what}: {folder} holds a {kind!r} model, not sam or sam2")
         self.sam_kind = kind
         self._sam = load_pretrained(models[kind], folder, what).eval()
-        self._sam_processor = load_pretrained(transformers.AutoProcessor, folder, what)
+        if any((folder / name).is_file() for name in PROCESSOR_FILES):
+            self._sam_processor = load_pretrained(transformers.AutoProcessor, folder, what)
+        else:  # facebook/sam2-hiera-tiny-hf ships no processor file: build the default one at the model's input size
+            self._sam_processor = default_sam_processor(transformers, kind, self._sam.config)
 
     def pop_usage(self) -> dict[str, float]:
         usage, self._usage = self._usage, {"boxes": 0.0, "box_fallbacks": 0.0}

@@ -167,6 +167,21 @@ def test_boxes_feed_sam_and_masks_come_back_per_box_in_frame_pixels(models, sam)
     assert usage["boxes"] == 2 * len(boxes) and langsam.pop_usage()["boxes"] == 0
 
 
+def test_a_sam_folder_without_processor_files_gets_the_default_processor(models, tmp_path):
+    import shutil
+
+    from PIL import Image
+
+    for kind in ("sam", "sam2"):
+        bare = tmp_path / f"{kind}-bare"
+        shutil.copytree(models[kind], bare)
+        for name in ("processor_config.json", "preprocessor_config.json"):
+            (bare / name).unlink(missing_ok=True)
+        langsam = segmenter({"grounding": models["grounding"], "bare": bare}, "bare")
+        masks = langsam.masks_for_boxes(Image.fromarray(frame(90, 60).rgb), [(5, 5, 30, 40)])
+        assert len(masks) == 1 and masks[0].shape == (60, 90) and masks[0][5:40, 5:30].any()
+
+
 def test_masks_for_given_boxes_match_the_boxes(models):
     from PIL import Image
 
