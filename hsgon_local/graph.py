@@ -53,6 +53,11 @@ so a merge compares a view only with the nodes whose extents come within the rul
 to 10,000 objects (``benchmarks/reports/graph_scaling.md``), with results identical to the full
 scan (``spatial_index=False``). It refuses point clouds that are empty, not (N, 3), or hold NaN
 or infinite coordinates.
+
+The room layer (``rooms``, ``RoomNode``) is built by the agent from the floor it has observed
+(``navigation.build_rooms``, rules there) and handed in whole with ``set_rooms``, which refuses a
+workspace in two rooms or in none. ``to_room_dict`` is the paper's dictionary with the room level when
+there are two rooms or more; ``to_paper_dict`` stays flat (results record it).
 """
 
 from __future__ import annotations
