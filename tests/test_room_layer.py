@@ -335,3 +335,19 @@ def test_ithor_rooms_step_identically_with_and_without_the_room_term(ithor_scene
             results = [run_episode(env, _oracle_agent(SemanticRanker(encoder, room_weight=w)), spec, SETTINGS[setting])
                        for w in (0.0, 1.0)]
             assert results[0].steps == results[1].steps and results[0].graph == results[1].graph
+
+
+def test_a_model_ranker_behind_the_semantic_fallback_gets_rooms_named_by_the_fallbacks_encoder() -> None:
+    from fakes import BuggyRanker
+
+    from hsgon_local.navigation import HSGONAgent, Perception
+    from hsgon_local.selection import FallbackRanker, NearestRanker, RoomNamer
+
+    fallback = FallbackRanker(BuggyRanker(), SemanticRanker(TableEncoder("bread", {})))
+    assert isinstance(fallback, RoomNamer) and fallback.name_room([]) == UNNAMED_ROOM
+    assert fallback.name_room(["countertop"]) in ("kitchen", "bedroom", "living room", "bathroom")
+    assert not isinstance(NearestRanker(), RoomNamer)  # no encoder: its agent's rooms stay "room"
+    perception = Perception(None, None, None)  # type: ignore[arg-type]
+    assert HSGONAgent(perception, fallback)._room_namer is fallback
+    namer = FixedNamer({})
+    assert HSGONAgent(perception, NearestRanker(), room_namer=namer)._room_namer is namer
