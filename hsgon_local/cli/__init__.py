@@ -24,7 +24,7 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 MAX_ECHO = 300  # characters of a user's value echoed back in a message
 
 # Subcommand modules, imported lazily so `hsgon scenes` never loads a model library.
-SUBCOMMAND_MODULES = ("scenes", "episode", "benchmark", "models", "config", "bench", "serve")
+SUBCOMMAND_MODULES = ("scenes", "episode", "benchmark", "models", "config", "bench", "serve", "perceive")
 
 __all__ = ["UserError", "main", "build_parser"]
 
@@ -65,7 +65,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:
-        print("hsgon: interrupted; results written so far are whole (continue with --resume)", file=sys.stderr)
+        resumable = getattr(args, "benchmark_command", None) == "run"
+        tail = "; results written so far are whole (continue with --resume)" if resumable else ""
+        print(f"hsgon: interrupted{tail}", file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:
         _quiet_stdout()
