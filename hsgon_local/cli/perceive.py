@@ -1,0 +1,309 @@
+"""``hsgon perceive IMAGE``: the run's perception roles on one frame, printed and drawn for a person to check.
+
+It runs what the agent runs on each frame (detect, name the workspaces, segment them) and prints the
+detections (label, score, box, workspace name), the workspace segments (name, pixel count, box), the
+world position of each (``geometry.backproject``'s median point) when the frame has depth and a pose,
+and the wall time of each role. ``--out DIR`` writes ``DIR/<image>_perceive.png``: the frame with the
+segments tinted, the boxes and the names drawn.
+
+Depth, in order of precedence: ``--depth FILE`` (an (H, W) ``.npy`` of metres, or a 16-bit PNG of
+millimetres, 0 = no reading), or ``--scene S`` with ``--pose``: the depth the offline renderer sees
+from that pose in that scene of the run's scene file (the agent's height is ``scene.agent_start.y``),
+for real frames whose pose is known (``shared/ithor/frames/frames_index.json``) and frames of the
+offline world. With ``--scene`` the oracle roles get the rendered frame's instance masks. Without a
+scene the agent stands at y = 0.901 (AI2-THOR's default: the camera 1.576 m above a floor at y = 0).
+
+The perception preset defaults to ``models``. The setting's depth range applies only when
+``--setting`` is given (the agent perceives within it; a person checking a frame wants all of it).
+
+What it refuses, before any model loads (exit 2, the option named): a missing, unreadable or huge
+image; a depth map of another size, another type, or with non-finite or negative readings; a bad
+pose; ``--scene`` without ``--pose`` or with ``--depth``; ``--width``/``--height`` (the frame's size is
+the image's); an output folder that can't be written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from hsgon_local.cli.common import camera, check_output_dir, emit_json, parse_pose
+from hsgon_local.cli.run_options import add_run_options, episode_config
+from hsgon_local.config import MAX_FRAME_PIXELS, RunConfig
+from hsgon_local.errors import UserError
+from hsgon_local.geometry import backproject, box_mask
+from hsgon_local.types import CAMERA_HEIGHT, Detection, GroundTruth, Observation, Pose, Segment
+
+DEFAULT_AGENT_Y = 1.576 - CAMERA_HEIGHT  # AI2-THOR's default: the camera 1.576 m above a floor at y = 0
+MAX_DEPTH_METRES = 1000.0  # a reading beyond this is not metres (millimetres in a .npy?)
+PALETTE = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
+           (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128))
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("perceive", help="run the perception roles on one image and show what they found")
+    parser.add_argument("image", type=Path, help="an RGB image (PNG, JPEG)")
+    parser.add_argument("--depth", type=Path, metavar="DEPTH.png|.npy",
+                        help="depth of the image: .npy in metres or a 16-bit PNG in millimetres (0 = no reading)")
+    parser.add_argument("--pose", type=parse_pose, default=None, metavar="x,z[,yaw[,horizon]]",
+                        help="the agent's pose when the image was taken (metres, degrees; horizon > 0 looks down)")
+    parser.add_argument("--scene", metavar="S", help="render the depth from --pose in this scene of the scene file")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="write an overlay PNG (boxes, masks, names) here")
+    parser.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    add_run_options(parser)
+    parser.set_defaults(handler=run)
+
+
+@dataclass
+class Perceived:
+    detections: list[Detection]
+    names: dict[int, str]
+    segments: list[Segment]
+    seconds: dict[str, float]
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.width is not None or args.height is not None:
+        raise UserError("--width/--height don't apply to perceive: the frame's size is the image's; drop them")
+    if args.perception is None and not args.config:
+        args.perception = "models"
+    rgb = read_image(args.image)
+    height, width = rgb.shape[:2]
+    out = check_output_dir(args.out, "--out") if args.out else None
+    config = episode_config(args)
+    intrinsics = camera(width, height, config.environment.fov)
+    observation, depth_from = frame_observation(args, config, rgb, intrinsics)
+    if args.setting is not None:
+        from hsgon_local.protocol import SETTINGS
+
+        depth_range = SETTINGS[config.protocol.setting].depth_range
+        if depth_range is not None:
+            observation = replace(observation, depth=np.where(observation.depth > depth_range, np.float32(0.0),
+                                                              observation.depth))
+    perceived = perceive(config, observation)
+    located = depth_from is not None and args.pose is not None
+    report = describe(args.image, observation, perceived, config, depth_from, located)
+    if out is not None:
+        path = out / f"{args.image.stem}_perceive.png"
+        save_atomic(overlay(rgb, perceived), path)
+        report["overlay"] = str(path)
+    if args.json:
+        emit_json(report)
+    else:
+        print(story(report))
+    return 0
+
+
+# ---------------------------------------------------------------- inputs, checked before any model loads
+
+
+def read_image(path: Path) -> np.ndarray:
+    if not path.exists():
+        raise UserError(f"IMAGE {path} does not exist")
+    if not path.is_file():
+        raise UserError(f"IMAGE {path} is not a file; give an RGB image (PNG, JPEG)")
+    try:
+        with Image.open(path) as image:
+            if image.width * image.height > MAX_FRAME_PIXELS:
+                raise UserError(f"IMAGE {path} is {image.width}x{image.height}: at most 4096x4096 pixels; scale it down")
+            return np.asarray(image.convert("RGB"))
+    except UserError:
+        raise
+    except (OSError, ValueError, Image.DecompressionBombError) as exc:
+        raise UserError(f"IMAGE {path} is not an image Pillow can read ({type(exc).__name__}); give a PNG or JPEG") from None
+
+
+def read_depth(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 metres from a .npy (metres) or a 16-bit PNG (millimetres)."""
+    if not path.is_file():
+        raise UserError(f"--depth {path} does not exist or is not a file")
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise UserError(f"--depth {path} is not a readable .npy array ({exc.__class__.__name__})") from None
+        if depth.dtype.kind not in "fiu":
+            raise UserError(f"--depth {path} holds {depth.dtype} values; give numbers in metres")
+    elif suffix == ".png":
+        try:
+            with Image.open(path) as image:
+                if image.mode not in ("I;16", "I;16B", "I"):
+                    raise UserError(f"--depth {path} is a {image.mode} PNG; give a 16-bit PNG of millimetres "
+                                    "(an 8-bit picture of depth has lost the distances)")
+                depth = np.asarray(image, dtype=np.float64) / 1000.0
+        except UserError:
+            raise
+        except (OSError, ValueError, Image.DecompressionBombError) as exc:
+            raise UserError(f"--depth {path} is not a readable PNG ({type(exc).__name__})") from None
+    else:
+        raise UserError(f"--depth {path}: give a .npy (metres) or a 16-bit .png (millimetres)")
+    return checked_depth(depth, shape, path)
+
+
+def checked_depth(depth: np.ndarray, shape: tuple[int, int], path: Path) -> np.ndarray:
+    if depth.shape != shape:
+        raise UserError(f"--depth {path} is {depth.shape}, the image is {shape} (H, W): give the image's own depth map")
+    depth = depth.astype(np.float32)
+    if not np.isfinite(depth).all() or (depth < 0).any():
+        raise UserError(f"--depth {path} holds non-finite or negative readings; use 0 for 'no reading'")
+    if depth.max() > MAX_DEPTH_METRES:
+        raise UserError(f"--depth {path} reads up to {depth.max():.0f}: not metres (millimetres? divide by 1000)")
+    return depth
+
+
+def frame_observation(
+    args: argparse.Namespace, config: RunConfig, rgb: np.ndarray, intrinsics: Any
+) -> tuple[Observation, str | None]:
+    """The frame with its depth (read, rendered or none) and pose; where the depth came from."""
+    shape = rgb.shape[:2]
+    if args.scene is not None and args.depth is not None:
+        raise UserError("--scene and --depth both give the depth; drop one of them")
+    if args.scene is not None:
+        if args.pose is None:
+            raise UserError("--scene renders the depth from --pose: give --pose x,z[,yaw[,horizon]] too")
+        return scene_observation(args.scene, config, rgb, intrinsics, args.pose), f"rendered from {args.scene}"
+    pose = args.pose or Pose(0.0, float("nan"), 0.0)
+    pose = Pose(pose.x, DEFAULT_AGENT_Y, pose.z, pose.yaw, pose.horizon)
+    if args.depth is not None:
+        return Observation(rgb, read_depth(args.depth, shape), pose, intrinsics), str(args.depth)
+    return Observation(rgb, np.zeros(shape, np.float32), pose, intrinsics), None
+
+
+def scene_observation(name: str, config: RunConfig, rgb: np.ndarray, intrinsics: Any, pose: Pose) -> Observation:
+    from hsgon_local.render import Renderer
+    from hsgon_local.scenes import load_scenes
+
+    scene = load_scenes(config.environment.scenes)[name]
+    pose = Pose(pose.x, scene.agent_start.y, pose.z, pose.yaw, pose.horizon)
+    frame = Renderer(scene, intrinsics).render(pose)
+    parents = [scene.furniture_parent(obj) for obj in scene.objects]
+    truth = GroundTruth(frame.instance, [o.id for o in scene.objects], [o.type for o in scene.objects],
+                        [p.type if p is not None else None for p in parents])
+    return Observation(rgb, frame.depth.astype(np.float32), pose, intrinsics, truth)
+
+
+# ---------------------------------------------------------------- the roles
+
+
+def perceive(config: RunConfig, observation: Observation) -> Perceived:
+    """What the agent does with a frame (``HSGONAgent._perceive``), each role timed."""
+    from hsgon_local.backends import make_backend
+    from hsgon_local.interfaces import UsesDetections
+
+    perception = make_backend(config).perception
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    detections = perception.detector.detect(observation)
+    seconds["detect"] = time.perf_counter() - start
+    names: dict[int, str] = {}
+    segments: list[Segment] = []
+    if detections:
+        start = time.perf_counter()
+        names = perception.lvlm.infer(observation, detections)
+        seconds["lvlm"] = time.perf_counter() - start
+    if names:
+        if isinstance(perception.segmenter, UsesDetections):
+            perception.segmenter.use_detections(detections)
+        start = time.perf_counter()
+        segments = perception.segmenter.segment(observation, sorted(set(names.values())))
+        seconds["segment"] = time.perf_counter() - start
+    return Perceived(detections, names, segments, seconds)
+
+
+def world_position(observation: Observation, mask: np.ndarray) -> list[float] | None:
+    points = backproject(observation.depth, observation.pose, observation.intrinsics, mask)
+    return [round(float(v), 3) for v in np.median(points, axis=0)] if len(points) else None
+
+
+def describe(image: Path, observation: Observation, perceived: Perceived, config: RunConfig,
+             depth_from: str | None, located: bool) -> dict[str, Any]:
+    shape = observation.depth.shape
+    detections = []
+    for i, d in enumerate(perceived.detections):
+        mask = d.mask if d.mask is not None else box_mask(shape, d.box)
+        entry: dict[str, Any] = {"label": d.label, "score": round(float(d.score), 4), "box": list(d.box),
+                                 "workspace": perceived.names.get(i)}
+        if located:
+            entry["position"] = world_position(observation, mask)
+        detections.append(entry)
+    segments = []
+    for s in perceived.segments:
+        entry = {"name": s.name, "pixels": int(s.mask.sum()), "box": list(s.box), "score": round(float(s.score), 4)}
+        if located:
+            entry["position"] = world_position(observation, s.mask)
+        segments.append(entry)
+    pose = observation.pose
+    return {
+        "image": str(image), "width": shape[1], "height": shape[0], "fov": observation.intrinsics.vfov_deg,
+        "pose": [pose.x, pose.y, pose.z, pose.yaw, pose.horizon] if located else None, "depth": depth_from,
+        "adapters": {role: config.adapters()[role].type_name for role in ("detector", "lvlm", "segmenter")},
+        "detections": detections, "workspace_names": sorted(set(perceived.names.values())), "segments": segments,
+        "seconds": {role: round(s, 4) for role, s in perceived.seconds.items()},
+    }
+
+
+def story(report: dict[str, Any]) -> str:
+    adapters = report["adapters"]
+    lines = [f"{report['image']}: {report['width']}x{report['height']}, fov {report['fov']:g}, depth "
+             f"{report['depth'] or 'none (no workspace names, no positions)'}",
+             f"Perception: detector {adapters['detector']}, lvlm {adapters['lvlm']}, segmenter {adapters['segmenter']}",
+             f"Detections ({len(report['detections'])}):"]
+    for i, d in enumerate(report["detections"]):
+        at = f" at {_xyz(d['position'])}" if d.get("position") else ""
+        lines.append(f"  {i}: {d['label']} {d['score']:.2f} box {tuple(d['box'])} on {d['workspace'] or '-'}{at}")
+    lines.append("Workspace names: " + (", ".join(report["workspace_names"]) or "none"))
+    lines.append(f"Workspace segments ({len(report['segments'])}):")
+    for s in report["segments"]:
+        at = f" at {_xyz(s['position'])}" if s.get("position") else ""
+        lines.append(f"  {s['name']}: {s['pixels']} px, box {tuple(s['box'])}{at}")
+    lines.append("Time: " + ", ".join(f"{role} {1000 * s:.0f} ms" for role, s in report["seconds"].items()))
+    if "overlay" in report:
+        lines.append(f"Overlay: {report['overlay']}")
+    return "\n".join(lines)
+
+
+def _xyz(position: list[float]) -> str:
+    return "(" + ", ".join(f"{v:.2f}" for v in position) + ")"
+
+
+# ---------------------------------------------------------------- the overlay
+
+
+def save_atomic(picture: Image.Image, path: Path) -> None:
+    """The whole PNG or nothing: a temporary file beside it, then a rename."""
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        picture.save(tmp, format="PNG")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def overlay(rgb: np.ndarray, perceived: Perceived) -> Image.Image:
+    """The frame, each segment tinted in its colour with its name, each detection's box with label and workspace."""
+    picture = rgb.astype(np.float32)
+    for k, segment in enumerate(perceived.segments):
+        colour = np.asarray(PALETTE[k % len(PALETTE)], np.float32)
+        picture[segment.mask] = 0.5 * picture[segment.mask] + 0.5 * colour
+    image = Image.fromarray(picture.clip(0, 255).astype(np.uint8))
+    draw = ImageDraw.Draw(image)
+    for k, segment in enumerate(perceived.segments):
+        x1, y1, _, _ = segment.box
+        draw.text((x1 + 2, y1 + 2), segment.name, fill=PALETTE[k % len(PALETTE)], stroke_width=2, stroke_fill=(0, 0, 0))
+    for i, d in enumerate(perceived.detections):
+        x1, y1, x2, y2 = d.box
+        draw.rectangle((x1, y1, max(x1, x2 - 1), max(y1, y2 - 1)), outline=(255, 255, 0), width=2)
+        text = f"{d.label} {d.score:.2f}" + (f" > {perceived.names[i]}" if i in perceived.names else "")
+        draw.text((x1 + 2, max(0, y1 - 12)), text, fill=(255, 255, 0), stroke_width=2, stroke_fill=(0, 0, 0))
+    return image
