@@ -511,6 +511,35 @@ class YoloOnnxConfig(_OnnxDetectorConfig):
         return YoloOnnxDetector(**self.options(), input_size=self.input_size)
 
 
+@register_adapter("ultralytics", "detector")
+@dataclass(frozen=True)
+class UltralyticsConfig(AdapterConfig):
+    """An Ultralytics YOLO .pt checkpoint the user has, on PyTorch (extra torch): a local file only, never a name
+    Ultralytics would download (adapters/ultralytics_pt.py)."""
+
+    model: str = field(default="", metadata=_DETECTOR_MODEL)
+    score_threshold: float = field(default=0.25, metadata=_DETECTOR_THRESHOLD)
+    nms_iou: float = 0.45
+    threads: int = field(default=1, metadata=_PERCEPTION_THREADS)
+    max_detections: int = 300
+    input_size: int = 640
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "detector")} if self.model else {}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector
+
+        if not self.model:
+            raise ConfigError("--detector ultralytics needs --detector-model PATH.pt (a local Ultralytics checkpoint)")
+        if not 0.0 < self.score_threshold < 1.0 or not 0.0 < self.nms_iou <= 1.0:
+            raise ConfigError("--detector-threshold must be in (0, 1) and detector.nms_iou in (0, 1]")
+        _threads(self.threads, "--perception-threads")
+        return UltralyticsDetector(self.model, score_threshold=self.score_threshold, nms_iou=self.nms_iou,
+                                   max_detections=self.max_detections, input_size=self.input_size,
+                                   threads=self.threads)
+
+
 @register_adapter("support", "lvlm")
 @dataclass(frozen=True)
 class SupportNamerConfig(AdapterConfig):
