@@ -63,7 +63,7 @@ def resolve_model(name_or_path: str, role: str, option: str, fmt: str | None = N
 
 def check_file(path: Path, role: str, option: str, fmt: str | None = None) -> None:
     if path.is_dir():
-        if fmt in ("folder", "dir", "hf"):
+        if is_model_folder(path, fmt):
             return
         raise ModelFileProblem(f"{option}: {path} is a directory; give the {role} model file inside it")
     if not path.exists():
@@ -82,6 +82,24 @@ def check_file(path: Path, role: str, option: str, fmt: str | None = None) -> No
                                    "give a llama.cpp .gguf model")
         if size < 1024:
             raise ModelFileProblem(f"{option}: {path} is only {size} bytes: a truncated GGUF")
+
+
+FOLDER_FORMATS = ("folder", "dir", "hf", "transformers", "openclip")
+
+
+def is_model_folder(path: Path, fmt: str | None) -> bool:
+    """A transformers / OpenCLIP model is a folder (config plus weights), not one file."""
+    if fmt in FOLDER_FORMATS:
+        return True
+    return (path / "config.json").is_file() or (path / "open_clip_config.json").is_file()
+
+
+def folder_sha256(path: Path) -> str:
+    """A digest of a model folder: every file's relative name and sha256 (each cached like a single file)."""
+    digest = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith(".")):
+        digest.update(f"{file.relative_to(path)}\0{cached_sha256(file)}\n".encode())
+    return digest.hexdigest()
 
 
 def _digest_cache_path() -> Path:

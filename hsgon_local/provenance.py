@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from hsgon_local.config import RunConfig, iter_model_files
-from hsgon_local.model_files import cached_sha256, resolve_model
+from hsgon_local.model_files import cached_sha256, folder_sha256, resolve_model
 from hsgon_local.protocol import SETTINGS
 
 Leaf = tuple[str, Any]
@@ -55,7 +55,7 @@ def provenance(config: RunConfig) -> dict[str, Any]:
     for where, value, role in iter_model_files(config):
         path = resolve_model(value, role, where)
         models[where] = {"name": value if "/" not in value else path.name, "file": path.name,
-                         "sha256": cached_sha256(path) if path.is_file() else None}
+                         "sha256": cached_sha256(path) if path.is_file() else folder_sha256(path)}
     setting = SETTINGS[config.protocol.setting]
     return {
         "config": data,

@@ -83,3 +83,18 @@ def test_options_must_be_used_by_the_run() -> None:
         make_run_config("local", "llm", llm_modle="x.gguf")
     with pytest.raises(ConfigError, match="--base-url must be an http"):
         make_backend(make_run_config("openai", "llm", base_url="ftp://user:secret@host/v1"), text_encoder=TinyEncoder())
+
+
+def test_model_folders_are_accepted_and_digested(tmp_path) -> None:
+    from hsgon_local.model_files import folder_sha256
+
+    folder = tmp_path / "blip"
+    folder.mkdir()
+    (folder / "config.json").write_text("{}")
+    (folder / "model.safetensors").write_bytes(b"weights")
+    assert resolve_model(str(folder) + "/", "text_encoder", "--blip-model") == folder
+    before = folder_sha256(folder)
+    (folder / "model.safetensors").write_bytes(b"other weights")
+    assert folder_sha256(folder) != before
+    with pytest.raises(ModelFileProblem, match="is a directory"):
+        resolve_model(str(tmp_path) + "/", "text_encoder", "--blip-model")  # no config: not a model folder
