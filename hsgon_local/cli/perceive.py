@@ -198,6 +198,8 @@ def perceive(config: RunConfig, observation: Observation) -> Perceived:
     from hsgon_local.interfaces import UsesDetections
 
     perception = make_backend(config).perception
+    if getattr(perception.segmenter, "surfaces", None) is not None and hasattr(perception.lvlm, "surfaces_in"):
+        perception.segmenter.surfaces = perception.lvlm  # the namer's own fit of this frame: nothing fitted twice
     seconds: dict[str, float] = {}
     start = time.perf_counter()
     detections = perception.detector.detect(observation)
