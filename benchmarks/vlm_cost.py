@@ -134,13 +134,12 @@ def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any
     out: dict[str, Any] = {"load_s": load_s, "rss_after_load_mib": rss_load, "sizes": {}}
     for width, height in SIZES:
         cold = _query(adapter, timings, width, height)
-        warm = [_query(adapter, timings, width, height) for _ in range(2 if width == 224 else 1)]
+        # a query costs tens of CPU-seconds at real size: one warm repeat, and at 224x224 only
+        warm = [_query(adapter, timings, width, height)] if width == 224 else []
         out["sizes"][f"{width}x{height}"] = {"cold": cold, "warm": warm}
+    # Per object, 3 boxes = 3 queries like the warm one above: the chat handler clears the KV cache and
+    # encodes the image again for every query, so nothing is shared (checked on the tiny models).
     obs, boxes = _observation(224, 224), _detections(224, 224, 3)
-    start, cpu = time.perf_counter(), time.process_time()
-    adapter.infer(obs, boxes)
-    out["per_object_3_s"], out["per_object_3_cpu_s"] = time.perf_counter() - start, time.process_time() - cpu
-    adapter.pop_usage()
     batched = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="batched")
     batched._runtime = adapter.runtime  # the same loaded model: only the prompting differs
     start, cpu = time.perf_counter(), time.process_time()
@@ -220,10 +219,10 @@ def report(results: list[dict[str, Any]], command: str) -> str:
             continue
         for size, runs in r["sizes"].items():
             cold = runs["cold"]
-            warm = {k: statistics.median(w[k] for w in runs["warm"]) for k in cold}
+            warm = {k: statistics.median(w[k] for w in runs["warm"]) for k in cold} if runs["warm"] else None
             lines.append(
                 f"| {r['name']} ({r['quant'].upper()}) | {size} | {int(cold['image_tokens'])} | {_parts(cold)} | "
-                f"{_parts(warm)} |")
+                f"{_parts(warm) if warm else ' | '.join(['not run'] * 5)} |")
     lines += [
         "",
         "*wall*: the query's elapsed seconds on the shared machine; *CPU*: the CPU-seconds the process spent on it",
@@ -231,11 +230,12 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         "*encode*: the vision tower and projector (mtmd's timings); *prompt eval*: llama.cpp evaluating the image's",
         "embeddings and the question's tokens; *answer*: generating the workspace name under the grammar. The rest of",
         "the wall time is PNG encoding/decoding and preprocessing. *Cold* is the first query at that image size in the",
-        "process (the model already loaded and the projector warmed up); *warm* the same query again (median).",
+        "process (the model already loaded and the projector warmed up); *warm* the same query again (one repeat,",
+        "at 224x224 only: a real-size query costs tens of CPU-seconds and the whole run had to stay near 20 minutes).",
         "",
         "## Load, memory, per object vs batched (224x224, 3 boxes), against GPT-4o",
         "",
-        "| model | files (text + mmproj) | build | load | peak RSS | 3 boxes per object | 3 boxes batched | "
+        "| model | files (text + mmproj) | build | load | peak RSS | 3 boxes per object (3 x warm) | 3 boxes batched | "
         f"warm query (CPU/2) / paper's GPT-4o {PAPER_GPT4O_S} s | load average |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -243,11 +243,12 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         if "error" in r:
             lines.append(f"| {r['name']} | failed: {r['error']} | | | | | | | |")
             continue
-        warm = statistics.median(w["cpu_s"] for w in r["sizes"]["224x224"]["warm"]) / 2  # a quiet machine's wall
+        warm_run = r["sizes"]["224x224"]["warm"][0]
+        warm = warm_run["cpu_s"] / 2  # about a quiet 2-core machine's wall time
         lines.append(
             f"| {r['name']} | {r['model_mib']:.0f} + {r['mmproj_mib']:.0f} MiB | {r['build_s']:.0f} s | "
             f"{_f(r['load_s'])} s | "
-            f"{r['peak_rss_mib']:.0f} MiB | {_f(r['per_object_3_s'])} s ({_f(r['per_object_3_cpu_s'])} CPU) | "
+            f"{r['peak_rss_mib']:.0f} MiB | {_f(3 * warm_run['wall_s'])} s ({_f(3 * warm_run['cpu_s'])} CPU) | "
             f"{_f(r['batched_3_s'])} s ({_f(r['batched_3_cpu_s'])} CPU) "
             f"({r['batched_named']}/3 named) | {warm / PAPER_GPT4O_S:.1f}x | "
             f"{' '.join(f'{x:.1f}' for x in r['load_average'])} |")
