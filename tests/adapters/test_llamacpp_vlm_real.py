@@ -257,3 +257,11 @@ def test_a_text_only_llm_given_as_the_vlm_is_refused(models):
     with pytest.raises(vlm_module.VLMFileProblem) as exc:
         adapter.infer(frame(), BOXES[:1])
     one_line_error(exc, "--mmproj", str(built.mmproj), str(text_only))
+
+
+def test_the_command_line_reports_bad_input_in_one_line_with_exit_2(capsys):
+    assert vlm_builder.main(["--family", "llava", "--size", "huge", "--no-record"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --size 'huge'") and err.count("\n") == 1
+    with pytest.raises(SystemExit):  # argparse refuses an unknown family itself
+        vlm_builder.main(["--family", "gpt4"])
