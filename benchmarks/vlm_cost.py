@@ -42,6 +42,24 @@ MODELS = {"smolvlm-256m": ("smolvlm", "q8_0"), "smolvlm-500m": ("smolvlm", "q8_0
 SIZES = ((224, 224), (640, 480))
 BOXES = ((40, 120, 110, 200), (120, 60, 200, 150), (150, 150, 215, 215))  # in 224x224 pixels, scaled to the frame
 PAPER_GPT4O_S = 3.584  # the paper's seconds per GPT-4o LVLM query
+NOTES = (
+    "## What the path does, whatever the weights",
+    "",
+    "- SmolVLM's preprocessing (idefics3 in mtmd, the published `longest_edge` 2048 with 512 px tiles) resizes every",
+    "  image so that its longest side is 2048 px, then encodes 512 px tiles plus a 512 px overview at 64 tokens each:",
+    "  a 224x224 frame becomes 16 + 1 tiles (1088 image tokens), a 640x480 one 12 + 1 (832). A smaller camera frame",
+    "  does not make SmolVLM cheaper; only a projector GGUF with a smaller `clip.vision.preproc_image_size` or mtmd's",
+    "  `image_max_tokens` would, and llama-cpp-python 0.3.36's chat handlers do not expose the latter.",
+    "- Qwen2-VL encodes at the image's own resolution, one token per 28x28 px: 64 tokens at 224x224, 391 at 640x480.",
+    "- Every chat handler clears the KV cache and encodes the image again for each query, so the paper's per-object",
+    "  queries on one frame share nothing: N boxes cost N whole queries; batched mode costs one query and a few",
+    "  answer tokens per box (the grammar writes `{\"1\": \"<name>\", ...}`).",
+    "- llama-cpp-python's `usage.prompt_tokens` counts positions, not tokens: for Qwen2-VL (M-RoPE) an image advances",
+    "  the position by the larger side of its token grid, not by its token count. The image tokens above come from mtmd.",
+    "- LLaVA-1.5-7B was not measured: its random checkpoint (13.5 GB in bf16) and f16 GGUF do not fit beside the other",
+    "  engineers' jobs on this 24 GB machine; its 576 image tokens go through a 7B text model, which costs more per",
+    "  query than anything above. The tiny LLaVA-1.5 in the tests runs the same code path.",
+)
 
 
 # ---------------------------------------------------------------- the child: one model, measured
@@ -252,6 +270,7 @@ def report(results: list[dict[str, Any]], command: str) -> str:
             f"{_f(r['batched_3_s'])} s ({_f(r['batched_3_cpu_s'])} CPU) "
             f"({r['batched_named']}/3 named) | {warm / PAPER_GPT4O_S:.1f}x | "
             f"{' '.join(f'{x:.1f}' for x in r['load_average'])} |")
+    lines += ["", *NOTES]
     return "\n".join(lines) + "\n"
 
 
