@@ -21,6 +21,9 @@ What it refuses to do:
 - serve tasks other than ``detect`` and ``segment`` (classify, pose, obb: no boxes a workspace
   namer can use).
 
+It leaves Pillow as it was: importing Ultralytics replaces ``PIL.Image.open`` process-wide (a HEIF
+plugin pip-installed on the first file Pillow can't identify); the detector puts Pillow's own back.
+
 torch, torchvision and ultralytics are imported only when a detector is built (extra ``torch``);
 ``threads`` sets torch's CPU threads for the process (torch has one pool).
 """
@@ -53,7 +56,23 @@ def _import_ultralytics() -> Any:
         import ultralytics
     except ImportError:
         raise missing_extra("ultralytics (with torch and torchvision)", "torch", "the ultralytics detector") from None
+    # Importing Ultralytics replaces PIL.Image.open, process-wide, with a wrapper that answers a file Pillow can't
+    # identify by pip-installing pi-heif (refused offline: ModuleNotFoundError instead of UnidentifiedImageError);
+    # frames reach this detector as arrays, so Pillow's own open goes back for the rest of the process.
+    _restore_pillow_open()
     return ultralytics
+
+
+def _restore_pillow_open() -> None:
+    from PIL import Image
+
+    try:
+        from ultralytics.utils import patches
+    except ImportError:
+        return
+    original = getattr(patches, "_image_open", None)  # the Image.open Ultralytics saved before patching it
+    if original is not None and getattr(Image.open, "__module__", "") == patches.__name__:
+        Image.open = original
 
 
 def checkpoint_path(model_path: str | Path) -> Path:

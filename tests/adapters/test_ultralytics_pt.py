@@ -91,6 +91,15 @@ def test_is_a_detector_with_the_checkpoint_names(detector) -> None:
     assert detector.path.is_absolute()
 
 
+def test_pillow_is_left_as_it_was(detector, tmp_path: Path) -> None:
+    """Ultralytics' import-time Image.open patch (pip-install pi-heif on an unknown file) is undone."""
+    from PIL import UnidentifiedImageError
+
+    (tmp_path / "text.png").write_text("not an image")
+    with pytest.raises(UnidentifiedImageError):
+        Image.open(tmp_path / "text.png")
+
+
 def test_random_weights_give_well_formed_deterministic_detections(detector) -> None:
     observation = photo()
     height, width = observation.rgb.shape[:2]
