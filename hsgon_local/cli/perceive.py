@@ -18,7 +18,8 @@ The perception preset defaults to ``models``. The setting's depth range applies 
 
 What it refuses, before any model loads (exit 2, the option named): a missing, unreadable or huge
 image; a depth map of another size, another type, or with non-finite or negative readings; a bad
-pose; ``--scene`` without ``--pose`` or with ``--depth``; ``--width``/``--height`` (the frame's size is
+pose; ``--pose`` with no depth to place; ``--scene`` without ``--pose`` or with ``--depth``; a model file
+that is missing or damaged; ``--width``/``--height`` (the frame's size is
 the image's); an output folder that can't be written.
 """
 
@@ -77,6 +78,9 @@ def run(args: argparse.Namespace) -> int:
     height, width = rgb.shape[:2]
     out = check_output_dir(args.out, "--out") if args.out else None
     config = episode_config(args)
+    from hsgon_local.provenance import provenance
+
+    provenance(config)  # every model file resolved and checked before the frame is read or rendered
     intrinsics = camera(width, height, config.environment.fov)
     observation, depth_from = frame_observation(args, config, rgb, intrinsics)
     if args.setting is not None:
@@ -169,6 +173,8 @@ def frame_observation(
         if args.pose is None:
             raise UserError("--scene renders the depth from --pose: give --pose x,z[,yaw[,horizon]] too")
         return scene_observation(args.scene, config, rgb, intrinsics, args.pose), f"rendered from {args.scene}"
+    if args.pose is not None and args.depth is None:
+        raise UserError("--pose places the frame's depth in the world: give --depth FILE or --scene S with it")
     pose = args.pose or Pose(0.0, float("nan"), 0.0)
     pose = Pose(pose.x, DEFAULT_AGENT_Y, pose.z, pose.yaw, pose.horizon)
     if args.depth is not None:
