@@ -449,7 +449,8 @@ class OpenClipImageConfig(AdapterConfig):
 
 # ---------------------------------------------------------------- perception models (real pixels)
 
-_DETECTOR_MODEL = flag("--detector-model", "ONNX detector weights: a registry name or a path", metavar="ONNX")
+_DETECTOR_MODEL = flag("--detector-model", "detector weights: a registry name or a path (.onnx; with --detector "
+                       "ultralytics a local .pt)", metavar="FILE")
 _DETECTOR_THRESHOLD = flag("--detector-threshold", "detector score threshold (default 0.25)")
 _PERCEPTION_THREADS = flag("--perception-threads", "CPU threads for each ONNX perception model (default 1)")
 

@@ -40,6 +40,14 @@ def is_model_adapter(config: Any) -> bool:
     return bool(getattr(type(config), "is_model", False))
 
 
+def _share_fitted_surfaces(perception: Perception) -> None:
+    """The depth-plane segmenter segments the surfaces the support namer fitted: hand it the run's own namer,
+    so each frame is fitted once (it keeps a namer of its own when the LVLM is another model)."""
+    segmenter, lvlm = perception.segmenter, perception.lvlm
+    if getattr(segmenter, "surfaces", None) is not None and callable(getattr(lvlm, "surfaces_in", None)):
+        segmenter.surfaces = lvlm  # type: ignore[attr-defined]
+
+
 def make_backend(config: RunConfig, text_encoder: TextEncoder | None = None) -> Backend:
     """Build every role of a run. ``text_encoder`` may be passed in (tests, a worker's shared encoder)."""
     encoder = text_encoder or config.text_encoder.build(BuildContext(seed=config.seed))
@@ -48,6 +56,7 @@ def make_backend(config: RunConfig, text_encoder: TextEncoder | None = None) -> 
     if config.lvlm_cache and is_model_adapter(config.lvlm):
         lvlm = InstanceCachedLVLM(lvlm)  # one model query per object instance, whichever model serves it
     perception = Perception(config.detector.build(context), lvlm, config.segmenter.build(context))
+    _share_fitted_surfaces(perception)
     ranker = config.ranker.build(context)
     if is_model_adapter(config.ranker):
         ranker = FallbackRanker(ranker, SemanticRanker(encoder))
