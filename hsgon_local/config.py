@@ -435,12 +435,13 @@ def with_adapter(config: RunConfig, role: str, name: str) -> RunConfig:
     return replace(config, **{role: cls()})
 
 
-def iter_model_files(config: RunConfig) -> Iterable[tuple[str, str, str]]:
-    """(role.field, registry name or path, role word) of every model file the run loads."""
+def iter_model_files(config: RunConfig) -> Iterable[tuple[str, str, str, str]]:
+    """(role.field, registry name or path, role word, the option that sets it) of every model file the run loads."""
     for role, adapter in config.adapters().items():
+        flags = {f.name: f.metadata.get("flag") for f in fields(adapter)}
         for name, (value, word) in adapter.model_files().items():
             if value:
-                yield f"{role}.{name}", value, word
+                yield f"{role}.{name}", value, word, flags.get(name) or f"{role}.{name}"
 
 
 def with_options(config: RunConfig, **options: Any) -> RunConfig:

@@ -52,8 +52,8 @@ def provenance(config: RunConfig) -> dict[str, Any]:
             data[role]["base_url"] = redact_url(data[role]["base_url"])
         data[role].pop("cache_dir", None)  # where answers are cached does not change them
     models = {}
-    for where, value, role in iter_model_files(config):
-        path = resolve_model(value, role, where)
+    for where, value, role, option in iter_model_files(config):
+        path = resolve_model(value, role, option)
         models[where] = {"name": value if "/" not in value else path.name, "file": path.name,
                          "sha256": cached_sha256(path) if path.is_file() else folder_sha256(path)}
     setting = SETTINGS[config.protocol.setting]

@@ -13,6 +13,18 @@ from typing import NoReturn
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+from PIL import Image  # noqa: E402 - kept before any test imports ultralytics
+
+_PILLOW_OPEN = Image.open
+
+
+@pytest.fixture(autouse=True)
+def _pillow_unpatched():
+    """Ultralytics replaces ``PIL.Image.open`` process-wide when imported (an open that needs pi_heif);
+    every other test must see Pillow's own, as a user's process without Ultralytics does."""
+    yield
+    Image.open = _PILLOW_OPEN
 SHARED = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared"))
 
 

@@ -105,7 +105,7 @@ def test_a_second_writer_is_refused_naming_the_pid(few_episodes: Path, tmp_path:
         first.wait()
     lines = out.read_text().splitlines()
     jobs = [json.loads(line)["job"] for line in lines[1:]]
-    assert len(jobs) == len(set(jobs)) == 4 * 4 * 2  # 4 episodes x 4 rankers x 2 settings, each once
+    assert len(jobs) == len(set(jobs)) == 4 * 6 * 2  # 4 episodes x 6 default rankers x 2 settings, each once
     assert not (tmp_path / "r.jsonl.lock").exists()
 
 
@@ -204,6 +204,7 @@ def test_a_same_size_corrupted_registry_model_is_caught_by_its_checksum(tmp_path
     entry = next(m for m in registry["models"] if m["name"] == "smollm2-135m-instruct-q4_1")
     fake = {**entry, "name": "smollm2-corrupted", "sources": [s for s in entry["sources"] if s["kind"] != "pypi"]}
     registry["models"] = [fake]
+    registry.pop("profiles", None)
     (tmp_path / "registry.json").write_text(json.dumps(registry))
     folder = tmp_path / "models" / "smollm2-corrupted"
     folder.mkdir(parents=True)
