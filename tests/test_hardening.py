@@ -203,7 +203,7 @@ def test_a_same_size_corrupted_registry_model_is_caught_by_its_checksum(tmp_path
     registry = json.loads((ROOT / "models" / "registry.json").read_text())
     entry = next(m for m in registry["models"] if m["name"] == "smollm2-135m-instruct-q4_1")
     fake = {**entry, "name": "smollm2-corrupted", "sources": [s for s in entry["sources"] if s["kind"] != "pypi"]}
-    registry["models"] = [fake]
+    registry["models"] = [*registry["models"], fake]
     registry.pop("profiles", None)
     (tmp_path / "registry.json").write_text(json.dumps(registry))
     folder = tmp_path / "models" / "smollm2-corrupted"
