@@ -64,7 +64,7 @@ def test_quantize_round_trip_on_smollm2(user_dir):
     ranking = ranker.rank("bread", graph, {"ws_1"})
     assert ranking.candidates and {c.node_id for c in ranking.candidates} <= {"ws_0", "ws_2"}
     raw = ranking.info["raw"]  # grammar-valid: the JSON opening, then only allowed keys (maybe cut at a repeat)
-    assert raw.startswith('{"ranking": ["')
+    assert re.match(r'\{\s*"ranking"\s*:\s*\[\s*"', raw), raw
     assert set(re.findall(r'"([^"]+\(ws_\d+\))"', raw)) <= {"countertop(ws_0)", "sink(ws_2)"}
     with pytest.raises(QuantizeError, match="already recorded"):
         quantize(SMOLLM2, "q4_0", folder=user_dir)
