@@ -208,6 +208,31 @@ class LlamaCppLLMConfig(_LlamaCppRankerConfig):
         return LlamaCppRanker(self.llama_config(context))
 
 
+@register_adapter("llamacpp-cooccurrence", "ranker")
+@dataclass(frozen=True)
+class LlamaCppCooccurrenceConfig(_LlamaCppRankerConfig):
+    """How likely the model finds the target among each workspace's objects: chosen by measurement
+    (hit@1 0.37 vs semantic 0.23 on 100 real graphs, benchmarks/reports/llm_quality.md)."""
+
+    prefix_cache: str = "static"  # each decision runs the same evaluations whatever came before
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp import LlamaCppCooccurrenceRanker
+
+        return LlamaCppCooccurrenceRanker(self.llama_config(context))
+
+
+@register_adapter("llamacpp-lgx", "ranker")
+@dataclass(frozen=True)
+class LlamaCppLGXConfig(_LlamaCppRankerConfig):
+    """The LGX-style baseline: the LLM picks the seen *object* to approach (the paper's Table 3 row)."""
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp import LlamaCppObjectRanker
+
+        return LlamaCppObjectRanker(self.llama_config(context))
+
+
 @register_adapter("llamacpp-likelihood", "ranker")
 @dataclass(frozen=True)
 class LlamaCppLikelihoodConfig(_LlamaCppRankerConfig):
@@ -584,7 +609,8 @@ def ranker_table(backend: str) -> RankerTable:
     common: RankerTable = {"semantic": SemanticConfig(), "nonhier": NonHierarchicalConfig(), "random": RandomConfig(),
                            "nearest": NearestConfig(), "oracle": OracleRankerConfig(), "vlfm": VLFMConfig()}
     if backend == "local":
-        return {**common, "llm": LlamaCppLLMConfig(), "likelihood": LlamaCppLikelihoodConfig()}
+        return {**common, "llm": LlamaCppLLMConfig(), "likelihood": LlamaCppLikelihoodConfig(),
+                "cooccurrence": LlamaCppCooccurrenceConfig(), "lgx": LlamaCppLGXConfig()}
     if backend == "openai":
         return {**common, "llm": OpenAILLMConfig()}
     raise ConfigError(f"unknown backend {backend!r}")

@@ -20,7 +20,7 @@ from hsgon_local.errors import UserError
 
 ROLES = ("detector", "lvlm", "segmenter", "text_encoder", "ranker")
 # oracle and random are the upper and lower bounds of every benchmark; vlfm is the VLFM-style frontier baseline
-RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood", "oracle", "vlfm")
+RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood", "cooccurrence", "lgx", "oracle", "vlfm")
 FAILURE_POLICIES = ("fail", "fallback")
 
 

@@ -36,6 +36,7 @@ RANKER_LABELS = {
     "semantic": "HSG-ON-semantic", "llm": "HSG-ON-LLM", "likelihood": "HSG-ON-likelihood",
     "nonhier": "Non-hierarchical", "random": "Random workspace (lower bound)", "nearest": "Nearest workspace",
     "oracle": "Oracle workspace (upper bound)", "vlfm": "VLFM-style frontier",
+    "cooccurrence": "LLM co-occurrence", "lgx": "LGX-style (LLM picks an object)",
 }
 BOUNDS = {"oracle": "upper", "random": "lower"}
 REFERENCES = ("random", "semantic")  # every method is compared, paired, with these
