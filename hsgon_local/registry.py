@@ -33,7 +33,7 @@ import json
 import os
 import re
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -562,7 +562,6 @@ def verify(entry: ModelEntry, path: str | Path | None = None) -> VerifyResult:
 @dataclass
 class Registry:
     entries: dict[str, ModelEntry]
-    profiles: dict[str, dict[str, tuple[str, ...]]] = field(default_factory=dict)
     origin: str = "<memory>"
 
     def __iter__(self) -> Iterator[ModelEntry]:
@@ -589,32 +588,6 @@ class Registry:
     def by_role(self, role: str) -> list[ModelEntry]:
         return [entry for entry in self if entry.role == role]
 
-    def profile(self, name: str) -> dict[str, tuple[str, ...]]:
-        try:
-            return self.profiles[name]
-        except KeyError:
-            raise UnknownModelError(f"unknown backend profile {name!r}; known: {', '.join(self.profiles)}") from None
-
-    def candidates(self, role: str, profile: str = "local") -> list[ModelEntry]:
-        """The profile's models for a role, in order of preference."""
-        return [self.get(name) for name in self.profile(profile).get(role, ())]
-
-    def pick(self, role: str, profile: str = "local") -> ModelEntry:
-        """The profile's first model for the role whose file is present."""
-        entries = self.candidates(role, profile)
-        if not entries:
-            raise UnknownModelError(f"backend profile {profile!r} lists no model for role {role!r}")
-        for entry in entries:
-            if entry.locate() is not None:
-                return entry
-        names = ", ".join(entry.name for entry in entries)
-        first = entries[0]
-        raise ModelNotFoundError(
-            f"no {role} model of profile {profile!r} is present (tried {names}); for {first.name}: {first.how_to_get()}",
-            first,
-            [candidate for entry in entries for candidate, _ in entry.candidates()],
-        )
-
     def verify(self, names: Iterable[str] | None = None) -> list[VerifyResult]:
         entries = [self.get(name) for name in names] if names else list(self)
         return [verify(entry) for entry in entries]
@@ -636,21 +609,10 @@ def parse_registry(data: Mapping[str, Any], origin: str = "<memory>") -> Registr
         for name in entry.requires:
             if name not in entries:
                 raise RegistryError(f"{origin}: model {entry.name!r} requires unknown model {name!r}")
-    profiles: dict[str, dict[str, tuple[str, ...]]] = {}
-    for profile, roles in (data.get("profiles") or {}).items():
-        profiles[profile] = {}
-        for role, names in roles.items():
-            if role not in ROLES:
-                raise RegistryError(f"{origin}: profile {profile!r} has unknown role {role!r}")
-            for name in names:
-                if name not in entries:
-                    raise RegistryError(f"{origin}: profile {profile!r} names unknown model {name!r}")
-                if entries[name].role != role:
-                    raise RegistryError(
-                        f"{origin}: profile {profile!r} lists {name!r} as {role}, but its role is {entries[name].role}"
-                    )
-            profiles[profile][role] = tuple(names)
-    return Registry(entries=entries, profiles=profiles, origin=origin)
+    if "profiles" in data:
+        raise RegistryError(f"{origin}: 'profiles' moved to the run configuration (`hsgon config show --backend NAME`); "
+                            "remove the key")
+    return Registry(entries=entries, origin=origin)
 
 
 def _read(path: Path) -> dict[str, Any]:
@@ -732,7 +694,7 @@ def with_user_models(registry: Registry, folder: str | Path | None = None) -> Re
             raise RegistryError(f"{where}: model {entry.name!r} is already listed (in {registry.origin} or twice); "
                                 "rename it in the user registry")
         entries[entry.name] = entry
-    return Registry(entries=entries, profiles=registry.profiles, origin=f"{registry.origin} + {where}")
+    return Registry(entries=entries, origin=f"{registry.origin} + {where}")
 
 
 def add_user_entry(entry: ModelEntry, folder: str | Path | None = None, replace: bool = False) -> Path:

@@ -33,7 +33,6 @@ def manifest(tmp: Path) -> dict:
 
     return {
         "schema": reg.SCHEMA,
-        "profiles": {"local": {"detector": ["good", "bad", "absent"]}},
         "models": [entry("good"), entry("bad"), entry("absent"), entry("encoder", "text_encoder")],
     }
 
@@ -85,7 +84,7 @@ def test_list_json_and_role_filter(toy_registry, capsys):
     assert by_name["good"]["status"] == "present" and by_name["good"]["via"] == reg.ENV_MODELS_DIR
     assert by_name["absent"]["status"] == "missing" and by_name["absent"]["path"] is None
     assert "https://example.invalid/absent.onnx" in by_name["absent"]["how_to_get"]
-    assert data["profiles"]["local"]["detector"] == ["good", "bad", "absent"]
+    assert "profiles" not in data  # profiles are run configurations now (hsgon config show)
 
 
 def test_list_does_not_hash(toy_registry, capsys, monkeypatch):

@@ -48,7 +48,7 @@ def toy_manifest(**overrides) -> dict:
         ],
     }
     entry.update(overrides)
-    return {"schema": reg.SCHEMA, "profiles": {"local": {"text_encoder": ["toy-model"]}}, "models": [entry]}
+    return {"schema": reg.SCHEMA, "models": [entry]}
 
 
 @pytest.fixture()
@@ -105,7 +105,7 @@ def test_the_manifest_parses_and_is_complete(clean_env):
         if entry.sha256 is not None:
             assert entry.size_bytes, f"{entry.name}: a sha256 without a size"
     for role in ("text_encoder", "llm", "lvlm", "detector", "segmenter", "grounding"):
-        assert registry.candidates(role, "local"), role
+        assert registry.by_role(role), role
     # the files the brief names, with the sha256 computed here
     assert registry.get("smollm2-135m-instruct-q4_1").sha256.startswith("b179c952")
     assert registry.get("minilm-l6-v2-int8").sha256.startswith("8199be6f")
@@ -133,7 +133,6 @@ def test_load_order_explicit_env_checkout_package(clean_env, monkeypatch):
     assert load_registry().names() == ["toy-model"]  # the env var beats the checkout
     other = tmp / "other.json"
     other_manifest = toy_manifest(name="other-model")
-    other_manifest["profiles"] = {}
     other.write_text(json.dumps(other_manifest))
     assert load_registry(other).names() == ["other-model"]  # an explicit path beats the env var
 
@@ -165,8 +164,7 @@ def test_a_foreign_json_at_the_checkout_path_is_ignored(clean_env, monkeypatch):
         (lambda m: m["models"][0].update(colour="red"), "unknown field"),
         (lambda m: m["models"][0]["sources"].append({"kind": "ftp"}), "source kind 'ftp'"),
         (lambda m: m["models"][0]["sources"].append({"kind": "pypi", "package": "x"}), "lacks module"),
-        (lambda m: m["profiles"]["local"].update(llm=["toy-model"]), "its role is text_encoder"),
-        (lambda m: m["profiles"]["local"].update(text_encoder=["ghost"]), "unknown model 'ghost'"),
+        (lambda m: m.update(profiles={"local": {}}), "'profiles' moved to the run configuration"),
     ],
 )
 def test_malformed_manifests_are_refused(change, message):
@@ -252,7 +250,6 @@ def test_models_dir_hint_uses_the_env_var(clean_env, monkeypatch):
 
 def test_folder_models(clean_env, monkeypatch):
     manifest = toy_manifest(name="toy-dir", file="toy-dir", is_dir=True, sha256=None, size_bytes=None, format="transformers")
-    manifest["profiles"] = {}
     entry = parse_registry(manifest).get("toy-dir")
     monkeypatch.setenv(reg.ENV_MODELS_DIR, str(clean_env / "m"))
     assert entry.locate() is None
@@ -318,27 +315,6 @@ def test_assembly_failure_is_one_clear_error(clean_env, monkeypatch):
             entry.resolve()
     finally:
         sys.modules.pop("hsgon_toy_broken", None)
-
-
-def test_pick_takes_the_first_present_model_of_the_profile(clean_env, monkeypatch):
-    manifest = toy_manifest()
-    second = dict(manifest["models"][0], name="toy-two", file="two.onnx")
-    manifest["models"].append(second)
-    manifest["profiles"]["local"]["text_encoder"] = ["toy-model", "toy-two"]
-    registry = parse_registry(manifest)
-    models = clean_env / "m"
-    monkeypatch.setenv(reg.ENV_MODELS_DIR, str(models))
-    with pytest.raises(ModelNotFoundError, match="tried toy-model, toy-two"):
-        registry.pick("text_encoder")
-    models.mkdir()
-    (models / "two.onnx").write_bytes(PAYLOAD)
-    assert registry.pick("text_encoder").name == "toy-two"
-    (models / "toy.onnx").write_bytes(PAYLOAD)
-    assert registry.pick("text_encoder").name == "toy-model"
-    with pytest.raises(LookupError):
-        registry.pick("llm")
-    with pytest.raises(LookupError):
-        registry.pick("text_encoder", profile="nope")
 
 
 # --------------------------------------------------------------------------------------------- verify

@@ -123,7 +123,6 @@ def cmd_list(args: argparse.Namespace) -> int:
         _print_json(
             {
                 "registry": registry.origin,
-                "profiles": {name: {r: list(n) for r, n in roles.items()} for name, roles in registry.profiles.items()},
                 "models": [{**entry.to_dict(), **state, "how_to_get": entry.how_to_get()} for entry, state in states],
             }
         )
