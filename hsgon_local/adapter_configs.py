@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from hsgon_local.config import AdapterConfig, BuildContext, ConfigError, RunConfig, flag, register_adapter
 from hsgon_local.model_files import resolve_model
@@ -482,6 +482,7 @@ _PERCEPTION_THREADS = flag("--perception-threads", "CPU threads for each ONNX pe
 
 @dataclass(frozen=True)
 class _OnnxDetectorConfig(AdapterConfig):
+    detector_class: ClassVar[str] = ""  # the adapter class in hsgon_local.adapters.onnx_detectors
     model: str = ""
     score_threshold: float = field(default=0.25, metadata=_DETECTOR_THRESHOLD)
     nms_iou: float = 0.45
@@ -499,27 +500,24 @@ class _OnnxDetectorConfig(AdapterConfig):
         return {"model_path": path, "score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
                 "threads": self.threads, "max_detections": self.max_detections}
 
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters import onnx_detectors
+
+        return getattr(onnx_detectors, self.detector_class)(**self.options())
+
 
 @register_adapter("centernet-onnx", "detector")
 @dataclass(frozen=True)
 class CenterNetConfig(_OnnxDetectorConfig):
     model: str = field(default="centernet-coco80", metadata=_DETECTOR_MODEL)
-
-    def build(self, context: BuildContext) -> Any:
-        from hsgon_local.adapters.onnx_detectors import CenterNetDetector
-
-        return CenterNetDetector(**self.options())
+    detector_class: ClassVar[str] = "CenterNetDetector"
 
 
 @register_adapter("nanodet-onnx", "detector")
 @dataclass(frozen=True)
 class NanoDetConfig(_OnnxDetectorConfig):
     model: str = field(default="nanodet-coco80", metadata=_DETECTOR_MODEL)
-
-    def build(self, context: BuildContext) -> Any:
-        from hsgon_local.adapters.onnx_detectors import NanoDetDetector
-
-        return NanoDetDetector(**self.options())
+    detector_class: ClassVar[str] = "NanoDetDetector"
 
 
 @register_adapter("yolo-onnx", "detector")
