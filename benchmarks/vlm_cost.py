@@ -199,8 +199,10 @@ def _memory_gib() -> float:
 
 
 def _parts(run: dict[str, float]) -> str:
-    keys = ("wall_s", "cpu_s", "encode_s", "prompt_eval_s", "generate_s")
-    return " | ".join(_f(run[k]) for k in keys)
+    # llama.cpp's prompt-eval clock runs from the prompt's first decode to its first sampled token, so it
+    # also holds the image encodings done in between: the language model's own share is the difference
+    llm = max(0.0, run["prompt_eval_s"] - run["encode_s"])
+    return " | ".join(_f(v) for v in (run["wall_s"], run["cpu_s"], run["encode_s"], llm, run["generate_s"]))
 
 
 def _f(value: float) -> str:
@@ -246,7 +248,9 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         "*wall*: the query's elapsed seconds on the shared machine; *CPU*: the CPU-seconds the process spent on it",
         "(all threads): with both threads busy, a quiet 2-core machine needs about CPU / 2 wall seconds.",
         "*encode*: the vision tower and projector (mtmd's timings); *prompt eval*: llama.cpp evaluating the image's",
-        "embeddings and the question's tokens; *answer*: generating the workspace name under the grammar. The rest of",
+        "embeddings and the question's tokens (llama.cpp's prompt-eval time less the encoding done inside it);",
+        "*answer*: generating the workspace name under the grammar. Encode, prompt eval and answer are wall seconds on",
+        "the shared machine too (scale them by CPU / wall for a quiet one). The rest of",
         "the wall time is PNG encoding/decoding and preprocessing. *Cold* is the first query at that image size in the",
         "process (the model already loaded and the projector warmed up); *warm* the same query again (one repeat,",
         "at 224x224 only: a real-size query costs tens of CPU-seconds and the whole run had to stay near 20 minutes).",
