@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
 # Regenerates the committed episode benchmark from scratch:
 #   benchmarks/episodes_ithor_v1.json, benchmarks/reports/ithor_oracle/{results.jsonl, report.*}
-# Needs the real iTHOR scene file (../shared/ithor or $HSGON_ITHOR_SCENES) and `./install.sh`.
+# Needs only `./install.sh`: the iTHOR scenes ship with the package (the run uses the built-in scene set).
 # RANKERS adds model rankers, e.g. RANKERS=oracle,semantic,nonhier,vlfm,random,nearest,llm,likelihood (needs ./install.sh local).
 # oracle (upper bound) and random (lower bound) always belong in the list: the report prints the headroom between them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-export HSGON_ITHOR_SCENES="${HSGON_ITHOR_SCENES:-$(pwd)/../shared/ithor/ithor_kitchens_bedrooms_v1.json.gz}"
+unset HSGON_ITHOR_SCENES
 hsgon=.venv/bin/hsgon
 out=benchmarks/reports/ithor_oracle
 mkdir -p "$out"
-$hsgon benchmark episodes --out benchmarks/episodes_ithor_v1.json
+$hsgon benchmark episodes --scenes hsgon_local/data/ithor_kitchens_bedrooms_v1.json.gz --out benchmarks/episodes_ithor_v1.json
 rm -f "$out/results.jsonl" "$out/results.timing.jsonl"
 start=$(date +%s)
 $hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$out/results.jsonl" \
