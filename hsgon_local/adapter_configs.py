@@ -251,7 +251,8 @@ class LlamaCppVLMConfig(AdapterConfig):
     model: str | None = field(default=None, metadata=flag(
         "--vlm-model", "local vision-language GGUF (path or registry name) for the llama.cpp LVLM", metavar="GGUF"))
     mmproj: str | None = field(default=None, metadata=flag("--mmproj", "the VLM's multimodal projector", metavar="GGUF"))
-    family: str = field(default="llava", metadata=flag("--vlm-family", "chat handler family: llava, qwen2vl, ..."))
+    family: str = field(default="llava", metadata=flag("--vlm-family", "chat handler family: llava, qwen2vl, smolvlm "
+                                                                            "(tested); qwen25vl, llava16, moondream, ..."))
     mode: str = field(default="per_object", metadata=_LVLM_MODE)
     threads: int = field(default=2, metadata=_THREADS)
     is_model = True
@@ -270,8 +271,13 @@ class LlamaCppVLMConfig(AdapterConfig):
             )
         _mode(self.mode)
         _threads(self.threads, "--llm-threads")
+        from hsgon_local.adapters.llamacpp.vlm import VLM_FAMILIES, check_vlm_files
+
+        if self.family not in VLM_FAMILIES:
+            raise ConfigError(f"--vlm-family must be one of {', '.join(sorted(VLM_FAMILIES))}, got {self.family!r}")
         model = resolve_model(self.model, "lvlm", "--vlm-model", "gguf")
         mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
+        check_vlm_files(str(model), str(mmproj), self.family)  # a wrong pair fails now, not at the first query
         config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
         return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode)
 

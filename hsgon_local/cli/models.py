@@ -68,6 +68,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     doctor = sub.add_parser("doctor", parents=[common], help="the llama.cpp build (CPU flags) and the registries in use")
     doctor.set_defaults(handler=cmd_doctor)
 
+    from hsgon_local import vlm_builder
+
+    build = sub.add_parser("build-random", help="build a random-weight VLM (text GGUF + mmproj) to measure what a "
+                           "real-size model costs (never its quality)")
+    vlm_builder.add_arguments(build)
+    build.set_defaults(handler=vlm_builder.run)
+
 
 # --------------------------------------------------------------------------------------------- helpers
 
