@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from conftest import skip_or_fail
 
+from hsgon_local import model_locations
 from hsgon_local import registry as reg
 from hsgon_local.cli import main
 
@@ -91,7 +92,7 @@ def test_list_does_not_hash(toy_registry, capsys, monkeypatch):
     def boom(path):
         raise AssertionError("list must not hash files")
 
-    monkeypatch.setattr(reg, "sha256_file", boom)
+    monkeypatch.setattr(model_locations, "sha256_file", boom)
     assert run(capsys, "list")[0] == 0
 
 
