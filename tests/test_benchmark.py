@@ -27,8 +27,8 @@ from hsgon_local.benchmark import (
 )
 from hsgon_local.cli import EXIT_BAD_INPUT, main
 from hsgon_local.config import profile
-from hsgon_local.errors import UserError
 from hsgon_local.episodes import load_episodes
+from hsgon_local.errors import UserError
 from hsgon_local.evaluation import EpisodeSpec
 from hsgon_local.scenes import SCENES_ENV_VAR
 
@@ -337,7 +337,8 @@ def test_resume_with_other_jobs_is_an_error(tiny: dict[str, Any], tmp_path: Path
                          (("--rankers", "random,semantic"), "(line 2) was made with a different configuration"),
                          (("--rankers", ",".join(RANKERS), "--settings", "unconstrained"),
                           "config.protocol.setting"),
-                         (("--rankers", ",".join(RANKERS), "--limit", "1", "--settings", "constrained"), "protocol.setting was")):
+                         (("--rankers", ",".join(RANKERS), "--limit", "1", "--settings", "constrained"),
+                          "protocol.setting was")):
         code, err = _run_cli(tiny, out, capsys, *extra, "--resume")
         assert code == EXIT_BAD_INPUT, extra
         assert str(out) in err and words in err, (extra, err)

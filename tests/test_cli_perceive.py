@@ -133,7 +133,7 @@ BAD_INPUTS = [
     (["frame.png", "--out", "a_file"], "--out"),
     (["frame.png", "--pose", "0,0"], "--depth FILE or --scene"),
     (["frame.png", "--detector", "ultralytics", "--detector-model", "nowhere.pt"], "nowhere.pt does not exist"),
-    (["frame.png", "--detector-model", "a_file"], "detector.model"),
+    (["frame.png", "--detector-model", "a_file"], "--detector-model: 'a_file' is not a model in the registry"),
     (["frame.png", "--width", "64"], "--width"),
     (["frame.png", "--fov", "0"], "--fov"),
     (["frame.png", "--perception", "oracle", "--detector-threshold", "0.5"], "--detector-threshold"),

@@ -53,7 +53,8 @@ def test_every_flag_has_one_meaning() -> None:
     assert {"--llm-model", "--llm-threads", "--vlm-model", "--mmproj", "--vlm-family", "--lvlm-mode", "--openai-model",
             "--base-url", "--cache-dir", "--scenes", "--width", "--height", "--fov", "--horizon", "--setting",
             "--max-steps"} <= set(flags)
-    assert {owner for owner, _ in flags["--llm-model"].targets} == {"llamacpp-llm", "llamacpp-likelihood"}
+    llamacpp = {"llamacpp-llm", "llamacpp-likelihood", "llamacpp-cooccurrence", "llamacpp-lgx"}
+    assert {owner for owner, _ in flags["--llm-model"].targets} == llamacpp
     assert {owner for owner, _ in flags["--base-url"].targets} == {"openai-llm", "openai-lvlm"}
 
 

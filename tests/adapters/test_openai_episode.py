@@ -7,8 +7,8 @@ GPT-4o names the workspaces of the simulator's boxes (``--perception oracle-boxe
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 import re
+from dataclasses import replace
 
 import pytest
 from fake_openai_server import FakeOpenAIServer, Scripted, completion_body
