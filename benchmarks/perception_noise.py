@@ -31,7 +31,7 @@ def run_level(kind: str, level: float, args: argparse.Namespace) -> list[dict]:
     base = make_run_config("local")
     if level:
         base = with_perception_noise(base, f"{kind}={level}")
-    out = args.work / f"{kind}_{level}.jsonl"
+    out = args.work / (f"{kind}_{level}.jsonl" if level else "clean.jsonl")  # one clean run serves every kind
     plan = plan_jobs(episodes, base, args.rankers.split(","), args.settings.split(","))
     run_benchmark(plan, out, workers=args.workers, resume=True)
     return read_results(out)
