@@ -43,3 +43,13 @@ def add_object(graph: HierarchicalSceneGraph, node_id: str, name: str, position,
                                         workspace_id=workspace_id)
     if workspace_id is not None:
         graph.workspaces[workspace_id].object_ids.append(node_id)
+
+
+def workspace_graph(spec: Sequence[tuple[str, Sequence[str]]]) -> HierarchicalSceneGraph:
+    """A graph with workspace ``ws_i`` named ``spec[i][0]`` 1 m apart along x, holding objects ``spec[i][1]``."""
+    graph = HierarchicalSceneGraph()
+    for i, (name, objects) in enumerate(spec):
+        add_workspace(graph, f"ws_{i}", name, (float(i), 0.9, 1.0))
+        for label in objects:
+            add_object(graph, f"obj_{len(graph.objects)}", label, (float(i), 1.0, 1.0), f"ws_{i}")
+    return graph

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fakes import workspace_graph
 
 from hsgon_local.prompts import (
     AnswerParseError,
@@ -74,20 +75,8 @@ def test_draw_boxes_marks_only_the_box_outline() -> None:
 
 
 def _graph():
-    from hsgon_local.graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
-
-    graph = HierarchicalSceneGraph()
-    spec = [("countertop", ["bowl", "toaster", "bowl"]), ("countertop", []), ("bed", ["pillow"]), ("sink", ["bowl"])]
-    for i, (name, objects) in enumerate(spec):
-        ws = WorkspaceNode(f"ws_{i}", name, (0, 0, 1, 1), np.array([[float(i), 0.9, 1.0]]))
-        graph.workspaces[ws.id] = ws
-        for label in objects:
-            obj_id = f"obj_{len(graph.objects)}"
-            graph.objects[obj_id] = ObjectNode(obj_id, label, (0, 0, 1, 1), np.array([[float(i), 1.0, 1.0]]),
-                                               workspace_id=ws.id)
-            ws.object_ids.append(obj_id)
-    return graph
-
+    return workspace_graph([("countertop", ["bowl", "toaster", "bowl"]), ("countertop", []), ("bed", ["pillow"]),
+                            ("sink", ["bowl"])])
 
 def test_compact_prompt_holds_every_unvisited_key_and_no_visited_one() -> None:
     from hsgon_local.prompts import compact_graph_dict, ranking_question

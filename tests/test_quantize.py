@@ -6,12 +6,12 @@ from __future__ import annotations
 import json
 import re
 
-import numpy as np
 import pytest
 from conftest import skip_or_fail
+from fakes import workspace_graph
 
 from hsgon_local.errors import MissingDependencyError, UserError
-from hsgon_local.graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
+from hsgon_local.graph import HierarchicalSceneGraph
 from hsgon_local.quantize import QuantizeError, copy_name, quantize
 from hsgon_local.registry import (
     USER_REGISTRY_FILE,
@@ -32,17 +32,7 @@ def user_dir(tmp_path, monkeypatch):
 
 
 def kitchen() -> HierarchicalSceneGraph:
-    graph = HierarchicalSceneGraph()
-    for i, (name, objects) in enumerate([("countertop", ["bread", "toaster"]), ("bed", ["pillow"]), ("sink", [])]):
-        ws = WorkspaceNode(f"ws_{i}", name, (0, 0, 1, 1), np.array([[float(i), 0.9, 1.0]]))
-        graph.workspaces[ws.id] = ws
-        for label in objects:
-            obj_id = f"obj_{len(graph.objects)}"
-            graph.objects[obj_id] = ObjectNode(obj_id, label, (0, 0, 1, 1), np.array([[float(i), 1.0, 1.0]]),
-                                               workspace_id=ws.id)
-            ws.object_ids.append(obj_id)
-    return graph
-
+    return workspace_graph([("countertop", ["bread", "toaster"]), ("bed", ["pillow"]), ("sink", [])])
 
 def test_quantize_round_trip_on_smollm2(user_dir):
     try:

@@ -13,12 +13,13 @@ import sys
 import numpy as np
 import pytest
 from conftest import skip_or_fail
+from fakes import workspace_graph
 from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppLikelihoodRanker, LlamaCppRanker, likelihood, runtime
 from hsgon_local.adapters.llamacpp.likelihood import ANSWER_PREFIX
 
 from hsgon_local import prompts
 from hsgon_local.errors import MissingDependencyError
-from hsgon_local.graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
+from hsgon_local.graph import HierarchicalSceneGraph
 from hsgon_local.interfaces import Ranker, RankerError, Resettable, UsageReporting, usage_of
 from hsgon_local.receptacles import receptacle_graph
 from hsgon_local.registry import ModelNotFoundError, load_registry
@@ -29,17 +30,7 @@ PAPER = "paper"  # the prompt style these tests write out by hand
 
 
 def build_graph(spec: list[tuple[str, list[str]]]) -> HierarchicalSceneGraph:
-    graph = HierarchicalSceneGraph()
-    for i, (name, objects) in enumerate(spec):
-        ws = WorkspaceNode(f"ws_{i}", name, (0, 0, 1, 1), np.array([[float(i), 0.9, 1.0]]))
-        graph.workspaces[ws.id] = ws
-        for label in objects:
-            obj_id = f"obj_{len(graph.objects)}"
-            graph.objects[obj_id] = ObjectNode(obj_id, label, (0, 0, 1, 1), np.array([[float(i), 1.0, 1.0]]),
-                                               workspace_id=ws.id)
-            ws.object_ids.append(obj_id)
-    return graph
-
+    return workspace_graph(spec)
 
 KITCHEN = [("countertop", ["bread", "knife"]), ("bed", ["pillow"]), ("sink", []), ("desk", ["laptop", "book"]),
            ("fridge", ["egg"])]
