@@ -54,6 +54,10 @@ def chart(table: dict[str, dict[str, dict[str, dict[str, float]]]]) -> Image.Ima
         x0, y0 = pad + p * (panel_w + pad), pad
         draw.rectangle([x0, y0, x0 + panel_w, y0 + panel_h], outline="black")
         draw.text((x0 + 4, y0 - 14), f"SR vs {kind} noise", fill="black")
+        for tick in (0.0, 0.5, 1.0):  # SR axis
+            y = y0 + panel_h * (1 - tick)
+            draw.line([x0 - 4, y, x0, y], fill="black")
+            draw.text((x0 - 26, y - 6), f"{tick:.1f}", fill="black")
         values = list(levels)
         methods = sorted({m for rows in levels.values() for m in rows})
         for m, method in enumerate(methods):
@@ -87,7 +91,9 @@ def main() -> None:
     lines = ["# Perception robustness: SR/SPL against seeded oracle noise", "",
              f"Command: `python benchmarks/perception_noise.py --rankers {args.rankers} --settings {args.settings}"
              f"{f' --limit {args.limit}' if args.limit else ''} --workers {args.workers}` ({seconds:.0f} s on this "
-             "2-core machine). Oracle perception in the offline iTHOR world; one noise kind at a time.", ""]
+             "2-core machine). Oracle perception in the offline iTHOR world; one noise kind at a time.",
+             "With this many episodes a rate's 95 % interval is about +-0.12 wide: read the rows as trends, and the",
+             "paired comparisons (`hsgon benchmark report` on the results files under --work) for claims.", ""]
     for kind, levels in table.items():
         lines += [f"## {kind}", "", "| level | method | n | SR | SPL |", "|---|---|---:|---:|---:|"]
         for level, rows in levels.items():
