@@ -282,10 +282,25 @@ def test_close_frees_the_port_and_stops_the_peer(thor, rooms):
     env.close()
     peer.join(10)
     assert peer.stopped.is_set() and not peer.errors
-    with socket.socket() as again:
-        again.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        again.bind(("127.0.0.1", port))  # would raise if the controller still held it
+    assert _can_bind(port)  # would fail if the controller still held it
     env.close()  # twice is harmless
+
+
+def _can_bind(port: int, seconds: float = 5.0) -> bool:
+    """Whether the port can be bound again; the server thread may take a moment to let it go."""
+    import time
+
+    deadline = time.monotonic() + seconds
+    while True:
+        with socket.socket() as again:
+            again.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                again.bind(("127.0.0.1", port))
+                return True
+            except OSError:
+                if time.monotonic() > deadline:
+                    return False
+        time.sleep(0.1)
 
 
 # ---------------------------------------------------------------- a whole episode
