@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 
 from hsgon_local.errors import UserError
+from hsgon_local.model_locations import sha256_file
 
 GGUF_MAGIC = b"GGUF"
 CACHE_ENV = "HSGON_CACHE_DIR"
@@ -117,7 +118,7 @@ def cached_sha256(path: Path) -> str:
         known = {}
     if isinstance(known, dict) and isinstance(known.get(key), str):
         return known[key]
-    digest = sha256_of(path)
+    digest = sha256_file(path)  # the registry's hash, memoised within the process too
     known = known if isinstance(known, dict) else {}
     known[key] = digest
     try:  # best effort: a read-only cache folder only costs the hash next time
@@ -128,11 +129,3 @@ def cached_sha256(path: Path) -> str:
     except OSError:
         pass
     return digest
-
-
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

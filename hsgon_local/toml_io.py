@@ -40,14 +40,21 @@ def dumps(data: Mapping[str, Any]) -> str:
 
 
 def _write_table(data: Mapping[str, Any], name: str, lines: list[str]) -> None:
-    scalars = {k: v for k, v in data.items() if not isinstance(v, Mapping) and v is not None}
+    arrays = {k: v for k, v in data.items()
+              if isinstance(v, (list, tuple)) and v and all(isinstance(item, Mapping) for item in v)}
+    scalars = {k: v for k, v in data.items() if not isinstance(v, Mapping) and v is not None and k not in arrays}
     tables = {k: v for k, v in data.items() if isinstance(v, Mapping)}
-    if name and (scalars or not tables):
+    if name and (scalars or not (tables or arrays)):
         lines += ["", f"[{name}]"]
     for key, value in scalars.items():
         lines.append(f"{key} = {_scalar(value, f'{name}.{key}' if name else key)}")
     for key, value in tables.items():
         _write_table(value, f"{name}.{key}" if name else key, lines)
+    for key, items in arrays.items():  # arrays of tables: [[name.key]]
+        full = f"{name}.{key}" if name else key
+        for item in items:
+            lines += ["", f"[[{full}]]"]
+            lines += [f"{k} = {_scalar(v, f'{full}.{k}')}" for k, v in item.items() if v is not None]
 
 
 def loads(text: str, where: str) -> dict[str, Any]:

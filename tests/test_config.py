@@ -276,3 +276,12 @@ def test_the_episode_set_fixes_the_movement_budget(tmp_path: Path, capsys) -> No
     assert main([*argv[:-2], "--out", str(tmp_path / "h3.jsonl"), "--max-steps", "3"]) == 0
     capsys.readouterr()
     assert json.loads((tmp_path / "h3.jsonl").read_text().splitlines()[1])["num_steps"] <= 3
+
+
+def test_provenance_prints_as_toml_and_json_alike(capsys) -> None:
+    assert main(["config", "show", "--provenance"]) == 0
+    as_json = json.loads(capsys.readouterr().out)
+    assert main(["config", "show", "--provenance", "--toml"]) == 0
+    as_toml = loads(capsys.readouterr().out, "stdout")
+    assert as_toml["scenes"] == as_json["scenes"] and len(as_toml["scenes"]["files"]) == 2
+    assert as_toml["digest"] == as_json["digest"]

@@ -318,7 +318,10 @@ def test_scene_files_with_absurd_geometry_are_refused(mutate, words: str, tmp_pa
 
 def test_non_finite_flags_are_refused(capsys) -> None:
     refused([*EPISODE, "--horizon", "nan"], capsys, "--horizon must be a finite number")
-    refused(["scenes", "render", "FloorPlan1", "--pose", "nan,1", "--out", "/tmp/x"], capsys) if False else None
+    with pytest.raises(SystemExit) as info:  # argparse refuses a bad --pose before the handler runs
+        main(["scenes", "render", "FloorPlan1", "--pose", "nan,1", "--out", "/tmp/x"])
+    assert info.value.code == EXIT_BAD_INPUT
+    assert "--pose wants finite numbers" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- 8. signals and pipes

@@ -30,7 +30,10 @@ def run_show(args: argparse.Namespace) -> int:
 
         record = provenance(config)
         record["digest"] = digest(record)
-        sys.stdout.write(dumps(record) if args.toml else "") if args.toml else emit_json(record)
+        if args.toml:
+            sys.stdout.write(dumps(record))
+        else:
+            emit_json(record)
         return 0
     if args.toml:
         sys.stdout.write(config_to_toml(config))
