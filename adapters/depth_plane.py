@@ -47,10 +47,10 @@ from hsgon_local.adapters.support import (
     world_points,
 )
 
-from hsgon_local.errors import UserError
-from hsgon_local.geometry import box_mask
-from hsgon_local.interfaces import Detector
 from hsgon_local.types import Detection, Observation, Segment
+from hsgon_local.types.errors import UserError
+from hsgon_local.types.geometry import box_mask
+from hsgon_local.types.interfaces import Detector
 
 CAMERA_ABOVE_FLOOR = 1.576  # metres: AI2-THOR's default agent; the floor prior (see adapters/support.py)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hsgon_local.registry import ModelFileError, load_registry
+from hsgon_local.models.registry import ModelFileError, load_registry
 
 MODEL_NAME = "minilm-l6-v2-int8"
 TOKENIZER_NAME = "minilm-l6-v2-tokenizer"

@@ -25,7 +25,7 @@ coordinates (``(x1, y1, x2, y2)``, x2/y2 exclusive, clipped to the frame):
 All three apply a score threshold and greedy per-class NMS (on the boxes as predicted; clipping to
 the frame comes after, as in Ultralytics, so boxes sticking out of the frame don't suppress each
 other), report COCO names ("dining table", "refrigerator", as in
-``hsgon_local.vocabulary.COCO80_CLASSES``) and cap the count at
+``hsgon_local.types.vocabulary.COCO80_CLASSES``) and cap the count at
 ``max_detections``. They refuse (``DetectorModelError``, a ``UserError`` naming the file) a missing
 file, a file onnxruntime cannot load, and an ONNX model whose inputs or outputs are not the
 expected detector's; and (``DetectorInputError``) a frame that is not an (H, W, 3) uint8 image.
@@ -44,10 +44,10 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from hsgon_local.errors import UserError, missing_extra
-from hsgon_local.registry import ModelError, load_registry
+from hsgon_local.models.registry import ModelError, load_registry
 from hsgon_local.types import Detection, Observation
-from hsgon_local.vocabulary import COCO80_CLASSES
+from hsgon_local.types.errors import UserError, missing_extra
+from hsgon_local.types.vocabulary import COCO80_CLASSES
 
 CENTERNET_MODEL = "centernet-coco80"
 NANODET_MODEL = "nanodet-coco80"

@@ -32,12 +32,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hsgon_local import prompts
-from hsgon_local.interfaces import BackendError, RankerError
+from hsgon_local.ranking import prompts
 from hsgon_local.types import Candidate, Detection, Observation, Ranking
+from hsgon_local.types.interfaces import BackendError, RankerError
 
 if TYPE_CHECKING:
-    from hsgon_local.graph import HierarchicalSceneGraph
+    from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 
 log = logging.getLogger(__name__)
 
@@ -342,7 +342,7 @@ class ChatClient:
         return OpenAIBackendError(message, status=status, fatal=True)
 
     def _where(self) -> str:
-        from hsgon_local.adapter_configs import redact_url
+        from hsgon_local.config.adapter_configs import redact_url
 
         return f"the OpenAI-compatible server at {redact_url(self.base_url or DEFAULT_ENDPOINT)}"
 

@@ -25,8 +25,8 @@ import numpy as np
 from hsgon_local.adapters.transformers_models import TextCache, crop_boxes, encode_in_batches, frame_image, set_threads
 from PIL import Image
 
-from hsgon_local.errors import UserError, missing_extra
 from hsgon_local.types import Observation
+from hsgon_local.types.errors import UserError, missing_extra
 
 EXTRA = "openclip"
 CONFIG_FILE = "open_clip_config.json"

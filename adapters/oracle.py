@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hsgon_local.types import Detection, GroundTruth, Observation, Segment
-from hsgon_local.vocabulary import THOR_TO_COCO, natural_name
+from hsgon_local.types.vocabulary import THOR_TO_COCO, natural_name
 
 # Wrong answers the noisy LVLM picks from: common household workspaces.
 DISTRACTOR_WORKSPACES = ("countertop", "dining table", "desk", "bed", "shelf", "floor", "sink", "dresser")

@@ -81,9 +81,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from hsgon_local.errors import UserError
-from hsgon_local.geometry import box_mask, camera_to_world, pixel_rays_camera
 from hsgon_local.types import Detection, Intrinsics, Observation
+from hsgon_local.types.errors import UserError
+from hsgon_local.types.geometry import box_mask, camera_to_world, pixel_rays_camera
 
 FURNITURE = frozenset(
     {"dining table", "bed", "couch", "chair", "bench", "toilet", "sink", "refrigerator", "oven", "microwave", "tv"}

@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from hsgon_local.errors import UserError, missing_extra
 from hsgon_local.types import Box2D, Observation, Segment
+from hsgon_local.types.errors import UserError, missing_extra
 
 EXTRA = "transformers"
 CROP_CONTEXT = 0.1  # share of the box's size added on each side of an image crop: a little surrounding helps

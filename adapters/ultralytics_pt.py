@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.errors import UserError, missing_extra
 from hsgon_local.types import Detection, Observation
+from hsgon_local.types.errors import UserError, missing_extra
 
 TASKS = ("detect", "segment")
 

@@ -1,7 +1,7 @@
 """Instance association against the ground truth: graph object nodes vs the true instances seen.
 
 Runs oracle-perception episodes (semantic ranker) of an episode file twice: with the instance
-association of a baseline revision of ``hsgon_local/graph.py`` (loaded from git) and with the
+association of a baseline revision of ``hsgon_local/graph/scene_graph.py`` (loaded from git) and with the
 working tree's. A tap on the detector records which true instance owns most of each detection's
 mask (the ground-truth channel the oracle reads anyway); the agent and the graph never see it.
 Per episode it counts graph object nodes and the distinct true instances they were built from:
@@ -34,14 +34,14 @@ import numpy as np
 from hsgon_local.adapters.minilm import MiniLMTextEncoder
 from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-from hsgon_local import graph as current_graph
+from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.episodes import load_episodes
-from hsgon_local.evaluation import SETTINGS, EpisodeSpec, run_episode
-from hsgon_local.navigation import HSGONAgent, Perception
-from hsgon_local.scenes import default_scenes_path, load_scenes
-from hsgon_local.selection import SemanticRanker
+from hsgon_local.evaluation.episodes import load_episodes
+from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
+from hsgon_local.graph import scene_graph as current_graph
+from hsgon_local.ranking.rankers import SemanticRanker
 from hsgon_local.types import Detection, GroundTruth, Observation
+from hsgon_local.world.scenes import default_scenes_path, load_scenes
 
 BASELINE_REV = "01442ee"  # the last commit before the association fix of issue 12, item 4
 

@@ -1,7 +1,7 @@
 """Seconds per ranking decision of the local llama.cpp rankers, on real models, real iTHOR graphs and
 one or more llama.cpp builds side by side.
 
-The graphs are ``benchmarks/llm_quality.py``'s decisions (``hsgon_local.receptacles`` graphs of the
+The graphs are ``benchmarks/llm_quality.py``'s decisions (``hsgon_local.world.receptacles`` graphs of the
 real iTHOR scenes, 4 to 24 workspaces, the target's instances left out). For each build, model and
 ranker variant, every graph gets:
 
@@ -34,7 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from llm_quality import DEFAULT_SCENES, SHORT_NAMES, Decision, build_decisions  # noqa: E402
 
-from hsgon_local.graph import HierarchicalSceneGraph  # noqa: E402
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_GPT4O_SECONDS = 6.683  # the paper's GPT-4o, per ranking query
@@ -88,8 +88,7 @@ def prompt_speed(path: str, threads: int, decisions: list[Decision]) -> float:
     """Prompt tokens per second: a fixed 400-token prompt evaluated from an empty context (median of 3)."""
     from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig, LlamaRuntime, load_llama
 
-    from hsgon_local import prompts
-
+    from hsgon_local.ranking import prompts
     model = LlamaRuntime(load_llama(LlamaCppConfig(path, n_threads=threads)))
     biggest = max(decisions, key=lambda d: len(d.graph.workspaces))
     question = prompts.ranking_question(biggest.target, biggest.graph, style="paper")
@@ -166,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return 0
-    from hsgon_local.registry import load_registry
+    from hsgon_local.models.registry import load_registry
 
     builds = dict(pair.split("=", 1) for pair in args.builds.split(",") if pair)
     rankers = [r for r in args.rankers.split(",") if r]

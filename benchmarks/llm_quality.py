@@ -1,6 +1,6 @@
 """Hit@1 of the local LLM rankers on real iTHOR graphs, against chance and the semantic score.
 
-A decision: a graph built from a real iTHOR scene (``hsgon_local.receptacles``: furniture-level
+A decision: a graph built from a real iTHOR scene (``hsgon_local.world.receptacles``: furniture-level
 receptacles as workspaces, objects under their furniture parent, the target's own instances left
 out; 4 to 24 workspaces, holders first), a target type that sits on a workspace of that graph, no
 workspace visited. A hit: the ranker's first workspace holds a target instance. Chance is the mean
@@ -41,10 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hsgon_local.graph import HierarchicalSceneGraph
-from hsgon_local.receptacles import receptacle_graph, target_holders
-from hsgon_local.scenes import load_scenes
-from hsgon_local.vocabulary import STRUCTURAL_TYPES, natural_name
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
+from hsgon_local.types.vocabulary import STRUCTURAL_TYPES, natural_name
+from hsgon_local.world.receptacles import receptacle_graph, target_holders
+from hsgon_local.world.scenes import load_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENES = ROOT.parent / "shared" / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz"
@@ -101,7 +101,7 @@ def build_decisions(scenes_path: Path, count: int, seed: int = 0) -> list[Decisi
 def make_semantic():
     from hsgon_local.adapters.minilm import MiniLMTextEncoder
 
-    from hsgon_local.selection import SemanticRanker
+    from hsgon_local.ranking.rankers import SemanticRanker
 
     return SemanticRanker(MiniLMTextEncoder(threads=1))
 
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="write every decision's outcome here")
     parser.add_argument("--out", type=Path, default=None, help="write a Markdown table here")
     args = parser.parse_args(argv)
-    from hsgon_local.registry import load_registry
+    from hsgon_local.models.registry import load_registry
 
     decisions = build_decisions(args.scenes, args.decisions)
     print(f"{len(decisions)} decisions; chance hit@1 {statistics.mean(d.chance for d in decisions):.3f}", flush=True)

@@ -17,9 +17,9 @@ from pathlib import Path
 
 from PIL import Image, ImageDraw
 
-from hsgon_local.benchmark import plan_jobs, read_results, run_benchmark
-from hsgon_local.config import make_run_config, with_perception_noise
-from hsgon_local.episodes import load_episodes
+from hsgon_local.bench.benchmark import plan_jobs, read_results, run_benchmark
+from hsgon_local.config.run_config import make_run_config, with_perception_noise
+from hsgon_local.evaluation.episodes import load_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
 LEVELS = {"miss": [0.0, 0.2, 0.4, 0.6], "workspace": [0.0, 0.2, 0.4, 0.6], "jitter": [0, 4, 8, 16]}

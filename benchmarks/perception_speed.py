@@ -31,8 +31,8 @@ from hsgon_local.adapters.support import SupportWorkspaceNamer
 from PIL import Image
 
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.scenes import load_scenes
 from hsgon_local.types import Intrinsics, Observation, Pose
+from hsgon_local.world.scenes import load_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared"))

@@ -30,9 +30,9 @@ from hsgon_local.adapters.oracle import OracleDetector
 from hsgon_local.adapters.support import SupportWorkspaceNamer
 
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.scenes import Scene, SceneSet, load_scenes
 from hsgon_local.types import Pose
-from hsgon_local.vocabulary import natural_name
+from hsgon_local.types.vocabulary import natural_name
+from hsgon_local.world.scenes import Scene, SceneSet, load_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENES = ROOT.parent / "shared" / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz"

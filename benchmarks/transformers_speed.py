@@ -102,7 +102,7 @@ class Rows:
 
 
 def tokenizer(t: Any) -> Any:
-    from hsgon_local.registry import load_registry
+    from hsgon_local.models.registry import load_registry
 
     # the BERT uncased vocabulary GroundingDINO and BLIP use, from the MiniLM tokenizer package on PyPI
     return t.BertTokenizerFast(tokenizer_file=str(load_registry().get("minilm-l6-v2-tokenizer").resolve()))

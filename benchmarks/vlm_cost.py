@@ -1,7 +1,7 @@
 """What one local-VLM workspace query costs on this machine, for real-size architectures with random weights.
 
 For each model (SmolVLM-256M, SmolVLM-500M, Qwen2-VL-2B shapes) this builds the GGUF pair with
-``hsgon_local.vlm_builder`` into a temporary folder (not recorded: the files are deleted after measuring),
+``hsgon_local.models.tools.vlm_builder`` into a temporary folder (not recorded: the files are deleted after measuring),
 then, in a fresh child process (so the peak memory is the query's, not the build's), runs the adapter
 ``LlamaCppWorkspaceLVLM`` on a real iTHOR frame (or a fixed noise image without ../shared) and measures:
 
@@ -176,8 +176,7 @@ def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any
 
 
 def build_and_measure(name: str, source: str, threads: int, work: Path) -> dict[str, Any]:
-    from hsgon_local import vlm_builder
-
+    from hsgon_local.models.tools import vlm_builder
     family, quant = MODELS[name]
     folder = work / name
     start = time.perf_counter()
@@ -217,7 +216,8 @@ def report(results: list[dict[str, Any]], command: str) -> str:
     lines = [
         "# What a local VLM workspace query costs on 2 CPU cores",
         "",
-        "Random-weight GGUFs with the real models' shapes, built offline by `hsgon_local.vlm_builder` with llama.cpp's own",
+        "Random-weight GGUFs with the real models' shapes, built offline by",
+        "`hsgon_local.models.tools.vlm_builder` with llama.cpp's own",
         "converters and quantised as the releases are; queried through `LlamaCppWorkspaceLVLM` (llama-cpp-python 0.3.36's",
         "chat handlers and llama.cpp's mtmd code), the answer forced by the grammar onto a workspace name. **Costs, not",
         "quality**: random weights take the same time as trained ones for the same shapes and token counts (the grammar",

@@ -1,6 +1,6 @@
 """A deterministic perception stand-in that reads only the frame: the offline renderer's flat colours.
 
-The offline world draws every object type in one flat colour, shaded per face (``hsgon_local.render``), so a
+The offline world draws every object type in one flat colour, shaded per face (``hsgon_local.world.render``), so a
 frame's pixels name their object types exactly. These three adapters use that and nothing else a robot
 would not have: the colour image, the depth image, the pose and the camera (no ground-truth channel).
 That makes them the test double for a robot's models wherever the ground truth can't travel (over HTTP,
@@ -26,12 +26,19 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.config import AdapterConfig, BuildContext, RunConfig, adapter_types, make_run_config, register_adapter
-from hsgon_local.geometry import backproject
-from hsgon_local.render import Renderer
-from hsgon_local.scenes import Scene, load_scenes
+from hsgon_local.config.run_config import (
+    AdapterConfig,
+    BuildContext,
+    RunConfig,
+    adapter_types,
+    make_run_config,
+    register_adapter,
+)
 from hsgon_local.types import Detection, Observation, Segment
-from hsgon_local.vocabulary import THOR_TO_COCO, natural_name
+from hsgon_local.types.geometry import backproject
+from hsgon_local.types.vocabulary import THOR_TO_COCO, natural_name
+from hsgon_local.world.render import Renderer
+from hsgon_local.world.scenes import Scene, load_scenes
 
 
 @lru_cache(maxsize=8)
@@ -139,7 +146,7 @@ class FlatColourSegmenter:
 def _register(name: str, role: str) -> Any:
     """Register once: a test module and an example may both import this file."""
     if name in adapter_types(role):
-        from hsgon_local.config import adapter_class
+        from hsgon_local.config.run_config import adapter_class
 
         existing = adapter_class(name, role)
         return lambda cls: existing
@@ -181,7 +188,7 @@ class FlatColourSegmenterConfig(AdapterConfig):
 def flat_colour_config(scene: str, scenes: str | None = None, ranker: str = "semantic",
                        setting: str = "constrained") -> RunConfig:
     """The local profile with flat-colour perception of one scene (the frames must come from that scene)."""
-    from hsgon_local.config import adapter_class
+    from hsgon_local.config.run_config import adapter_class
 
     base = make_run_config("local", ranker, "oracle", setting=setting)
     return replace(base, perception="flat-colour",

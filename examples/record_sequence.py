@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import flat_colour_perception  # noqa: E402
 
+from hsgon_local.evaluation.runs import make_environment  # noqa: E402
 from hsgon_local.robot import RobotAgent, depth_to_mm, encode_png  # noqa: E402
-from hsgon_local.runs import make_environment  # noqa: E402
-from hsgon_local.vocabulary import natural_name  # noqa: E402
+from hsgon_local.types.vocabulary import natural_name  # noqa: E402
 
 MAX_FRAMES = 200
 
@@ -60,7 +60,7 @@ def record(out: Path, scene: str, target: str, setting: str = "constrained", see
     robot = RobotAgent(config)
     free_space = env.grid.points.round(4).tolist()
     robot.reset(natural_name(target), free_space, setting, seed, env.grid.grid_size)
-    from hsgon_local.protocol import SETTINGS
+    from hsgon_local.types.protocol import SETTINGS
 
     log = drive(env, robot.act, moves, SETTINGS[setting].max_step_metres)
     out.mkdir(parents=True, exist_ok=True)

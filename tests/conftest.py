@@ -45,14 +45,14 @@ def require_path(env_var: str, default: Path, what: str) -> Path:
 @pytest.fixture(scope="session")
 def ithor_path() -> Path:
     """The real iTHOR scene file: shipped as package data, so it is always there ($HSGON_ITHOR_SCENES overrides)."""
-    from hsgon_local.scenes import builtin_scene_files
+    from hsgon_local.world.scenes import builtin_scene_files
 
     return require_path("HSGON_ITHOR_SCENES", builtin_scene_files()[0], "iTHOR scene file")
 
 
 @pytest.fixture(scope="session")
 def ithor_scenes(ithor_path: Path):
-    from hsgon_local.scenes import load_scenes
+    from hsgon_local.world.scenes import load_scenes
 
     return load_scenes(ithor_path)
 

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hsgon_local.graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
 from hsgon_local.types import Ranking
 
 

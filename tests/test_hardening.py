@@ -307,7 +307,7 @@ def test_a_start_far_outside_the_room_is_refused(tmp_path: Path, capsys) -> None
     (lambda s: s["agent_start"]["position"].update(x=float("nan")), "finite"),
 ])
 def test_scene_files_with_absurd_geometry_are_refused(mutate, words: str, tmp_path: Path, capsys) -> None:
-    from hsgon_local.scenes import builtin_scene_files
+    from hsgon_local.world.scenes import builtin_scene_files
 
     content = json.loads(builtin_scene_files()[1].read_text())
     mutate(content["scenes"][0])

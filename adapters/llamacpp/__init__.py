@@ -8,7 +8,7 @@
 - ``lgx``: ``LlamaCppObjectRanker`` (``name = "lgx"``), the LGX-style baseline choosing an object;
 - ``vlm``: ``LlamaCppWorkspaceLVLM`` (``name = "llamacpp-vlm"``), LLaVA / Qwen-VL workspace naming.
 
-Model files are paths here; names resolve through ``hsgon_local.registry`` (the run configuration
+Model files are paths here; names resolve through ``hsgon_local.models.registry`` (the run configuration
 does that). ``llama_cpp`` is imported lazily, never by importing this package.
 """
 

@@ -28,12 +28,12 @@ from hsgon_local.adapters.llamacpp.runtime import (
     unvisited_ids,
 )
 
-from hsgon_local import prompts
-from hsgon_local.interfaces import RankerError
+from hsgon_local.ranking import prompts
 from hsgon_local.types import Candidate, Ranking
+from hsgon_local.types.interfaces import RankerError
 
 if TYPE_CHECKING:
-    from hsgon_local.graph import HierarchicalSceneGraph
+    from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 
 # The answer opening the likelihood ranker scores from: the ranking prompt asks for
 # {"ranking": [...]}, so the first entry is what follows this.

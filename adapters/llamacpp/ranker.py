@@ -17,12 +17,12 @@ from typing import TYPE_CHECKING, Any
 from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp.runtime import PROMPT_MODES, Deadline, LlamaCppConfig, ModelAdapter, unvisited_ids
 
-from hsgon_local import prompts
-from hsgon_local.interfaces import RankerError
+from hsgon_local.ranking import prompts
 from hsgon_local.types import Candidate, Ranking
+from hsgon_local.types.interfaces import RankerError
 
 if TYPE_CHECKING:
-    from hsgon_local.graph import HierarchicalSceneGraph
+    from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 
 _QUOTED = re.compile(r'"([^"]*)"')
 

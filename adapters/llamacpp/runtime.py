@@ -6,7 +6,7 @@ the same file never see each other's prompts. The weights are memory-mapped (lla
 so two instances on one file share the file's pages; only the contexts are per instance.
 
 Model files come from the caller as paths; this module does not look for models (names resolve
-through ``hsgon_local.registry`` in the run configuration). ``llama_cpp`` is imported lazily; its
+through ``hsgon_local.models.registry`` in the run configuration). ``llama_cpp`` is imported lazily; its
 absence raises ``MissingDependencyError`` naming the ``llamacpp`` extra.
 
 Prompts are rendered here, not by ``create_chat_completion``: for chat models the GGUF's own chat
@@ -27,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hsgon_local.errors import MissingDependencyError, missing_extra
+from hsgon_local.types.errors import MissingDependencyError, missing_extra
 
 if TYPE_CHECKING:
-    from hsgon_local.graph import HierarchicalSceneGraph
+    from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 
 COMPLETION_SUFFIX = "\n\nAnswer: "  # base models: system line, user prompt, then this
 PROMPT_MODES = ("template", "completion")  # besides None (auto) and llama-cpp-python format names

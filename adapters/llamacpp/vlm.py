@@ -6,10 +6,10 @@ one answer per box. With ``workspace_names`` (the default: common household work
 forces every answer onto one of those names, so any model, even one with random weights, gives a
 parseable answer and the batched mode names every box; ``workspace_names=None`` lets the model answer
 freely (normalised), as GPT-4o does in the paper. The adapter keeps no answer cache: caching answers
-per object instance is the core's job (``hsgon_local.lvlm_cache``).
+per object instance is the core's job (``hsgon_local.perception.lvlm_cache``).
 
 Families and llama-cpp-python 0.3.36 chat handlers, run for real on random-weight GGUFs built by
-``hsgon_local.vlm_builder`` (tests/adapters/test_llamacpp_vlm_real.py): ``llava`` (LLaVA-1.5,
+``hsgon_local.models.tools.vlm_builder`` (tests/adapters/test_llamacpp_vlm_real.py): ``llava`` (LLaVA-1.5,
 ``Llava15ChatHandler``), ``qwen2vl`` (Qwen2-VL, ``Qwen25VLChatHandler``), ``smolvlm`` / ``mtmd``
 (SmolVLM and any GGUF carrying its own chat template, ``MTMDChatHandler``). The other names map to
 their handlers but were never run here. What it refuses, each as a one-line ``VLMFileProblem`` naming
@@ -28,10 +28,10 @@ from typing import Any, BinaryIO
 from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig, ModelAdapter
 
-from hsgon_local import prompts
-from hsgon_local.errors import UserError
-from hsgon_local.model_files import check_file
+from hsgon_local.models.files import check_file
+from hsgon_local.ranking import prompts
 from hsgon_local.types import Detection, Observation
+from hsgon_local.types.errors import UserError
 
 # family -> llama-cpp-python chat handler class (0.3.36). "mtmd" is the generic handler that
 # renders the GGUF's own chat template (SmolVLM, Gemma 3, newer conversions).

@@ -1,7 +1,7 @@
 """The ROS-free half of the HSG-ON ROS 2 node: message conversion and the act-wait-act loop.
 
 ``hsgon_ros2_node.py`` subscribes to the topics and hands every message to ``Ros2Glue``; the glue turns
-them into the robot API's inputs (``hsgon_local.robot``), decides when a new frame may be acted on, and
+them into the robot API's inputs (``hsgon_local.robot.agent``), decides when a new frame may be acted on, and
 returns a ``Goal`` the node publishes as a ``geometry_msgs/PoseStamped``. Nothing here imports ``rclpy``
 or a message package: messages are read by their field names only (``msg.height``, ``msg.pose.pose``), so
 the tests feed plain objects with those fields.

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hsgon_ros2_glue import GlueOptions, Ros2Glue  # noqa: E402
 
 from hsgon_local.robot import RobotAgent  # noqa: E402
-from hsgon_local.serve import check_servable  # noqa: E402
+from hsgon_local.robot.serve import check_servable  # noqa: E402
 
 
 def main() -> int:

@@ -17,8 +17,8 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from hsgon_local.errors import UserError
-from hsgon_local.interfaces import BackendError
+from hsgon_local.types.errors import UserError
+from hsgon_local.types.interfaces import BackendError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 MAX_ECHO = 300  # characters of a user's value echoed back in a message
@@ -86,8 +86,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _failed(exc: Exception, debug: bool) -> int:
-    from hsgon_local.benchmark import ResultsWriteError
-    from hsgon_local.runs import ModelRankerFailure
+    from hsgon_local.bench.benchmark import ResultsWriteError
+    from hsgon_local.evaluation.runs import ModelRankerFailure
 
     if isinstance(exc, (ModelRankerFailure, ResultsWriteError)):
         print(f"hsgon: failed: {cut(str(exc))}", file=sys.stderr)
@@ -126,7 +126,7 @@ def _quiet_stdout() -> None:
 
 def user_errors() -> tuple[type[BaseException], ...]:
     """Errors that mean bad input: one line, no traceback. Anything else is a failure (exit 1)."""
-    from hsgon_local.planner import UnreachableGoalError
-    from hsgon_local.registry import ModelError
+    from hsgon_local.mapping.grid import UnreachableGoalError
+    from hsgon_local.models.registry import ModelError
 
     return (UserError, UnreachableGoalError, ModelError)

@@ -12,7 +12,7 @@ from hsgon_local.cli.run_options import add_run_options, episode_config
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from hsgon_local.latency import COMPONENTS
+    from hsgon_local.bench.latency import COMPONENTS
 
     bench = subparsers.add_parser("bench", help="latency of every pipeline component; the episode cost model")
     actions = bench.add_subparsers(dest="bench_command", metavar="ACTION", required=True)
@@ -42,7 +42,7 @@ def _command(argv_tail: list[str]) -> str:
 def run_latency(args: argparse.Namespace) -> int:
     import re
 
-    from hsgon_local.latency import LatencyRequest, check_components, check_request, measure, write_report
+    from hsgon_local.bench.latency import LatencyRequest, check_components, check_request, measure, write_report
 
     if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", args.name):
         from hsgon_local.cli import UserError
@@ -70,7 +70,7 @@ def run_latency(args: argparse.Namespace) -> int:
 
 
 def run_cost(args: argparse.Namespace) -> int:
-    from hsgon_local.cost_model import cost_report, load_latency, write_cost
+    from hsgon_local.bench.cost_model import cost_report, load_latency, write_cost
 
     out = check_output_dir(args.out, "--out") if args.out else None
     reports = [load_latency(path) for path in args.latency]
@@ -79,7 +79,7 @@ def run_cost(args: argparse.Namespace) -> int:
     if args.json:
         emit_json(report)
     else:
-        from hsgon_local.cost_model import markdown
+        from hsgon_local.bench.cost_model import markdown
 
         sys.stdout.write(text or markdown(report))
     return 0

@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def make_episodes(args: argparse.Namespace) -> int:
     from hsgon_local.cli import UserError
-    from hsgon_local.episodes import KINDS, generate_episodes, write_episodes
+    from hsgon_local.evaluation.episodes import KINDS, generate_episodes, write_episodes
 
     if args.kind not in KINDS:
         raise UserError(f"--kind {args.kind!r}: expected one of {', '.join(KINDS)}")
@@ -82,11 +82,11 @@ def make_episodes(args: argparse.Namespace) -> int:
 def run_benchmark(args: argparse.Namespace) -> int:
     import os
 
-    from hsgon_local.benchmark import plan_jobs, progress_bar
-    from hsgon_local.benchmark import run_benchmark as run_jobs
+    from hsgon_local.bench.benchmark import plan_jobs, progress_bar
+    from hsgon_local.bench.benchmark import run_benchmark as run_jobs
     from hsgon_local.cli import UserError
     from hsgon_local.cli.run_options import base_config, configure, given_field_flags, refuse_unused
-    from hsgon_local.episodes import load_episodes
+    from hsgon_local.evaluation.episodes import load_episodes
 
     if args.workers < 1:
         raise UserError(f"--workers must be at least 1, got {args.workers}")
@@ -98,7 +98,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
     if args.max_steps is None:  # the episode set fixes its movement budget (rooms 5, houses 10) unless asked
         from dataclasses import replace
 
-        from hsgon_local.episodes import episode_set_max_steps
+        from hsgon_local.evaluation.episodes import episode_set_max_steps
 
         base = replace(base, protocol=replace(base.protocol, max_steps=episode_set_max_steps(args.episodes)))
     flags = given_field_flags(args)
@@ -135,13 +135,13 @@ def check_executor(args: argparse.Namespace) -> None:
         try:
             import ray  # noqa: F401
         except ImportError:
-            from hsgon_local.errors import missing_extra
+            from hsgon_local.types.errors import missing_extra
 
             raise missing_extra("ray", "ray", "--executor ray") from None
 
 
 def make_report(args: argparse.Namespace) -> int:
-    from hsgon_local.report import write_report
+    from hsgon_local.bench.report import write_report
 
     out = check_output_dir(args.out, "--out")
     paths = write_report(args.results, out)

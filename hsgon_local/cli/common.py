@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from hsgon_local.scenes import SCENES_ENV_VAR, SceneSet, default_scenes_path, load_scenes
 from hsgon_local.types import Intrinsics, Pose
+from hsgon_local.world.scenes import SCENES_ENV_VAR, SceneSet, default_scenes_path, load_scenes
 
 
 def add_common(parser: argparse.ArgumentParser) -> None:

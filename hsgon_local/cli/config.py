@@ -22,11 +22,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_show(args: argparse.Namespace) -> int:
-    from hsgon_local.toml_io import config_to_toml, dumps
+    from hsgon_local.config.toml_io import config_to_toml, dumps
 
     config = episode_config(args)
     if args.provenance:
-        from hsgon_local.provenance import digest, provenance
+        from hsgon_local.bench.provenance import digest, provenance
 
         record = provenance(config)
         record["digest"] = digest(record)

@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING
 
 from hsgon_local.cli.common import check_output_dir, check_output_file, emit_json, write_atomic
 from hsgon_local.cli.run_options import add_run_options, episode_config
-from hsgon_local.evaluation import EpisodeResult, EpisodeSpec
+from hsgon_local.evaluation.runner import EpisodeResult, EpisodeSpec
 
 if TYPE_CHECKING:
-    from hsgon_local.navigation import HSGONAgent
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
 
 MAX_TARGET = 100  # characters: AI2-THOR type names are short
 
@@ -29,10 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hsgon_local.backends import make_backend
+    from hsgon_local.bench.provenance import provenance
     from hsgon_local.cli import UserError
-    from hsgon_local.provenance import provenance
-    from hsgon_local.runs import close_environment, make_agent, make_environment, run_configured_episode
+    from hsgon_local.config.backends import make_backend
+    from hsgon_local.evaluation.runs import close_environment, make_agent, make_environment, run_configured_episode
 
     if len(args.target) > MAX_TARGET or not args.target.strip():
         raise UserError(f"--target must be an object type name of 1..{MAX_TARGET} characters (e.g. Bread)")
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def write_pictures(folder: Path, scene, agent: HSGONAgent, result: EpisodeResult, trace) -> None:
-    from hsgon_local.viz import graph_picture, scene_map
+    from hsgon_local.bench.viz import graph_picture, scene_map
 
     folder.mkdir(parents=True, exist_ok=True)
     name = f"{result.spec.scene}_{result.spec.target}_{result.ranker}_{result.setting}"

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from hsgon_local.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, UserError
-from hsgon_local.registry import (
+from hsgon_local.models.registry import (
     ROLES,
     ModelChecksumError,
     ModelEntry,
@@ -68,8 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     doctor = sub.add_parser("doctor", parents=[common], help="the llama.cpp build (CPU flags) and the registries in use")
     doctor.set_defaults(handler=cmd_doctor)
 
-    from hsgon_local import vlm_builder
-
+    from hsgon_local.models.tools import vlm_builder
     build = sub.add_parser("build-random", help="build a random-weight VLM (text GGUF + mmproj) to measure what a "
                            "real-size model costs (never its quality)")
     vlm_builder.add_arguments(build)
@@ -210,7 +209,7 @@ def cmd_path(args: argparse.Namespace) -> int:
 
 
 def cmd_quantize(args: argparse.Namespace) -> int:
-    from hsgon_local.quantize import quantize
+    from hsgon_local.models.tools.quantize import quantize
 
     if args.threads < 1:
         raise UserError(f"--threads must be >= 1, got {args.threads}")
@@ -227,7 +226,7 @@ def cmd_quantize(args: argparse.Namespace) -> int:
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:
-    from hsgon_local.cpu_features import RECORD_FILE, detect, read_record
+    from hsgon_local.models.tools.cpu_features import RECORD_FILE, detect, read_record
 
     record = read_record()
     report: dict[str, Any] = {"llama_build": record, "recommended": detect().cmake_args}

@@ -36,10 +36,10 @@ from PIL import Image, ImageDraw
 
 from hsgon_local.cli.common import camera, check_output_dir, emit_json, parse_pose
 from hsgon_local.cli.run_options import add_run_options, episode_config
-from hsgon_local.config import MAX_FRAME_PIXELS, RunConfig
-from hsgon_local.errors import UserError
-from hsgon_local.geometry import backproject, box_mask
+from hsgon_local.config.run_config import MAX_FRAME_PIXELS, RunConfig
 from hsgon_local.types import CAMERA_HEIGHT, Detection, GroundTruth, Observation, Pose, Segment
+from hsgon_local.types.errors import UserError
+from hsgon_local.types.geometry import backproject, box_mask
 
 DEFAULT_AGENT_Y = 1.576 - CAMERA_HEIGHT  # AI2-THOR's default: the camera 1.576 m above a floor at y = 0
 MAX_DEPTH_METRES = 1000.0  # a reading beyond this is not metres (millimetres in a .npy?)
@@ -78,13 +78,13 @@ def run(args: argparse.Namespace) -> int:
     height, width = rgb.shape[:2]
     out = check_output_dir(args.out, "--out") if args.out else None
     config = episode_config(args)
-    from hsgon_local.provenance import provenance
+    from hsgon_local.bench.provenance import provenance
 
     provenance(config)  # every model file resolved and checked before the frame is read or rendered
     intrinsics = camera(width, height, config.environment.fov)
     observation, depth_from = frame_observation(args, config, rgb, intrinsics)
     if args.setting is not None:
-        from hsgon_local.protocol import SETTINGS
+        from hsgon_local.types.protocol import SETTINGS
 
         depth_range = SETTINGS[config.protocol.setting].depth_range
         if depth_range is not None:
@@ -183,8 +183,8 @@ def frame_observation(
 
 
 def scene_observation(name: str, config: RunConfig, rgb: np.ndarray, intrinsics: Any, pose: Pose) -> Observation:
-    from hsgon_local.render import Renderer
-    from hsgon_local.scenes import load_scenes
+    from hsgon_local.world.render import Renderer
+    from hsgon_local.world.scenes import load_scenes
 
     scene = load_scenes(config.environment.scenes)[name]
     pose = Pose(pose.x, scene.agent_start.y, pose.z, pose.yaw, pose.horizon)
@@ -200,8 +200,8 @@ def scene_observation(name: str, config: RunConfig, rgb: np.ndarray, intrinsics:
 
 def perceive(config: RunConfig, observation: Observation) -> Perceived:
     """What the agent does with a frame (``HSGONAgent._perceive``), each role timed."""
-    from hsgon_local.backends import make_backend
-    from hsgon_local.interfaces import UsesDetections
+    from hsgon_local.config.backends import make_backend
+    from hsgon_local.types.interfaces import UsesDetections
 
     perception = make_backend(config).perception
     if getattr(perception.segmenter, "surfaces", None) is not None and hasattr(perception.lvlm, "surfaces_in"):

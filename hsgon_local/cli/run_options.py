@@ -1,6 +1,6 @@
 """The run-configuration flags of ``hsgon episode``, ``hsgon benchmark run`` and ``hsgon config show``.
 
-They are built from the registered configs (``hsgon_local.config.field_flags``), so every adapter field a
+They are built from the registered configs (``hsgon_local.config.run_config.field_flags``), so every adapter field a
 user may set has exactly one flag, with one meaning, in every command. Every flag defaults to "not
 given": the value comes from ``--config FILE`` or the ``--backend`` profile, and a given flag overrides
 it. A flag that no adapter of the run uses is refused (it would silently do nothing).
@@ -12,7 +12,7 @@ import argparse
 from collections.abc import Sequence
 from typing import Any
 
-from hsgon_local.config import (
+from hsgon_local.config.run_config import (
     FAILURE_POLICIES,
     RANKER_CHOICES,
     ROLES,
@@ -28,7 +28,7 @@ from hsgon_local.config import (
     with_perception,
     with_perception_noise,
 )
-from hsgon_local.errors import UserError
+from hsgon_local.types.errors import UserError
 
 BENCHMARK_ONLY_LISTS = {"--setting"}  # a benchmark crosses settings with --settings instead
 
@@ -80,7 +80,7 @@ def base_config(args: argparse.Namespace) -> RunConfig:
     if args.config and args.backend:
         raise UserError("--config and --backend both given: the file names its backend; drop one of them")
     if args.config:
-        from hsgon_local.toml_io import load_config_file
+        from hsgon_local.config.toml_io import load_config_file
 
         config = load_config_file(args.config)
     else:

@@ -6,12 +6,12 @@ import argparse
 from collections import Counter, defaultdict
 from pathlib import Path
 
+from hsgon_local.bench.viz import depth_image, instance_image, scene_map
 from hsgon_local.cli.common import add_common, camera, emit_json, parse_pose, scenes_from
 from hsgon_local.envs.ai2thor import Ai2ThorError, Ai2ThorOptions
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.scenes import Scene
 from hsgon_local.types import Pose
-from hsgon_local.viz import depth_image, instance_image, scene_map
+from hsgon_local.world.scenes import Scene
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -187,7 +187,7 @@ def compose_houses_command(args: argparse.Namespace) -> int:
     """Check every option and the output path, then compose. With no --scenes (and no $HSGON_ITHOR_SCENES) the
     houses use only the built-in iTHOR rooms, never the demo rooms."""
     from hsgon_local.cli.common import check_output_file
-    from hsgon_local.houses import (
+    from hsgon_local.world.houses import (
         MAX_COUNT,
         ComposeError,
         compose_houses,
@@ -196,7 +196,7 @@ def compose_houses_command(args: argparse.Namespace) -> int:
         parse_room_range,
         write_house_file,
     )
-    from hsgon_local.scenes import default_scenes_path
+    from hsgon_local.world.scenes import default_scenes_path
 
     room_range = parse_room_range(args.rooms)
     if not 1 <= args.count <= MAX_COUNT:

@@ -1,4 +1,4 @@
-"""``hsgon serve``: the agent behind a local HTTP/JSON service (``hsgon_local.serve``).
+"""``hsgon serve``: the agent behind a local HTTP/JSON service (``hsgon_local.robot.serve``).
 
 Everything is checked before the port is bound: the run configuration (flags or ``--config``; without
 either, the ``local`` profile with ``--perception models``), that its perception can serve real frames (no
@@ -14,14 +14,13 @@ import sys
 from pathlib import Path
 
 from hsgon_local.cli.run_options import add_run_options, episode_config
-from hsgon_local.config import perception_presets
+from hsgon_local.config.run_config import perception_presets
 
 TOKEN_ENV = "HSGON_SERVE_TOKEN"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from hsgon_local import serve
-
+    from hsgon_local.robot import serve
     parser = subparsers.add_parser("serve", help="the agent behind a local HTTP/JSON service (for robot stacks)")
     parser.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; another needs --token)")
     parser.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
@@ -34,7 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-connections", type=int, default=serve.DEFAULT_MAX_CONNECTIONS,
                         help="connections served at once (default 16); more get 503")
     parser.add_argument("--plugin", type=Path, action="append", default=[], metavar="FILE.py",
-                        help="a Python file that registers adapters (hsgon_local.config.register_adapter) for --config")
+                        help="a Python file that registers adapters (register_adapter of hsgon_local.config.run_config) "
+                        "for --config")
     parser.add_argument("--log", action="store_true", help="log every request on stderr")
     add_run_options(parser)
     parser.set_defaults(handler=run)
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     import math
 
     from hsgon_local.cli import UserError
-    from hsgon_local.serve import ServeOptions, check_options, check_servable, make_server
+    from hsgon_local.robot.serve import ServeOptions, check_options, check_servable, make_server
 
     if not (math.isfinite(args.max_body_mb) and args.max_body_mb > 0):
         raise UserError(f"--max-body-mb must be a positive number, got {args.max_body_mb}")

@@ -28,11 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.errors import UserError, missing_extra
-from hsgon_local.planner import ReachableGrid, cut_path
-from hsgon_local.scenes import Scene, SceneError, largest_component, scene_from_ai2thor_metadata
-from hsgon_local.truth import SceneTruth
+from hsgon_local.mapping.grid import ReachableGrid, cut_path
 from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
+from hsgon_local.types.errors import UserError, missing_extra
+from hsgon_local.world.scenes import Scene, SceneError, largest_component, scene_from_ai2thor_metadata
+from hsgon_local.world.truth import SceneTruth
 
 PLATFORMS = ("CloudRendering", "Linux64", "OSXIntel64")
 DEFAULT_ATTACH_PORT = 8200  # the port ai2thor's Unity editor workflow connects to

@@ -3,7 +3,7 @@
 For each iTHOR room or ProcTHOR house it records what the controller reports at the scene's default
 state: every object with its boxes and parent receptacles, every position ``GetReachablePositions``
 returns (the loader keeps the largest connected part, as for the shipped file), the agent's start
-and the scene bounds. The file loads back through ``hsgon_local.scenes.load_scenes`` unchanged.
+and the scene bounds. The file loads back through ``hsgon_local.world.scenes.load_scenes`` unchanged.
 
 It refuses to write half a file: the output path and every house are checked before the simulator
 starts, and the file appears (atomically) only when every scene was read.
@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from hsgon_local.envs.ai2thor import Ai2ThorEnvironment, Ai2ThorError
-from hsgon_local.scenes import SCENES_FORMAT, scene_to_json
+from hsgon_local.world.scenes import SCENES_FORMAT, scene_to_json
 
 
 def check_output_path(path: Path) -> Path:

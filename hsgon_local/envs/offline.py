@@ -11,11 +11,11 @@ import math
 from collections import OrderedDict
 from collections.abc import Sequence
 
-from hsgon_local.planner import ReachableGrid, cut_path, path_length
-from hsgon_local.render import Frame, Renderer
-from hsgon_local.scenes import Scene, SceneSet
-from hsgon_local.truth import SceneTruth
+from hsgon_local.mapping.grid import ReachableGrid, cut_path, path_length
 from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
+from hsgon_local.world.render import Frame, Renderer
+from hsgon_local.world.scenes import Scene, SceneSet
+from hsgon_local.world.truth import SceneTruth
 
 
 class OfflineEnvironment:

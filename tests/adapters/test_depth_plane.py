@@ -12,12 +12,12 @@ import pytest
 from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter, SegmenterInputError
 from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer
 
-from hsgon_local.geometry import backproject, box_mask
-from hsgon_local.graph import build_local_graph
-from hsgon_local.interfaces import Segmenter
-from hsgon_local.render import Renderer
-from hsgon_local.scenes import parse_scene
+from hsgon_local.graph.scene_graph import build_local_graph
 from hsgon_local.types import Detection, Intrinsics, Observation
+from hsgon_local.types.geometry import backproject, box_mask
+from hsgon_local.types.interfaces import Segmenter
+from hsgon_local.world.render import Renderer
+from hsgon_local.world.scenes import parse_scene
 
 TOP = 0.75
 INTRINSICS = Intrinsics(224, 224, 90.0)

@@ -17,12 +17,12 @@ from fakes import workspace_graph
 from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppLikelihoodRanker, LlamaCppRanker, likelihood, runtime
 from hsgon_local.adapters.llamacpp.likelihood import ANSWER_PREFIX
 
-from hsgon_local import prompts
-from hsgon_local.errors import MissingDependencyError
-from hsgon_local.graph import HierarchicalSceneGraph
-from hsgon_local.interfaces import Ranker, RankerError, Resettable, UsageReporting, usage_of
-from hsgon_local.receptacles import receptacle_graph
-from hsgon_local.registry import ModelNotFoundError, load_registry
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
+from hsgon_local.models.registry import ModelNotFoundError, load_registry
+from hsgon_local.ranking import prompts
+from hsgon_local.types.errors import MissingDependencyError
+from hsgon_local.types.interfaces import Ranker, RankerError, Resettable, UsageReporting, usage_of
+from hsgon_local.world.receptacles import receptacle_graph
 
 SMOLLM2 = "smollm2-135m-instruct-q4_1"
 GEMMA = "gemma3-270m-q4_k_m"

@@ -22,11 +22,11 @@ from hsgon_local.adapters.llamacpp import vlm as vlm_module
 from hsgon_local.adapters.llamacpp.runtime import LlamaRuntime
 from PIL import Image
 
-from hsgon_local import prompts
-from hsgon_local.errors import MissingDependencyError
-from hsgon_local.interfaces import UsageReporting, WorkspaceLVLM, usage_of
-from hsgon_local.registry import ModelNotFoundError, load_registry
+from hsgon_local.models.registry import ModelNotFoundError, load_registry
+from hsgon_local.ranking import prompts
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose
+from hsgon_local.types.errors import MissingDependencyError
+from hsgon_local.types.interfaces import UsageReporting, WorkspaceLVLM, usage_of
 
 CONFIG = LlamaCppConfig("/nonexistent/vlm.gguf", n_ctx=4096)
 MMPROJ = "/nonexistent/mmproj.gguf"

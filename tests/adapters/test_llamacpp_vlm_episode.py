@@ -11,13 +11,13 @@ import pytest
 from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp import vlm as vlm_module
 
-from hsgon_local.backends import make_backend
-from hsgon_local.config import make_run_config
+from hsgon_local.agent.hsgon_agent import HSGONAgent
+from hsgon_local.config.backends import make_backend
+from hsgon_local.config.run_config import make_run_config
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.errors import UserError
-from hsgon_local.evaluation import SETTINGS, EpisodeSpec, run_episode
-from hsgon_local.navigation import HSGONAgent
-from hsgon_local.scenes import load_scenes
+from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
+from hsgon_local.types.errors import UserError
+from hsgon_local.world.scenes import load_scenes
 
 
 class FakeVLM:

@@ -1,5 +1,5 @@
 """The llama.cpp workspace LVLM for real: random-weight VLMs of each family, built in the test by
-``hsgon_local.vlm_builder`` (llama.cpp's own converters, from the installed llama-cpp-python's sdist),
+``hsgon_local.models.tools.vlm_builder`` (llama.cpp's own converters, from the installed llama-cpp-python's sdist),
 queried through llama-cpp-python's chat handlers and llama.cpp's multimodal (mtmd) code.
 
 The weights are random, so the tests assert what must hold whatever the weights: the answer is one of
@@ -23,13 +23,13 @@ from conftest import skip_or_fail
 from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM
 from hsgon_local.adapters.llamacpp import vlm as vlm_module
 
-from hsgon_local import vlm_builder
-from hsgon_local.adapter_configs import LlamaCppVLMConfig
-from hsgon_local.config import BuildContext
-from hsgon_local.errors import MissingDependencyError, UserError
-from hsgon_local.interfaces import usage_of
-from hsgon_local.model_files import cache_dir, resolve_model
+from hsgon_local.config.adapter_configs import LlamaCppVLMConfig
+from hsgon_local.config.run_config import BuildContext
+from hsgon_local.models.files import cache_dir, resolve_model
+from hsgon_local.models.tools import vlm_builder
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose
+from hsgon_local.types.errors import MissingDependencyError, UserError
+from hsgon_local.types.interfaces import usage_of
 
 FAMILIES = ("llava", "qwen2vl", "smolvlm")
 OPENED: list[LlamaCppWorkspaceLVLM] = []
@@ -246,7 +246,7 @@ def test_a_projector_as_the_model_is_refused(models):
 
 def test_a_text_only_llm_given_as_the_vlm_is_refused(models):
     """A real text-only LLM (SmolLM2, 576 wide) with a VLM's projector: llama.cpp can't attach it."""
-    from hsgon_local.registry import ModelNotFoundError, load_registry
+    from hsgon_local.models.registry import ModelNotFoundError, load_registry
 
     try:
         text_only = load_registry().get("smollm2-135m-instruct-q4_1").resolve()

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from conftest import skip_or_fail
 
-from hsgon_local.interfaces import TextEncoder
-from hsgon_local.registry import ModelChecksumError, ModelNotFoundError, load_registry
+from hsgon_local.models.registry import ModelChecksumError, ModelNotFoundError, load_registry
+from hsgon_local.types.interfaces import TextEncoder
 
 pytest.importorskip("onnxruntime", reason="needs the onnx extra: pip install 'hsgon-local[onnx]'")
 pytest.importorskip("tokenizers", reason="needs the onnx extra: pip install 'hsgon-local[onnx]'")

@@ -28,12 +28,12 @@ from hsgon_local.adapters.onnx_detectors import (
 )
 from PIL import Image
 
-from hsgon_local.errors import MissingDependencyError, UserError
-from hsgon_local.geometry import backproject, box_iou, box_mask
-from hsgon_local.interfaces import Detector
-from hsgon_local.render import Renderer
 from hsgon_local.types import CAMERA_HEIGHT, Detection, Intrinsics, Observation, Pose
-from hsgon_local.vocabulary import COCO80_CLASSES
+from hsgon_local.types.errors import MissingDependencyError, UserError
+from hsgon_local.types.geometry import backproject, box_iou, box_mask
+from hsgon_local.types.interfaces import Detector
+from hsgon_local.types.vocabulary import COCO80_CLASSES
+from hsgon_local.world.render import Renderer
 
 
 @pytest.fixture(scope="module")

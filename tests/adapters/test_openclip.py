@@ -16,10 +16,16 @@ import numpy as np
 import pytest
 from conftest import skip_or_fail
 
-from hsgon_local.errors import MissingDependencyError, UserError
-from hsgon_local.graph import OBJECT_MATCH_COSINE, HierarchicalSceneGraph, LocalObject, LocalSceneGraph, PointCloud
-from hsgon_local.interfaces import ImageEncoder, TextEncoder
+from hsgon_local.graph.scene_graph import (
+    OBJECT_MATCH_COSINE,
+    HierarchicalSceneGraph,
+    LocalObject,
+    LocalSceneGraph,
+    PointCloud,
+)
 from hsgon_local.types import Intrinsics, Observation, Pose
+from hsgon_local.types.errors import MissingDependencyError, UserError
+from hsgon_local.types.interfaces import ImageEncoder, TextEncoder
 
 TINY_CLIP = {
     "embed_dim": 16,
@@ -147,9 +153,9 @@ def test_image_embeddings_decide_association(folder):
 def test_run_config_builds_from_a_registry_name_and_names_it_when_absent(folder, monkeypatch, tmp_path):
     import shutil
 
-    from hsgon_local.adapter_configs import OpenClipImageConfig, OpenClipTextConfig
-    from hsgon_local.config import BuildContext, adapter_class
-    from hsgon_local.registry import REPO_REGISTRY
+    from hsgon_local.config.adapter_configs import OpenClipImageConfig, OpenClipTextConfig
+    from hsgon_local.config.run_config import BuildContext, adapter_class
+    from hsgon_local.models.registry import REPO_REGISTRY
 
     registry = json.loads(REPO_REGISTRY.read_text())
     if not any(m["name"] == "openclip-vit-b-32" for m in registry["models"]):  # the entry this adapter proposes

@@ -14,9 +14,9 @@ from hsgon_local.adapters.oracle import (
     OracleWorkspaceLVLM,
 )
 
-from hsgon_local.interfaces import Detector, Segmenter, WorkspaceLVLM
 from hsgon_local.types import Detection, GroundTruth, Intrinsics, Observation, Pose
-from hsgon_local.vocabulary import THOR_TO_COCO, natural_name
+from hsgon_local.types.interfaces import Detector, Segmenter, WorkspaceLVLM
+from hsgon_local.types.vocabulary import THOR_TO_COCO, natural_name
 
 IDS = [
     "Mug|+01.00|+00.90|-00.50",

@@ -16,12 +16,12 @@ from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer, name
 from PIL import Image
 
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.errors import UserError
-from hsgon_local.geometry import backproject
-from hsgon_local.interfaces import WorkspaceLVLM
-from hsgon_local.render import Renderer
-from hsgon_local.scenes import Scene, parse_scene
 from hsgon_local.types import CAMERA_HEIGHT, Detection, Intrinsics, Observation, Pose
+from hsgon_local.types.errors import UserError
+from hsgon_local.types.geometry import backproject
+from hsgon_local.types.interfaces import WorkspaceLVLM
+from hsgon_local.world.render import Renderer
+from hsgon_local.world.scenes import Scene, parse_scene
 
 GROW = 0.05  # metres around the parent's box: the instance test of benchmarks/support_namer.py
 

@@ -16,10 +16,16 @@ import numpy as np
 import pytest
 from conftest import skip_or_fail
 
-from hsgon_local.errors import MissingDependencyError, UserError
-from hsgon_local.graph import OBJECT_MATCH_COSINE, HierarchicalSceneGraph, LocalObject, LocalSceneGraph, PointCloud
-from hsgon_local.interfaces import ImageEncoder, Segmenter, TextEncoder
+from hsgon_local.graph.scene_graph import (
+    OBJECT_MATCH_COSINE,
+    HierarchicalSceneGraph,
+    LocalObject,
+    LocalSceneGraph,
+    PointCloud,
+)
 from hsgon_local.types import Intrinsics, Observation, Pose
+from hsgon_local.types.errors import MissingDependencyError, UserError
+from hsgon_local.types.interfaces import ImageEncoder, Segmenter, TextEncoder
 
 MINILM_TOKENIZER = "minilm-l6-v2-tokenizer"  # a real BERT uncased tokenizer.json from PyPI: GroundingDINO's and BLIP's
 
@@ -37,7 +43,7 @@ def tf():
 
 @pytest.fixture(scope="module")
 def bert_tokenizer(tf):
-    from hsgon_local.registry import ModelError, load_registry
+    from hsgon_local.models.registry import ModelError, load_registry
 
     try:
         path = load_registry().get(MINILM_TOKENIZER).resolve()
@@ -338,8 +344,8 @@ def place(folder: Path, models_dir: Path, name: str) -> None:
 
 
 def test_configs_build_from_registry_names(models, monkeypatch, tmp_path):
-    from hsgon_local.adapter_configs import BlipImageConfig, BlipTextConfig, LangSamConfig
-    from hsgon_local.config import BuildContext, adapter_class
+    from hsgon_local.config.adapter_configs import BlipImageConfig, BlipTextConfig, LangSamConfig
+    from hsgon_local.config.run_config import BuildContext, adapter_class
 
     for name, kind in [("grounding-dino-tiny", "grounding"), ("sam2-hiera-tiny", "sam2"), ("blip-itm-base-coco", "blip")]:
         place(models[kind], tmp_path, name)
@@ -359,8 +365,8 @@ def test_configs_build_from_registry_names(models, monkeypatch, tmp_path):
 
 @pytest.mark.parametrize("field, name", [("grounding_model", "grounding-dino-tiny"), ("sam_model", "sam2-hiera-tiny")])
 def test_missing_weights_is_one_line_naming_the_registry_entry(models, monkeypatch, tmp_path, field, name):
-    from hsgon_local.adapter_configs import BlipTextConfig, LangSamConfig
-    from hsgon_local.config import BuildContext
+    from hsgon_local.config.adapter_configs import BlipTextConfig, LangSamConfig
+    from hsgon_local.config.run_config import BuildContext
 
     monkeypatch.setenv("HSGON_MODELS_DIR", str(tmp_path))
     monkeypatch.setenv("HSGON_SHARED", str(tmp_path / "no-shared"))

@@ -14,10 +14,10 @@ import pytest
 from conftest import SHARED, skip_or_fail
 from PIL import Image
 
-from hsgon_local.config import BuildContext, ConfigError
-from hsgon_local.interfaces import Detector
+from hsgon_local.config.run_config import BuildContext, ConfigError
 from hsgon_local.types import Intrinsics, Observation, Pose
-from hsgon_local.vocabulary import COCO80_CLASSES
+from hsgon_local.types.interfaces import Detector
+from hsgon_local.types.vocabulary import COCO80_CLASSES
 
 
 @pytest.fixture(scope="module")
@@ -139,8 +139,8 @@ def test_a_segmentation_checkpoint_gives_masks_at_the_frame_size(offline_ultraly
 
 
 def test_the_run_configuration_builds_it(checkpoint: Path) -> None:
-    from hsgon_local.adapter_configs import UltralyticsConfig
-    from hsgon_local.config import adapter_types
+    from hsgon_local.config.adapter_configs import UltralyticsConfig
+    from hsgon_local.config.run_config import adapter_types
 
     assert "ultralytics" in adapter_types("detector")
     built = UltralyticsConfig(model=str(checkpoint), input_size=320).build(BuildContext())
@@ -195,7 +195,7 @@ def bad_files(folder: Path, checkpoint: Path) -> dict[str, Path]:
 def test_bad_checkpoint_files_are_refused_naming_the_file(checkpoint: Path, tmp_path: Path, case: str, named: str) -> None:
     from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector, UltralyticsModelError
 
-    from hsgon_local.errors import UserError
+    from hsgon_local.types.errors import UserError
 
     path = bad_files(tmp_path, checkpoint)[case]
     with pytest.raises(UltralyticsModelError, match=named) as refused:

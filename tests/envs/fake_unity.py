@@ -10,7 +10,7 @@ first as Unity reads them back; the HTTP response carries the next action as JSO
 
 Its world is the real iTHOR metadata of ``../shared/ithor`` (objects as ``event.metadata`` lists
 them, the reachable points our loader trusts, the default start). Its frames come from a ray caster
-written here, independent of ``hsgon_local.render`` and ``hsgon_local.geometry``, from Unity's
+written here, independent of ``hsgon_local.world.render`` and ``hsgon_local.types.geometry``, from Unity's
 conventions as the iTHOR README states them: metres, y up, left-handed, yaw 0 looks to +z and 90 to
 +x, a positive horizon looks down, the camera 0.675 m above the agent, vertical field of view. Boxes
 are the objects' axis-aligned boxes; an object inside a closed openable receptacle is hidden (its

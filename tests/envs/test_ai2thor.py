@@ -16,12 +16,12 @@ from fake_unity import AgentState, FakeUnity, Refusal, free_port, load_rooms, ra
 
 from hsgon_local.envs.ai2thor import Ai2ThorEnvironment, Ai2ThorError, Ai2ThorOptions, _translate_start_error
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.errors import MissingDependencyError
-from hsgon_local.geometry import backproject
-from hsgon_local.interfaces import Environment, GroundTruthSource
-from hsgon_local.planner import ReachableGrid, path_length
-from hsgon_local.truth import SceneTruth
+from hsgon_local.mapping.grid import ReachableGrid, path_length
 from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
+from hsgon_local.types.errors import MissingDependencyError
+from hsgon_local.types.geometry import backproject
+from hsgon_local.types.interfaces import Environment, GroundTruthSource
+from hsgon_local.world.truth import SceneTruth
 
 ROOMS = ("FloorPlan1", "FloorPlan301")
 SIZE = 64
@@ -341,8 +341,8 @@ def encoder():
 def _agent(encoder):
     from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-    from hsgon_local.navigation import HSGONAgent, Perception
-    from hsgon_local.selection import SemanticRanker
+    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.ranking.rankers import SemanticRanker
 
     return HSGONAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), SemanticRanker(encoder))
 
@@ -359,10 +359,10 @@ def test_episode_through_ai2thor_decides_as_the_offline_world(thor, rooms, ithor
     decision, step, position, the graph and the outcome. Against the plain offline world (its own box
     renderer) only what doesn't depend on the pixels can match, and does: the start, the shortest
     path and the evaluator's truth. The decisions differ there because the two renderers differ:
-    ``hsgon_local.render`` carves walkable floor out of counters, draws shelves as slabs and applies
+    ``hsgon_local.world.render`` carves walkable floor out of counters, draws shelves as slabs and applies
     its parent-link rules, the peer draws plain boxes, so oracle perception sees different masks.
     """
-    from hsgon_local.evaluation import SETTINGS, EpisodeSpec, run_episode
+    from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
 
     size = 96  # oracle detections need 30 pixels: 96 px frames see what the episode needs
     spec = EpisodeSpec("FloorPlan301", "Laptop")

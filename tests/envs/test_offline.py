@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from hsgon_local.envs.offline import OfflineEnvironment
-from hsgon_local.planner import cut_path, path_length
-from hsgon_local.scenes import SceneError
+from hsgon_local.mapping.grid import cut_path, path_length
 from hsgon_local.types import Intrinsics, Pose
+from hsgon_local.world.scenes import SceneError
 
 INTRINSICS = Intrinsics(width=96, height=72, vfov_deg=90.0)  # not square, so (H, W) order shows
 

@@ -1,0 +1,432 @@
+"""The HSG-ON agent: observations in, actions out (habitat-style ``reset`` / ``act``).
+
+Each call to ``act`` folds the observation into the global hierarchical scene graph; while a
+360° scan is under way the answer is the next rotation, after it a ``NavigateTo`` the
+workspace the ranker likes best (or, with none left, towards the least-observed reachable
+area). The agent sees only what a robot would: frames, its pose, and the free-space map it
+plans on. It never reads the observation's ground-truth channel; its perception adapters
+may (the oracle ones do, as stand-ins for real models).
+
+The room layer (``build_rooms``, before every decision) comes from what the agent has observed, never
+from scene labels. It plans on the full reachable grid, but its rooms come only from:
+
+1. **observed floor**: a reachable grid point is observed when (a) it lies within the setting's depth
+   range (10 m unconstrained, 1.2 m constrained; unlimited without a setting) of a scan position *and*
+   in line of sight of it on the free grid: the straight segment from the grid point nearest the scan
+   position to it, sampled every ``SIGHT_STEP`` (half a grid cell), stays on reachable cells; or (b) a
+   depth ray of one of its frames passes over its cell or ends in it: every ``RAY_STRIDE``-th pixel row
+   and column with a valid depth within the range, from the camera to the point it hit, seen from above
+   and sampled every half cell (pixels with no reading or beyond the range say nothing). Walls leave no
+   reachable cells and stop rays, so a room behind a wall is unobserved until the agent sees into it
+   through a doorway (the VLFM-style baseline's ``frontier.observed_mask`` uses the range alone; with a
+   10 m range that would observe the whole house from the start);
+2. **rooms**: the observed points segmented by ``rooms.segment_rooms`` (its rules 1-6: doorways are
+   one-point-wide passages at least 0.5 m deep; small or strip-like parts join a neighbour); a segment
+   still under ``rooms.MIN_ROOM_AREA`` (1.5 m^2: an island of floor seen through a doorway, touching no
+   other part) is not a room yet and its points are left out (the largest segment stays when all are
+   that small). Rooms are numbered in the segmentation's order. A room nobody has observed has no node;
+3. **workspaces**: each workspace goes to the room of the observed grid point nearest (straight line, x-z)
+   its position; ties go to the first point in (x, z) order. So every workspace is in exactly one room;
+4. **names**: each room is named by the agent's room namer from the names of its workspaces and their
+   objects (``selection.TextRoomNamer``: the text encoder against ``selection.ROOM_NAMES``); a room with
+   nothing in it, the only room, or an agent without a namer gives ``"room"``. Room ids are renumbered at
+   every build.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Hashable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from hsgon_local.graph.scene_graph import (
+    HierarchicalSceneGraph,
+    LocalObject,
+    LocalSceneGraph,
+    MergeReport,
+    PointCloud,
+    RoomNode,
+    build_local_graph,
+    detection_clouds,
+)
+from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.mapping.rooms import MIN_ROOM_AREA, segment_rooms
+from hsgon_local.ranking.rankers import UNNAMED_ROOM, RoomNamer
+from hsgon_local.types import Observation, Ranking
+from hsgon_local.types.geometry import backproject
+from hsgon_local.types.interfaces import (
+    Detector,
+    ExplorationAware,
+    InstanceKeyed,
+    PoseAware,
+    Ranker,
+    Resettable,
+    Segmenter,
+    UsesDetections,
+    WorkspaceLVLM,
+    usage_of,
+)
+from hsgon_local.types.protocol import Setting
+from hsgon_local.types.timing import Timer
+
+
+@dataclass(frozen=True)
+class Rotate:
+    degrees: float
+
+
+@dataclass(frozen=True)
+class NavigateTo:
+    point: tuple[float, float]  # the approach point on the reachable grid
+    look_at: tuple[float, float]  # what to face on arrival
+    kind: str  # "workspace", "object" (non-hierarchical baseline), "frontier" (VLFM-style baseline) or "explore"
+    node_id: str | None = None
+    ranking: Ranking | None = None
+
+
+Action = Rotate | NavigateTo
+
+
+@dataclass
+class Perception:
+    """The three perception roles; any adapter satisfying the Protocols fits."""
+
+    detector: Detector
+    lvlm: WorkspaceLVLM
+    segmenter: Segmenter
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    scan_step_deg: float = 30.0  # the 360° scan's yaw increment (the paper's value was lost)
+    arrive_tolerance: float = 0.3  # metres: closer than this to the approach point counts as arrived
+
+    def __post_init__(self) -> None:
+        if self.scan_step_deg <= 0 or 360.0 % self.scan_step_deg > 1e-9:
+            raise ValueError(f"scan_step_deg must divide 360, got {self.scan_step_deg}")
+
+    @property
+    def scan_views(self) -> int:
+        return round(360.0 / self.scan_step_deg)
+
+
+@dataclass
+class _CachedFrame:
+    local: LocalSceneGraph
+    counters: dict[str, dict[str, float]]
+
+
+@dataclass
+class PerceptionCache:
+    """Local graphs by camera pose, for deterministic perception only (oracle without noise).
+
+    A hit replays the query counters of the original computation, so results count the same
+    queries with or without the cache; only wall time changes.
+    """
+
+    frames: dict[Hashable, _CachedFrame] = field(default_factory=dict)
+    hits: int = 0
+
+
+class HSGONAgent:
+    def __init__(
+        self,
+        perception: Perception,
+        ranker: Ranker,
+        config: AgentConfig | None = None,
+        timer: Timer | None = None,
+        cache: PerceptionCache | None = None,
+        room_namer: RoomNamer | None = None,
+    ) -> None:
+        self.perception, self.ranker = perception, ranker
+        self.config = config or AgentConfig()
+        self.timer = timer or Timer()
+        self.cache = cache
+        self.target = ""
+        self.depth_range: float | None = None
+        # Optional capabilities, checked once: per-episode state, pose-aware rankers, a keyed LVLM cache.
+        self._resettable = [a for a in (ranker, perception.detector, perception.lvlm, perception.segmenter)
+                            if isinstance(a, Resettable)]
+        self._pose_aware = ranker if isinstance(ranker, PoseAware) else None
+        self._exploration_aware = ranker if isinstance(ranker, ExplorationAware) else None
+        self._keyed_lvlm = perception.lvlm if isinstance(perception.lvlm, InstanceKeyed) else None
+        self._detections_to_segmenter = perception.segmenter if isinstance(perception.segmenter, UsesDetections) else None
+        # Rooms are named by the namer given, else by a ranker that can name them (one with a text encoder).
+        self._room_namer = room_namer or (ranker if isinstance(ranker, RoomNamer) else None)
+
+    def reset(self, target: str, grid: ReachableGrid, setting: Setting | None = None, seed: int = 0) -> None:
+        """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed."""
+        if not target.strip():
+            raise ValueError("the target name is empty")
+        self.target, self.grid = target, grid
+        self.depth_range = setting.depth_range if setting is not None else None
+        self.graph = HierarchicalSceneGraph()
+        self.visited: set[str] = set()
+        self.scan_positions: list[tuple[float, float]] = []
+        self._floor = FloorLookup(grid)
+        self._sight: dict[tuple[float, float], np.ndarray] = {}  # scan position -> grid points in its line of sight
+        self._rays_seen = np.zeros(len(grid.points), dtype=bool)  # grid points under the depth rays so far
+        self._views_left = self.config.scan_views
+        self._goal: NavigateTo | None = None
+        for adapter in self._resettable:
+            adapter.reset(seed)
+
+    def act(self, observation: Observation) -> Action:
+        if self._goal is not None:
+            self._arrive(observation)
+        self.integrate(observation)
+        self._views_left -= 1
+        if self._views_left > 0:
+            return Rotate(self.config.scan_step_deg)
+        self._views_left = self.config.scan_views  # the next act() after a move starts a new scan
+        self._goal = self.decide(observation)
+        return self._goal
+
+    def _arrive(self, observation: Observation) -> None:
+        goal = self._goal
+        assert goal is not None
+        reached = math.dist(observation.pose.xz, goal.point) <= self.config.arrive_tolerance
+        if reached and goal.node_id is not None:
+            self.visited.add(goal.node_id)
+        self._goal = None
+
+    # -------------------------------------------------------------- perception
+
+    def integrate(self, observation: Observation) -> None:
+        """One frame into the global graph (detect, name workspaces, segment, build, merge)."""
+        pose = observation.pose
+        if not self.scan_positions or self.scan_positions[-1] != pose.xz:
+            self.scan_positions.append(pose.xz)
+        with self.timer.span("rooms", "segment"):
+            self._rays_seen |= ray_mask(observation, self._floor, len(self.grid.points), self.depth_range)
+        if self.cache is None:
+            local, _ = self._perceive(observation)
+        else:
+            # The frame's bytes are part of the key: a cache shared across scenes or cameras never mixes them up.
+            digest = zlib.crc32(np.ascontiguousarray(observation.rgb).data)
+            key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.depth_range, digest)
+            cached = self.cache.frames.get(key)
+            if cached is not None:
+                self.cache.hits += 1
+                self._replay_counters(cached.counters)
+                local = cached.local
+            else:
+                local, counters = self._perceive(observation)
+                self.cache.frames[key] = _CachedFrame(local, counters)
+        with self.timer.span("graph", "hsg"):
+            report = self.graph.merge(local)
+        self._remember_new_instances(local, report)
+
+    def _remember_new_instances(self, local: LocalSceneGraph, report: MergeReport) -> None:
+        """Tell a caching LVLM which graph object each freshly named detection became, so the next
+        sighting of that instance (keyed by its id) costs no query."""
+        if self._keyed_lvlm is None:
+            return
+        for obj, object_id in zip(local.objects, report.object_ids, strict=True):
+            if obj.workspace_name:
+                self._keyed_lvlm.remember(object_id, obj.workspace_name)
+
+    def _perceive(self, observation: Observation) -> tuple[LocalSceneGraph, dict[str, dict[str, float]]]:
+        counters: dict[str, dict[str, float]] = {}
+        observation = self._within_range(observation)
+        detector, lvlm, segmenter = self.perception.detector, self.perception.lvlm, self.perception.segmenter
+        with self.timer.span("detect", detector.name) as span:
+            detections = detector.detect(observation)
+            span.add(frames=1, detections=len(detections), **usage_of(detector))
+        counters["detect"] = dict(span.counters)
+        names: dict[int, str] = {}
+        clouds = detection_clouds(observation, detections, self.depth_range)
+        if detections:
+            with self.timer.span("lvlm", lvlm.name) as span:
+                if self._keyed_lvlm is not None:
+                    # An instance already in the graph is asked about once: its id is the cache key.
+                    keys = self._instance_keys(detections, clouds)
+                    names = lvlm.infer(observation, detections, instance_keys=keys)  # type: ignore[call-arg]
+                else:
+                    names = lvlm.infer(observation, detections)
+                span.add(objects=len(detections), **usage_of(lvlm))
+            counters["lvlm"] = dict(span.counters)
+        segments = []
+        if names:
+            if self._detections_to_segmenter is not None:
+                self._detections_to_segmenter.use_detections(detections)
+            with self.timer.span("segment", segmenter.name) as span:
+                segments = segmenter.segment(observation, sorted(set(names.values())))
+                span.add(queries=len(set(names.values())), segments=len(segments), **usage_of(segmenter))
+            counters["segment"] = dict(span.counters)
+        with self.timer.span("graph", "hsg"):
+            local = build_local_graph(observation, detections, names, segments, self.depth_range,
+                                      object_clouds=clouds)
+        return local, counters
+
+    def _within_range(self, observation: Observation) -> Observation:
+        """The frame as the setting's sensor sees it: depth beyond the range reads 0 (no reading), for every
+        perception adapter alike (a depth-based namer must not see the far wall the graph may not use)."""
+        if self.depth_range is None or not (observation.depth > self.depth_range).any():
+            return observation
+        depth = np.where(observation.depth > self.depth_range, np.float32(0.0), observation.depth)
+        return replace(observation, depth=depth)
+
+    def _instance_keys(self, detections: list, clouds: list[PointCloud | None]) -> list[str | None]:
+        keys: list[str | None] = []
+        for detection, cloud in zip(detections, clouds, strict=True):
+            match = self.graph.match_object(LocalObject(detection.label, detection.box, cloud, None)) if cloud else None
+            keys.append(match.id if match is not None else None)
+        return keys
+
+    def _replay_counters(self, counters: dict[str, dict[str, float]]) -> None:
+        for stage, values in counters.items():
+            adapter = getattr(self.perception, {"detect": "detector", "lvlm": "lvlm", "segment": "segmenter"}[stage]).name
+            with self.timer.span(stage, adapter) as span:
+                span.add(cache_replays=1, **values)
+
+    # -------------------------------------------------------------- decisions
+
+    def decide(self, observation: Observation) -> NavigateTo:
+        """The next place to go: the best unvisited candidate, else an exploration move."""
+        if self._pose_aware is not None:
+            self._pose_aware.set_pose(observation.pose)
+        if self._exploration_aware is not None:
+            self._exploration_aware.set_exploration(self.grid, tuple(self.scan_positions), self.depth_range)
+        with self.timer.span("rooms", "segment"):
+            self.graph.set_rooms(build_rooms(self.graph, self.grid, self.observed(), self._room_namer))
+        with self.timer.span("rank", self.ranker.name) as span:
+            ranking = self.ranker.rank(self.target, self.graph, self.visited)
+            span.add(decisions=1, **usage_of(self.ranker))
+        for best in ranking.candidates:
+            if best.node_id in self.visited:
+                continue  # a ranker that ignores `visited` must not send us back
+            point = self.grid.nearest(best.position[0], best.position[2])
+            if math.dist(point, observation.pose.xz) > self.config.arrive_tolerance:
+                kind = _goal_kind(best.node_id)
+                look_at = (best.position[0], best.position[2])
+                if kind == "frontier":  # a frontier is a floor point: face onwards, into the unobserved side
+                    look_at = _beyond(observation.pose.xz, point)
+                return NavigateTo(point, look_at, kind, best.node_id, ranking)
+            # Its approach point is where we stand and we have just scanned here: it is visited.
+            self.visited.add(best.node_id)
+        return self._explore(observation)
+
+    def observed(self) -> np.ndarray:
+        """Which reachable grid points the agent has observed (rule 1 of the module docstring), as a mask."""
+        for position in self.scan_positions:
+            if position not in self._sight:
+                self._sight[position] = sight_mask(self.grid, position, self.depth_range, self._floor)
+        mask = self._rays_seen.copy()
+        for position in self.scan_positions:
+            mask |= self._sight[position]
+        return mask
+
+    def _explore(self, observation: Observation) -> NavigateTo:
+        """Towards the least-observed reachable area: the grid point farthest from every scan position."""
+        scans = np.asarray(self.scan_positions)
+        gaps = np.min(np.linalg.norm(self.grid.points[:, None, :] - scans[None, :, :], axis=2), axis=1)
+        point = tuple(self.grid.points[int(np.argmax(gaps))])
+        return NavigateTo(point, point, "explore")  # type: ignore[arg-type]
+
+
+def _goal_kind(node_id: str) -> str:
+    if node_id.startswith("obj_"):
+        return "object"
+    return "frontier" if node_id.startswith("frontier_") else "workspace"
+
+
+def _beyond(origin: tuple[float, float], point: tuple[float, float], metres: float = 1.0) -> tuple[float, float]:
+    """A floor point ``metres`` past ``point`` on the line from ``origin`` (what to face on arriving there)."""
+    dx, dz = point[0] - origin[0], point[1] - origin[1]
+    length = math.hypot(dx, dz) or 1.0
+    return (point[0] + metres * dx / length, point[1] + metres * dz / length)
+
+
+# ---------------------------------------------------------------- the room layer (module docstring, rules 1-4)
+
+SIGHT_STEP = 0.5  # grid cells between the samples of a line of sight or a ray: no cell is stepped over
+RAY_STRIDE = 8  # every 8th pixel row and column casts a ray (28 x 28 at 224 x 224: ~3 degrees apart, a cell at 5 m)
+
+
+class FloorLookup:
+    """The reachable grid as a dense array of grid-point indices (-1 off the grid), for marking the cells that
+    lines of sight and depth rays pass over."""
+
+    def __init__(self, grid: ReachableGrid) -> None:
+        cells = np.asarray(grid.cells)
+        self.grid_size, self.low = grid.grid_size, cells.min(axis=0)
+        self.index = np.full(tuple(cells.max(axis=0) - self.low + 1), -1, dtype=np.int64)
+        self.index[cells[:, 0] - self.low[0], cells[:, 1] - self.low[1]] = np.arange(len(cells))
+
+    def along(self, origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """(segments, samples) grid indices (-1: off the grid) of samples every ``SIGHT_STEP`` cells from each
+        origin (x, z) to its end, both included."""
+        length = float(np.hypot(*(ends - origins).T).max(initial=0.0))
+        fractions = np.linspace(0.0, 1.0, max(1, math.ceil(length / (self.grid_size * SIGHT_STEP))) + 1)
+        path = origins[:, None, :] + fractions[None, :, None] * (ends - origins)[:, None, :]
+        steps = np.rint(path / self.grid_size).astype(np.int64) - self.low
+        inside = ((steps >= 0) & (steps < np.asarray(self.index.shape))).all(axis=2)
+        clipped = np.clip(steps, 0, np.asarray(self.index.shape) - 1)
+        return np.where(inside, self.index[clipped[..., 0], clipped[..., 1]], -1)
+
+
+def sight_mask(grid: ReachableGrid, position: tuple[float, float], depth_range: float | None,
+               lookup: FloorLookup | None = None) -> np.ndarray:
+    """Rule 1a for one scan position: the grid points within ``depth_range`` of it (no limit when None) whose
+    straight segment from the grid point nearest it stays on reachable cells."""
+    lookup = lookup or FloorLookup(grid)
+    origin = np.asarray(grid.nearest(*position))
+    reach = np.hypot(*(grid.points - origin).T)
+    near = np.flatnonzero(reach <= (math.inf if depth_range is None else depth_range + 1e-9))
+    on_grid = lookup.along(np.repeat(origin[None, :], len(near), axis=0), grid.points[near]) >= 0
+    mask = np.zeros(len(grid.points), dtype=bool)
+    mask[near[on_grid.all(axis=1)]] = True
+    return mask
+
+
+def ray_mask(observation: Observation, lookup: FloorLookup, points: int, depth_range: float | None) -> np.ndarray:
+    """Rule 1b for one frame: the grid points whose cell a depth ray (every ``RAY_STRIDE``-th pixel with valid
+    depth within the range) passes over or ends in, from the camera to what it hit, seen from above."""
+    mask = np.zeros(points, dtype=bool)
+    pixels = np.zeros(observation.depth.shape, dtype=bool)
+    pixels[RAY_STRIDE // 2::RAY_STRIDE, RAY_STRIDE // 2::RAY_STRIDE] = True
+    hits = backproject(observation.depth, observation.pose, observation.intrinsics, pixels, depth_range)
+    if len(hits):
+        camera = np.asarray(observation.pose.xz, dtype=float)
+        crossed = lookup.along(np.repeat(camera[None, :], len(hits), axis=0), hits[:, [0, 2]])
+        mask[crossed[crossed >= 0]] = True
+    return mask
+
+
+def build_rooms(graph: HierarchicalSceneGraph, grid: ReachableGrid, observed: np.ndarray,
+                namer: RoomNamer | None) -> list[RoomNode]:
+    """Rules 2-4: the observed points segmented into rooms, each workspace in the room of the observed point
+    nearest it, each room named from what it holds. No observed point, no room."""
+    points = grid.points[observed]
+    if len(points) == 0:
+        return []
+    segmentation = segment_rooms(points, grid.grid_size)
+    kept = _rooms_kept(segmentation.areas)
+    in_room = np.isin(segmentation.labels, kept)
+    points, labels = points[in_room], segmentation.labels[in_room]
+    members: dict[int, list[str]] = {int(k): [] for k in kept}
+    for ws in graph.workspaces.values():
+        nearest = int(np.argmin(np.hypot(points[:, 0] - ws.position[0], points[:, 1] - ws.position[2])))
+        members[int(labels[nearest])].append(ws.id)
+    rooms = []
+    for number, (label, workspace_ids) in enumerate(members.items()):
+        names = [graph.workspaces[i].name for i in workspace_ids]
+        names += [o.name for i in workspace_ids for o in graph.objects_in(i)]
+        # One room's name is never used (no room level in the score or the prompt): no encoder call for it.
+        named = namer is not None and names and len(members) > 1
+        name = namer.name_room(names) if named else UNNAMED_ROOM  # type: ignore[union-attr]
+        rooms.append(RoomNode(f"room_{number}", name, workspace_ids, segmentation.areas[label]))
+    return rooms
+
+
+def _rooms_kept(areas: tuple[float, ...]) -> list[int]:
+    """Rule 2's last step: the segments of at least ``rooms.MIN_ROOM_AREA``, in order; only the largest (the
+    first of the largest) when none is that big. ``segment_rooms`` merges a small part into a neighbour
+    through a passage, but an island of observed floor (a few cells seen through a doorway whose own cells
+    were not) touches none: it is not yet a room."""
+    kept = [k for k, area in enumerate(areas) if area >= MIN_ROOM_AREA - 1e-9]
+    return kept or [int(np.argmax(areas))]

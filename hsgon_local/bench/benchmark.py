@@ -1,0 +1,464 @@
+"""``hsgon benchmark run``: rankers x settings over an episode file, resumable and parallel.
+
+Results go to a JSONL file, one line per (episode, setting, ranker) job, in job order, each line
+written whole with one ``write`` and flushed as soon as it and every job before it are done. So a
+run killed at any moment leaves a prefix of the final file, ``--resume`` continues after it, and
+``--workers N`` gives the same bytes as one worker. Wall times, which differ run to run, go to a
+``.timing.jsonl`` file beside it.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from hsgon_local.bench.provenance import digest, first_difference, provenance, split_shared
+from hsgon_local.config.run_config import EnvironmentConfig, RunConfig
+from hsgon_local.evaluation.runner import EpisodeSpec
+from hsgon_local.types.errors import UserError
+
+RESULTS_FORMAT = "hsgon_results/v2"
+
+
+@dataclass(frozen=True)
+class Job:
+    episode: EpisodeSpec
+    config: RunConfig
+    digest: str  # of the job's provenance: part of its key, so two configurations never share a key
+    own: dict[str, Any]  # the job's provenance less what every job of the run shares (the header)
+
+    @property
+    def setting(self) -> str:
+        return self.config.protocol.setting
+
+    @property
+    def ranker(self) -> str:
+        return self.config.ranker_choice
+
+    @property
+    def key(self) -> str:
+        return f"{self.episode.episode_id}|{self.setting}|{self.ranker}|{self.digest}"
+
+
+@dataclass(frozen=True)
+class BenchmarkPlan:
+    jobs: list[Job]
+    header: dict[str, Any]  # provenance shared by every job
+
+
+def check_choice_list(values: Sequence[str], option: str, allowed: Sequence[str]) -> list[str]:
+    """A comma list from the command line: not empty, no repeats, every item known."""
+    items = [v.strip() for v in values]
+    if not items or any(not v for v in items):
+        raise UserError(f"{option} needs a comma-separated list without empty items, e.g. {','.join(allowed[:2])}")
+    repeated = sorted({v for v in items if items.count(v) > 1})
+    if repeated:
+        raise UserError(f"{option} lists {', '.join(repeated)} more than once: every job would run twice")
+    unknown = [v for v in items if v not in allowed]
+    if unknown:
+        raise UserError(f"{option}: unknown {', '.join(unknown)}; choose from {', '.join(allowed)}")
+    return items
+
+
+def plan_jobs(episodes: Sequence[EpisodeSpec], make_config: Callable[[str, str], RunConfig] | RunConfig,
+              rankers: Sequence[str], settings: Sequence[str]) -> BenchmarkPlan:
+    """Episode-major order, so one worker's caches serve a scene's consecutive jobs. ``make_config(ranker,
+    setting)`` gives each job's config (or pass one base config). Every job's model and scene files are
+    resolved and hashed here, before any work starts."""
+    from hsgon_local.config.run_config import RANKER_CHOICES
+    from hsgon_local.types.protocol import SETTINGS
+
+    rankers = check_choice_list(rankers, "--rankers", RANKER_CHOICES)
+    settings = check_choice_list(settings, "--settings", tuple(SETTINGS))
+    if not episodes:
+        raise UserError("no episodes to run (the episode file is empty or --limit is 0)")
+    if isinstance(make_config, RunConfig):
+        base = make_config
+        make_config = lambda ranker, setting: base.with_ranker(ranker).with_setting(setting)  # noqa: E731
+    configs = {(s, r): make_config(r, s) for s in settings for r in rankers}
+    environments = {json.dumps(c.environment.__dict__, sort_keys=True) for c in configs.values()}
+    if len(environments) > 1:
+        raise UserError("the jobs of one benchmark must share one environment configuration")
+    records = {key: provenance(config) for key, config in configs.items()}
+    header, owns = split_shared(list(records.values()))
+    parts = {key: (digest(record), own) for (key, record), own in zip(records.items(), owns, strict=True)}
+    jobs = [Job(e, configs[(s, r)], *parts[(s, r)]) for e in episodes for s in settings for r in rankers]
+    return BenchmarkPlan(jobs, header)
+
+
+class ResultsFileError(UserError, ValueError):
+    """A results file with a line that is not a complete result; names the file and the line."""
+
+
+def read_results(path: Path) -> list[dict[str, Any]]:
+    """Every result record of a results JSONL file, checked (the header line is skipped)."""
+    return read_results_file(path)[1]
+
+
+def read_results_file(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
+    """(header, records) of a results file; a truncated, corrupt or repeated line is an error naming it."""
+    if path.is_dir():
+        raise ResultsFileError(f"{path} is a directory, not a results file (give the .jsonl file)")
+    header = None
+    records = []
+    seen: dict[str, int] = {}
+    try:
+        handle = open(path, "rb")
+    except OSError as exc:
+        raise ResultsFileError(f"{path}: can't read the results file ({exc.strerror or exc})") from None
+    with handle:
+        for number, raw in enumerate(handle, start=1):
+            text = raw.decode("utf-8", errors="replace")
+            if not text.endswith("\n"):
+                raise ResultsFileError(f"{path}: line {number} is truncated (no newline at the end): {text[:80]!r}")
+            try:
+                record = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise ResultsFileError(f"{path}: line {number} is not valid JSON ({exc.msg}): {text[:80]!r}") from exc
+            if number == 1 and isinstance(record, dict) and "format" in record and "job" not in record:
+                header = record
+                continue
+            if not isinstance(record, dict) or "job" not in record or "success" not in record:
+                raise ResultsFileError(f"{path}: line {number} is not a result record: {text[:80]!r}")
+            if record["job"] in seen:
+                raise ResultsFileError(f"{path}: line {number} repeats job {record['job']!r} of line {seen[record['job']]} "
+                                       "(two runs wrote to one file?); remove the duplicates before reporting")
+            seen[record["job"]] = number
+            records.append(record)
+    return header, records
+
+
+def timing_path(results: Path) -> Path:
+    return results.with_name(results.name.removesuffix(".jsonl") + ".timing.jsonl")
+
+
+# ---------------------------------------------------------------- the worker side
+
+
+class _Worker:
+    """One process's world: the environment, text encoders, backends and caches, built once."""
+
+    def __init__(self, environment: EnvironmentConfig) -> None:
+        from hsgon_local.evaluation.runs import make_environment
+
+        self.env = make_environment(environment)
+        self.encoders: dict[str, Any] = {}
+        self.backends: dict[str, Any] = {}
+        self.caches: dict[str, Any] = {}
+
+    def backend(self, job: Job) -> Any:
+        from hsgon_local.config.backends import make_backend
+        from hsgon_local.config.run_config import BuildContext
+
+        if job.digest not in self.backends:
+            key = json.dumps(job.config.text_encoder.to_dict(), sort_keys=True)
+            if key not in self.encoders:  # one encoder (and its cache) serves every ranker of the worker
+                self.encoders[key] = job.config.text_encoder.build(BuildContext(seed=job.config.seed))
+            self.backends[job.digest] = make_backend(job.config, text_encoder=self.encoders[key])
+        return self.backends[job.digest]
+
+    def run(self, job: Job) -> tuple[str, str]:
+        from hsgon_local.agent.hsgon_agent import PerceptionCache
+        from hsgon_local.evaluation.runs import perception_is_deterministic, run_configured_episode
+
+        backend = self.backend(job)
+        if job.episode.scene not in self.caches:
+            self.caches = {job.episode.scene: PerceptionCache()}  # one scene at a time bounds memory
+        cache = self.caches[job.episode.scene] if perception_is_deterministic(job.config) else None
+        result = run_configured_episode(self.env, backend, job.episode, cache=cache)
+        record = {"job": job.key, "config_digest": job.digest, "label": job.config.ranker_label(), "config": job.own,
+                  **result.to_json(with_timing=False)}
+        timing = {"job": job.key, "seconds": round(result.seconds, 6), "timing": result.timing}
+        return json.dumps(record, sort_keys=True, allow_nan=False) + "\n", json.dumps(timing, sort_keys=True) + "\n"
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(environment: EnvironmentConfig) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = _Worker(environment)
+
+
+def _run_job(job: Job) -> tuple[str, str]:
+    assert _WORKER is not None
+    return _WORKER.run(job)
+
+
+def _run_scene(jobs: list[Job]) -> list[tuple[str, str]]:
+    return [_run_job(job) for job in jobs]
+
+
+# ---------------------------------------------------------------- the driver
+
+
+def _scene_groups(jobs: Sequence[Job]) -> list[list[Job]]:
+    """Consecutive jobs of one scene: a worker takes a whole scene so its frame and perception
+    caches serve every job there (splitting a scene between workers renders it twice)."""
+    groups: list[list[Job]] = []
+    for job in jobs:
+        if groups and groups[-1][0].episode.scene == job.episode.scene:
+            groups[-1].append(job)
+        else:
+            groups.append([job])
+    return groups
+
+
+EXECUTORS = ("local", "ray")
+
+
+_RAY_WORKER_ENVIRONMENT: list[EnvironmentConfig] = []  # what this Ray worker process's world was built for
+
+
+def _ray_scene(environment: EnvironmentConfig, jobs: list[Job]) -> list[tuple[str, str]]:
+    """A Ray task: one scene's jobs in a Ray worker process, whose world is built once and kept."""
+    if _WORKER is None or _RAY_WORKER_ENVIRONMENT != [environment]:
+        _init_worker(environment)
+        _RAY_WORKER_ENVIRONMENT[:] = [environment]
+    for job in {job.digest: job for job in jobs}.values():
+        _check_same_files(job)
+    return _run_scene(jobs)
+
+
+def _check_same_files(job: Job) -> None:
+    """A Ray node must run a job with the model and scene files the driver hashed (same sha256), or its
+    results would carry a configuration digest they were not made with."""
+    import socket
+
+    if digest(provenance(job.config)) != job.digest:
+        raise ResultsWriteError(f"Ray node {socket.gethostname()} has other model or scene files than the driver for "
+                                f"job {job.key}: install the same files (same sha256) on every node")
+
+
+def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, workers: int,
+                 address: str | None) -> Iterator[tuple[str, str]]:
+    """Result lines in job order from Ray tasks, one per scene; a scene's lines are yielded when it and every
+    scene before it are done (as the local pool does). Pending tasks are cancelled when the run stops."""
+    try:
+        import ray
+    except ImportError:
+        from hsgon_local.types.errors import missing_extra
+
+        raise missing_extra("ray", "ray", "--executor ray") from None
+    started_here = not ray.is_initialized()
+    if started_here:  # a cluster address, or a local one sized by --workers (every core when not given)
+        options = {"address": address} if address else {"num_cpus": workers if workers > 1 else os.cpu_count()}
+        ray.init(**options, include_dashboard=False, log_to_driver=False, configure_logging=False,
+                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+    task = ray.remote(num_cpus=1, max_retries=0)(_ray_scene)
+    refs = [task.remote(environment, group) for group in groups]
+    done = 0
+    try:
+        for ref in refs:
+            lines = ray.get(ref)
+            done += 1
+            yield from lines
+    finally:
+        for ref in refs[done:]:  # a stopped run: the scenes not yet collected (never a finished task: Ray aborts)
+            ray.cancel(ref)
+        if started_here:
+            ray.shutdown()
+
+
+def _results_in_order(jobs: Sequence[Job], environment: EnvironmentConfig, workers: int, executor: str = "local",
+                      ray_address: str | None = None) -> Iterator[tuple[str, str]]:
+    """Result lines in job order. One worker yields each job as it ends; several yield a scene's
+    jobs when that scene (and every scene before it) is done; Ray tasks take one scene each."""
+    if executor == "ray":
+        yield from _ray_results(_scene_groups(jobs), environment, workers, ray_address)
+        return
+    if workers <= 1:
+        _init_worker(environment)
+        for job in jobs:
+            yield _run_job(job)
+        return
+    with get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(environment,)) as pool:
+        for lines in pool.imap(_run_scene, _scene_groups(jobs), chunksize=1):
+            yield from lines
+
+
+def header_line(plan: BenchmarkPlan) -> str:
+    return json.dumps({"format": RESULTS_FORMAT, "header": plan.header}, sort_keys=True, allow_nan=False) + "\n"
+
+
+def pending_jobs(plan: BenchmarkPlan, out: Path, resume: bool) -> list[Job]:
+    """The jobs still to run; the output so far must be this run's header and exactly its first jobs."""
+    jobs = plan.jobs
+    if not out.exists() or out.stat().st_size == 0:
+        return list(jobs)
+    if not resume:
+        raise ResultsFileError(f"{out} already holds results: pass --resume to continue it, or choose another --out")
+    header, done = read_results_file(out)
+    if header is None or header.get("format") != RESULTS_FORMAT:
+        raise ResultsFileError(f"--resume: {out} was written by another results format "
+                               f"({(header or {}).get('format', 'hsgon_results/v1, no header')}); start a new --out")
+    difference = first_difference(header.get("header", {}), plan.header)
+    if difference is not None:
+        raise ResultsFileError(_changed(out, *difference))
+    for number, (record, job) in enumerate(zip(done, jobs, strict=False), start=2):
+        if record.get("config") != job.own:
+            field, old, new = first_difference(record.get("config") or {}, job.own) or ("config", "?", "?")
+            raise ResultsFileError(_changed(out, field, old, new, f" (line {number})"))
+        if record["job"] != job.key:
+            raise ResultsFileError(
+                f"{out}: line {number} is job {record['job']!r}, but this run's job {number - 1} is {job.key!r}: "
+                "the episodes, rankers or settings differ from the run that wrote it"
+            )
+    if len(done) > len(jobs):
+        raise ResultsFileError(f"{out} holds {len(done)} results, more than this run's {len(jobs)} jobs")
+    _trim_timing(timing_path(out), {r["job"] for r in done})
+    return list(jobs[len(done):])
+
+
+def _changed(out: Path, field: str, old: Any, new: Any, where: str = "") -> str:
+    return (f"--resume: {out}{where} was made with a different configuration: {field} was {old!r}, this run has "
+            f"{new!r}; resume with the same options, or choose another --out")
+
+
+def _trim_timing(path: Path, keep: set[str]) -> None:
+    """Timing lines are best effort: keep those of finished jobs, drop a torn last line."""
+    if not path.exists():
+        return
+    lines = []
+    for raw in path.read_text(errors="replace").splitlines(keepends=True):
+        try:
+            if raw.endswith("\n") and json.loads(raw).get("job") in keep:
+                lines.append(raw)
+        except (json.JSONDecodeError, AttributeError):
+            continue
+    path.write_text("".join(lines))
+
+
+class ResultsLockedError(UserError):
+    """Another process is writing the same results file."""
+
+
+class ResultsLock:
+    """An exclusive lock on a results file (a ``.lock`` file beside it holds the writer's PID).
+
+    ``flock`` is released by the kernel when the holder dies, so a killed run never leaves a stale lock."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out.with_name(out.name + ".lock")
+        self.fd: int | None = None
+
+    def __enter__(self) -> ResultsLock:
+        import fcntl
+
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise ResultsLockedError(f"{self.path.with_suffix('')} is being written by another hsgon process "
+                                     f"(PID {holder}); wait for it, or choose another --out") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+            try:
+                self.path.unlink()
+            except OSError:
+                pass
+
+
+class ResultsWriteError(RuntimeError):
+    """A result line could not be written (disk full, file too large); the file was cut back to whole lines."""
+
+
+def append_whole_line(fd: int, data: bytes, path: Path) -> None:
+    """Write one line completely (looping on short writes); on failure cut the file back to its last
+    whole line, so ``--resume`` can continue it, and raise ``ResultsWriteError`` saying so."""
+    start = os.lseek(fd, 0, os.SEEK_END)
+    written = 0
+    try:
+        while written < len(data):
+            n = os.write(fd, data[written:])
+            if n <= 0:
+                raise OSError(errno.ENOSPC, "no progress writing")
+            written += n
+    except OSError as exc:
+        os.ftruncate(fd, start)
+        reason = exc.strerror or str(exc)
+        raise ResultsWriteError(f"could not write to {path} ({reason}); it was cut back to its last whole line "
+                                f"({start} bytes kept): free space, then run again with --resume") from None
+
+
+def run_benchmark(
+    plan: BenchmarkPlan,
+    out: Path,
+    workers: int = 1,
+    resume: bool = False,
+    progress: Callable[[int, int, float], None] | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
+) -> int:
+    """Run the pending jobs, appending each result line as soon as it is in order; returns how many ran.
+    ``executor="ray"`` runs each scene's jobs as a Ray task (a local cluster, or the one at ``ray_address``)."""
+    if executor not in EXECUTORS:
+        raise UserError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with ResultsLock(out):
+        todo = pending_jobs(plan, out, resume)
+        if not todo:
+            return 0  # a finished run resumed: nothing to build workers for
+        environment = plan.jobs[0].config.environment
+        started = time.perf_counter()
+        results_fd = os.open(out, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        timing_fd = os.open(timing_path(out), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        finished = len(plan.jobs) - len(todo)
+        try:
+            if finished == 0 and os.fstat(results_fd).st_size == 0:
+                append_whole_line(results_fd, header_line(plan).encode(), out)
+            lines = _results_in_order(todo, environment, min(workers, len(_scene_groups(todo))), executor, ray_address)
+            for record, timing in lines:
+                append_whole_line(results_fd, record.encode(), out)  # a kill leaves whole lines only
+                try:
+                    append_whole_line(timing_fd, timing.encode(), timing_path(out))
+                except ResultsWriteError:
+                    pass  # wall times are best effort; results are what must be whole
+                finished += 1
+                if progress:
+                    progress(finished, len(plan.jobs), time.perf_counter() - started)
+        finally:
+            os.close(results_fd)
+            os.close(timing_fd)
+        return len(todo)
+
+
+def progress_bar(stream: Any = None) -> Callable[[int, int, float], None]:
+    """A one-line progress bar with rate and ETA (a line per 5 % when not on a terminal)."""
+    stream = stream or sys.stderr  # looked up now, not at import: a test or a daemon may have replaced it
+    state: dict[str, int] = {"last": -1}
+
+    def show(done: int, total: int, elapsed: float) -> None:
+        fraction = done / max(1, total)
+        tty = stream.isatty()
+        first = state.setdefault("first", done - 1)  # results already on disk before this run
+        if not tty and int(fraction * 20) == state["last"] and done != total:
+            return
+        state["last"] = int(fraction * 20)
+        eta = elapsed / max(1, done - first) * (total - done)
+        bar = "#" * int(fraction * 30)
+        line = f"[{bar:<30}] {done}/{total} episodes, {elapsed:.0f} s elapsed, ETA {eta:.0f} s"
+        stream.write(("\r" + line) if tty else line + "\n")
+        if tty and done == total:
+            stream.write("\n")
+        stream.flush()
+
+    return show

@@ -1,0 +1,585 @@
+"""``hsgon benchmark report``: a Table-3-shaped report from one or more results files.
+
+Per episode set (the scene file the runs used), setting and method (rows are never pooled across
+configurations): SR and SPL with the episode count and a 95 % bootstrap interval (seeded, so the report
+is reproducible); the bounds, labelled as such in every table (``oracle``: the true-distance ranker, the
+upper bound; ``random``: the lower bound) and the headroom between them; for every method the paired
+comparison with random and with semantic over the same episodes (differences in SR and SPL with paired
+95 % intervals, McNemar's exact p: ``hsgon_local.bench.stats``); SR@k and SPL@k tables and curves (success
+counting only the first k movements; SR@1 is the first-choice, ranking-quality figure); sentences saying
+what the numbers show (a method "beats" another only when the paired interval excludes 0); the
+small/movable vs large/stationary split (Tables 4-5); wall time per episode and per stage (from the timing
+file, when present). The paper's numbers sit beside ours as a different experiment, and only beside the
+same method: a local model's LLM row is named after its model and never carries the paper's GPT-4o row.
+Markdown, CSV, JSON and PNG charts.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import random
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from hsgon_local.bench.benchmark import ResultsFileError, read_results_file, timing_path
+from hsgon_local.bench.stats import by_step, compare, success_at, verdict
+
+BOOTSTRAP_SAMPLES = 1000
+BOOTSTRAP_SEED = 0
+RANKER_LABELS = {
+    "semantic": "HSG-ON-semantic", "llm": "HSG-ON-LLM", "likelihood": "HSG-ON-likelihood",
+    "nonhier": "Non-hierarchical", "random": "Random workspace (lower bound)", "nearest": "Nearest workspace",
+    "oracle": "Oracle workspace (upper bound)", "vlfm": "VLFM-style frontier",
+    "cooccurrence": "LLM co-occurrence", "lgx": "LGX-style (LLM picks an object)",
+}
+BOUNDS = {"oracle": "upper", "random": "lower"}
+REFERENCES = ("random", "semantic")  # every method is compared, paired, with these
+PAPER_MODEL = "gpt-4o"  # the paper's LLM rows are GPT-4o's: only a GPT-4o row of ours sits beside them
+# The paper's Table 3: full perception (YOLOv8, GPT-4o, LangSAM, BLIP) in AI2-THOR. Not our experiment.
+PAPER_TABLE3 = {
+    ("llm", "constrained"): (0.4859, 0.4720), ("semantic", "constrained"): (0.4326, 0.2225),
+    ("nonhier", "constrained"): (0.2697, 0.1364), ("llm", "unconstrained"): (0.7360, 0.4787),
+    ("semantic", "unconstrained"): (0.6854, 0.4433),
+}
+PAPER_BASELINES_CONSTRAINED_SR = {"VLFM": 0.3833, "PixNav": 0.3764, "LGX": 0.3202, "GAMap": 0.2090}
+
+
+def bootstrap_interval(values: list[float], seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
+    """95 % percentile bootstrap interval of the mean."""
+    if not values:
+        return (0.0, 0.0)
+    rng = random.Random(seed)
+    n = len(values)
+    means = sorted(sum(values[rng.randrange(n)] for _ in range(n)) / n for _ in range(BOOTSTRAP_SAMPLES))
+    return (means[int(0.025 * BOOTSTRAP_SAMPLES)], means[int(0.975 * BOOTSTRAP_SAMPLES) - 1])
+
+
+def method_label(record: dict[str, Any]) -> str:
+    """The paper's name for the ranker, plus the model that served it (``HSG-ON-LLM (smollm2-...)``)."""
+    ranker = record["ranker"]
+    label = str(record.get("label", ranker))
+    model = label[len(ranker):].strip() if label.startswith(ranker) else ""
+    return f"{RANKER_LABELS.get(ranker, ranker)} {model}".strip()
+
+
+def model_of(record: dict[str, Any]) -> str:
+    """The model that served the ranker, from its label (``llm (gpt-4o)`` -> ``gpt-4o``), or ''."""
+    ranker, label = record["ranker"], str(record.get("label", record["ranker"]))
+    return label[len(ranker):].strip().strip("()") if label.startswith(ranker) else ""
+
+
+def paper_numbers(ranker: str, model: str, setting: str) -> tuple[float, float] | None:
+    """The paper's (SR, SPL) for the same method, or None: a local model's LLM row gets none (GPT-4o's is not its)."""
+    if ranker == "llm" and model.lower() != PAPER_MODEL:
+        return None
+    return PAPER_TABLE3.get((ranker, setting))
+
+
+def episode_set(record: dict[str, Any]) -> str:
+    """Which episode set a record belongs to: the scene file its run used (read from its header or its own config)."""
+    return str(record.get("episode_set") or "episodes")
+
+
+def summarise(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """One row per (episode set, method, setting, configuration), in first-seen order: two configurations are
+    never pooled. Each row carries SR@k / SPL@k and its paired comparisons with random and semantic."""
+    groups: dict[tuple[str, str, str, str], list[dict[str, Any]]] = defaultdict(list)
+    for record in records:
+        key = (episode_set(record), method_label(record), record["setting"], str(record.get("config_digest", "")))
+        groups[key].append(record)
+    labels = [(set_name, label, setting) for set_name, label, setting, _ in groups]
+    rows = []
+    for (set_name, label, setting, config_digest), group in groups.items():
+        ranker = group[0]["ranker"]
+        if labels.count((set_name, label, setting)) > 1:  # same method name, another configuration: say which
+            label = f"{label} [config {config_digest[:8]}]"
+        success = [1.0 if r["success"] else 0.0 for r in group]
+        spl = [float(r["spl"]) for r in group]
+        budget = budget_of(group)
+        sr_at_k, spl_at_k = by_step(group, budget)
+        first = [1.0 if success_at(r, 1) else 0.0 for r in group]
+        row: dict[str, Any] = {
+            "method": label, "ranker": ranker, "setting": setting, "episodes": len(group), "set": set_name,
+            "config_digest": config_digest, "bound": BOUNDS.get(ranker), "model": model_of(group[0]),
+            "sr": _mean(success), "sr_ci": bootstrap_interval(success), "spl": _mean(spl), "spl_ci": bootstrap_interval(spl),
+            "budget": budget, "sr_at_k": sr_at_k, "spl_at_k": spl_at_k, "sr_at_1_ci": bootstrap_interval(first),
+            "mean_steps": _mean([r["num_steps"] for r in group]),
+            "mean_path_m": _mean([r["path_length"] for r in group]),
+            "fallbacks": sum(r.get("fallbacks", 0) for r in group),
+            "_records": group,
+        }
+        for category in ("small/movable", "large/stationary"):
+            part = [r for r in group if r.get("category") == category]
+            row[f"{category} n"] = len(part)
+            row[f"{category} sr"] = _mean([1.0 if r["success"] else 0.0 for r in part])
+            row[f"{category} spl"] = _mean([float(r["spl"]) for r in part])
+        if timings:
+            _add_timing(row, [timings[r["job"]] for r in group if r["job"] in timings])
+        paper = paper_numbers(ranker, row["model"], setting)
+        row["paper_sr"], row["paper_spl"] = paper if paper else (None, None)
+        rows.append(row)
+    _add_comparisons(rows)
+    for row in rows:
+        del row["_records"]
+    return rows
+
+
+def budget_of(group: list[dict[str, Any]]) -> int:
+    """The movement budget of a group: its protocol's max_steps where the records know it, else the most steps run."""
+    known = [r["max_steps"] for r in group if isinstance(r.get("max_steps"), int)]
+    return max(known or [max([int(r.get("num_steps", 0)) for r in group] + [1])])
+
+
+def reference_rows(rows: list[dict[str, Any]], row: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The first random and semantic rows of the same set and setting (what a row is compared with). A reference
+    row is compared only with the references before it (semantic with random, random with none): no pair twice."""
+    wanted = REFERENCES[:REFERENCES.index(row["ranker"])] if row["ranker"] in REFERENCES else REFERENCES
+    found: dict[str, dict[str, Any]] = {}
+    for other in rows:
+        if (other["set"], other["setting"]) == (row["set"], row["setting"]) and other["ranker"] in wanted:
+            found.setdefault(other["ranker"], other)
+    return found
+
+
+def _add_comparisons(rows: list[dict[str, Any]]) -> None:
+    """Each row against random and semantic on their shared episodes, at the full budget and at SR@1."""
+    for row in rows:
+        row["comparisons"] = {}
+        for name, reference in reference_rows(rows, row).items():
+            if reference is row:
+                continue
+            try:
+                full = compare(row["_records"], reference["_records"])
+                first = compare(row["_records"], reference["_records"], k=1)
+            except ValueError as exc:  # an episode twice in one configuration: the files were edited or mixed
+                raise ResultsFileError(f"{row['method']} ({row['setting']}) can't be paired with {reference['method']}: "
+                                       f"{exc}; give each episode once per configuration") from None
+            row["comparisons"][name] = {"method": reference["method"], "full": full.to_dict(), "at_1": first.to_dict()}
+
+
+def _add_timing(row: dict[str, Any], timings: list[dict[str, Any]]) -> None:
+    if not timings:
+        return
+    row["seconds_per_episode"] = _mean([t["seconds"] for t in timings])
+    stages: dict[str, list[float]] = defaultdict(list)
+    for t in timings:
+        for stage, values in t["timing"].items():
+            if stage != "episode":
+                stages[stage].append(values["seconds"])
+    row["stage_seconds"] = {stage: sum(v) / len(timings) for stage, v in stages.items()}
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else 0.0
+
+
+def load_timings(results: Path) -> dict[str, dict[str, Any]]:
+    path = timing_path(results)
+    if not path.exists():
+        return {}
+    timings = {}
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+            if isinstance(entry.get("seconds"), (int, float)) and isinstance(entry.get("timing"), dict):
+                timings[entry["job"]] = entry
+        except (json.JSONDecodeError, KeyError, TypeError, AttributeError):
+            continue  # wall times are best effort; results are what must be whole
+    return timings
+
+
+def _ci(value: float, interval: tuple[float, float] | list[float], digits: int = 4) -> str:
+    return f"{value:.{digits}f} [{interval[0]:.3f}, {interval[1]:.3f}]"
+
+
+def _delta(value: float, interval: tuple[float, float] | list[float]) -> str:
+    return f"{value:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}]"
+
+
+def _p(value: float) -> str:
+    return f"{value:.4f}" if value >= 1e-4 else "<0.0001"
+
+
+def _sets(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    return list(dict.fromkeys((r["set"], r["setting"]) for r in rows))
+
+
+def _bound(rows: list[dict[str, Any]], set_name: str, setting: str, ranker: str) -> dict[str, Any] | None:
+    return next((r for r in rows if (r["set"], r["setting"], r["ranker"]) == (set_name, setting, ranker)), None)
+
+
+def markdown(rows: list[dict[str, Any]], source: str) -> str:
+    lines = [
+        "# HSG-ON benchmark report",
+        "",
+        f"Results: `{source}`. Oracle perception (simulator masks, parent receptacles as workspace names) in the",
+        "offline iTHOR world; the paper's numbers (full perception: YOLOv8, GPT-4o, LangSAM, BLIP, in AI2-THOR)",
+        "are a **different experiment**, printed beside ours for orientation only, never as a reproduction.",
+        "Bounds: *Oracle workspace (upper bound)* ranks the agent's own workspaces by their true distance to the",
+        "target (the evaluator's ground truth, which no method has); *Random workspace (lower bound)* is a seeded",
+        "random order. The rules behind every number are in docs/protocol.md.",
+        "",
+    ]
+    lines += _headroom_section(rows)
+    lines += _main_table(rows)
+    lines += _comparison_section(rows)
+    lines += _by_step_section(rows)
+    lines += _findings_section(rows)
+    lines += _paper_section()
+    lines += _category_section(rows)
+    lines += _timing_section(rows)
+    lines += ["", f"SR/SPL intervals: 95 % percentile bootstrap of the mean, {BOOTSTRAP_SAMPLES} resamples, seed "
+              f"{BOOTSTRAP_SEED}. Paired intervals resample episodes with both methods' outcomes together (same "
+              "count and seed); McNemar's p is exact (binomial) and two-sided.", ""]
+    return "\n".join(lines)
+
+
+def _headroom_section(rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["## Bounds and headroom (oracle − random, paired over the same episodes)", "",
+             "| set | setting | episodes | oracle SR | random SR | headroom SR | headroom SPL | headroom SR@1 |",
+             "|---|---|---:|---:|---:|---|---|---|"]
+    for set_name, setting in _sets(rows):
+        oracle, random_row = (_bound(rows, set_name, setting, r) for r in ("oracle", "random"))
+        if oracle is None or random_row is None or "random" not in oracle["comparisons"]:
+            lines.append(f"| {set_name} | {setting} | — | — | — | not measured: run the oracle and random rankers "
+                         "(the default `--rankers`) | | |")
+            continue
+        full, first = oracle["comparisons"]["random"]["full"], oracle["comparisons"]["random"]["at_1"]
+        lines.append(f"| {set_name} | {setting} | {full['episodes']} | {oracle['sr']:.4f} | {random_row['sr']:.4f} | "
+                     f"{_delta(full['delta_sr'], full['sr_ci'])} | {_delta(full['delta_spl'], full['spl_ci'])} | "
+                     f"{_delta(first['delta_sr'], first['sr_ci'])} |")
+    return lines + [""]
+
+
+def _main_table(rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["## SR and SPL (the shape of the paper's Table 3)", "",
+             "| method | setting | episodes | SR [95% CI] | SPL [95% CI] | SR@1 [95% CI] | paper SR | paper SPL "
+             "| steps | path m | fallbacks |",
+             "|---|---|---:|---|---|---|---:|---:|---:|---:|---:|"]
+    for set_name in dict.fromkeys(r["set"] for r in rows):
+        lines.append(f"| **set: {set_name}** | | | | | | | | | | |")
+        for r in (r for r in rows if r["set"] == set_name):
+            paper_sr = f"{r['paper_sr']:.4f}" if r["paper_sr"] is not None else "—"
+            paper_spl = f"{r['paper_spl']:.4f}" if r["paper_spl"] is not None else "—"
+            lines.append(
+                f"| {r['method']} | {r['setting']} | {r['episodes']} | {_ci(r['sr'], r['sr_ci'])} "
+                f"| {_ci(r['spl'], r['spl_ci'])} | {_ci(r['sr_at_k'][0], r['sr_at_1_ci'])} | {paper_sr} | {paper_spl} "
+                f"| {r['mean_steps']:.2f} | {r['mean_path_m']:.2f} | {r['fallbacks']} |"
+            )
+    baselines = ", ".join(f"{k} {v:.4f}" for k, v in PAPER_BASELINES_CONSTRAINED_SR.items())
+    return lines + ["", "Paper columns: the paper's number for the same method only (its LLM rows are GPT-4o's; a local "
+                    f"model's row shows —). Paper's other constrained-setting baselines (SR): {baselines}.", ""]
+
+
+def _comparison_section(rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["## Paired comparisons (method − reference, same episodes)", "",
+             "| method | setting | vs | paired episodes | ΔSR [95% CI] | McNemar p | ΔSPL [95% CI] | ΔSR@1 [95% CI] "
+             "| McNemar p (SR@1) |",
+             "|---|---|---|---:|---|---:|---|---|---:|"]
+    for r in rows:
+        for comparison in r["comparisons"].values():
+            full, first = comparison["full"], comparison["at_1"]
+            lines.append(f"| {r['method']} | {r['setting']} | {comparison['method']} | {full['episodes']} | "
+                         f"{_delta(full['delta_sr'], full['sr_ci'])} | {_p(full['mcnemar_p'])} | "
+                         f"{_delta(full['delta_spl'], full['spl_ci'])} | {_delta(first['delta_sr'], first['sr_ci'])} | "
+                         f"{_p(first['mcnemar_p'])} |")
+    return lines + [""]
+
+
+def _by_step_section(rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["## Success by step (SR@k, SPL@k: only the first k movements count)", "",
+             "SR@1 is the first choice's success, the figure that measures ranking; SR at the full budget is the "
+             "paper's number. Curves: `report_by_step.png`.", ""]
+    for set_name, setting in _sets(rows):
+        group = [r for r in rows if (r["set"], r["setting"]) == (set_name, setting)]
+        budget = max(r["budget"] for r in group)
+        ks = range(1, budget + 1)
+        for metric, key in (("SR", "sr_at_k"), ("SPL", "spl_at_k")):
+            lines += [f"**{metric}@k, {set_name}, {setting}**", "",
+                      "| method | " + " | ".join(f"{metric}@{k}" for k in ks) + " |",
+                      "|---|" + "---:|" * budget]
+            for r in group:
+                values = r[key] + [r[key][-1]] * (budget - len(r[key]))
+                lines.append(f"| {r['method']} | " + " | ".join(f"{v:.4f}" for v in values) + " |")
+            lines.append("")
+    return lines
+
+
+def findings(rows: list[dict[str, Any]]) -> list[str]:
+    """What the numbers show, in sentences: headroom, each method against random and semantic."""
+    sentences = []
+    for set_name, setting in _sets(rows):
+        where = f"On {set_name}, {setting}:"
+        oracle, random_row = (_bound(rows, set_name, setting, r) for r in ("oracle", "random"))
+        if oracle is not None and "random" in oracle["comparisons"]:
+            full, first = oracle["comparisons"]["random"]["full"], oracle["comparisons"]["random"]["at_1"]
+            sentences.append(
+                f"{where} a ranker can move SR by at most {full['delta_sr']:+.3f} (oracle − random, paired 95 % interval "
+                f"[{full['sr_ci'][0]:+.3f}, {full['sr_ci'][1]:+.3f}]) and first-choice success SR@1 by "
+                f"{first['delta_sr']:+.3f} [{first['sr_ci'][0]:+.3f}, {first['sr_ci'][1]:+.3f}]."
+                + (" At the full budget the set cannot tell a perfect choice from a random one."
+                   if full["sr_ci"][0] <= 0 else ""))
+        else:
+            sentences.append(f"{where} no headroom is measured (the oracle or random bound did not run).")
+        for r in rows:
+            if (r["set"], r["setting"]) != (set_name, setting) or r["bound"]:
+                continue
+            sentences += _method_sentences(r, random_row, oracle)
+    return sentences
+
+
+def _method_sentences(row: dict[str, Any], random_row: dict[str, Any] | None,
+                      oracle: dict[str, Any] | None) -> list[str]:
+    """One finding per method: where its SR lies against random's interval, its paired verdicts, its headroom share."""
+    name = row["method"]
+    out: list[str] = []
+    if random_row is not None:
+        low, high = random_row["sr_ci"]
+        inside = low <= row["sr"] <= high
+        out.append(f"{name}: SR {row['sr']:.3f} lies {'inside' if inside else 'outside'} random's 95 % interval "
+                   f"[{low:.3f}, {high:.3f}].")
+    for comparison in row["comparisons"].values():
+        full, first = comparison["full"], comparison["at_1"]
+        other = comparison["method"]
+        out.append(verdict(name, other, full["delta_sr"], tuple(full["sr_ci"]), "SR"))  # type: ignore[arg-type]
+        out.append(verdict(name, other, first["delta_sr"], tuple(first["sr_ci"]), "SR@1"))  # type: ignore[arg-type]
+    if random_row is not None and oracle is not None:
+        headroom = oracle["sr_at_k"][0] - random_row["sr_at_k"][0]
+        if headroom > 0:
+            share = (row["sr_at_k"][0] - random_row["sr_at_k"][0]) / headroom
+            out.append(f"{name} closes {share:.0%} of the SR@1 headroom between random and the oracle." if share >= 0 else
+                       f"{name} falls below random at SR@1, by {-share:.0%} of the headroom between random and the oracle.")
+    return [" ".join(out)] if out else []
+
+
+def _findings_section(rows: list[dict[str, Any]]) -> list[str]:
+    return ["## What the numbers show", "", *(f"- {s}" for s in findings(rows)), ""]
+
+
+def _paper_section() -> list[str]:
+    lines = ["## The paper's Table 3 (a different experiment: full perception, GPT-4o, AI2-THOR)", "",
+             "| paper's method | setting | SR | SPL |", "|---|---|---:|---:|"]
+    names = {"llm": "HSG-ON-LLM (GPT-4o, paper)", "semantic": "HSG-ON-semantic (paper)",
+             "nonhier": "Non-hierarchical (paper)"}
+    for (ranker, setting), (sr, spl) in PAPER_TABLE3.items():
+        lines.append(f"| {names[ranker]} | {setting} | {sr:.4f} | {spl:.4f} |")
+    for name, sr in PAPER_BASELINES_CONSTRAINED_SR.items():
+        lines.append(f"| {name} (paper) | constrained | {sr:.4f} | — |")
+    return lines + [""]
+
+
+def _category_section(rows: list[dict[str, Any]]) -> list[str]:
+    lines = ["## Small/movable vs large/stationary (the shape of Tables 4-5)", "",
+             "| method | setting | small n | small SR | small SPL | large n | large SR | large SPL |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {r['setting']} | {r['small/movable n']} | {r['small/movable sr']:.4f} | "
+            f"{r['small/movable spl']:.4f} | {r['large/stationary n']} | {r['large/stationary sr']:.4f} | "
+            f"{r['large/stationary spl']:.4f} |"
+        )
+    return lines
+
+
+def _timing_section(rows: list[dict[str, Any]]) -> list[str]:
+    timed = [r for r in rows if "seconds_per_episode" in r]
+    if not timed:
+        return []
+    stages = sorted({s for r in timed for s in r["stage_seconds"]})
+    lines = ["", "## Time per episode (wall clock, this machine)", "",
+             "| method | setting | s/episode | " + " | ".join(f"{s} s" for s in stages) + " |",
+             "|---|---|---:|" + "---:|" * len(stages)]
+    for r in timed:
+        cells = " | ".join(f"{r['stage_seconds'].get(s, 0.0):.4f}" for s in stages)
+        lines.append(f"| {r['method']} | {r['setting']} | {r['seconds_per_episode']:.3f} | {cells} |")
+    return lines
+
+
+CSV_FIELDS = ("method", "ranker", "setting", "set", "bound", "episodes", "sr", "sr_lo", "sr_hi", "spl", "spl_lo",
+              "spl_hi", "sr_at_1", "sr_at_1_lo", "sr_at_1_hi", "delta_sr_vs_random", "delta_sr_vs_random_lo",
+              "delta_sr_vs_random_hi", "mcnemar_p_vs_random", "mean_steps", "mean_path_m", "fallbacks", "paper_sr",
+              "paper_spl", "seconds_per_episode")
+
+
+def to_csv(rows: list[dict[str, Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        flat = {**r, "sr_lo": r["sr_ci"][0], "sr_hi": r["sr_ci"][1], "spl_lo": r["spl_ci"][0], "spl_hi": r["spl_ci"][1],
+                "sr_at_1": r["sr_at_k"][0], "sr_at_1_lo": r["sr_at_1_ci"][0], "sr_at_1_hi": r["sr_at_1_ci"][1],
+                "bound": r["bound"] or ""}
+        versus = r["comparisons"].get("random", {}).get("full")
+        if versus:
+            flat.update(delta_sr_vs_random=versus["delta_sr"], delta_sr_vs_random_lo=versus["sr_ci"][0],
+                        delta_sr_vs_random_hi=versus["sr_ci"][1], mcnemar_p_vs_random=versus["mcnemar_p"])
+        writer.writerow({k: flat.get(k, "") for k in CSV_FIELDS})
+    return buffer.getvalue()
+
+
+def _short_name(row: dict[str, Any]) -> str:
+    bound = {"upper": " (UB)", "lower": " (LB)"}.get(row["bound"] or "", "")
+    return f"{row['ranker']}{bound}"
+
+
+def bar_chart(rows: list[dict[str, Any]]) -> Image.Image:
+    """SR and SPL bars per method, one panel per set and setting; the paper's values as black ticks."""
+    panels = _sets(rows)
+    width, panel_h, bar_w = 120 + 90 * max(len(_panel(rows, p)) for p in panels), 260, 28
+    image = Image.new("RGB", (width, 40 + panel_h * len(panels)), "white")
+    draw = ImageDraw.Draw(image)
+    draw.text((10, 8), "SR (blue) and SPL (orange); black tick = paper (different experiment); UB/LB = bounds",
+              fill="black")
+    for p, panel in enumerate(panels):
+        top, base = 40 + p * panel_h, 40 + p * panel_h + panel_h - 50
+        scale = panel_h - 80
+        draw.text((10, top), f"{panel[1]} ({panel[0]})", fill="black")
+        _y_axis(draw, 60, base, scale, width - 10)
+        for k, r in enumerate(_panel(rows, panel)):
+            x = 70 + 90 * k
+            for j, (key, colour) in enumerate((("sr", (60, 110, 200)), ("spl", (235, 140, 40)))):
+                height = r[key] * scale
+                draw.rectangle([x + j * bar_w, base - height, x + j * bar_w + bar_w - 4, base], fill=colour)
+                paper = r.get(f"paper_{key}")
+                if paper is not None:
+                    y = base - paper * scale
+                    draw.line([x + j * bar_w - 2, y, x + j * bar_w + bar_w - 2, y], fill="black", width=3)
+            draw.text((x, base + 5), _short_name(r), fill="black")
+            draw.text((x, base - r["sr"] * scale - 14), f"{r['sr']:.2f}", fill=(60, 110, 200))
+    return image
+
+
+def _panel(rows: list[dict[str, Any]], panel: tuple[str, str]) -> list[dict[str, Any]]:
+    return [r for r in rows if (r["set"], r["setting"]) == panel]
+
+
+def _y_axis(draw: ImageDraw.ImageDraw, x: float, base: float, scale: float, right: float) -> None:
+    draw.line([x, base, right, base], fill="black")
+    draw.line([x, base, x, base - scale], fill="black")
+    for tick in (0.0, 0.25, 0.5, 0.75, 1.0):
+        y = base - tick * scale
+        draw.line([x - 4, y, x, y], fill="black")
+        draw.text((x - 30, y - 6), f"{tick:.2f}", fill="black")
+
+
+# distinct colours for curves; the bounds are always black (oracle) and grey (random)
+CURVE_COLOURS = ((60, 110, 200), (235, 140, 40), (40, 160, 80), (200, 50, 60), (140, 80, 190), (0, 170, 190),
+                 (190, 150, 0), (230, 90, 170))
+BOUND_COLOURS = {"oracle": (0, 0, 0), "random": (150, 150, 150)}
+
+
+def curve_colours(rows: list[dict[str, Any]]) -> dict[str, tuple[int, int, int]]:
+    """One colour per method label, the same in every panel."""
+    colours: dict[str, tuple[int, int, int]] = {}
+    others = 0
+    for r in rows:
+        if r["method"] in colours:
+            continue
+        if r["ranker"] in BOUND_COLOURS:
+            colours[r["method"]] = BOUND_COLOURS[r["ranker"]]
+        else:
+            colours[r["method"]] = CURVE_COLOURS[others % len(CURVE_COLOURS)]
+            others += 1
+    return colours
+
+
+def by_step_chart(rows: list[dict[str, Any]]) -> Image.Image:
+    """SR@k (left) and SPL@k (right) against k, one curve per method, one row of panels per set and setting."""
+    panels = _sets(rows)
+    colours = curve_colours(rows)
+    plot_w, plot_h, legend_h = 360, 220, 18 * len(colours) + 16
+    image = Image.new("RGB", (2 * (plot_w + 90) + 20, 40 + legend_h + len(panels) * (plot_h + 70)), "white")
+    draw = ImageDraw.Draw(image)
+    draw.text((10, 8), "Success by step: SR@k and SPL@k (only the first k movements count); "
+              "black = oracle (upper bound), grey = random (lower bound)", fill="black")
+    for i, (method, colour) in enumerate(colours.items()):
+        y = 30 + 18 * i
+        draw.line([14, y + 6, 44, y + 6], fill=colour, width=3)
+        draw.text((50, y), method, fill="black")
+    for p, panel in enumerate(panels):
+        group = _panel(rows, panel)
+        budget = max(r["budget"] for r in group)
+        top = 40 + legend_h + p * (plot_h + 70)
+        for c, (metric, key) in enumerate((("SR@k", "sr_at_k"), ("SPL@k", "spl_at_k"))):
+            left = 60 + c * (plot_w + 90)
+            base = top + 20 + plot_h
+            draw.text((left, top), f"{metric}, {panel[1]} ({panel[0]})", fill="black")
+            _y_axis(draw, left, base, plot_h, left + plot_w)
+            step = plot_w / max(1, budget - 1) if budget > 1 else 0.0
+            for k in range(budget):
+                draw.text((left + k * step - 3, base + 5), str(k + 1), fill="black")
+            draw.text((left + plot_w / 2 - 10, base + 20), "k (movements)", fill="black")
+            for r in group:
+                values = r[key] + [r[key][-1]] * (budget - len(r[key]))
+                points = [(left + k * step, base - v * plot_h) for k, v in enumerate(values)]
+                if len(points) > 1:
+                    draw.line(points, fill=colours[r["method"]], width=3)
+                for x, y in points:
+                    draw.ellipse([x - 3, y - 3, x + 3, y + 3], fill=colours[r["method"]])
+    return image
+
+
+def read_many(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]]]:
+    """Records and timings of several results files; a job key in two files is refused (double counting).
+
+    Each record gains ``episode_set`` (its scene file) and ``max_steps`` (its movement budget) from its own
+    configuration or its file's header, when either says."""
+    records: list[dict[str, Any]] = []
+    timings: dict[str, dict[str, Any]] = {}
+    first_file: dict[str, Path] = {}
+    for path in paths:
+        header, found = read_results_file(path)
+        shared = (header or {}).get("header") or {}
+        for record in found:
+            if record["job"] in first_file:
+                raise ResultsFileError(f"job {record['job']!r} is in both {first_file[record['job']]} and {path}: "
+                                       "a report would count it twice; give each result once")
+            first_file[record["job"]] = path
+            records.append(_with_run_facts(record, shared))
+        timings.update(load_timings(path))
+    return records, timings
+
+
+def _with_run_facts(record: dict[str, Any], header: dict[str, Any]) -> dict[str, Any]:
+    own = record.get("config") or {}
+
+    def fact(*keys: str) -> Any:
+        for source in (own, header):
+            value: Any = source
+            for key in keys:
+                value = value.get(key) if isinstance(value, dict) else None
+            if value is not None:
+                return value
+        return None
+
+    scenes = fact("config", "environment", "scenes")
+    if scenes == "<built-in>":  # the package's own scene files: name them
+        files = [f.get("file") for f in fact("scenes", "files") or [] if isinstance(f, dict)]
+        scenes = f"built-in scenes ({', '.join(map(str, files))})" if files else "built-in scenes"
+    extra = {"episode_set": record.get("episode_set") or scenes,
+             "max_steps": record.get("max_steps") or fact("config", "protocol", "max_steps")}
+    return {**record, **{k: v for k, v in extra.items() if v is not None}}
+
+
+def write_report(results: Path | list[Path], out_dir: Path) -> dict[str, Path]:
+    paths_in = [results] if isinstance(results, Path) else list(results)
+    records, timings = read_many(paths_in)
+    if not records:
+        raise ResultsFileError(f"{', '.join(map(str, paths_in))}: holds no results yet (run `hsgon benchmark run` first)")
+    rows = summarise(records, timings)
+    results = paths_in[0] if len(paths_in) == 1 else Path(", ".join(p.name for p in paths_in))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"markdown": out_dir / "report.md", "csv": out_dir / "report.csv", "json": out_dir / "report.json",
+             "chart": out_dir / "report.png", "by_step": out_dir / "report_by_step.png"}
+    paths["markdown"].write_text(markdown(rows, results.name))
+    paths["csv"].write_text(to_csv(rows))
+    paths["json"].write_text(json.dumps(rows, indent=2, sort_keys=True) + "\n")
+    bar_chart(rows).save(paths["chart"])
+    by_step_chart(rows).save(paths["by_step"])
+    return paths

@@ -1,0 +1,490 @@
+"""The run configuration: one typed dataclass per adapter, registered by name, and the ``RunConfig`` that
+combines them with the environment and the episode protocol.
+
+An adapter config is data (print it, save it as TOML, compare it, hash it) and knows how to ``build()``
+its adapter; heavy packages are imported only inside ``build()``. Model names are resolved only through
+the model registry (``hsgon_local.models.registry``). Profiles (``local``, ``openai``) and perception presets are
+named, overridable ``RunConfig`` pieces in the tables at the end of this module. What this module refuses:
+an unknown adapter, a field an adapter does not have, a value of the wrong type, non-finite numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, ClassVar, get_type_hints
+
+from hsgon_local.types.errors import UserError
+
+ROLES = ("detector", "lvlm", "segmenter", "text_encoder", "ranker")
+# oracle and random are the upper and lower bounds of every benchmark; vlfm is the VLFM-style frontier baseline
+RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood", "cooccurrence", "lgx", "oracle", "vlfm")
+FAILURE_POLICIES = ("fail", "fallback")
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration (file, flag or table) that can't be used; names the field and the fix."""
+
+
+def flag(name: str, help: str, **extra: Any) -> dict[str, Any]:  # noqa: A002 - argparse's word
+    """Field metadata: the command-line flag that sets this field in every adapter that declares it."""
+    return {"flag": name, "help": help, **extra}
+
+
+# ---------------------------------------------------------------- adapter configs
+
+
+_REGISTRY: dict[str, type[AdapterConfig]] = {}
+
+
+def register_adapter(name: str, role: str) -> Callable[[type[AdapterConfig]], type[AdapterConfig]]:
+    """Register a config class under its adapter name (the ``type`` key of its TOML table)."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r}")
+
+    def decorate(cls: type[AdapterConfig]) -> type[AdapterConfig]:
+        if name in _REGISTRY and _REGISTRY[name] is not cls:
+            raise ValueError(f"adapter name {name!r} registered twice")
+        cls.type_name, cls.role = name, role
+        _REGISTRY[name] = cls
+        return cls
+
+    return decorate
+
+
+def adapter_types(role: str | None = None) -> list[str]:
+    return sorted(n for n, c in _REGISTRY.items() if role is None or c.role == role)
+
+
+def adapter_class(name: str, role: str | None = None, where: str = "") -> type[AdapterConfig]:
+    cls = _REGISTRY.get(name)
+    if cls is None or (role is not None and cls.role != role):
+        known = ", ".join(adapter_types(role))
+        raise ConfigError(f"{where or 'config'}: unknown {role or 'adapter'} {name!r}; known: {known}")
+    return cls
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """Base of every adapter's config. Subclasses are frozen dataclasses of plain values."""
+
+    type_name: ClassVar[str] = ""
+    role: ClassVar[str] = ""
+
+    def build(self, context: BuildContext) -> Any:
+        raise NotImplementedError(f"{type(self).__name__}.build")
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        """Model files this adapter loads: field -> (registry name or path, role word for messages)."""
+        return {}
+
+    def label(self) -> str:
+        """A short human label: the adapter name, plus its model where it has one."""
+        model = getattr(self, "model", None)
+        return f"{self.type_name} ({_short_model(model)})" if model else self.type_name
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": self.type_name, **{f.name: getattr(self, f.name) for f in fields(self)}}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str) -> AdapterConfig:
+        known = {f.name: f for f in fields(cls)}
+        hints = get_type_hints(cls)
+        values = {}
+        for key, value in data.items():
+            if key == "type":
+                continue
+            if key not in known:
+                raise ConfigError(f"{where}: {cls.type_name} has no field {key!r}; its fields: {', '.join(known) or 'none'}")
+            values[key] = check_value(value, hints[key], f"{where}.{key}")
+        return cls(**values)
+
+    def with_field(self, name: str, value: Any) -> AdapterConfig:
+        return replace(self, **{name: value})
+
+
+def _short_model(model: str) -> str:
+    text = str(model).rstrip("/").rsplit("/", 1)[-1]
+    return text.removesuffix(".gguf")
+
+
+def check_value(value: Any, hint: Any, where: str) -> Any:
+    """Coerce a TOML/flag value to a field's declared type, refusing what doesn't fit."""
+    text = str(hint)
+    optional = "None" in text
+    if value is None:
+        if optional:
+            return None
+        raise ConfigError(f"{where} must not be empty")
+    if "bool" in text:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where} must be true or false, got {value!r}")
+    if "float" in text:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} must be a finite number, got {value!r}")
+        return float(value)
+    if "int" in text:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be a whole number, got {value!r}")
+        return value
+    if "str" in text:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    return value
+
+
+@dataclass(frozen=True)
+class BuildContext:
+    """What adapters may need from the run when they are built: the shared text encoder and the seed."""
+
+    text_encoder: Any = None
+    seed: int = 0
+
+
+# ---------------------------------------------------------------- environment and protocol
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    type: str = field(default="offline", metadata=flag(
+        "--env", "offline (the built-in box world) or ai2thor (the paper's simulator)", choices=("offline", "ai2thor")))
+    scenes: str | None = field(default=None, metadata=flag(
+        "--scenes", "scene file (.json/.json.gz); default $HSGON_ITHOR_SCENES, else the built-in scenes", metavar="PATH"))
+    width: int = field(default=224, metadata=flag("--width", "camera image width in pixels (default 224)"))
+    height: int = field(default=224, metadata=flag("--height", "camera image height in pixels (default 224)"))
+    fov: float = field(default=90.0, metadata=flag("--fov", "vertical field of view in degrees (default 90)"))
+    horizon: float = field(default=30.0, metadata=flag("--horizon", "camera horizon while scanning, degrees down"))
+    # --env ai2thor only: how to reach the simulator (see the README section "Running in AI2-THOR")
+    thor_platform: str | None = field(default=None, metadata=flag(
+        "--thor-platform", "CloudRendering (headless Vulkan) or Linux64 (X server); default ai2thor's", metavar="NAME"))
+    thor_build: str | None = field(default=None, metadata=flag(
+        "--thor-build", "a local Unity executable or an ai2thor commit id", metavar="PATH|COMMIT"))
+    thor_attach: bool = field(default=False, metadata=flag(
+        "--thor-attach", "wait for a Unity editor/player you started to connect (no build is started)"))
+    thor_port: int | None = field(default=None, metadata=flag(
+        "--thor-port", "port the controller listens on (attach: default 8200)", metavar="P"))
+    thor_timeout: float = field(default=300.0, metadata=flag(
+        "--thor-timeout", "seconds to wait for Unity to start or connect (default 300)", metavar="S"))
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """The episode protocol (docs/protocol.md): fixed before any ranker is run."""
+
+    setting: str = field(default="constrained", metadata=flag(
+        "--setting", "constrained (1.2 m per step, 1.2 m depth) or unconstrained", choices=("constrained", "unconstrained")))
+    max_steps: int = field(default=5, metadata=flag("--max-steps", "movement steps per episode (default 5)"))
+    success_distance: float = 1.2
+    scan_step_deg: float = 30.0
+    arrive_tolerance: float = 0.3
+
+
+SECTIONS: dict[str, type] = {"environment": EnvironmentConfig, "protocol": ProtocolConfig}
+
+
+# ---------------------------------------------------------------- the run
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that decides what an episode does: environment, perception, encoder, ranker, protocol."""
+
+    backend: str
+    perception: str
+    detector: AdapterConfig
+    lvlm: AdapterConfig
+    segmenter: AdapterConfig
+    text_encoder: AdapterConfig
+    ranker: AdapterConfig
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    ranker_choice: str = "semantic"  # the name the user picked (llm, semantic, ...); ``ranker`` is what serves it
+    on_model_failure: str = "fail"
+    lvlm_cache: bool = True  # ask a model LVLM once per object instance (keyed by graph object)
+    seed: int = 0
+
+    def adapters(self) -> dict[str, AdapterConfig]:
+        return {role: getattr(self, role) for role in ROLES}
+
+    def to_dict(self) -> dict[str, Any]:
+        top = {"backend": self.backend, "perception": self.perception, "ranker_choice": self.ranker_choice,
+               "on_model_failure": self.on_model_failure, "lvlm_cache": self.lvlm_cache, "seed": self.seed}
+        sections = {name: dataclasses.asdict(getattr(self, name)) for name in SECTIONS}
+        return {**top, **sections, **{role: cfg.to_dict() for role, cfg in self.adapters().items()}}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "config") -> RunConfig:
+        data = dict(data)
+        unknown = sorted(set(data) - {"backend", "perception", "ranker_choice", "on_model_failure", "lvlm_cache", "seed",
+                                      *SECTIONS, *ROLES})
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}")
+        base = profile(str(data.get("backend", "local")), where)
+        values: dict[str, Any] = {}
+        for key, hint in (("backend", "str"), ("perception", "str"), ("ranker_choice", "str"),
+                          ("on_model_failure", "str"), ("lvlm_cache", "bool"), ("seed", "int")):
+            if key in data:
+                values[key] = check_value(data[key], hint, f"{where}.{key}")
+        for name, section in SECTIONS.items():
+            if name in data:
+                values[name] = _section_from_dict(section, data[name], f"{where}.{name}", getattr(base, name))
+        for role in ROLES:
+            if role in data:
+                values[role] = adapter_from_dict(data[role], role, f"{where}.{role}")
+        return replace(base, **values).validated(where)
+
+    def validated(self, where: str = "config") -> RunConfig:
+        if self.on_model_failure not in FAILURE_POLICIES:
+            raise ConfigError(f"{where}.on_model_failure must be one of {', '.join(FAILURE_POLICIES)}, "
+                              f"got {self.on_model_failure!r}")
+        if self.ranker_choice not in RANKER_CHOICES:
+            raise ConfigError(f"{where}.ranker_choice must be one of {', '.join(RANKER_CHOICES)}")
+        validate_environment(self.environment, where)
+        validate_protocol(self.protocol, where)
+        for role, adapter in self.adapters().items():
+            if adapter.role != role:
+                raise ConfigError(f"{where}.{role}: {adapter.type_name} is a {adapter.role}, not a {role}")
+        return self
+
+    def with_ranker(self, choice: str) -> RunConfig:
+        """The same run with another ranker choice, served as this run's backend serves it."""
+        return replace(self, ranker=ranker_for(self.backend, choice, self.ranker), ranker_choice=choice)
+
+    def with_setting(self, setting: str) -> RunConfig:
+        return replace(self, protocol=replace(self.protocol, setting=setting)).validated()
+
+    def ranker_label(self) -> str:
+        """How reports name this run's method: the choice, plus the model where one serves it."""
+        model = getattr(self.ranker, "model", None)
+        return f"{self.ranker_choice} ({_short_model(model)})" if model else self.ranker_choice
+
+
+def _section_from_dict(section: type, data: Any, where: str, base: Any) -> Any:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where} must be a table")
+    known = {f.name for f in fields(section)}
+    hints = get_type_hints(section)
+    values = {}
+    for key, value in data.items():
+        if key not in known:
+            raise ConfigError(f"{where}: no field {key!r}; its fields: {', '.join(sorted(known))}")
+        values[key] = check_value(value, hints[key], f"{where}.{key}")
+    return replace(base, **values)
+
+
+def adapter_from_dict(data: Any, role: str, where: str) -> AdapterConfig:
+    if not isinstance(data, Mapping) or "type" not in data:
+        raise ConfigError(f"{where} must be a table with a 'type' (one of {', '.join(adapter_types(role))})")
+    return adapter_class(str(data["type"]), role, where).from_dict(data, where)
+
+
+MAX_FRAME_PIXELS = 4096 * 4096  # larger frames exceed what the renderer and any model here can take
+
+
+def validate_environment(env: EnvironmentConfig, where: str = "config") -> None:
+    if env.type not in ENVIRONMENTS:
+        raise ConfigError(f"{where}.environment.type must be one of {', '.join(ENVIRONMENTS)}, got {env.type!r}")
+    if not (16 <= env.width <= 4096 and 16 <= env.height <= 4096):
+        raise ConfigError(f"--width/--height must be 16..4096 pixels, got {env.width}x{env.height}")
+    if not 1.0 <= env.fov < 179.0:
+        raise ConfigError(f"--fov must be in [1, 179) degrees, got {env.fov}")
+    if not -90.0 <= env.horizon <= 90.0:
+        raise ConfigError(f"--horizon must be in [-90, 90] degrees, got {env.horizon}")
+    thor = [name for name in ("thor_platform", "thor_build", "thor_attach", "thor_port")
+            if getattr(env, name) not in (None, False)]
+    if env.type != "ai2thor" and (thor or env.thor_timeout != 300.0):
+        flags = ", ".join("--" + n.replace("_", "-") for n in thor) or "--thor-timeout"
+        raise ConfigError(f"{flags} only apply to --env ai2thor (this run's environment is {env.type})")
+    if not (env.thor_timeout > 0 and math.isfinite(env.thor_timeout)):
+        raise ConfigError(f"--thor-timeout must be positive seconds, got {env.thor_timeout}")
+
+
+def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:
+    from hsgon_local.types.protocol import SETTINGS
+
+    if protocol.setting not in SETTINGS:
+        raise ConfigError(f"--setting must be one of {', '.join(SETTINGS)}, got {protocol.setting!r}")
+    if not 1 <= protocol.max_steps <= 100:
+        raise ConfigError(f"--max-steps must be 1..100, got {protocol.max_steps}")
+    if not 0.0 < protocol.success_distance <= 10.0:
+        raise ConfigError(f"{where}.protocol.success_distance must be in (0, 10] m, got {protocol.success_distance}")
+    if protocol.scan_step_deg <= 0 or 360.0 % protocol.scan_step_deg > 1e-9:
+        raise ConfigError(f"{where}.protocol.scan_step_deg must divide 360, got {protocol.scan_step_deg}")
+    if not 0.0 < protocol.arrive_tolerance <= 2.0:
+        raise ConfigError(f"{where}.protocol.arrive_tolerance must be in (0, 2] m")
+
+
+# ---------------------------------------------------------------- flags built from the configs
+
+
+@dataclass(frozen=True)
+class FieldFlag:
+    flag: str
+    help: str
+    hint: str
+    targets: tuple[tuple[str, str], ...]  # (adapter type or section name, field)
+    choices: tuple[str, ...] | None = None
+    metavar: str | None = None
+
+
+def field_flags() -> list[FieldFlag]:
+    """Every flag that adapter configs and sections declare, merged by flag name (one flag, many targets)."""
+    merged: dict[str, FieldFlag] = {}
+    owners: list[tuple[str, type]] = [(name, cls) for name, cls in SECTIONS.items()]
+    owners += [(name, cls) for name, cls in sorted(_REGISTRY.items())]
+    for owner, cls in owners:
+        hints = get_type_hints(cls)
+        for f in fields(cls):
+            meta = f.metadata
+            if "flag" not in meta:
+                continue
+            old = merged.get(meta["flag"])
+            targets = (old.targets if old else ()) + ((owner, f.name),)
+            merged[meta["flag"]] = FieldFlag(meta["flag"], meta["help"], str(hints[f.name]), targets,
+                                             meta.get("choices"), meta.get("metavar"))
+    return [merged[k] for k in sorted(merged)]
+
+
+def apply_field_flag(config: RunConfig, spec: FieldFlag, value: Any) -> tuple[RunConfig, bool]:
+    """Set the flag's value on every part of the run that declares it; whether any part did."""
+    used = False
+    value = check_value(value, spec.hint, spec.flag)
+    for owner, name in spec.targets:
+        if owner in SECTIONS:
+            config = replace(config, **{owner: replace(getattr(config, owner), **{name: value})})
+            used = True
+            continue
+        for role, adapter in config.adapters().items():
+            if adapter.type_name == owner:
+                config = replace(config, **{role: adapter.with_field(name, value)})
+                used = True
+    return config, used
+
+
+# ---------------------------------------------------------------- profiles and presets
+
+
+def _registered_builtin_adapters() -> None:
+    """Import the modules whose adapter configs register themselves (cheap: no heavy imports)."""
+    import hsgon_local.config.adapter_configs  # noqa: F401
+
+
+ENVIRONMENTS = ("offline", "ai2thor")
+
+
+def profile(name: str, where: str = "--backend") -> RunConfig:
+    """A named profile's default run: SmolLM2 stays the local LLM; oracle perception, semantic ranker."""
+    _registered_builtin_adapters()
+    from hsgon_local.config.adapter_configs import PROFILES
+
+    if name not in PROFILES:
+        raise ConfigError(f"{where}: unknown backend {name!r}; choose one of: {', '.join(PROFILES)}")
+    return PROFILES[name]()
+
+
+def profile_names() -> list[str]:
+    _registered_builtin_adapters()
+    from hsgon_local.config.adapter_configs import PROFILES
+
+    return list(PROFILES)
+
+
+def perception_presets() -> list[str]:
+    _registered_builtin_adapters()
+    from hsgon_local.config.adapter_configs import PERCEPTION_PRESETS
+
+    return list(PERCEPTION_PRESETS)
+
+
+def with_perception(config: RunConfig, preset: str) -> RunConfig:
+    _registered_builtin_adapters()
+    from hsgon_local.config.adapter_configs import PERCEPTION_PRESETS, profile_lvlm
+
+    if preset not in PERCEPTION_PRESETS:
+        raise ConfigError(f"--perception: unknown preset {preset!r}; choose one of: {', '.join(PERCEPTION_PRESETS)}")
+    roles = dict(PERCEPTION_PRESETS[preset](config.backend))
+    if roles.get("lvlm") is None:
+        roles["lvlm"] = profile_lvlm(config.backend)
+    return replace(config, perception=preset, **roles)
+
+
+def ranker_for(backend: str, choice: str, current: AdapterConfig | None = None) -> AdapterConfig:
+    """The adapter that serves a ranker choice on a backend (``llm`` is SmolLM2 locally, GPT-4o on openai).
+
+    When the current ranker is of the same adapter type (its model set by a flag), it is kept."""
+    _registered_builtin_adapters()
+    from hsgon_local.config.adapter_configs import ranker_table
+
+    table = ranker_table(backend)
+    if choice not in table:
+        served = [c for c in RANKER_CHOICES if c in table]
+        raise ConfigError(f"--ranker {choice!r} is not served by the {backend} backend; it serves: {', '.join(served)}")
+    chosen = table[choice]
+    return current if current is not None and current.type_name == chosen.type_name else chosen
+
+
+def with_adapter(config: RunConfig, role: str, name: str) -> RunConfig:
+    _registered_builtin_adapters()
+    cls = adapter_class(name, role, f"--{role.replace('_', '-')}")
+    return replace(config, **{role: cls()})
+
+
+def iter_model_files(config: RunConfig) -> Iterable[tuple[str, str, str, str]]:
+    """(role.field, registry name or path, role word, the option that sets it) of every model file the run loads."""
+    for role, adapter in config.adapters().items():
+        flags = {f.name: f.metadata.get("flag") for f in fields(adapter)}
+        for name, (value, word) in adapter.model_files().items():
+            if value:
+                yield f"{role}.{name}", value, word, flags.get(name) or f"{role}.{name}"
+
+
+def with_options(config: RunConfig, **options: Any) -> RunConfig:
+    """Set flag-declared fields by their flag's name (``base_url=...`` for ``--base-url``) on every part of the
+    run that takes them; an option no part takes is an error, as on the command line."""
+    specs = {spec.flag.lstrip("-").replace("-", "_"): spec for spec in field_flags()}
+    for name, value in options.items():
+        if name not in specs:
+            raise ConfigError(f"unknown option {name!r}; options: {', '.join(sorted(specs))}")
+        config, used = apply_field_flag(config, specs[name], value)
+        if not used:
+            raise ConfigError(f"{specs[name].flag} is not used by this run's adapters")
+    return config.validated()
+
+
+def make_run_config(backend: str = "local", ranker: str = "semantic", perception: str = "oracle",
+                    **options: Any) -> RunConfig:
+    """A run from a profile, a ranker choice, a perception preset and flag options (the CLI's path, in code)."""
+    config = with_perception(profile(backend), perception).with_ranker(ranker)
+    return with_options(config, **options)
+
+
+NOISE_KEYS = {"miss": ("detector", "miss_rate"), "jitter": ("detector", "jitter"), "workspace": ("lvlm", "wrong_rate")}
+
+
+def with_perception_noise(config: RunConfig, text: str) -> RunConfig:
+    """``miss=0.3,workspace=0.2,jitter=4``: the oracle's seeded noise (missed detections, wrong workspace names,
+    box jitter in pixels), for perception-robustness studies. Only the oracle adapters take it."""
+    for item in (part.strip() for part in text.split(",")):
+        key, sep, raw = item.partition("=")
+        if not sep or key not in NOISE_KEYS:
+            raise ConfigError(f"--perception-noise wants key=value items from {', '.join(NOISE_KEYS)}, got {item!r}")
+        role, name = NOISE_KEYS[key]
+        adapter = getattr(config, role)
+        if not hasattr(adapter, name):
+            raise ConfigError(f"--perception-noise {key}= needs the oracle {role} (this run's is {adapter.type_name})")
+        try:
+            value: Any = int(raw) if name == "jitter" else float(raw)
+        except ValueError:
+            raise ConfigError(f"--perception-noise {key}= wants a number, got {raw!r}") from None
+        if name != "jitter" and not (math.isfinite(value) and 0.0 <= value <= 1.0):
+            raise ConfigError(f"--perception-noise {key}= is a rate in [0, 1], got {raw!r}")
+        if name == "jitter" and not 0 <= value <= 1000:
+            raise ConfigError(f"--perception-noise jitter= is 0..1000 pixels, got {raw!r}")
+        config = replace(config, **{role: adapter.with_field(name, value)})
+    return config

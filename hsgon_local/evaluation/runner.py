@@ -1,0 +1,237 @@
+"""The episode runner and its metrics (docs/protocol.md).
+
+The runner owns the environment, the success check and SPL; the agent only sees observations, and
+the ground truth comes from a separate evaluator-side object (``SceneTruth``), never the agent's.
+It speaks to a world only through the ``Environment`` Protocol, so the offline world, AI2-THOR and
+a robot log share it. Protocol: a 360° scan at the start and after each movement, top-1 workspace,
+at most 5 movement steps, success when the agent stands within 1.2 m (horizontal) of any instance
+of the target type after a movement. Distance-constrained: each movement stops after 1.2 m and the
+effective depth range is 1.2 m. Unconstrained: no movement limit and a 10 m depth range.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hsgon_local.agent.hsgon_agent import HSGONAgent, NavigateTo, Rotate
+from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.types import Pose
+from hsgon_local.types.interfaces import Environment, GroundTruthSource
+from hsgon_local.types.protocol import SETTINGS, Setting
+from hsgon_local.types.vocabulary import natural_name
+from hsgon_local.world.truth import EpisodeError, SceneTruth
+
+__all__ = ["SETTINGS", "Setting", "EpisodeError", "EpisodeSpec", "EpisodeResult", "run_episode"]
+
+SUCCESS_DISTANCE = 1.2
+MAX_STEPS = 5
+START_TOLERANCE = 1.0  # metres between an episode's start and the free-space point it snaps to
+SCAN_HORIZON = 30.0  # camera pitch while scanning: 30° down sees counter and table tops from 0.5 m on
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    scene: str
+    target: str  # an AI2-THOR object type, e.g. "Bread"
+    episode_id: str = ""
+    start: Pose | None = None
+    category: str = ""  # "small/movable" or "large/stationary"
+    seed: int = 0
+
+
+def target_positions(truth: SceneTruth, target: str) -> np.ndarray:
+    """(N, 2) x, z of every instance of the target type; a clear error when there is none."""
+    return truth.target_positions(target)
+
+
+def distance_to_target(x: float, z: float, targets: np.ndarray) -> float:
+    return float(np.min(np.hypot(targets[:, 0] - x, targets[:, 1] - z)))
+
+
+def shortest_path_length(grid: ReachableGrid, start: tuple[float, float], targets: np.ndarray,
+                         success_distance: float = SUCCESS_DISTANCE) -> float:
+    """Geodesic grid distance from the start to the nearest reachable point within 1.2 m of a target."""
+    distances = grid.geodesic_distances(start)
+    points = grid.points
+    near = np.min(np.hypot(points[:, None, 0] - targets[None, :, 0], points[:, None, 1] - targets[None, :, 1]), axis=1)
+    reachable_goal = (near <= success_distance) & np.isfinite(distances)
+    if not reachable_goal.any():
+        raise EpisodeError(f"no reachable point lies within {success_distance} m of the target: the episode can't succeed")
+    return float(distances[reachable_goal].min())
+
+
+def spl(success: bool, shortest: float, walked: float) -> float:
+    if not success:
+        return 0.0
+    return shortest / max(walked, shortest) if max(walked, shortest) > 0 else 1.0
+
+
+@dataclass
+class EpisodeResult:
+    spec: EpisodeSpec
+    ranker: str
+    setting: str
+    success: bool
+    spl: float
+    shortest_path: float
+    path_length: float
+    steps: list[dict[str, Any]] = field(default_factory=list)
+    queries: dict[str, float] = field(default_factory=dict)
+    fallbacks: int = 0
+    graph: dict[str, list[str]] = field(default_factory=dict)
+    timing: dict[str, dict[str, Any]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def to_json(self, with_timing: bool = True) -> dict[str, Any]:
+        """Everything but wall time is a pure function of the inputs; ``with_timing=False`` gives the
+        byte-reproducible part, for result files."""
+        record = {
+            "episode_id": self.spec.episode_id,
+            "scene": self.spec.scene,
+            "target": self.spec.target,
+            "category": self.spec.category,
+            "ranker": self.ranker,
+            "setting": self.setting,
+            "success": self.success,
+            "spl": round(self.spl, 6),
+            "shortest_path": round(self.shortest_path, 6),
+            "path_length": round(self.path_length, 6),
+            "num_steps": len(self.steps),
+            "steps": self.steps,
+            "queries": self.queries,
+            "fallbacks": self.fallbacks,
+            "graph": self.graph,
+        }
+        if with_timing:
+            record["seconds"] = round(self.seconds, 6)
+            record["timing"] = self.timing
+        return record
+
+
+def run_episode(
+    env: Environment,
+    agent: HSGONAgent,
+    spec: EpisodeSpec,
+    setting: Setting,
+    max_steps: int = MAX_STEPS,
+    scan_horizon: float = SCAN_HORIZON,
+    truth: SceneTruth | None = None,
+    success_distance: float = SUCCESS_DISTANCE,
+) -> EpisodeResult:
+    """One episode; the agent's timer is reset first so the result holds this episode's time only.
+
+    ``truth`` is the evaluator's view of the scene; by default the environment's (``env.truth()``)."""
+    start_pose = spec.start or env.start_pose(spec.scene)
+    observation = env.reset(spec.scene, Pose(start_pose.x, start_pose.y, start_pose.z, start_pose.yaw, scan_horizon))
+    truth = truth or _truth_of(env)
+    targets = target_positions(truth, spec.target)
+    start = env.pose.xz
+    if math.dist(start, start_pose.xz) > START_TOLERANCE:
+        raise EpisodeError(f"the start ({start_pose.x:.2f}, {start_pose.z:.2f}) of {spec.episode_id or spec.scene} lies "
+                           f"{math.dist(start, start_pose.xz):.2f} m from the free space of {spec.scene}: give a start "
+                           "inside the room")
+    if distance_to_target(*start, targets) <= success_distance:
+        raise EpisodeError(f"the start {start} is already within {success_distance} m of a {spec.target}")
+    shortest = shortest_path_length(env.grid, start, targets, success_distance)
+    agent.timer.reset()
+    agent.reset(natural_name(spec.target), env.grid, setting=setting, seed=spec.seed)
+    env_name = env.name
+    steps: list[dict[str, Any]] = []
+    success = False
+    fallbacks = 0
+    with agent.timer.span("episode", "runner") as episode_span:
+        while len(steps) < max_steps and not success:
+            action = agent.act(observation)
+            if isinstance(action, Rotate):
+                with agent.timer.span("render", env_name):
+                    observation = env.rotate(action.degrees)
+                continue
+            with agent.timer.span("move", "planner"):
+                walked, cut = _move(env, action, setting)
+            gap = distance_to_target(*env.pose.xz, targets)
+            success = gap <= success_distance
+            fallback = action.ranking.fallback if action.ranking else None
+            fallbacks += fallback is not None
+            steps.append(_step_record(len(steps) + 1, action, walked, cut, env, gap, success, fallback))
+            with agent.timer.span("render", env_name):
+                observation = env.look_at(*action.look_at)
+    timing = {stage: totals.to_dict() for stage, totals in agent.timer.totals().items()}
+    return EpisodeResult(
+        spec=spec,
+        ranker=agent.ranker.name,
+        setting=setting.name,
+        success=success,
+        spl=spl(success, shortest, env.distance_walked),
+        shortest_path=shortest,
+        path_length=env.distance_walked,
+        steps=steps,
+        queries=_query_counts(timing),
+        fallbacks=fallbacks,
+        graph=agent.graph.to_paper_dict(),
+        timing=timing,
+        seconds=episode_span.seconds,
+    )
+
+
+def _truth_of(env: Environment) -> SceneTruth:
+    if not isinstance(env, GroundTruthSource):
+        raise TypeError(f"{type(env).__name__} gives no ground truth: pass run_episode(..., truth=SceneTruth(...))")
+    return env.truth()
+
+
+def _move(env: Environment, action: NavigateTo, setting: Setting) -> tuple[float, bool]:
+    path = env.grid.path(env.pose.xz, action.point)
+    walked = env.follow_path(path, setting.max_step_metres)
+    return walked, math.dist(env.pose.xz, action.point) > 1e-6
+
+
+def _step_record(
+    number: int, action: NavigateTo, walked: float, cut: bool, env: Environment, gap: float, success: bool,
+    fallback: str | None,
+) -> dict[str, Any]:
+    def brief(candidate: Any) -> dict[str, Any] | None:
+        if candidate is None:
+            return None
+        return {"id": candidate.node_id, "name": candidate.name, "score": round(candidate.score, 6)}
+
+    candidates = action.ranking.candidates if action.ranking else []
+    return {
+        "step": number,
+        "kind": action.kind,
+        "goal": brief(candidates[0]) if candidates else {"id": None, "name": "explore", "score": None},
+        "runner_up": brief(candidates[1]) if len(candidates) > 1 else None,
+        "target_point": [round(v, 4) for v in action.point],
+        "walked": round(walked, 6),
+        "cut": cut,
+        "position": [round(v, 4) for v in env.pose.xz],
+        "distance_to_target": round(gap, 6),
+        "success": success,
+        "fallback": fallback,
+    }
+
+
+def _query_counts(timing: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """Deterministic model-use counts: frames, LVLM objects asked, segment and rank queries, tokens."""
+    picks = {
+        "frames": ("detect", "frames"),
+        "lvlm_objects": ("lvlm", "objects"),
+        "lvlm_requests": ("lvlm", "requests"),
+        "lvlm_cache_hits": ("lvlm", "cache_hits"),
+        "lvlm_prompt_tokens": ("lvlm", "prompt_tokens"),
+        "lvlm_completion_tokens": ("lvlm", "completion_tokens"),
+        "segment_queries": ("segment", "queries"),
+        "rank_decisions": ("rank", "decisions"),
+        "llm_requests": ("rank", "requests"),
+        "llm_prompt_tokens": ("rank", "prompt_tokens"),
+        "llm_completion_tokens": ("rank", "completion_tokens"),
+    }
+    counts = {}
+    for key, (stage, counter) in picks.items():
+        value = timing.get(stage, {}).get(counter)
+        if value is not None:
+            counts[key] = int(value) if float(value).is_integer() else value
+    return counts

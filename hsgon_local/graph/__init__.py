@@ -1,0 +1,4 @@
+"""The hierarchical scene graph (room -> workspace -> object): nodes, association, merge, spatial index.
+
+May import: hsgon_local.types.
+"""

@@ -1,0 +1,17 @@
+"""What a robot process embeds: the library API (``RobotAgent``) and the HTTP service (``hsgon_local.robot.serve``).
+
+May import: every layer a configured run needs (types ... agent, config, models); never bench, world's truth
+or cli. ``from hsgon_local.robot import RobotAgent`` loads no benchmark, evaluation or CLI module.
+"""
+
+from hsgon_local.robot.agent import (
+    RobotAction,
+    RobotAgent,
+    RobotInputError,
+    decode_png,
+    depth_to_mm,
+    encode_png,
+    robot_action,
+)
+
+__all__ = ["RobotAction", "RobotAgent", "RobotInputError", "decode_png", "depth_to_mm", "encode_png", "robot_action"]

@@ -1,0 +1,332 @@
+"""The library API a robot process calls: frames and poses in, rotate / navigate-to out.
+
+    from hsgon_local.robot import RobotAgent
+
+    robot = RobotAgent.from_config_file("run.toml")        # or RobotAgent(RunConfig), RobotAgent.from_profile()
+    robot.reset("mug", free_space=[[0.0, 0.0], [0.25, 0.0], ...], setting="constrained", seed=0)
+    while True:
+        action = robot.act(rgb, depth, pose, intrinsics)   # HxWx3 uint8, HxW uint16 mm (or float32 m), ...
+        if action.kind == "rotate":   turn(action.degrees)
+        else:                         drive_to(action.point); face(action.look_at)
+        robot.graph(); robot.timings()                     # readable at any time
+
+One ``RobotAgent`` is one agent (one episode at a time); two episodes at once need two of them. The
+agent never sees simulator truth here: the observation has no ground-truth channel, so the oracle
+perception of the default profile can't serve real frames (its error says so) and a robot needs model
+perception (``--perception`` / the config file's detector, lvlm and segmenter). What this module refuses,
+with a ``RobotInputError`` naming the field: images whose size disagrees with the intrinsics or with each
+other, a colour image that is not HxWx3 uint8, a depth image that is not HxW uint16 (millimetres) or float
+(metres), non-finite poses or depths in metres, an empty or non-finite free-space grid, an unknown setting.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hsgon_local.agent.hsgon_agent import Action, HSGONAgent, NavigateTo, Rotate
+from hsgon_local.config.run_config import RunConfig
+from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.types import Intrinsics, Observation, Pose
+from hsgon_local.types.errors import UserError
+from hsgon_local.types.protocol import SETTINGS
+
+MAX_SIDE = 4096  # pixels; the largest frame side the run configuration accepts
+MAX_FREE_SPACE_POINTS = 200_000  # grid points; a 110 m x 110 m floor at 0.25 m
+MAX_TARGET_CHARS = 200
+DEPTH_MM_TO_M = 0.001
+
+
+class RobotInputError(UserError, ValueError):
+    """A frame, pose, grid or target a robot sent that can't be used; names the field."""
+
+
+@dataclass(frozen=True)
+class RobotAction:
+    """What the robot should do next: ``kind`` is ``rotate`` (``degrees``, positive = yaw increasing) or
+    ``navigate_to`` (``point`` on the free-space grid, then face ``look_at``; ``goal`` says why)."""
+
+    kind: str
+    degrees: float | None = None
+    point: tuple[float, float] | None = None
+    look_at: tuple[float, float] | None = None
+    goal: str | None = None  # "workspace", "object" or "explore"
+    node_id: str | None = None
+    node_name: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        if self.kind == "rotate":
+            return {"action": "rotate", "degrees": self.degrees}
+        return {"action": "navigate_to", "point": list(self.point or ()), "look_at": list(self.look_at or ()),
+                "goal": self.goal, "node_id": self.node_id, "node_name": self.node_name}
+
+
+def robot_action(action: Action) -> RobotAction:
+    if isinstance(action, Rotate):
+        return RobotAction("rotate", degrees=float(action.degrees))
+    assert isinstance(action, NavigateTo)
+    best = action.ranking.best if action.ranking is not None else None
+    name = best.name if best is not None and best.node_id == action.node_id else None
+    return RobotAction("navigate_to", point=(float(action.point[0]), float(action.point[1])),
+                       look_at=(float(action.look_at[0]), float(action.look_at[1])), goal=action.kind,
+                       node_id=action.node_id, node_name=name)
+
+
+# ---------------------------------------------------------------- input checks
+
+
+def _finite(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise RobotInputError(f"{field} must be a number, got {str(value)[:40]!r}")
+    if not math.isfinite(float(value)):
+        raise RobotInputError(f"{field} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def as_pose(pose: Pose | Mapping[str, Any], field: str = "pose") -> Pose:
+    """A ``Pose`` or a mapping with x, y, z (metres) and optional yaw, horizon (degrees)."""
+    if isinstance(pose, Pose):
+        values = pose.to_dict()
+    elif isinstance(pose, Mapping):
+        values = dict(pose)
+    else:
+        raise RobotInputError(f"{field} must be an object with x, y, z[, yaw, horizon], got {type(pose).__name__}")
+    missing = [k for k in ("x", "y", "z") if k not in values]
+    if missing:
+        raise RobotInputError(f"{', '.join(f'{field}.{k}' for k in missing)} missing: {field} needs x, y, z in metres")
+    unknown = sorted(set(values) - {"x", "y", "z", "yaw", "horizon"})
+    if unknown:
+        raise RobotInputError(f"{field}.{unknown[0][:40]} is not a pose field; a pose takes x, y, z, yaw, horizon")
+    x, y, z = (_finite(values[k], f"{field}.{k}") for k in ("x", "y", "z"))
+    yaw = _finite(values.get("yaw", 0.0), f"{field}.yaw")
+    horizon = _finite(values.get("horizon", 0.0), f"{field}.horizon")
+    if max(abs(x), abs(y), abs(z)) > 1e4:
+        raise RobotInputError(f"{field} lies more than 10 km from the origin; give metres in the map frame")
+    if not -90.0 <= horizon <= 90.0:
+        raise RobotInputError(f"{field}.horizon must be in [-90, 90] degrees, got {horizon}")
+    return Pose(x, y, z, yaw % 360.0, horizon)
+
+
+def as_intrinsics(intrinsics: Intrinsics | Mapping[str, Any], field: str = "intrinsics") -> Intrinsics:
+    """An ``Intrinsics`` or a mapping with width, height and vfov_deg (or fy, the focal length in pixels)."""
+    if isinstance(intrinsics, Intrinsics):
+        return intrinsics
+    if not isinstance(intrinsics, Mapping):
+        raise RobotInputError(f"{field} must be an object with width, height and vfov_deg (or fy)")
+    for key in ("width", "height"):
+        value = intrinsics.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or not 16 <= value <= MAX_SIDE:
+            raise RobotInputError(f"{field}.{key} must be a whole number of pixels in 16..{MAX_SIDE}, got {value!r}")
+    width, height = int(intrinsics["width"]), int(intrinsics["height"])
+    if "vfov_deg" in intrinsics:
+        vfov = _finite(intrinsics["vfov_deg"], f"{field}.vfov_deg")
+    elif "fy" in intrinsics:
+        fy = _finite(intrinsics["fy"], f"{field}.fy")
+        if fy <= 0:
+            raise RobotInputError(f"{field}.fy must be positive pixels, got {fy}")
+        vfov = math.degrees(2.0 * math.atan(height / 2.0 / fy))
+    else:
+        raise RobotInputError(f"{field}.vfov_deg missing: {field} needs vfov_deg (or fy, the focal length in pixels)")
+    if not 1.0 <= vfov < 179.0:
+        raise RobotInputError(f"{field}.vfov_deg must be in [1, 179) degrees, got {vfov}")
+    return Intrinsics(width, height, vfov)
+
+
+def as_rgb(rgb: Any, intrinsics: Intrinsics, field: str = "rgb") -> np.ndarray:
+    array = np.asarray(rgb)
+    if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
+        raise RobotInputError(f"{field} must be an HxWx3 uint8 image, got {array.dtype} of shape {array.shape}")
+    _check_size(array.shape[:2], intrinsics, field)
+    return np.ascontiguousarray(array)
+
+
+def as_depth(depth: Any, intrinsics: Intrinsics, field: str = "depth") -> np.ndarray:
+    """Metres as float32: uint16 is millimetres (0 = no reading), a float image is metres already."""
+    array = np.asarray(depth)
+    if array.ndim != 2:
+        raise RobotInputError(f"{field} must be an HxW image, got shape {array.shape}")
+    _check_size(array.shape, intrinsics, field)
+    if array.dtype == np.uint16:
+        return (array.astype(np.float32) * np.float32(DEPTH_MM_TO_M)).astype(np.float32)
+    if array.dtype.kind != "f":
+        raise RobotInputError(f"{field} must be uint16 millimetres or float metres, got {array.dtype}")
+    metres = array.astype(np.float32)
+    if not np.isfinite(metres).all():
+        raise RobotInputError(f"{field} holds non-finite values; use 0 for pixels without a reading")
+    return metres
+
+
+def _check_size(shape: Sequence[int], intrinsics: Intrinsics, field: str) -> None:
+    if tuple(shape) != (intrinsics.height, intrinsics.width):
+        raise RobotInputError(f"{field} is {shape[1]}x{shape[0]} pixels but the intrinsics say "
+                              f"{intrinsics.width}x{intrinsics.height}")
+
+
+def as_grid(free_space: Any, grid_size: float = 0.25, field: str = "free_space") -> ReachableGrid:
+    """The free-space map: (N, 2) x, z points of reachable cells, ``grid_size`` metres apart."""
+    size = _finite(grid_size, "grid_size")
+    if not 0.01 <= size <= 5.0:
+        raise RobotInputError(f"grid_size must be 0.01..5 metres, got {size}")
+    try:
+        points = np.asarray(free_space, dtype=float)
+    except (TypeError, ValueError):
+        raise RobotInputError(f"{field} must be a list of [x, z] points in metres") from None
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
+        raise RobotInputError(f"{field} must be a non-empty list of [x, z] points, got shape {points.shape}")
+    if len(points) > MAX_FREE_SPACE_POINTS:
+        raise RobotInputError(f"{field} has {len(points)} points, more than {MAX_FREE_SPACE_POINTS}; "
+                              "send a coarser grid")
+    if not np.isfinite(points).all() or np.abs(points).max() > 1e4:
+        raise RobotInputError(f"{field} holds non-finite or far-off (> 10 km) points")
+    return ReachableGrid(points, size)
+
+
+def as_target(target: Any, field: str = "target") -> str:
+    if not isinstance(target, str) or not target.strip():
+        raise RobotInputError(f"{field} must be a non-empty object name such as \"mug\"")
+    if len(target) > MAX_TARGET_CHARS:
+        raise RobotInputError(f"{field} is {len(target)} characters long; at most {MAX_TARGET_CHARS}")
+    return target.strip()
+
+
+def as_setting(setting: Any, field: str = "setting") -> str:
+    if setting not in SETTINGS:
+        raise RobotInputError(f"{field} must be one of {', '.join(SETTINGS)}, got {str(setting)[:40]!r}")
+    return str(setting)
+
+
+# ---------------------------------------------------------------- the agent
+
+
+class RobotAgent:
+    """One HSG-ON agent behind a robot's inputs. Thread-safe: calls are serialised by a lock."""
+
+    def __init__(self, config: RunConfig, backend: Any = None, text_encoder: Any = None) -> None:
+        from hsgon_local.config.backends import make_backend
+        from hsgon_local.evaluation.runs import make_agent
+
+        self.config = config.validated()
+        self.backend = backend or make_backend(self.config, text_encoder=text_encoder)
+        self.agent: HSGONAgent = make_agent(self.backend)
+        self.setting = self.config.protocol.setting
+        self.steps = 0
+        self._lock = threading.RLock()
+        self._started = False
+
+    @classmethod
+    def from_config_file(cls, path: str | Path) -> RobotAgent:
+        from hsgon_local.config.toml_io import load_config_file
+
+        return cls(load_config_file(path))
+
+    @classmethod
+    def from_profile(cls, backend: str = "local", ranker: str = "semantic", perception: str = "oracle",
+                     **options: Any) -> RobotAgent:
+        from hsgon_local.config.run_config import make_run_config
+
+        return cls(make_run_config(backend, ranker, perception, **options))
+
+    def reset(self, target: str, free_space: Any, setting: str | None = None, seed: int = 0,
+              grid_size: float = 0.25) -> None:
+        """A new episode: the target's name, the free-space map, the setting and a seed."""
+        target = as_target(target)
+        grid = as_grid(free_space, grid_size)
+        name = as_setting(setting or self.config.protocol.setting)
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+            raise RobotInputError(f"seed must be a whole number in 0..2**32-1, got {seed!r}")
+        with self._lock:
+            self.agent.timer.reset()
+            self.agent.reset(target, grid, setting=SETTINGS[name], seed=seed)
+            self.setting, self.steps, self._started = name, 0, True
+
+    def update_free_space(self, free_space: Any, grid_size: float | None = None) -> None:
+        """A new free-space map (the robot's occupancy map grew): later decisions plan on it."""
+        with self._lock:
+            self._require_started()
+            self.agent.grid = as_grid(free_space, grid_size or self.agent.grid.grid_size)
+
+    def act(self, rgb: Any, depth: Any, pose: Pose | Mapping[str, Any],
+            intrinsics: Intrinsics | Mapping[str, Any]) -> RobotAction:
+        """One frame in (colour, depth, the agent's pose, the camera), the next action out."""
+        camera = as_intrinsics(intrinsics)
+        observation = Observation(as_rgb(rgb, camera), as_depth(depth, camera), as_pose(pose), camera)
+        return self.act_on(observation)
+
+    def act_on(self, observation: Observation) -> RobotAction:
+        """``act`` for an already-built observation (its ground-truth channel, if any, is the caller's)."""
+        with self._lock:
+            self._require_started()
+            action = robot_action(self.agent.act(observation))
+            self.steps += 1
+            return action
+
+    def graph(self) -> dict[str, Any]:
+        """The global hierarchical scene graph so far: workspaces, objects, positions, views."""
+        with self._lock:
+            return self.agent.graph.to_json() if self._started else {"room": "room", "workspaces": [], "objects": []}
+
+    def timings(self) -> dict[str, Any]:
+        """Per stage (detect, lvlm, segment, graph, rank): calls, seconds and counters since ``reset``."""
+        with self._lock:
+            totals = {stage: t.to_dict() for stage, t in self.agent.timer.totals().items()}
+            return {"frames": self.steps, "stages": totals}
+
+    def _require_started(self) -> None:
+        if not self._started:
+            raise RobotInputError("no episode: call reset(target, free_space, ...) first")
+
+
+# ---------------------------------------------------------------- frames as PNG (recorded sequences, HTTP)
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Metres to 16-bit millimetres (0 = no reading; beyond 65.535 m saturates)."""
+    metres = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.rint(metres * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    """PNG bytes of an HxWx3 uint8 colour image or an HxW uint16 depth image (millimetres)."""
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def decode_png(data: bytes, field: str, depth: bool) -> np.ndarray:
+    """An image from PNG bytes, its size checked from the header before any pixel is decoded."""
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        image = Image.open(io.BytesIO(data))
+        width, height = image.size
+        if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
+            raise RobotInputError(f"{field} is {width}x{height} pixels; at most {MAX_SIDE}x{MAX_SIDE}")
+        if image.format != "PNG":
+            raise RobotInputError(f"{field} must be a PNG image, got {image.format}")
+        image.load()
+    except RobotInputError:
+        raise
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise RobotInputError(f"{field} is not a readable PNG image ({str(exc)[:80]})") from None
+    if depth:
+        if image.mode not in ("I;16", "I;16B", "I;16L", "I"):
+            raise RobotInputError(f"{field} must be a 16-bit greyscale PNG in millimetres, got mode {image.mode}")
+        array = np.asarray(image)
+        if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
+            raise RobotInputError(f"{field} values must be 0..65535 millimetres")
+        return array.astype(np.uint16)
+    if image.mode != "RGB":
+        raise RobotInputError(f"{field} must be an 8-bit RGB PNG, got mode {image.mode}")
+    return np.asarray(image, dtype=np.uint8)

@@ -1,0 +1,194 @@
+"""The small interfaces every adapter and environment implements.
+
+The agent receives collaborators that satisfy these Protocols; nothing in the core knows
+which model (or simulator) sits behind them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+import numpy as np
+
+from hsgon_local.types import Detection, Observation, Pose, Ranking, Segment
+
+if TYPE_CHECKING:
+    from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
+    from hsgon_local.mapping.grid import ReachableGrid
+    from hsgon_local.world.truth import SceneTruth
+
+
+@runtime_checkable
+class Detector(Protocol):
+    """Finds objects in a frame: labels, boxes, optional masks."""
+
+    name: str
+
+    def detect(self, observation: Observation) -> list[Detection]: ...
+
+
+@runtime_checkable
+class WorkspaceLVLM(Protocol):
+    """Names the workspace (container-like surface) each detection sits on, in words."""
+
+    name: str
+
+    def infer(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]: ...
+
+
+@runtime_checkable
+class Segmenter(Protocol):
+    """Segments the regions a text names (LangSAM-style): one Segment per instance found."""
+
+    name: str
+
+    def segment(self, observation: Observation, names: Sequence[str]) -> list[Segment]: ...
+
+
+@runtime_checkable
+class TextEncoder(Protocol):
+    """Embeds short texts; rows are L2-normalised so a dot product is a cosine."""
+
+    name: str
+
+    def encode(self, texts: Sequence[str]) -> np.ndarray: ...
+
+
+@runtime_checkable
+class ImageEncoder(Protocol):
+    """Embeds the image region of each box (x1, y1, x2, y2 in frame pixels) of a frame: one L2-normalised row per
+    box, so a dot product is a cosine; instance association compares these (``graph.OBJECT_MATCH_COSINE``)."""
+
+    name: str
+
+    def encode_images(self, observation: Observation, boxes: Sequence[Sequence[float]]) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Ranker(Protocol):
+    """Orders the places in the graph by how likely they hold the target, best first."""
+
+    name: str
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking: ...
+
+
+@runtime_checkable
+class Environment(Protocol):
+    """What the episode runner needs from a world, simulated or real.
+
+    The runner speaks to a world only through these members; the offline box world, AI2-THOR and a
+    robot log all implement them. Ground truth (where the target is) is not part of it: that is the
+    evaluator's, see ``GroundTruthSource``.
+    """
+
+    name: str  # for timing spans and results ("offline", "ai2thor", ...)
+
+    def reset(self, scene: str, pose: Pose | None = None) -> Observation:
+        """Load a scene (or a room of a house) and place the agent; ``None`` means the scene's own start."""
+        ...
+
+    def start_pose(self, scene: str) -> Pose:
+        """The scene's default agent start (an episode without a start of its own begins there)."""
+        ...
+
+    def observe(self) -> Observation: ...
+
+    def rotate(self, degrees: float) -> Observation: ...
+
+    def look_at(self, x: float, z: float) -> Observation:
+        """Turn in place to face a world point on the floor."""
+        ...
+
+    def follow_path(self, path: Sequence[tuple[float, float]], max_metres: float | None = None) -> float:
+        """Walk a free-space path (cut after ``max_metres``); the metres really walked."""
+        ...
+
+    @property
+    def grid(self) -> ReachableGrid:
+        """The free-space map the agent plans on (a robot's occupancy map; the simulator's reachable grid)."""
+        ...
+
+    @property
+    def pose(self) -> Pose: ...
+
+    @property
+    def distance_walked(self) -> float: ...
+
+
+@runtime_checkable
+class GroundTruthSource(Protocol):
+    """An environment that can tell the evaluator (never the agent) where the objects of its scene are."""
+
+    def truth(self) -> SceneTruth: ...
+
+
+# ---------------------------------------------------------------- optional capabilities
+# Adapters may declare these; the agent checks them once, when it is built (no getattr on every call).
+
+
+@runtime_checkable
+class Resettable(Protocol):
+    """Holds per-episode state (a seeded RNG, a KV cache): reset at every episode start."""
+
+    def reset(self, seed: int) -> None: ...
+
+
+@runtime_checkable
+class UsageReporting(Protocol):
+    """Counts model use (requests, tokens, cache hits); ``pop_usage`` returns and clears the counters."""
+
+    def pop_usage(self) -> dict[str, float]: ...
+
+
+@runtime_checkable
+class PoseAware(Protocol):
+    """Wants the agent's pose before each decision (e.g. the nearest-workspace baseline)."""
+
+    def set_pose(self, pose: Pose) -> None: ...
+
+
+@runtime_checkable
+class ExplorationAware(Protocol):
+    """Wants what the agent knows of free space before each decision (e.g. the VLFM-style frontier baseline):
+    its planning grid, the positions it has scanned from, and the setting's depth range (None: unlimited)."""
+
+    def set_exploration(self, grid: ReachableGrid, scan_positions: Sequence[tuple[float, float]],
+                        depth_range: float | None) -> None: ...
+
+
+@runtime_checkable
+class UsesDetections(Protocol):
+    """A segmenter that refines the frame's own detections (depth-plane) instead of detecting again."""
+
+    def use_detections(self, detections: Sequence[Detection]) -> None: ...
+
+
+@runtime_checkable
+class InstanceKeyed(Protocol):
+    """An LVLM front that takes the graph object each detection matches and remembers answers per object."""
+
+    def remember(self, instance_key: str, workspace: str) -> None: ...
+
+
+def usage_of(adapter: object) -> dict[str, float]:
+    """Counters an adapter accumulated since last asked, or nothing when it keeps none."""
+    return dict(adapter.pop_usage()) if isinstance(adapter, UsageReporting) else {}
+
+
+class RankerError(RuntimeError):
+    """A model-backed ranker could not give a usable answer (timeout, empty or unknown list).
+
+    The agent catches it and falls back to the semantic ranker, recording why in the episode.
+    """
+
+
+class BackendError(RuntimeError):
+    """A model backend that can't serve at all (a missing key, a refused request, a dead server).
+
+    ``fatal`` means retrying or falling back can't help and the user must fix something; the
+    CLI prints the message as one line (exit 2 when fatal, else 1).
+    """
+
+    fatal: bool = False

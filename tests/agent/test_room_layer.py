@@ -1,0 +1,353 @@
+"""The room layer (issue 11, item 5): rooms from the observed floor, one room per workspace, room names, the
+semantic room term and the LLM dictionary's room level."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import skip_or_fail
+from fakes import add_workspace
+
+from hsgon_local.agent.hsgon_agent import build_rooms, ray_mask, sight_mask
+from hsgon_local.config.run_config import ConfigError
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, RoomNode
+from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.ranking.prompts import ROOM_LEVEL_EXPLANATION, compact_graph_dict, ranking_prompt, ranking_question
+from hsgon_local.ranking.rankers import UNNAMED_ROOM, SemanticRanker, TextRoomNamer
+from hsgon_local.types import Intrinsics, Observation, Pose
+
+GRID = 0.25
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class TableEncoder:
+    """A TextEncoder with hand-set cosines: each listed text is ``a * e0 + b * e_k`` (unit norm, its own axis
+    k), so its cosine with the target (``e0``) is ``a``; unlisted texts get their own axis (cosine 0)."""
+
+    name = "table"
+
+    def __init__(self, target: str, to_target: dict[str, float]) -> None:
+        self.target, self.to_target = target, to_target
+        self.calls: list[list[str]] = []
+
+    def encode(self, texts: Sequence[str]) -> np.ndarray:
+        self.calls.append(list(texts))
+        names = sorted({*self.to_target, *texts, self.target})
+        out = np.zeros((len(texts), len(names) + 1))
+        for row, text in enumerate(texts):
+            a = 1.0 if text == self.target else self.to_target.get(text, 0.0)
+            out[row, 0] = a
+            out[row, 1 + names.index(text)] = math.sqrt(max(0.0, 1.0 - a * a))
+        return out
+
+
+COSINES = {"desk": 0.5, "countertop": 0.4, "bed": 0.1, "sink": 0.3, "kitchen": 0.9, "bedroom": 0.1}
+
+
+def _two_room_graph() -> HierarchicalSceneGraph:
+    graph = HierarchicalSceneGraph()
+    add_workspace(graph, "ws_0", "countertop", (0.0, 0.9, 0.0))
+    add_workspace(graph, "ws_1", "desk", (4.0, 0.7, 0.0))
+    add_workspace(graph, "ws_2", "bed", (4.5, 0.5, 1.0))
+    return graph
+
+
+# ---------------------------------------------------------------- the semantic room term
+
+
+def test_in_a_single_room_the_room_term_changes_nothing() -> None:
+    graph = _two_room_graph()
+    without = SemanticRanker(TableEncoder("bread", COSINES), room_weight=0.0).rank("bread", graph, set())
+    graph.set_rooms([RoomNode("room_0", "kitchen", ["ws_0", "ws_1", "ws_2"], 20.0)])
+    for weight in (0.0, 1.0, 25.0):
+        ranking = SemanticRanker(TableEncoder("bread", COSINES), room_weight=weight).rank("bread", graph, set())
+        assert ranking.candidates == without.candidates  # the same order and the very same floats
+    # the term is skipped, not added as zeros: the encoder is asked exactly what it was asked without rooms
+    plain, roomy = TableEncoder("bread", COSINES), TableEncoder("bread", COSINES)
+    SemanticRanker(plain, room_weight=0.0).rank("bread", _two_room_graph(), set())
+    SemanticRanker(roomy, room_weight=1.0).rank("bread", graph, set())
+    assert plain.calls == roomy.calls
+
+
+def test_in_two_rooms_the_room_term_moves_the_ranking_to_the_room_that_matches_the_target() -> None:
+    graph = _two_room_graph()
+    graph.set_rooms([RoomNode("room_0", "kitchen", ["ws_0"], 10.0), RoomNode("room_1", "bedroom", ["ws_1", "ws_2"], 12.0)])
+    without = SemanticRanker(TableEncoder("bread", COSINES), room_weight=0.0).rank("bread", graph, set())
+    assert [c.node_id for c in without.candidates] == ["ws_1", "ws_0", "ws_2"]  # the desk (0.5) beats the countertop
+    ranking = SemanticRanker(TableEncoder("bread", COSINES), room_weight=1.0).rank("bread", graph, set())
+    assert [c.node_id for c in ranking.candidates] == ["ws_0", "ws_1", "ws_2"]
+    scores = {c.node_id: c.score for c in ranking.candidates}
+    assert scores["ws_0"] == pytest.approx(0.4)  # the best room's workspaces keep S_i
+    assert scores["ws_1"] == pytest.approx(0.5 + (0.1 - 0.9))  # the others lose w_room * (s(best) - s(their room))
+    # once the kitchen is searched, only the bedroom is open: one room left, no term
+    rest = SemanticRanker(TableEncoder("bread", COSINES), room_weight=1.0).rank("bread", graph, {"ws_0"})
+    assert [(c.node_id, c.score) for c in rest.candidates] == [(c.node_id, c.score) for c in without.candidates
+                                                               if c.node_id != "ws_0"]
+
+
+def test_a_room_weight_that_is_negative_or_not_a_number_is_refused() -> None:
+    for weight in (-0.5, math.nan, math.inf):
+        with pytest.raises(ValueError, match="room_weight"):
+            SemanticRanker(TableEncoder("bread", COSINES), room_weight=weight)
+    from hsgon_local.config.adapter_configs import SemanticConfig
+    from hsgon_local.config.run_config import BuildContext
+
+    with pytest.raises(ConfigError, match="--room-weight"):
+        SemanticConfig(room_weight=-1.0).build(BuildContext(text_encoder=TableEncoder("bread", COSINES)))
+    assert SemanticConfig().room_weight == 1.0  # the documented a-priori default
+
+
+def test_the_room_weight_flag_reaches_the_semantic_ranker() -> None:
+    from hsgon_local.config.run_config import apply_field_flag, field_flags, make_run_config
+
+    spec = {f.flag: f for f in field_flags()}["--room-weight"]
+    assert spec.targets == (("semantic", "room_weight"),) and "0 = no room layer" in spec.help
+    config, applied = apply_field_flag(make_run_config("local", "semantic"), spec, 0.0)
+    assert applied and config.ranker.room_weight == 0.0
+
+
+# ---------------------------------------------------------------- names
+
+
+def test_a_room_is_named_by_its_contents() -> None:
+    cosines = {("kitchen", "countertop"): 0.8, ("kitchen", "sink"): 0.7, ("bedroom", "bed"): 0.9}
+
+    class PairEncoder:  # cosines between named pairs, 0 otherwise
+        name = "pairs"
+
+        def encode(self, texts: Sequence[str]) -> np.ndarray:
+            rooms = ["kitchen", "bedroom", "living room", "bathroom"]
+            things = sorted({t for pair in cosines for t in pair} - set(rooms) | set(texts) - set(rooms))
+            out = np.zeros((len(texts), len(rooms) + len(things)))
+            for row, text in enumerate(texts):
+                if text in rooms:
+                    out[row, rooms.index(text)] = 1.0
+                    continue
+                for k, room in enumerate(rooms):
+                    out[row, k] = cosines.get((room, text), 0.0)
+                out[row, len(rooms) + things.index(text)] = math.sqrt(1.0 - float(out[row, :4] @ out[row, :4]))
+            return out
+
+    namer = TextRoomNamer(PairEncoder())
+    assert namer.name_room(["countertop", "sink", "sink"]) == "kitchen"
+    assert namer.name_room(["bed", "lamp"]) == "bedroom"
+    assert namer.name_room([]) == UNNAMED_ROOM
+    assert namer.name_room(["lamp"]) == "kitchen"  # all cosines 0: the first listed name
+    with pytest.raises(ValueError, match="room names"):
+        TextRoomNamer(PairEncoder(), room_names=())
+
+
+# ---------------------------------------------------------------- rooms from the observed floor
+
+
+def _rows(rows: list[str]) -> ReachableGrid:
+    """'#' = reachable; row k is z = k, column i is x = i (grid units)."""
+    return ReachableGrid(np.array([(i * GRID, k * GRID) for k, row in enumerate(rows) for i, ch in enumerate(row)
+                                   if ch == "#"]))
+
+
+# Two 8 x 8 rooms, 2 cells of wall between them, a one-point-wide doorway 2 cells deep in row 3.
+TWO_ROOMS = _rows(["########  ########"] * 3 + ["##################"] + ["########  ########"] * 4)
+
+
+class FixedNamer:
+    def __init__(self, rules: dict[str, str]) -> None:
+        self.rules, self.calls = rules, 0
+
+    def name_room(self, names: Sequence[str]) -> str:
+        self.calls += 1
+        return next((room for thing, room in self.rules.items() if thing in names), "kitchen")
+
+
+def test_a_room_never_seen_has_no_node_and_its_workspaces_go_to_the_room_seen() -> None:
+    graph = HierarchicalSceneGraph()
+    add_workspace(graph, "ws_0", "countertop", (0.5, 0.9, 1.8))
+    add_workspace(graph, "ws_1", "bed", (3.5, 0.5, 1.0))  # in the right-hand room
+    corner = (0.25, 1.75)  # the left room's far corner: 1.2 m reaches neither the doorway nor the other room
+    observed = sight_mask(TWO_ROOMS, corner, 1.2)
+    assert observed.any() and not (TWO_ROOMS.points[observed][:, 0] > 2.0).any()
+    namer = FixedNamer({"bed": "bedroom"})
+    rooms = build_rooms(graph, TWO_ROOMS, observed, namer)
+    assert [(r.id, r.workspace_ids) for r in rooms] == [("room_0", ["ws_0", "ws_1"])]
+    assert rooms[0].name == UNNAMED_ROOM and namer.calls == 0  # one room: its name is never used, never asked
+    # a scan in the right-hand room observes it: now there are two rooms
+    observed |= sight_mask(TWO_ROOMS, (3.75, 1.0), 1.2)
+    rooms = build_rooms(graph, TWO_ROOMS, observed, namer)
+    assert [(r.key, r.workspace_ids) for r in rooms] == [("kitchen(room_0)", ["ws_0"]), ("bedroom(room_1)", ["ws_1"])]
+    graph.set_rooms(rooms)
+    assert graph.room_of("ws_1").name == "bedroom"
+
+
+def test_the_floor_behind_a_wall_is_not_in_sight_however_near() -> None:
+    beside_wall = (1.75, 1.75)  # the left room's last column, 0.75 m from the right room's first
+    observed = sight_mask(TWO_ROOMS, beside_wall, 1.2)
+    across = [i for i, (x, z) in enumerate(TWO_ROOMS.points) if x == 2.5 and z == 1.75]
+    assert across and not observed[across].any()
+    assert observed[[i for i, (x, z) in enumerate(TWO_ROOMS.points) if x == 1.0 and z == 1.75]].all()
+    assert sight_mask(TWO_ROOMS, beside_wall, None).sum() >= observed.sum()  # no range: only walls limit it
+
+
+def test_depth_rays_observe_the_floor_they_pass_over_and_nothing_past_what_they_hit() -> None:
+    grid = ReachableGrid(np.array([(x * GRID, z * GRID) for x in range(-8, 9) for z in range(-8, 9)]))
+    from hsgon_local.agent.hsgon_agent import FloorLookup
+
+    lookup = FloorLookup(grid)
+    intrinsics = Intrinsics(32, 32, 90.0)
+
+    def frame(depth: float) -> Observation:
+        return Observation(np.zeros((32, 32, 3), np.uint8), np.full((32, 32), depth, np.float32),
+                           Pose(0.0, 0.0, 0.0, yaw=0.0, horizon=0.0), intrinsics)
+
+    seen = ray_mask(frame(1.0), lookup, len(grid.points), 1.2)
+    at = {(round(x / GRID), round(z / GRID)): i for i, (x, z) in enumerate(grid.points)}
+    seen_cells = {cell for cell, i in at.items() if seen[i]}
+    assert {(0, 0), (0, 2), (1, 4), (-1, 4)} <= seen_cells  # from the camera to the wall 1 m ahead
+    assert all(0 <= j <= 4 for _, j in seen_cells)  # nothing past the wall or behind the camera
+    assert all(abs(i) <= j + 1 for i, j in seen_cells)  # nothing outside the 90-degree view
+    assert not ray_mask(frame(2.0), lookup, len(grid.points), 1.2).any()  # beyond the range: not perceived
+    assert not ray_mask(frame(0.0), lookup, len(grid.points), None).any()  # no reading says nothing
+
+
+def test_each_workspace_is_in_exactly_one_room() -> None:
+    rng = np.random.default_rng(3)
+    graph = HierarchicalSceneGraph()
+    for k in range(25):  # scattered over both rooms, the wall and beyond the grid
+        add_workspace(graph, f"ws_{k}", "shelf", (float(rng.uniform(-1, 5.5)), 0.5, float(rng.uniform(-1, 3))))
+    observed = sight_mask(TWO_ROOMS, (0.25, 0.25), None) | sight_mask(TWO_ROOMS, (4.25, 1.5), None)
+    rooms = build_rooms(graph, TWO_ROOMS, observed, FixedNamer({}))
+    assert len(rooms) == 2
+    held = [ws for room in rooms for ws in room.workspace_ids]
+    assert sorted(held) == sorted(graph.workspaces) and len(held) == len(set(held))
+    graph.set_rooms(rooms)
+    assert all(graph.room_of(ws_id) is not None for ws_id in graph.workspaces)
+
+
+def test_set_rooms_refuses_a_workspace_in_two_rooms_or_in_none() -> None:
+    graph = _two_room_graph()
+    with pytest.raises(ValueError, match="ws_0 is in two rooms"):
+        graph.set_rooms([RoomNode("room_0", "kitchen", ["ws_0", "ws_1", "ws_2"], 1.0),
+                         RoomNode("room_1", "bedroom", ["ws_0"], 1.0)])
+    with pytest.raises(ValueError, match="in no room"):
+        graph.set_rooms([RoomNode("room_0", "kitchen", ["ws_0"], 1.0)])
+    with pytest.raises(ValueError, match="not a workspace"):
+        graph.set_rooms([RoomNode("room_0", "kitchen", ["ws_0", "ws_1", "ws_2", "ws_9"], 1.0)])
+    graph.set_rooms([])  # no rooms is fine: the layer is not built yet
+    assert graph.rooms == {} and graph.room_of("ws_0") is None
+
+
+def test_no_observed_floor_gives_no_room() -> None:
+    graph = _two_room_graph()
+    assert build_rooms(graph, TWO_ROOMS, np.zeros(len(TWO_ROOMS.points), dtype=bool), None) == []
+
+
+# ---------------------------------------------------------------- the LLM dictionary
+
+
+def test_the_llm_dictionary_has_the_room_level_with_two_rooms_and_not_with_one() -> None:
+    graph = _two_room_graph()
+    flat_paper = ranking_question("bread", graph, style="paper")
+    flat_compact = ranking_question("bread", graph, style="compact")
+    graph.set_rooms([RoomNode("room_0", "kitchen", ["ws_0", "ws_1", "ws_2"], 20.0)])
+    assert graph.room_keys() is None and graph.to_room_dict() == graph.to_paper_dict()
+    assert ranking_question("bread", graph, style="paper") == flat_paper  # one room: the paper's prompt, unchanged
+    assert ranking_question("bread", graph, style="compact") == flat_compact
+    assert flat_paper.user == ranking_prompt("bread", graph.to_paper_dict())
+
+    graph.set_rooms([RoomNode("room_0", "kitchen", ["ws_0"], 10.0), RoomNode("room_1", "bedroom", ["ws_1", "ws_2"], 12.0)])
+    assert graph.to_room_dict() == {"kitchen(room_0)": {"countertop(ws_0)": []},
+                                    "bedroom(room_1)": {"desk(ws_1)": [], "bed(ws_2)": []}}
+    paper = ranking_question("bread", graph, style="paper")
+    assert json.dumps(graph.to_room_dict()) in paper.user and ROOM_LEVEL_EXPLANATION in paper.user
+    assert paper.keys == flat_paper.keys  # the answer still ranks workspaces
+    compact = ranking_question("bread", graph, {"ws_0"}, style="compact")
+    assert "kitchen(room_0)" not in compact.user and "bedroom(room_1):\n  desk(ws_1): nothing seen" in compact.user
+    assert compact_graph_dict(graph, rooms=graph.room_keys())["kitchen(room_0)"] == {"countertop(ws_0)": []}
+    assert ranking_question("bread", graph, style="paper", room_level=False) == flat_paper
+    assert json.loads(graph.dumps())["rooms"][1] == {"id": "room_1", "name": "bedroom", "area": 12.0,
+                                                     "workspaces": ["ws_1", "ws_2"]}
+
+
+# ---------------------------------------------------------------- real data
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("tokenizers")
+    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+
+    try:
+        return MiniLMTextEncoder()
+    except Exception as exc:  # noqa: BLE001 - any missing model file: skip (fail under CI)
+        skip_or_fail(f"MiniLM text encoder not available: {exc}")
+
+
+def _oracle_agent(ranker):
+    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+
+    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+
+    return HSGONAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), ranker)
+
+
+def test_a_house_episode_builds_rooms_from_what_the_agent_saw(encoder) -> None:
+    """The committed house set: rooms appear as the agent sees them, every room big enough, every workspace in one."""
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
+    from hsgon_local.envs.offline import OfflineEnvironment
+    from hsgon_local.evaluation.episodes import load_episodes
+    from hsgon_local.evaluation.runner import SETTINGS, run_episode
+    from hsgon_local.world.scenes import load_scenes
+
+    builds: list[tuple[int, int, int]] = []
+
+    class Watching(HSGONAgent):
+        def decide(self, observation):
+            action = super().decide(observation)
+            held = [ws for room in self.graph.rooms.values() for ws in room.workspace_ids]
+            assert sorted(held) == sorted(self.graph.workspaces) and len(held) == len(set(held))
+            assert all(room.area >= 1.5 for room in self.graph.rooms.values())
+            builds.append((len(self.graph.rooms), int(self.observed().sum()), len(self.grid.points)))
+            return action
+
+    env = OfflineEnvironment(load_scenes(ROOT / "benchmarks" / "houses_v1.json.gz"))
+    spec = next(s for s in load_episodes(ROOT / "benchmarks" / "episodes_houses_v1.json") if s.scene == "House020")
+    plain = _oracle_agent(SemanticRanker(encoder))
+    agent = Watching(plain.perception, SemanticRanker(encoder))
+    run_episode(env, agent, spec, SETTINGS["unconstrained"], max_steps=10)
+    assert builds[0][0] == 1 and max(count for count, _, _ in builds) >= 2  # the second room once seen through a door
+    assert all(seen < total for _, seen, total in builds[:1])  # the first scan does not observe the whole house
+
+
+def test_ithor_rooms_step_identically_with_and_without_the_room_term(ithor_scenes, encoder) -> None:
+    """Single real rooms: the steps of a few committed episodes are the same with room_weight 0 and 1."""
+    from hsgon_local.envs.offline import OfflineEnvironment
+    from hsgon_local.evaluation.episodes import load_episodes
+    from hsgon_local.evaluation.runner import SETTINGS, run_episode
+
+    env = OfflineEnvironment(ithor_scenes)
+    for spec in load_episodes(ROOT / "benchmarks" / "episodes_ithor_v1.json")[::60]:
+        for setting in ("constrained", "unconstrained"):
+            results = [run_episode(env, _oracle_agent(SemanticRanker(encoder, room_weight=w)), spec, SETTINGS[setting])
+                       for w in (0.0, 1.0)]
+            assert results[0].steps == results[1].steps and results[0].graph == results[1].graph
+
+
+def test_a_model_ranker_behind_the_semantic_fallback_gets_rooms_named_by_the_fallbacks_encoder() -> None:
+    from fakes import BuggyRanker
+
+    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.ranking.rankers import FallbackRanker, NearestRanker, RoomNamer
+
+    fallback = FallbackRanker(BuggyRanker(), SemanticRanker(TableEncoder("bread", {})))
+    assert isinstance(fallback, RoomNamer) and fallback.name_room([]) == UNNAMED_ROOM
+    assert fallback.name_room(["countertop"]) in ("kitchen", "bedroom", "living room", "bathroom")
+    assert not isinstance(NearestRanker(), RoomNamer)  # no encoder: its agent's rooms stay "room"
+    perception = Perception(None, None, None)  # type: ignore[arg-type]
+    assert HSGONAgent(perception, fallback)._room_namer is fallback
+    namer = FixedNamer({})
+    assert HSGONAgent(perception, NearestRanker(), room_namer=namer)._room_namer is namer

@@ -1,0 +1,413 @@
+"""The Table-3-shaped report, on hand-made results files: SR/SPL computed directly, bootstrap intervals, the
+category split, the paper's numbers labelled, the bounds and headroom, paired comparisons, SR@k / SPL@k against
+a hand count, the sentences, episode sets, CSV, PNGs, errors and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from hsgon_local.bench.benchmark import ResultsFileError, timing_path
+from hsgon_local.bench.report import (
+    CSV_FIELDS,
+    PAPER_TABLE3,
+    RANKER_LABELS,
+    bar_chart,
+    bootstrap_interval,
+    by_step_chart,
+    curve_colours,
+    findings,
+    markdown,
+    summarise,
+    to_csv,
+    write_report,
+)
+from hsgon_local.cli import EXIT_BAD_INPUT, main
+
+SMALL, LARGE = "small/movable", "large/stationary"
+GROUPS = (("semantic", "constrained"), ("random", "constrained"), ("semantic", "unconstrained"))
+
+
+def make_records(seed: int = 3, episodes: int = 9) -> list[dict[str, Any]]:
+    """Job-ordered records with the fields summarise reads, success and SPL varying per group."""
+    rng = random.Random(seed)
+    records = []
+    for e in range(episodes):
+        category = SMALL if e % 3 else LARGE
+        for ranker, setting in (("semantic", "constrained"), ("random", "constrained")):
+            records.append(_one(rng, f"S{e}/T{e}", ranker, setting, category))
+    for e in range(episodes):
+        records.append(_one(rng, f"S{e}/T{e}", "semantic", "unconstrained", SMALL if e % 3 else LARGE))
+    return records
+
+
+def _one(rng: random.Random, episode: str, ranker: str, setting: str, category: str) -> dict[str, Any]:
+    success = rng.random() < (0.7 if ranker == "semantic" else 0.3)
+    num_steps = rng.randint(1, 5)
+    walked = [round(rng.uniform(0.2, 1.6), 6) for _ in range(num_steps)]
+    shortest = round(rng.uniform(0.2, 1.0), 6)
+    path = round(sum(walked), 6)
+    steps = [{"step": i + 1, "walked": w, "success": success and i == num_steps - 1} for i, w in enumerate(walked)]
+    return {
+        "job": f"{episode}|{setting}|{ranker}", "episode_id": episode, "ranker": ranker, "setting": setting,
+        "success": success, "spl": round(shortest / max(path, shortest), 6) if success else 0.0,
+        "shortest_path": shortest, "steps": steps,
+        "num_steps": num_steps, "path_length": path, "category": category,
+        "fallbacks": rng.randint(0, 2),
+    }
+
+
+def write_jsonl(path: Path, records: list[dict[str, Any]]) -> Path:
+    path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    return path
+
+
+def test_sr_and_spl_equal_a_direct_computation(tmp_path: Path) -> None:
+    records = make_records()
+    path = write_jsonl(tmp_path / "results.jsonl", records)
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    rows = summarise(lines)
+    assert [(r["ranker"], r["setting"]) for r in rows] == list(GROUPS)  # first-seen order
+    for row in rows:
+        group = [r for r in lines if (r["ranker"], r["setting"]) == (row["ranker"], row["setting"])]
+        assert row["episodes"] == len(group) == 9
+        assert row["method"] == RANKER_LABELS[row["ranker"]]
+        assert row["sr"] == pytest.approx(sum(r["success"] for r in group) / len(group))
+        assert row["spl"] == pytest.approx(sum(r["spl"] for r in group) / len(group))
+        assert row["mean_steps"] == pytest.approx(np.mean([r["num_steps"] for r in group]))
+        assert row["mean_path_m"] == pytest.approx(np.mean([r["path_length"] for r in group]))
+        assert row["fallbacks"] == sum(r["fallbacks"] for r in group)
+        lo, hi = row["sr_ci"]
+        assert lo <= row["sr"] <= hi
+        lo, hi = row["spl_ci"]
+        assert lo <= row["spl"] <= hi
+        assert "seconds_per_episode" not in row  # no timings given
+    assert 0 < rows[1]["sr"] < rows[0]["sr"] < 1  # the hand-made data differ between groups
+
+
+def test_category_split_counts(tmp_path: Path) -> None:
+    records = make_records()
+    records.append({**records[0], "job": "odd|constrained|semantic", "episode_id": "odd", "category": ""})  # neither
+    for row in summarise(records):
+        group = [r for r in records if (r["ranker"], r["setting"]) == (row["ranker"], row["setting"])]
+        for category in (SMALL, LARGE):
+            part = [r for r in group if r["category"] == category]
+            assert row[f"{category} n"] == len(part)
+            assert row[f"{category} sr"] == pytest.approx(np.mean([r["success"] for r in part]))
+            assert row[f"{category} spl"] == pytest.approx(np.mean([r["spl"] for r in part]))
+        uncategorised = sum(r["category"] not in (SMALL, LARGE) for r in group)
+        assert row[f"{SMALL} n"] + row[f"{LARGE} n"] + uncategorised == row["episodes"]
+    assert summarise(records)[0][f"{SMALL} n"] == 6 and summarise(records)[0][f"{LARGE} n"] == 3
+
+
+def test_bootstrap_interval() -> None:
+    rng = random.Random(11)
+    for n in (1, 2, 5, 30, 180):
+        for p in (0.1, 0.5, 0.9):
+            values = [1.0 if rng.random() < p else 0.0 for _ in range(n)]
+            mean = sum(values) / n
+            lo, hi = bootstrap_interval(values)
+            assert min(values) <= lo <= mean <= hi <= max(values), (n, p, lo, mean, hi)
+            assert bootstrap_interval(values) == (lo, hi)  # seeded: the same every time
+            assert bootstrap_interval(list(values), seed=0) == (lo, hi)
+        spl = [rng.uniform(0, 1) for _ in range(n)]
+        lo, hi = bootstrap_interval(spl)
+        assert lo <= sum(spl) / n <= hi
+    assert bootstrap_interval([]) == (0.0, 0.0)
+    assert bootstrap_interval([0.25] * 7) == (0.25, 0.25)
+    spread = [rng.uniform(0, 1) for _ in range(40)]
+    assert bootstrap_interval(spread, seed=1) != bootstrap_interval(spread, seed=2)  # the seed is used
+    many = [float(i % 2) for i in range(40)]
+    wide, narrow = bootstrap_interval(many[:10]), bootstrap_interval(many * 10)
+    assert wide[1] - wide[0] > narrow[1] - narrow[0]
+
+
+def test_timings_give_seconds_per_episode() -> None:
+    records = make_records()
+    timings = {r["job"]: {"job": r["job"], "seconds": 0.5 + i,
+                          "timing": {"episode": {"seconds": 0.5 + i}, "rank": {"seconds": 0.25},
+                                     "detect": {"seconds": 0.1}}}
+               for i, r in enumerate(records)}
+    rows = summarise(records, timings)
+    for row in rows:
+        group = [r["job"] for r in records if (r["ranker"], r["setting"]) == (row["ranker"], row["setting"])]
+        assert row["seconds_per_episode"] == pytest.approx(np.mean([timings[j]["seconds"] for j in group]))
+        assert row["stage_seconds"] == pytest.approx({"rank": 0.25, "detect": 0.1})
+    assert "Time per episode" in markdown(rows, "r.jsonl")
+
+
+def test_markdown_labels_the_paper_numbers_as_another_experiment() -> None:
+    rows = summarise(make_records())
+    text = markdown(rows, "results.jsonl")
+    assert "`results.jsonl`" in text
+    assert "different experiment" in text and "never as a reproduction" in text
+    assert "| paper SR | paper SPL |" in text
+    by_group = {(r["ranker"], r["setting"]): r for r in rows}
+    table = section(text, "## SR and SPL")
+    for (ranker, setting), row in by_group.items():
+        line = next(line for line in table if line.startswith(f"| {row['method']} | {setting} | {row['episodes']} |"))
+        paper = PAPER_TABLE3.get((ranker, setting))
+        if paper:
+            assert f"| {paper[0]:.4f} | {paper[1]:.4f} |" in line
+        else:
+            assert "| — | — |" in line
+        assert f"{row['sr']:.4f} [{row['sr_ci'][0]:.3f}, {row['sr_ci'][1]:.3f}]" in line
+        assert f"{row['spl']:.4f}" in line
+    assert "0.4326" in text and "0.6854" in text  # semantic constrained / unconstrained paper SR
+    assert "VLFM 0.3833" in text
+
+
+def section(text: str, heading: str) -> list[str]:
+    """The table lines of one markdown section."""
+    lines = text.split(heading, 1)[1].split("\n## ", 1)[0].splitlines()
+    return [line for line in lines if line.startswith("| ") and not line.startswith("| **")]
+
+
+def test_csv_has_one_row_per_group() -> None:
+    rows = summarise(make_records())
+    parsed = list(csv.DictReader(io.StringIO(to_csv(rows))))
+    assert len(parsed) == len(rows) == len(GROUPS)
+    assert tuple(parsed[0]) == CSV_FIELDS
+    for line, row in zip(parsed, rows, strict=True):
+        assert (line["ranker"], line["setting"], int(line["episodes"])) == (row["ranker"], row["setting"], row["episodes"])
+        assert float(line["sr"]) == pytest.approx(row["sr"]) and float(line["spl"]) == pytest.approx(row["spl"])
+        assert float(line["sr_lo"]) == pytest.approx(row["sr_ci"][0])
+        assert float(line["spl_hi"]) == pytest.approx(row["spl_ci"][1])
+        paper = PAPER_TABLE3.get((row["ranker"], row["setting"]))
+        assert line["paper_sr"] == (str(paper[0]) if paper else "")
+
+
+def test_bar_chart_is_an_image_with_bars(tmp_path: Path) -> None:
+    rows = summarise(make_records())
+    image = bar_chart(rows)
+    path = tmp_path / "chart.png"
+    image.save(path)
+    with Image.open(path) as loaded:
+        loaded.load()
+        pixels = np.asarray(loaded.convert("RGB"))
+    assert pixels.shape[0] > 100 and pixels.shape[1] > 100
+    assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 3
+    assert (pixels == (255, 255, 255)).all(axis=2).mean() < 0.99
+    blue = (pixels == (60, 110, 200)).all(axis=2).sum()
+    orange = (pixels == (235, 140, 40)).all(axis=2).sum()
+    assert blue > 100 and orange > 100  # SR and SPL bars
+
+
+def test_write_report_files(tmp_path: Path) -> None:
+    records = make_records()
+    results = write_jsonl(tmp_path / "results.jsonl", records)
+    timing_path(results).write_text(
+        "".join(json.dumps({"job": r["job"], "seconds": 1.5, "timing": {"rank": {"seconds": 0.5}}}) + "\n"
+                for r in records) + '{"job": "torn')
+    paths = write_report(results, tmp_path / "report")
+    assert set(paths) == {"markdown", "csv", "json", "chart", "by_step"}
+    assert all(p.parent == tmp_path / "report" and p.exists() for p in paths.values())
+    rows = json.loads(paths["json"].read_text())
+    assert [(r["ranker"], r["setting"]) for r in rows] == list(GROUPS)
+    assert all(r["seconds_per_episode"] == pytest.approx(1.5) for r in rows)
+    assert len(list(csv.DictReader(io.StringIO(paths["csv"].read_text())))) == len(GROUPS)
+    assert "different experiment" in paths["markdown"].read_text()
+    with Image.open(paths["chart"]) as image:
+        assert image.format == "PNG" and image.getextrema() != ((255, 255), (255, 255), (255, 255))
+    again = tmp_path / "again"
+    write_report(results, again)
+    for key in ("markdown", "csv", "json", "chart", "by_step"):
+        assert (again / paths[key].name).read_bytes() == paths[key].read_bytes(), key  # reproducible
+
+
+@pytest.mark.parametrize(("tail", "words"), [("not json at all\n", "not valid JSON"), ('{"job": "x", "su', "truncated")])
+def test_write_report_on_a_damaged_file_names_the_line(tmp_path: Path, tail: str, words: str,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    records = make_records()[:2]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in records) + tail)
+    with pytest.raises(ResultsFileError) as info:
+        write_report(results, tmp_path / "out")
+    assert str(results) in str(info.value) and "line 3 " in str(info.value) and words in str(info.value)
+    assert not (tmp_path / "out" / "report.md").exists()
+    assert main(["benchmark", "report", str(results), "--out", str(tmp_path / "out")]) == EXIT_BAD_INPUT
+    assert "line 3 " in capsys.readouterr().err
+
+
+def test_write_report_on_an_empty_results_file(tmp_path: Path) -> None:
+    results = tmp_path / "results.jsonl"
+    results.write_text("")
+    try:
+        write_report(results, tmp_path / "out")
+    except ResultsFileError as exc:
+        assert str(results) in str(exc)
+
+
+def test_cli_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    results = write_jsonl(tmp_path / "results.jsonl", make_records())
+    out = tmp_path / "report"
+    assert main(["benchmark", "report", str(results), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "# HSG-ON benchmark report" in printed and "report.png" in printed
+    assert {p.name for p in out.iterdir()} == {"report.md", "report.csv", "report.json", "report.png",
+                                               "report_by_step.png"}
+    assert main(["benchmark", "report", str(results), "--out", str(out), "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert Path(listed["chart"]) == out / "report.png"
+    assert main(["benchmark", "report", str(tmp_path / "missing.jsonl"), "--out", str(out)]) == EXIT_BAD_INPUT
+
+
+# ---------------------------------------------------------------- bounds, paired comparisons, success by step
+
+
+def stepped(episode: str, ranker: str, setting: str, found_at: int | None, budget: int = 5,
+            label: str | None = None, **extra: Any) -> dict[str, Any]:
+    """A record that walks 1 m per movement and succeeds after movement ``found_at`` (None: never)."""
+    count = found_at or budget
+    steps = [{"step": i + 1, "walked": 1.0, "success": found_at == i + 1} for i in range(count)]
+    record = {"job": f"{episode}|{setting}|{ranker}", "episode_id": episode, "ranker": ranker, "setting": setting,
+              "label": label or ranker, "success": found_at is not None, "shortest_path": 1.0, "steps": steps,
+              "spl": 1.0 / count if found_at else 0.0, "num_steps": count, "path_length": float(count),
+              "category": SMALL, "fallbacks": 0, "max_steps": budget}
+    return {**record, **extra}
+
+
+def bounded_records(setting: str = "constrained") -> list[dict[str, Any]]:
+    """Oracle finds all 20 at step 1; semantic 12 at step 1 and 4 at step 3; random 2 at step 1, 10 at step 4."""
+    records = []
+    for e in range(20):
+        episode = f"S{e}/T"
+        records.append(stepped(episode, "oracle", setting, 1))
+        records.append(stepped(episode, "semantic", setting, 1 if e < 12 else (3 if e < 16 else None)))
+        records.append(stepped(episode, "random", setting, 1 if e < 2 else (4 if e < 12 else None)))
+    return records
+
+
+def test_sr_at_k_from_a_built_results_file_equals_a_hand_count(tmp_path: Path) -> None:
+    results = write_jsonl(tmp_path / "results.jsonl", bounded_records())
+    rows = {r["ranker"]: r for r in json.loads(write_report(results, tmp_path / "rep")["json"].read_text())}
+    assert rows["oracle"]["sr_at_k"] == pytest.approx([1.0] * 5)
+    assert rows["semantic"]["sr_at_k"] == pytest.approx([12 / 20, 12 / 20, 16 / 20, 16 / 20, 16 / 20])
+    assert rows["random"]["sr_at_k"] == pytest.approx([2 / 20, 2 / 20, 2 / 20, 12 / 20, 12 / 20])
+    # SPL@k: 1 m per movement, 1 m shortest: 1/step of the success
+    assert rows["semantic"]["spl_at_k"] == pytest.approx([12 / 20, 12 / 20, (12 + 4 / 3) / 20, (12 + 4 / 3) / 20,
+                                                          (12 + 4 / 3) / 20])
+    assert rows["random"]["spl_at_k"][-1] == pytest.approx((2 + 10 / 4) / 20) == rows["random"]["spl"]
+    text = (tmp_path / "rep" / "report.md").read_text()
+    sr_table = section(text, "## Success by step")
+    assert "| HSG-ON-semantic | 0.6000 | 0.6000 | 0.8000 | 0.8000 | 0.8000 |" in sr_table
+    assert "| Random workspace (lower bound) | 0.1000 | 0.1000 | 0.1000 | 0.6000 | 0.6000 |" in sr_table
+
+
+def test_headroom_and_paired_comparisons_are_the_paired_statistics() -> None:
+    from hsgon_local.bench.stats import compare
+
+    records = bounded_records()
+    rows = {r["ranker"]: r for r in summarise(records)}
+    group = {name: [r for r in records if r["ranker"] == name] for name in ("oracle", "semantic", "random")}
+    expected = compare(group["oracle"], group["random"]).to_dict()
+    assert rows["oracle"]["comparisons"]["random"]["full"] == expected
+    assert expected["delta_sr"] == pytest.approx(1.0 - 12 / 20)
+    at_1 = rows["semantic"]["comparisons"]["random"]["at_1"]
+    assert at_1 == compare(group["semantic"], group["random"], k=1).to_dict()
+    assert at_1["delta_sr"] == pytest.approx(0.5) and (at_1["only_a"], at_1["only_b"]) == (10, 0)
+    assert at_1["mcnemar_p"] == pytest.approx(2 / 2**10)
+    assert set(rows["semantic"]["comparisons"]) == {"random"}  # not with itself
+    assert set(rows["oracle"]["comparisons"]) == {"random", "semantic"}
+    assert rows["random"]["comparisons"] == {}  # the reference: its pairs are already the others' rows
+    text = markdown(list(rows.values()), "r.jsonl")
+    headroom = section(text, "## Bounds and headroom")
+    line = next(line for line in headroom if line.startswith("| episodes | constrained | 20 |"))
+    assert f"| {expected['delta_sr']:+.3f} [{expected['sr_ci'][0]:+.3f}, {expected['sr_ci'][1]:+.3f}] |" in line
+    paired = section(text, "## Paired comparisons")
+    assert any(line.startswith("| HSG-ON-semantic | constrained | Random workspace (lower bound) | 20 | ")
+               and f"{at_1['delta_sr']:+.3f} [{at_1['sr_ci'][0]:+.3f}, {at_1['sr_ci'][1]:+.3f}]" in line
+               for line in paired)
+
+
+def test_bounds_are_labelled_in_every_table() -> None:
+    text = markdown(summarise(bounded_records() + bounded_records("unconstrained")), "r.jsonl")
+    for heading in ("## SR and SPL", "## Paired comparisons", "## Success by step", "## Small/movable"):
+        lines = section(text, heading)
+        named = [line for line in lines if "Oracle" in line or "Random" in line]
+        assert named, heading
+        for line in named:
+            assert ("Oracle workspace (upper bound)" in line) or ("Random workspace (lower bound)" in line), line
+    assert RANKER_LABELS["oracle"].endswith("(upper bound)") and RANKER_LABELS["random"].endswith("(lower bound)")
+
+
+def test_findings_say_beats_only_when_the_paired_interval_excludes_zero() -> None:
+    sentences = findings(summarise(bounded_records()))
+    headroom = next(s for s in sentences if "at most" in s)
+    assert "+0.400" in headroom and "SR@1 by +0.900" in headroom
+    semantic = next(s for s in sentences if s.startswith("HSG-ON-semantic:"))
+    assert "HSG-ON-semantic beats Random workspace (lower bound) on SR@1 (+0.500" in semantic
+    assert "lies inside random's 95 % interval [0.400, 0.800]" in semantic  # unpaired overlap, yet paired apart
+    assert "closes 56% of the SR@1 headroom" in semantic  # (0.6 - 0.1) / (1.0 - 0.1)
+    # two methods that never differ are "not told apart" and inside random's interval, never "beats"
+    same = [r for r in bounded_records() if r["ranker"] == "random"]
+    nearest = [{**r, "ranker": "nearest", "label": "nearest", "job": r["job"] + "n"} for r in same]
+    words = " ".join(findings(summarise(same + nearest)))
+    assert "beats" not in words and "not told apart" in words and "inside random's 95 % interval" in words
+    assert "no headroom is measured" in words
+    below = [r for r in bounded_records() if r["ranker"] != "semantic"]
+    below += [{**r, "ranker": "nearest", "label": "nearest", "job": r["job"] + "n", "steps": r["steps"][:0] + [
+        {**r["steps"][0], "success": False}] + r["steps"][1:]} for r in bounded_records() if r["ranker"] == "random"]
+    assert "Nearest workspace falls below random at SR@1" in " ".join(findings(summarise(below)))
+
+
+def test_a_local_llm_row_is_named_after_its_model_never_the_papers_gpt4o_row() -> None:
+    local = [stepped(f"S{e}/T", "llm", "constrained", 1, label="llm (smollm2-135m-instruct-q4_1)") for e in range(3)]
+    cloud = [stepped(f"S{e}/T", "llm", "constrained", 2, label="llm (gpt-4o)", config_digest="other")
+             for e in range(3)]
+    rows = summarise(local + cloud)
+    assert [r["method"] for r in rows] == ["HSG-ON-LLM (smollm2-135m-instruct-q4_1)", "HSG-ON-LLM (gpt-4o)"]
+    assert rows[0]["paper_sr"] is None and rows[0]["paper_spl"] is None
+    assert (rows[1]["paper_sr"], rows[1]["paper_spl"]) == PAPER_TABLE3[("llm", "constrained")]
+    text = markdown(rows, "r.jsonl")
+    line = next(line for line in section(text, "## SR and SPL") if "smollm2" in line)
+    assert "| — | — |" in line and "0.4859" not in line
+    paper = section(text, "## The paper's Table 3")
+    assert "| HSG-ON-LLM (GPT-4o, paper) | constrained | 0.4859 | 0.4720 |" in paper
+
+
+def test_episode_sets_are_kept_apart_with_their_own_headroom(tmp_path: Path) -> None:
+    from hsgon_local.bench.benchmark import RESULTS_FORMAT
+
+    files = []
+    for name, scenes in (("rooms.jsonl", "<built-in>"), ("houses.jsonl", "houses.json.gz")):
+        header = {"format": RESULTS_FORMAT, "header": {"config": {"environment": {"scenes": scenes},
+                                                                  "protocol": {"max_steps": 7}},
+                                                       "scenes": {"files": [{"file": "rooms.json.gz"}]}}}
+        records = [{**{k: v for k, v in r.items() if k != "max_steps"}, "job": f"{scenes}|{r['job']}",
+                    "config_digest": scenes} for r in bounded_records()]
+        files.append(tmp_path / name)
+        files[-1].write_text(json.dumps(header) + "\n" + "".join(json.dumps(r) + "\n" for r in records))
+    rows = json.loads(write_report(files, tmp_path / "rep")["json"].read_text())
+    assert {r["set"] for r in rows} == {"built-in scenes (rooms.json.gz)", "houses.json.gz"}  # built-in: its files
+    assert all(r["budget"] == 7 and len(r["sr_at_k"]) == 7 for r in rows)  # the header's budget, not the steps run
+    assert all(r["method"].startswith(("HSG-ON", "Oracle", "Random")) and "[config" not in r["method"] for r in rows)
+    text = (tmp_path / "rep" / "report.md").read_text()
+    headroom = section(text, "## Bounds and headroom")
+    assert sum(line.startswith("| built-in scenes (rooms.json.gz) | constrained | 20 |") for line in headroom) == 1
+    assert sum(line.startswith("| houses.json.gz | constrained | 20 |") for line in headroom) == 1
+
+
+def test_by_step_chart_draws_a_curve_per_method(tmp_path: Path) -> None:
+    rows = summarise(bounded_records() + bounded_records("unconstrained"))
+    colours = curve_colours(rows)
+    assert colours["Oracle workspace (upper bound)"] == (0, 0, 0)
+    assert colours["Random workspace (lower bound)"] == (150, 150, 150)
+    pixels = np.asarray(by_step_chart(rows).convert("RGB"))
+    for method, colour in colours.items():
+        assert (pixels == colour).all(axis=2).sum() > 200, method  # legend plus four curves
+
+
+def test_an_episode_twice_in_one_configuration_is_refused_by_name() -> None:
+    records = bounded_records()
+    records.append({**records[1], "job": "again"})  # semantic's first episode, a second time
+    with pytest.raises(ResultsFileError, match="S0/T"):
+        summarise(records)
