@@ -25,7 +25,6 @@ import logging
 import os
 import random
 import re
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 from hsgon_local.ranking import prompts
 from hsgon_local.types import Candidate, Detection, Observation, Ranking
+from hsgon_local.types.files import write_atomic
 from hsgon_local.types.interfaces import BackendError, RankerError
 
 if TYPE_CHECKING:
@@ -143,16 +143,7 @@ class ResponseCache:
         return entry
 
     def put(self, key: str, entry: dict[str, Any]) -> None:
-        target = self.path(key)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:8]}-", suffix=".tmp", dir=target.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as handle:
-                json.dump({"key": key, **entry}, handle, sort_keys=True)
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(self.path(key), json.dumps({"key": key, **entry}, sort_keys=True))
 
 
 # ---------------------------------------------------------------- the client

@@ -380,3 +380,17 @@ def test_credentials_in_urls_are_never_shown_or_recorded(tmp_path: Path, capsys)
     assert "s3cret" not in out and "alice" not in out and "127.0.0.1:9/v1" in out
     refused(["episode", "--scene", "DemoKitchen", "--target", "Bread", "--backend", "openai", "--ranker", "llm",
              "--base-url", "ftp://alice:s3cret@h/v1"], capsys, "--base-url must be an http")
+
+
+# ---------------------------------------------------------------- 10. files a user already has (issue #23)
+
+
+def test_scenes_compose_on_a_full_disk_leaves_the_old_file_intact(tmp_path: Path) -> None:
+    out = tmp_path / "houses.json"
+    out.write_text('{"the": "old houses"}\n')
+    result = subprocess.run([sys.executable, "-m", "hsgon_local", "scenes", "compose", "--out", str(out), "--count", "2"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120, preexec_fn=_limit_file_size(20_000))
+    assert result.returncode == EXIT_FAILED, result.stderr
+    assert "size limit" in result.stderr and str(out) in result.stderr and "Traceback" not in result.stderr
+    assert out.read_text() == '{"the": "old houses"}\n'
+    assert [p.name for p in tmp_path.iterdir()] == ["houses.json"]  # no temporary left behind

@@ -246,7 +246,7 @@ def _row_table(row: dict[str, Any]) -> list[str]:
 
 
 def write_cost(report: dict[str, Any], out: Path) -> str:
-    from hsgon_local.cli.common import write_atomic
+    from hsgon_local.types.files import write_atomic
 
     text = markdown(report)
     write_atomic(out / "cost.md", text)

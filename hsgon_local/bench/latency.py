@@ -35,6 +35,7 @@ from typing import Any
 
 from hsgon_local.config.run_config import RunConfig
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import replacing
 
 COMPONENTS = ("detect", "lvlm", "segment", "encode", "rank", "graph", "plan", "render")
 ROLE_OF = {"detect": "detector", "lvlm": "lvlm", "segment": "segmenter", "encode": "text_encoder", "rank": "ranker"}
@@ -535,17 +536,12 @@ def bar_chart(report: dict[str, Any], path: Path) -> None:
         draw.rectangle([left, y + 5, x_of(median), y + row_h - 5], fill=(70, 120, 190))
         draw.line([(x_of(median), y + row_h / 2), (x_of(p90), y + row_h / 2)], fill="black", width=2)
         draw.text((x_of(p90) + 5, y + 8), f"{median:.2f}", fill="black")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        image.save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with replacing(path) as temporary:
+        image.save(temporary, format="PNG")
 
 
 def write_report(report: dict[str, Any], out: Path, command: str, stem: str = "latency") -> dict[str, Path]:
-    from hsgon_local.cli.common import write_atomic
+    from hsgon_local.types.files import write_atomic
 
     paths = {"json": out / f"{stem}.json", "markdown": out / f"{stem}.md", "chart": out / f"{stem}.png"}
     out.mkdir(parents=True, exist_ok=True)

@@ -29,6 +29,7 @@ from PIL import Image, ImageDraw
 
 from hsgon_local.bench.benchmark import ResultsFileError, read_results_file, timing_path
 from hsgon_local.bench.stats import by_step, compare, success_at, verdict
+from hsgon_local.types.files import replacing, write_atomic
 
 BOOTSTRAP_SAMPLES = 1000
 BOOTSTRAP_SEED = 0
@@ -577,9 +578,10 @@ def write_report(results: Path | list[Path], out_dir: Path) -> dict[str, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / "report.md", "csv": out_dir / "report.csv", "json": out_dir / "report.json",
              "chart": out_dir / "report.png", "by_step": out_dir / "report_by_step.png"}
-    paths["markdown"].write_text(markdown(rows, results.name))
-    paths["csv"].write_text(to_csv(rows))
-    paths["json"].write_text(json.dumps(rows, indent=2, sort_keys=True) + "\n")
-    bar_chart(rows).save(paths["chart"])
-    by_step_chart(rows).save(paths["by_step"])
+    write_atomic(paths["markdown"], markdown(rows, results.name))
+    write_atomic(paths["csv"], to_csv(rows))
+    write_atomic(paths["json"], json.dumps(rows, indent=2, sort_keys=True) + "\n")
+    for name, chart in (("chart", bar_chart(rows)), ("by_step", by_step_chart(rows))):
+        with replacing(paths[name]) as temporary:
+            chart.save(temporary, format="PNG")
     return paths

@@ -9,6 +9,7 @@ a one-line summary; ``--debug`` (or ``HSGON_DEBUG=1``) shows its traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import re
@@ -92,8 +93,11 @@ def _failed(exc: Exception, debug: bool) -> int:
     if isinstance(exc, (ModelRankerFailure, ResultsWriteError)):
         print(f"hsgon: failed: {cut(str(exc))}", file=sys.stderr)
         return EXIT_FAILED
-    if isinstance(exc, OSError) and exc.errno == 28:  # ENOSPC
-        print(f"hsgon: failed: the disk is full ({exc.filename or 'output'}): free space and run again", file=sys.stderr)
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        why = {errno.ENOSPC: "the disk is full", errno.EDQUOT: "the disk quota is used up",
+               errno.EFBIG: "a file grew past the size limit (ulimit -f)"}[exc.errno]
+        print(f"hsgon: failed: {why} ({exc.filename or 'output'}); files it was replacing are unchanged: free space "
+              "and run again", file=sys.stderr)
         return EXIT_FAILED
     if debug:
         traceback.print_exc()

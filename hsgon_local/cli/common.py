@@ -102,14 +102,3 @@ def _check_writable_folder(folder: Path, option: str, target: Path) -> None:
     if str(existing.resolve()).startswith(("/proc", "/sys")) or not os.access(existing, os.W_OK | os.X_OK):
         raise UserError(f"{option} {target}: can't write in {existing} (permission denied or a system folder)")
 
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write a whole file or nothing: a temporary file beside it, then a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()

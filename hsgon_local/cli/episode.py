@@ -7,9 +7,10 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from hsgon_local.cli.common import check_output_dir, check_output_file, emit_json, write_atomic
+from hsgon_local.cli.common import check_output_dir, check_output_file, emit_json
 from hsgon_local.cli.run_options import add_run_options, episode_config
 from hsgon_local.evaluation.runner import EpisodeResult, EpisodeSpec
+from hsgon_local.types.files import write_atomic
 
 if TYPE_CHECKING:
     from hsgon_local.agent.hsgon_agent import HSGONAgent

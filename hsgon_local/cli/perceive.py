@@ -39,6 +39,7 @@ from hsgon_local.cli.run_options import add_run_options, episode_config
 from hsgon_local.config.run_config import MAX_FRAME_PIXELS, RunConfig
 from hsgon_local.types import CAMERA_HEIGHT, Detection, GroundTruth, Observation, Pose, Segment
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import replacing
 from hsgon_local.types.geometry import backproject, box_mask
 
 DEFAULT_AGENT_Y = 1.576 - CAMERA_HEIGHT  # AI2-THOR's default: the camera 1.576 m above a floor at y = 0
@@ -95,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
     report = describe(args.image, observation, perceived, config, depth_from, located)
     if out is not None:
         path = out / f"{args.image.stem}_perceive.png"
-        save_atomic(overlay(rgb, perceived), path)
+        with replacing(path) as temporary:  # the whole PNG or nothing
+            overlay(rgb, perceived).save(temporary, format="PNG")
         report["overlay"] = str(path)
     if args.json:
         emit_json(report)
@@ -282,20 +284,6 @@ def _xyz(position: list[float]) -> str:
 
 
 # ---------------------------------------------------------------- the overlay
-
-
-def save_atomic(picture: Image.Image, path: Path) -> None:
-    """The whole PNG or nothing: a temporary file beside it, then a rename."""
-    import os
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        picture.save(tmp, format="PNG")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def overlay(rgb: np.ndarray, perceived: Perceived) -> Image.Image:

@@ -11,6 +11,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from hsgon_local.types.files import write_atomic
+
 GRID = 0.25
 AGENT_Y = 0.9
 AGENT_RADIUS = 0.2
@@ -133,7 +135,7 @@ def build() -> dict[str, Any]:
 
 def main() -> None:
     path = Path(__file__).with_name("demo_scenes.json")
-    path.write_text(json.dumps(build(), indent=1) + "\n")
+    write_atomic(path, json.dumps(build(), indent=1) + "\n")
     print(f"wrote {path}")
 
 

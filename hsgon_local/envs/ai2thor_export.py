@@ -14,12 +14,12 @@ from __future__ import annotations
 import gzip
 import json
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from hsgon_local.envs.ai2thor import Ai2ThorEnvironment, Ai2ThorError
+from hsgon_local.types.files import write_atomic
 from hsgon_local.world.scenes import SCENES_FORMAT, scene_to_json
 
 
@@ -91,14 +91,5 @@ def _export_one(env: Ai2ThorEnvironment, name: str) -> dict[str, Any]:
 
 def write_scene_file(data: dict[str, Any], path: Path) -> None:
     """Write atomically: a failed run leaves any earlier file untouched."""
-    text = json.dumps(data, indent=None, separators=(",", ":"), sort_keys=False)
-    folder = path.parent if str(path.parent) else Path(".")
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=folder)
-    try:
-        with os.fdopen(handle, "wb") as raw:
-            payload = text.encode("utf-8")
-            raw.write(gzip.compress(payload, mtime=0) if path.name.endswith(".gz") else payload)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    payload = json.dumps(data, indent=None, separators=(",", ":"), sort_keys=False).encode("utf-8")
+    write_atomic(path, gzip.compress(payload, mtime=0) if path.name.endswith(".gz") else payload)

@@ -41,6 +41,7 @@ import numpy as np
 from hsgon_local.evaluation.runner import MAX_STEPS, SCAN_HORIZON, SUCCESS_DISTANCE, EpisodeSpec
 from hsgon_local.types import Intrinsics, Pose
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import write_atomic
 from hsgon_local.types.vocabulary import STRUCTURAL_TYPES, is_detectable
 from hsgon_local.world.houses import room_of_object
 from hsgon_local.world.render import Renderer
@@ -248,8 +249,7 @@ def _episode_seed(seed: int, scene: str, target: str) -> int:
 
 
 def write_episodes(content: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(content, indent=1, sort_keys=True) + "\n")
+    write_atomic(path, json.dumps(content, indent=1, sort_keys=True) + "\n")
 
 
 class EpisodeFileError(UserError, ValueError):

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from hsgon_local.models.locations import sha256_file
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import write_atomic
 
 GGUF_MAGIC = b"GGUF"
 CACHE_ENV = "HSGON_CACHE_DIR"
@@ -122,10 +123,7 @@ def cached_sha256(path: Path) -> str:
     known = known if isinstance(known, dict) else {}
     known[key] = digest
     try:  # best effort: a read-only cache folder only costs the hash next time
-        store.parent.mkdir(parents=True, exist_ok=True)
-        tmp = store.with_name(f"{store.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(known, sort_keys=True))
-        os.replace(tmp, store)
+        write_atomic(store, json.dumps(known, sort_keys=True))
     except OSError:
         pass
     return digest

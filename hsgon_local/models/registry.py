@@ -51,6 +51,7 @@ from hsgon_local.models.locations import (  # noqa: F401 - re-exported: callers 
     verify_file,
 )
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import write_atomic
 
 SCHEMA = "hsgon-model-registry/1"
 ENV_REGISTRY = "HSGON_MODEL_REGISTRY"
@@ -536,8 +537,5 @@ def add_user_entry(entry: ModelEntry, folder: str | Path | None = None, replace:
     if any(e.get("name") == entry.name for e in entries):
         raise RegistryError(f"{path}: model {entry.name!r} is already recorded (pass replace to overwrite it)")
     entries.append(entry.to_dict())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"schema": USER_SCHEMA, "models": entries}, indent=1) + "\n", encoding="utf-8")
-    tmp.replace(path)  # atomic: a crash never leaves half a registry
+    write_atomic(path, json.dumps({"schema": USER_SCHEMA, "models": entries}, indent=1) + "\n")  # never half a registry
     return path

@@ -1,15 +1,20 @@
 """The error families every entry point shares.
 
-``UserError`` is what the user must fix (a bad option, file or name, a missing model or key): the
-CLI prints it as one line and exits 2. Anything else that escapes is a bug in our code: exit 1, a
-short message, and the traceback behind ``--debug`` (or ``HSGON_DEBUG=1``).
+``HsgonInputError`` is what the user must fix (a bad option, file, field or name, a missing model or
+key); each input surface has its subclass (``ConfigError``, ``ResultsFileError``, ``SceneFileError``,
+``RobotInputError``, ``UserFileError``, ...). The CLI prints it as one line and exits 2; ``hsgon serve``
+answers 400/422. ``UserError`` is the same class under its older name. Anything else that escapes is a
+bug in our code: exit 1, a short message, and the traceback behind ``--debug`` (or ``HSGON_DEBUG=1``).
 """
 
 from __future__ import annotations
 
 
-class UserError(Exception):
+class HsgonInputError(Exception):
     """Bad input the user can fix; the message names the thing (option, file, field) and the fix."""
+
+
+UserError = HsgonInputError  # the older name; the same class
 
 
 class MissingDependencyError(UserError, ImportError):

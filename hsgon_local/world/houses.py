@@ -39,6 +39,7 @@ Rules (every threshold is a constant below):
 from __future__ import annotations
 
 import gzip
+import io
 import json
 import math
 import random
@@ -51,6 +52,7 @@ import numpy as np
 
 from hsgon_local.types import Pose
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import write_atomic
 from hsgon_local.world.scenes import (
     SCENES_FORMAT,
     Doorway,
@@ -345,9 +347,10 @@ def house_file_content(houses: list[Scene], generator: dict[str, object]) -> dic
 
 def write_house_file(content: dict[str, object], path: Path) -> None:
     """JSON, or gzip-compressed JSON for ``.gz``; the same content gives the same bytes (gzip mtime 0)."""
-    text = json.dumps(content, separators=(",", ":")) + "\n"
-    if path.name.endswith(".gz"):
-        with open(path, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=9) as zipped:
-            zipped.write(text.encode("utf-8"))
-    else:
-        path.write_text(text, encoding="utf-8")
+    payload = (json.dumps(content, separators=(",", ":")) + "\n").encode("utf-8")
+    if path.name.endswith(".gz"):  # GzipFile, not gzip.compress: its header (OS byte) is the committed file's
+        buffer = io.BytesIO()
+        with gzip.GzipFile(filename="", mode="wb", fileobj=buffer, mtime=0, compresslevel=9) as zipped:
+            zipped.write(payload)
+        payload = buffer.getvalue()
+    write_atomic(path, payload)  # whole or not at all: an earlier file survives a full disk

@@ -25,6 +25,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from hsgon_local.types.files import write_atomic
+
 CPUINFO = Path("/proc/cpuinfo")
 RECORD_FILE = "hsgon-llama-build.json"
 RECORD_SCHEMA = "hsgon-llama-build/1"
@@ -105,7 +107,7 @@ def record(venv: Path, choice: BuildChoice) -> Path:
     """Write the choice to ``VENV/hsgon-llama-build.json`` (what ``hsgon models doctor`` prints)."""
     path = Path(venv) / RECORD_FILE
     data = {"schema": RECORD_SCHEMA, **asdict(choice), "cmake_args": choice.cmake_args, "machine": platform.machine()}
-    path.write_text(json.dumps(data, indent=1) + "\n")
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
     return path
 
 

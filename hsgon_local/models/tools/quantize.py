@@ -13,7 +13,6 @@ overwrite a recorded copy unless asked. ``llama_cpp`` is imported lazily (the ``
 from __future__ import annotations
 
 import ctypes
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from hsgon_local.models.registry import (
     user_models_dir,
 )
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import replacing
 
 QUANT_TYPES = {"q4_0": "LLAMA_FTYPE_MOSTLY_Q4_0", "q8_0": "LLAMA_FTYPE_MOSTLY_Q8_0"}
 
@@ -103,9 +103,8 @@ def quantize(
     source_type = file_type_name(source_path)
     target = base / new_name / f"{Path(source.file).stem.rsplit('.', 1)[0]}.{qtype.upper()}.gguf"
     target.parent.mkdir(parents=True, exist_ok=True)
-    partial = target.with_suffix(".partial")
-    _run_quantize(source_path, partial, qtype, threads)
-    os.replace(partial, target)
+    with replacing(target) as partial:  # an earlier copy stays whole until the new one is complete
+        _run_quantize(source_path, partial, qtype, threads)
     entry = ModelEntry(
         name=new_name,
         role=source.role,

@@ -41,6 +41,7 @@ from typing import Any
 
 from hsgon_local.models.registry import ModelEntry, Source, add_user_entry, read_user_entries, sha256_file, user_models_dir
 from hsgon_local.types.errors import UserError, missing_extra
+from hsgon_local.types.files import replacing, write_atomic
 
 FAMILIES = ("llava", "qwen2vl", "smolvlm")
 TEXT_QUANTS = {"q4_k_m": "LLAMA_FTYPE_MOSTLY_Q4_K_M", "q8_0": "LLAMA_FTYPE_MOSTLY_Q8_0", "f16": "LLAMA_FTYPE_MOSTLY_F16"}
@@ -221,7 +222,7 @@ def _save(model: Any, folder: Path) -> None:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def write_checkpoint(vlm: VLMShape, seed: int, folder: Path) -> dict[str, Path]:
@@ -454,7 +455,7 @@ def convert_mmproj(converter: Path, family: str, checkpoint: Path, out: Path) ->
         _run([sys.executable, "-c", _LEGACY_WRAPPER, str(script), "-m", str(checkpoint),
               "--llava-projector", str(checkpoint / "llava.projector"),
               "--output-dir", tmp, "--clip-model-is-vision"], "convert_image_encoder_to_gguf.py (LLaVA-1.5 projector)", env)
-        os.replace(Path(tmp) / "mmproj-model-f16.gguf", out)
+        shutil.move(Path(tmp) / "mmproj-model-f16.gguf", out)  # across file systems too
 
 
 def quantize_text(source: Path, target: Path, quant: str, threads: int = 2) -> None:
@@ -532,9 +533,11 @@ def build_random_vlm(
         folders = write_checkpoint(vlm, seed, work / "hf")
         f16 = work / "text.f16.gguf"
         convert_text(source, folders["text"], f16)
-        convert_mmproj(source, family, folders["vision"], mmproj)
+        with replacing(mmproj) as partial:  # files of an earlier build stay whole until the new ones are
+            convert_mmproj(source, family, folders["vision"], partial)
         shutil.rmtree(work / "hf")  # real sizes: the checkpoint and the f16 GGUF together are many GB
-        quantize_text(f16, model, quant, threads)
+        with replacing(model) as partial:
+            quantize_text(f16, partial, quant, threads)
     digests = {"model": sha256_file(model), "mmproj": sha256_file(mmproj)}
     built = BuiltVLM(family, size, seed, model, mmproj, digests)
     if record:

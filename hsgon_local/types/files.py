@@ -1,0 +1,141 @@
+"""Files a user may already have, written whole or not at all; files a user gives, read within a bound.
+
+``write_atomic`` (and ``replacing``, for writers that want a path: Pillow, gzip, a subprocess) write to a
+temporary file beside the target, fsync it and rename it over the target only when it is complete, so a
+full disk, ``ulimit -f``, a kill or an exception leaves the old file as it was (and no temporary behind,
+unless the process was killed outright). The rename is atomic because the temporary is in the target's
+own folder, on the same file system.
+
+``read_user_file`` refuses what is not a regular file (a folder, ``/dev/zero``, a FIFO: opened without
+blocking, so a pipe with no writer can't hang us) and anything larger than the caller's stated bound,
+before reading it. Both raise ``UserFileError`` naming the option or field and the path.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import stat
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from hsgon_local.types.errors import HsgonInputError
+
+MIB = 1024 * 1024
+
+
+class UserFileError(HsgonInputError):
+    """A file the user named that we can't read or write as asked (not a regular file, too large, unwritable)."""
+
+
+@contextmanager
+def replacing(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """A fresh temporary path beside ``path``; when the block ends without an error its file is flushed to disk
+    and renamed over ``path``, otherwise removed. A target that exists keeps its permission bits."""
+    target = Path(path)
+    folder = target.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    # hidden, unique, and ending in the target's own suffix (a converter or Pillow may go by it)
+    temporary = folder / f".{target.stem}.{os.getpid()}-{secrets.token_hex(4)}.tmp{target.suffix}"
+    os.close(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # the umask applies, as for open()
+    try:
+        if target.exists():
+            os.chmod(temporary, stat.S_IMODE(target.stat().st_mode))
+        yield temporary
+        _fsync(temporary)
+        os.replace(temporary, target)
+    except OSError as exc:
+        temporary.unlink(missing_ok=True)
+        if exc.filename is None or exc.filename == str(temporary):  # name the file the user knows
+            raise OSError(exc.errno, exc.strerror, str(target)) from exc
+        raise
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+    _fsync_folder(folder)
+
+
+def write_atomic(path: str | os.PathLike[str], data: bytes | str) -> None:
+    """Write a whole file or nothing (text is written as UTF-8)."""
+    payload = data.encode("utf-8") if isinstance(data, str) else data
+    with replacing(path) as temporary, open(temporary, "wb") as handle:
+        handle.write(payload)
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make the rename itself durable; best effort (some file systems refuse to fsync a folder)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def describe_size(n: int) -> str:
+    return f"{n / MIB:.0f} MiB" if n >= MIB else f"{n / 1024:.0f} kB" if n >= 1024 else f"{n} bytes"
+
+
+def read_user_file(path: str | os.PathLike[str], limit_bytes: int, what: str) -> bytes:
+    """The bytes of a regular file of at most ``limit_bytes``; ``what`` names it in errors (``--config``,
+    ``the results file``). Devices, FIFOs, sockets and folders are refused before a byte is read."""
+    path = Path(path).expanduser()
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except IsADirectoryError:
+        raise UserFileError(f"{what} {path} is a directory; give a file") from None
+    except OSError as exc:
+        raise UserFileError(f"{what} {path}: can't read it ({exc.strerror or exc})") from None
+    info = os.fstat(fd)
+    try:
+        check_regular(info, path, what)
+        if info.st_size > limit_bytes:
+            raise too_large(path, what, info.st_size, limit_bytes)
+    except UserFileError:
+        os.close(fd)
+        raise
+    with os.fdopen(fd, "rb") as handle:
+        try:
+            data = handle.read(limit_bytes + 1)
+        except OSError as exc:
+            raise UserFileError(f"{what} {path}: can't read it ({exc.strerror or exc})") from None
+    if len(data) > limit_bytes:  # it grew while we read
+        raise too_large(path, what, len(data), limit_bytes)
+    return data
+
+
+def read_user_text(path: str | os.PathLike[str], limit_bytes: int, what: str) -> str:
+    """``read_user_file`` decoded as UTF-8; other bytes are an error naming the file."""
+    data = read_user_file(path, limit_bytes, what)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserFileError(f"{what} {Path(path).expanduser()} is not UTF-8 text (byte {exc.start})") from None
+
+
+def check_regular(info: os.stat_result, path: Path, what: str) -> None:
+    if stat.S_ISDIR(info.st_mode):
+        raise UserFileError(f"{what} {path} is a directory; give a file")
+    if not stat.S_ISREG(info.st_mode):
+        kind = ("a character device" if stat.S_ISCHR(info.st_mode) else "a block device" if stat.S_ISBLK(info.st_mode)
+                else "a FIFO (named pipe)" if stat.S_ISFIFO(info.st_mode) else "a socket" if stat.S_ISSOCK(info.st_mode)
+                else "not a regular file")
+        raise UserFileError(f"{what} {path} is {kind}, not a regular file; give a file")
+
+
+def too_large(path: Path, what: str, size: int, limit_bytes: int) -> UserFileError:
+    return UserFileError(f"{what} {path} is {describe_size(size)}, over the {describe_size(limit_bytes)} this "
+                         "reads; is it the right file?")
