@@ -1,7 +1,7 @@
 """Instance association against the ground truth: graph object nodes vs the true instances seen.
 
 Runs oracle-perception episodes (semantic ranker) of an episode file twice: with the instance
-association of a baseline revision of ``hsgon_local/graph/scene_graph.py`` (loaded from git) and with the
+association of a baseline revision of ``hsgon_local/graph.py`` (loaded from git) and with the
 working tree's. A tap on the detector records which true instance owns most of each detection's
 mask (the ground-truth channel the oracle reads anyway); the agent and the graph never see it.
 Per episode it counts graph object nodes and the distinct true instances they were built from:

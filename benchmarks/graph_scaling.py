@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, LocalObject, LocalSceneGraph, LocalWorkspace, MergeReport
+from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph, LocalWorkspace
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, MergeReport
 
 OBJECT_DENSITY = 3.0  # objects per square metre
 SPACING = 1.0 / math.sqrt(OBJECT_DENSITY)  # the lattice the objects stand on (0.58 m: no two associate)

@@ -10,7 +10,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
+from hsgon_local.graph.nodes import ObjectNode, WorkspaceNode
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.types import Ranking
 
 

@@ -42,16 +42,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from hsgon_local.graph.scene_graph import (
-    HierarchicalSceneGraph,
-    LocalObject,
-    LocalSceneGraph,
-    MergeReport,
-    PointCloud,
-    RoomNode,
-    build_local_graph,
-    detection_clouds,
-)
+from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph, build_local_graph, detection_clouds
+from hsgon_local.graph.nodes import RoomNode
+from hsgon_local.graph.points import PointCloud
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, MergeReport
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.mapping.rooms import MIN_ROOM_AREA, segment_rooms
 from hsgon_local.ranking.rankers import UNNAMED_ROOM, RoomNamer

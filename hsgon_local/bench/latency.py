@@ -378,7 +378,8 @@ def child_rank(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]
 
 def child_graph(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]:
     from hsgon_local.adapters.oracle import OracleSegmenter
-    from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, build_local_graph, detection_clouds
+    from hsgon_local.graph.local_graph import build_local_graph, detection_clouds
+    from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 
     segmenter = OracleSegmenter()
     frames = [(f, d, n, segmenter.segment(f, sorted(set(n.values()))) if n else []) for f, d, n in inputs.perceived()]

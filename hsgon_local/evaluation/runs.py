@@ -127,7 +127,8 @@ class OracleSlot:
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         if self.oracle is None:
             raise OracleOutsideRunnerError(
-                "the oracle ranker is an evaluator-side upper bound: only evaluation.runs.run_configured_episode "
+                "the oracle ranker is an evaluator-side upper bound: only "
+                "hsgon_local.evaluation.runs.run_configured_episode "
                 "builds it (from the environment's ground truth) for the episode it runs; run the episode through it"
             )
         return self.oracle.rank(target, graph, visited)

@@ -58,7 +58,7 @@ class TextEncoder(Protocol):
 @runtime_checkable
 class ImageEncoder(Protocol):
     """Embeds the image region of each box (x1, y1, x2, y2 in frame pixels) of a frame: one L2-normalised row per
-    box, so a dot product is a cosine; instance association compares these (``graph.OBJECT_MATCH_COSINE``)."""
+    box, so a dot product is a cosine; instance association compares these (``graph.association.OBJECT_MATCH_COSINE``)."""
 
     name: str
 

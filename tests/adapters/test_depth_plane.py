@@ -12,7 +12,7 @@ import pytest
 from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter, SegmenterInputError
 from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer
 
-from hsgon_local.graph.scene_graph import build_local_graph
+from hsgon_local.graph.local_graph import build_local_graph
 from hsgon_local.types import Detection, Intrinsics, Observation
 from hsgon_local.types.geometry import backproject, box_mask
 from hsgon_local.types.interfaces import Segmenter

@@ -25,7 +25,8 @@ from hsgon_local.adapters.openai import (
 )
 from PIL import Image
 
-from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, ObjectNode, WorkspaceNode
+from hsgon_local.graph.nodes import ObjectNode, WorkspaceNode
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.ranking import prompts
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose
 from hsgon_local.types.interfaces import Ranker, RankerError, WorkspaceLVLM

@@ -16,13 +16,10 @@ import numpy as np
 import pytest
 from conftest import skip_or_fail
 
-from hsgon_local.graph.scene_graph import (
-    OBJECT_MATCH_COSINE,
-    HierarchicalSceneGraph,
-    LocalObject,
-    LocalSceneGraph,
-    PointCloud,
-)
+from hsgon_local.graph.association import OBJECT_MATCH_COSINE
+from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph
+from hsgon_local.graph.points import PointCloud
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.types import Intrinsics, Observation, Pose
 from hsgon_local.types.errors import MissingDependencyError, UserError
 from hsgon_local.types.interfaces import ImageEncoder, Segmenter, TextEncoder

@@ -15,7 +15,8 @@ from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleW
 from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, NavigateTo, Perception, PerceptionCache, Rotate
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
-from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, WorkspaceNode
+from hsgon_local.graph.nodes import WorkspaceNode
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.ranking.rankers import NearestRanker, RandomRanker, SemanticRanker
 from hsgon_local.types import Candidate, Detection, Intrinsics, Observation, Pose, Ranking, Segment

@@ -15,7 +15,8 @@ from fakes import add_workspace
 
 from hsgon_local.agent.hsgon_agent import build_rooms, ray_mask, sight_mask
 from hsgon_local.config.run_config import ConfigError
-from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, RoomNode
+from hsgon_local.graph.nodes import RoomNode
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.ranking.prompts import ROOM_LEVEL_EXPLANATION, compact_graph_dict, ranking_prompt, ranking_question
 from hsgon_local.ranking.rankers import UNNAMED_ROOM, SemanticRanker, TextRoomNamer

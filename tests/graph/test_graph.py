@@ -12,21 +12,16 @@ import numpy as np
 import pytest
 from conftest import skip_or_fail
 
-from hsgon_local.graph.scene_graph import (
-    MAX_POINTS,
-    HierarchicalSceneGraph,
+from hsgon_local.graph.local_graph import (
     LocalObject,
     LocalSceneGraph,
     LocalWorkspace,
-    PointCloud,
-    bound_points,
     build_local_graph,
     detection_clouds,
     link_objects_to_workspaces,
-    point_overlap,
-    voxel_contact,
-    voxel_keys,
 )
+from hsgon_local.graph.points import MAX_POINTS, PointCloud, bound_points, point_overlap, voxel_contact, voxel_keys
+from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose, Segment
 
 
@@ -569,7 +564,7 @@ def test_bad_points_are_refused_with_the_reason():
 
 
 def test_index_follows_nodes_put_in_by_hand_moved_and_removed():
-    from hsgon_local.graph.scene_graph import ObjectNode
+    from hsgon_local.graph.nodes import ObjectNode
 
     graph = HierarchicalSceneGraph()
     graph.objects["mine"] = ObjectNode("mine", "cup", (0, 0, 1, 1), blob(5.0, 0.9, 5.0))
