@@ -49,7 +49,7 @@ from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, MergeReport
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.mapping.rooms import MIN_ROOM_AREA, segment_rooms
 from hsgon_local.ranking.rankers import UNNAMED_ROOM, RoomNamer
-from hsgon_local.types import Observation, Ranking
+from hsgon_local.types import Action, AgentSummary, NavigateTo, Observation, Rotate
 from hsgon_local.types.geometry import backproject
 from hsgon_local.types.interfaces import (
     Detector,
@@ -64,24 +64,7 @@ from hsgon_local.types.interfaces import (
     usage_of,
 )
 from hsgon_local.types.protocol import Setting
-from hsgon_local.types.timing import Timer
-
-
-@dataclass(frozen=True)
-class Rotate:
-    degrees: float
-
-
-@dataclass(frozen=True)
-class NavigateTo:
-    point: tuple[float, float]  # the approach point on the reachable grid
-    look_at: tuple[float, float]  # what to face on arrival
-    kind: str  # "workspace", "object" (non-hierarchical baseline), "frontier" (VLFM-style baseline) or "explore"
-    node_id: str | None = None
-    ranking: Ranking | None = None
-
-
-Action = Rotate | NavigateTo
+from hsgon_local.types.timing import Timer, query_counts, totals_dict
 
 
 @dataclass
@@ -152,9 +135,11 @@ class HSGONAgent:
         self._room_namer = room_namer or (ranker if isinstance(ranker, RoomNamer) else None)
 
     def reset(self, target: str, grid: ReachableGrid, setting: Setting | None = None, seed: int = 0) -> None:
-        """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed."""
+        """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed.
+        The timer starts afresh, so ``summary`` covers this episode only."""
         if not target.strip():
             raise ValueError("the target name is empty")
+        self.timer.reset()
         self.target, self.grid = target, grid
         self.depth_range = setting.depth_range if setting is not None else None
         self.graph = HierarchicalSceneGraph()
@@ -178,6 +163,11 @@ class HSGONAgent:
         self._views_left = self.config.scan_views  # the next act() after a move starts a new scan
         self._goal = self.decide(observation)
         return self._goal
+
+    def summary(self) -> AgentSummary:
+        """The episode so far: the ranker's name, the graph's paper dictionary, stage timings and query counts."""
+        timing = totals_dict(self.timer)
+        return AgentSummary(self.ranker.name, self.graph.to_paper_dict(), query_counts(timing), timing)
 
     def _arrive(self, observation: Observation) -> None:
         goal = self._goal

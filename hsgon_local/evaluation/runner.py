@@ -3,7 +3,10 @@
 The runner owns the environment, the success check and SPL; the agent only sees observations, and
 the ground truth comes from a separate evaluator-side object (``SceneTruth``), never the agent's.
 It speaks to a world only through the ``Environment`` Protocol, so the offline world, AI2-THOR and
-a robot log share it. Protocol: a 360° scan at the start and after each movement, top-1 workspace,
+a robot log share it, and to the agent only through the ``Agent`` Protocol (``reset``, ``act``,
+``summary``); it times the environment's spans (render, move, the whole episode) on its own timer.
+
+Protocol: a 360° scan at the start and after each movement, top-1 workspace,
 at most 5 movement steps, success when the agent stands within 1.2 m (horizontal) of any instance
 of the target type after a movement. Distance-constrained: each movement stops after 1.2 m and the
 effective depth range is 1.2 m. Unconstrained: no movement limit and a 10 m depth range.
@@ -17,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.agent.hsgon_agent import HSGONAgent, NavigateTo, Rotate
 from hsgon_local.mapping.grid import ReachableGrid
-from hsgon_local.types import Pose
-from hsgon_local.types.interfaces import Environment, GroundTruthSource
+from hsgon_local.types import NavigateTo, Pose, Rotate
+from hsgon_local.types.interfaces import Agent, Environment, GroundTruthSource
 from hsgon_local.types.protocol import SETTINGS, Setting
+from hsgon_local.types.timing import Timer, combined_timing, totals_dict
 from hsgon_local.types.vocabulary import natural_name
 from hsgon_local.world.truth import EpisodeError, SceneTruth
 
@@ -114,7 +117,7 @@ class EpisodeResult:
 
 def run_episode(
     env: Environment,
-    agent: HSGONAgent,
+    agent: Agent,
     spec: EpisodeSpec,
     setting: Setting,
     max_steps: int = MAX_STEPS,
@@ -122,7 +125,7 @@ def run_episode(
     truth: SceneTruth | None = None,
     success_distance: float = SUCCESS_DISTANCE,
 ) -> EpisodeResult:
-    """One episode; the agent's timer is reset first so the result holds this episode's time only.
+    """One episode: the agent is reset for it, so the result holds this episode's time only.
 
     ``truth`` is the evaluator's view of the scene; by default the environment's (``env.truth()``)."""
     start_pose = spec.start or env.start_pose(spec.scene)
@@ -137,42 +140,44 @@ def run_episode(
     if distance_to_target(*start, targets) <= success_distance:
         raise EpisodeError(f"the start {start} is already within {success_distance} m of a {spec.target}")
     shortest = shortest_path_length(env.grid, start, targets, success_distance)
-    agent.timer.reset()
     agent.reset(natural_name(spec.target), env.grid, setting=setting, seed=spec.seed)
+    timer = Timer()
     env_name = env.name
     steps: list[dict[str, Any]] = []
     success = False
     fallbacks = 0
-    with agent.timer.span("episode", "runner") as episode_span:
+    with timer.span("episode", "runner") as episode_span:
         while len(steps) < max_steps and not success:
             action = agent.act(observation)
             if isinstance(action, Rotate):
-                with agent.timer.span("render", env_name):
+                with timer.span("render", env_name):
                     observation = env.rotate(action.degrees)
                 continue
-            with agent.timer.span("move", "planner"):
+            if not isinstance(action, NavigateTo):
+                raise TypeError(f"the agent answered {type(action).__name__}: act() must return a Rotate or a NavigateTo")
+            with timer.span("move", "planner"):
                 walked, cut = _move(env, action, setting)
             gap = distance_to_target(*env.pose.xz, targets)
             success = gap <= success_distance
             fallback = action.ranking.fallback if action.ranking else None
             fallbacks += fallback is not None
             steps.append(_step_record(len(steps) + 1, action, walked, cut, env, gap, success, fallback))
-            with agent.timer.span("render", env_name):
+            with timer.span("render", env_name):
                 observation = env.look_at(*action.look_at)
-    timing = {stage: totals.to_dict() for stage, totals in agent.timer.totals().items()}
+    summary = agent.summary()
     return EpisodeResult(
         spec=spec,
-        ranker=agent.ranker.name,
+        ranker=summary.ranker,
         setting=setting.name,
         success=success,
         spl=spl(success, shortest, env.distance_walked),
         shortest_path=shortest,
         path_length=env.distance_walked,
         steps=steps,
-        queries=_query_counts(timing),
+        queries=summary.queries,
         fallbacks=fallbacks,
-        graph=agent.graph.to_paper_dict(),
-        timing=timing,
+        graph=summary.graph,
+        timing=combined_timing(summary.timing, totals_dict(timer)),
         seconds=episode_span.seconds,
     )
 
@@ -212,26 +217,3 @@ def _step_record(
         "success": success,
         "fallback": fallback,
     }
-
-
-def _query_counts(timing: dict[str, dict[str, Any]]) -> dict[str, float]:
-    """Deterministic model-use counts: frames, LVLM objects asked, segment and rank queries, tokens."""
-    picks = {
-        "frames": ("detect", "frames"),
-        "lvlm_objects": ("lvlm", "objects"),
-        "lvlm_requests": ("lvlm", "requests"),
-        "lvlm_cache_hits": ("lvlm", "cache_hits"),
-        "lvlm_prompt_tokens": ("lvlm", "prompt_tokens"),
-        "lvlm_completion_tokens": ("lvlm", "completion_tokens"),
-        "segment_queries": ("segment", "queries"),
-        "rank_decisions": ("rank", "decisions"),
-        "llm_requests": ("rank", "requests"),
-        "llm_prompt_tokens": ("rank", "prompt_tokens"),
-        "llm_completion_tokens": ("rank", "completion_tokens"),
-    }
-    counts = {}
-    for key, (stage, counter) in picks.items():
-        value = timing.get(stage, {}).get(counter)
-        if value is not None:
-            counts[key] = int(value) if float(value).is_integer() else value
-    return counts

@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.agent.hsgon_agent import Action, HSGONAgent, NavigateTo, Rotate
+from hsgon_local.agent.hsgon_agent import HSGONAgent
 from hsgon_local.config.run_config import RunConfig
 from hsgon_local.mapping.grid import ReachableGrid
-from hsgon_local.types import Intrinsics, Observation, Pose
+from hsgon_local.types import Action, Intrinsics, NavigateTo, Observation, Pose, Rotate
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.protocol import SETTINGS
 

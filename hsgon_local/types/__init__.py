@@ -142,3 +142,38 @@ class Ranking:
     @property
     def best(self) -> Candidate | None:
         return self.candidates[0] if self.candidates else None
+
+
+# ---------------------------------------------------------------- what an agent answers (the runner's side of ``Agent``)
+
+
+@dataclass(frozen=True)
+class Rotate:
+    degrees: float
+
+
+@dataclass(frozen=True)
+class NavigateTo:
+    point: tuple[float, float]  # the approach point on the reachable grid
+    look_at: tuple[float, float]  # what to face on arrival
+    kind: str  # "workspace", "object" (non-hierarchical baseline), "frontier" (VLFM-style baseline) or "explore"
+    node_id: str | None = None
+    ranking: Ranking | None = None
+
+
+Action = Rotate | NavigateTo
+
+
+@dataclass
+class AgentSummary:
+    """What an agent reports about the episode since its last ``reset`` (habitat-lab's ``get_metrics`` shape): the
+    runner records these beside its own measurements.
+
+    ``timing`` is per stage (``detect``, ``lvlm``, ``segment``, ``graph``, ``rooms``, ``rank``...): the adapter, calls,
+    seconds and the counters adapters reported; ``queries`` the deterministic model-use counts drawn from those
+    counters (``timing.query_counts``); ``graph`` the paper's dictionary of the agent's scene graph."""
+
+    ranker: str
+    graph: dict[str, list[str]]
+    queries: dict[str, float] = field(default_factory=dict)
+    timing: dict[str, dict[str, Any]] = field(default_factory=dict)

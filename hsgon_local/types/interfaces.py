@@ -11,11 +11,12 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
-from hsgon_local.types import Detection, Observation, Pose, Ranking, Segment
+from hsgon_local.types import Action, AgentSummary, Detection, Observation, Pose, Ranking, Segment
 
 if TYPE_CHECKING:
     from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
     from hsgon_local.mapping.grid import ReachableGrid
+    from hsgon_local.types.protocol import Setting
     from hsgon_local.world.truth import SceneTruth
 
 
@@ -115,6 +116,27 @@ class Environment(Protocol):
 
     @property
     def distance_walked(self) -> float: ...
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What the episode runner drives (habitat-lab's ``reset`` / ``act`` shape, plus ``summary``).
+
+    The runner resets the agent for an episode, hands it each observation and carries out the ``Rotate`` or
+    ``NavigateTo`` it answers; at the end it records ``summary()`` (the ranker's name, the graph, the agent's
+    stage timings and query counts) beside its own timings of the environment. It never reads the agent's
+    attributes, so any object with these three members runs the protocol (``HSGONAgent``, a test's fake).
+    """
+
+    def reset(self, target: str, grid: ReachableGrid, setting: Setting | None = None, seed: int = 0) -> None:
+        """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed."""
+        ...
+
+    def act(self, observation: Observation) -> Action: ...
+
+    def summary(self) -> AgentSummary:
+        """The episode since the last ``reset``."""
+        ...
 
 
 @runtime_checkable

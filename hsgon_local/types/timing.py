@@ -10,6 +10,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 
 @dataclass
@@ -65,3 +66,48 @@ class Timer:
 
     def reset(self) -> None:
         self.spans.clear()
+
+
+# Deterministic model-use counts (results' ``queries``): name -> (stage, counter of that stage's spans).
+QUERY_COUNTERS = {
+    "frames": ("detect", "frames"),
+    "lvlm_objects": ("lvlm", "objects"),
+    "lvlm_requests": ("lvlm", "requests"),
+    "lvlm_cache_hits": ("lvlm", "cache_hits"),
+    "lvlm_prompt_tokens": ("lvlm", "prompt_tokens"),
+    "lvlm_completion_tokens": ("lvlm", "completion_tokens"),
+    "segment_queries": ("segment", "queries"),
+    "rank_decisions": ("rank", "decisions"),
+    "llm_requests": ("rank", "requests"),
+    "llm_prompt_tokens": ("rank", "prompt_tokens"),
+    "llm_completion_tokens": ("rank", "completion_tokens"),
+}
+
+
+def totals_dict(timer: Timer) -> dict[str, dict[str, Any]]:
+    """A timer's stage totals as plain dicts (what results' timing records)."""
+    return {stage: totals.to_dict() for stage, totals in timer.totals().items()}
+
+
+def query_counts(timing: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """Frames, LVLM objects asked, segment and rank queries, tokens: the counters the stages reported."""
+    counts = {}
+    for key, (stage, counter) in QUERY_COUNTERS.items():
+        value = timing.get(stage, {}).get(counter)
+        if value is not None:
+            counts[key] = int(value) if float(value).is_integer() else value
+    return counts
+
+
+def combined_timing(*timings: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Stage totals of several timers as one, stages in first-seen order; a stage in two sums its numbers."""
+    combined: dict[str, dict[str, Any]] = {}
+    for timing in timings:
+        for stage, entry in timing.items():
+            if stage not in combined:
+                combined[stage] = dict(entry)
+                continue
+            for key, value in entry.items():
+                if key != "adapter":
+                    combined[stage][key] = combined[stage].get(key, 0) + value
+    return combined

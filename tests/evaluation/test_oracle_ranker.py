@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hsgon_local.agent.hsgon_agent import HSGONAgent, NavigateTo
+from hsgon_local.agent.hsgon_agent import HSGONAgent
 from hsgon_local.config.backends import make_backend
 from hsgon_local.config.run_config import RANKER_CHOICES, make_run_config
 from hsgon_local.envs.offline import OfflineEnvironment
@@ -24,7 +24,7 @@ from hsgon_local.evaluation.runs import (
     run_configured_episode,
 )
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
-from hsgon_local.types import Intrinsics, Observation
+from hsgon_local.types import Intrinsics, NavigateTo, Observation
 from hsgon_local.world.scenes import Scene, load_scenes
 from hsgon_local.world.truth import SceneTruth, TruthObject
 from tests.fakes import TinyEncoder, add_workspace
