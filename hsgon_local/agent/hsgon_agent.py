@@ -46,11 +46,18 @@ from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph, build_lo
 from hsgon_local.graph.nodes import RoomNode
 from hsgon_local.graph.points import PointCloud
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, MergeReport
+from hsgon_local.mapping.free_space import (  # noqa: F401 - FloorLookup, sight_mask, ray_mask: re-exported
+    RAY_STRIDE,
+    SIGHT_STEP,
+    FloorLookup,
+    FreeSpaceMap,
+    ray_mask,
+    sight_mask,
+)
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.mapping.rooms import MIN_ROOM_AREA, segment_rooms
 from hsgon_local.ranking.rankers import UNNAMED_ROOM, RoomNamer
 from hsgon_local.types import Action, AgentSummary, NavigateTo, Observation, Rotate
-from hsgon_local.types.geometry import backproject
 from hsgon_local.types.interfaces import (
     Detector,
     ExplorationAware,
@@ -140,18 +147,27 @@ class HSGONAgent:
         if not target.strip():
             raise ValueError("the target name is empty")
         self.timer.reset()
-        self.target, self.grid = target, grid
+        self.target = target
         self.depth_range = setting.depth_range if setting is not None else None
+        self.map = FreeSpaceMap(grid, self.depth_range)  # the grid and what was observed of it: changed only here
         self.graph = HierarchicalSceneGraph()
         self.visited: set[str] = set()
         self.scan_positions: list[tuple[float, float]] = []
-        self._floor = FloorLookup(grid)
-        self._sight: dict[tuple[float, float], np.ndarray] = {}  # scan position -> grid points in its line of sight
-        self._rays_seen = np.zeros(len(grid.points), dtype=bool)  # grid points under the depth rays so far
+        self._segments: tuple[int, ObservedSegments] | None = None  # (map version, its segmentation)
         self._views_left = self.config.scan_views
         self._goal: NavigateTo | None = None
         for adapter in self._resettable:
             adapter.reset(seed)
+
+    @property
+    def grid(self) -> ReachableGrid:
+        """The grid the agent plans on (its map's; change it through ``self.map``)."""
+        return self.map.grid
+
+    def update_free_space(self, points: np.ndarray, grid_size: float | None = None) -> None:
+        """A new free-space map (grown, shrunk or replaced): later decisions plan on it; what was observed of
+        the old one stays observed where the new one has the same cell."""
+        self.map.replace(points, grid_size)
 
     def act(self, observation: Observation) -> Action:
         if self._goal is not None:
@@ -185,7 +201,8 @@ class HSGONAgent:
         if not self.scan_positions or self.scan_positions[-1] != pose.xz:
             self.scan_positions.append(pose.xz)
         with self.timer.span("rooms", "segment"):
-            self._rays_seen |= ray_mask(observation, self._floor, len(self.grid.points), self.depth_range)
+            self.map.look_from(pose.xz)
+            self.map.mark_rays(observation)
         if self.cache is None:
             local, _ = self._perceive(observation)
         else:
@@ -276,7 +293,7 @@ class HSGONAgent:
         if self._exploration_aware is not None:
             self._exploration_aware.set_exploration(self.grid, tuple(self.scan_positions), self.depth_range)
         with self.timer.span("rooms", "segment"):
-            self.graph.set_rooms(build_rooms(self.graph, self.grid, self.observed(), self._room_namer))
+            self.graph.set_rooms(rooms_of(self.graph, self._observed_segments(), self._room_namer))
         with self.timer.span("rank", self.ranker.name) as span:
             ranking = self.ranker.rank(self.target, self.graph, self.visited)
             span.add(decisions=1, **usage_of(self.ranker))
@@ -296,13 +313,13 @@ class HSGONAgent:
 
     def observed(self) -> np.ndarray:
         """Which reachable grid points the agent has observed (rule 1 of the module docstring), as a mask."""
-        for position in self.scan_positions:
-            if position not in self._sight:
-                self._sight[position] = sight_mask(self.grid, position, self.depth_range, self._floor)
-        mask = self._rays_seen.copy()
-        for position in self.scan_positions:
-            mask |= self._sight[position]
-        return mask
+        return self.map.observed.copy()
+
+    def _observed_segments(self) -> ObservedSegments:
+        """The observed floor's segmentation, computed again only when the map changed since the last one."""
+        if self._segments is None or self._segments[0] != self.map.version:
+            self._segments = (self.map.version, segment_observed(self.grid, self.map.observed))
+        return self._segments[1]
 
     def _explore(self, observation: Observation) -> NavigateTo:
         """Towards the least-observed reachable area: the grid point farthest from every scan position."""
@@ -327,75 +344,48 @@ def _beyond(origin: tuple[float, float], point: tuple[float, float], metres: flo
 
 # ---------------------------------------------------------------- the room layer (module docstring, rules 1-4)
 
-SIGHT_STEP = 0.5  # grid cells between the samples of a line of sight or a ray: no cell is stepped over
-RAY_STRIDE = 8  # every 8th pixel row and column casts a ray (28 x 28 at 224 x 224: ~3 degrees apart, a cell at 5 m)
+
+@dataclass(frozen=True)
+class ObservedSegments:
+    """Rule 2's result: the observed points kept in rooms, each one's room label, and the rooms' areas."""
+
+    points: np.ndarray  # (N, 2) x, z
+    labels: np.ndarray  # (N,) segment label of each point
+    kept: tuple[int, ...]  # the labels that are rooms, in order
+    areas: tuple[float, ...]  # square metres per segment label
 
 
-class FloorLookup:
-    """The reachable grid as a dense array of grid-point indices (-1 off the grid), for marking the cells that
-    lines of sight and depth rays pass over."""
-
-    def __init__(self, grid: ReachableGrid) -> None:
-        cells = np.asarray(grid.cells)
-        self.grid_size, self.low = grid.grid_size, cells.min(axis=0)
-        self.index = np.full(tuple(cells.max(axis=0) - self.low + 1), -1, dtype=np.int64)
-        self.index[cells[:, 0] - self.low[0], cells[:, 1] - self.low[1]] = np.arange(len(cells))
-
-    def along(self, origins: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """(segments, samples) grid indices (-1: off the grid) of samples every ``SIGHT_STEP`` cells from each
-        origin (x, z) to its end, both included."""
-        length = float(np.hypot(*(ends - origins).T).max(initial=0.0))
-        fractions = np.linspace(0.0, 1.0, max(1, math.ceil(length / (self.grid_size * SIGHT_STEP))) + 1)
-        path = origins[:, None, :] + fractions[None, :, None] * (ends - origins)[:, None, :]
-        steps = np.rint(path / self.grid_size).astype(np.int64) - self.low
-        inside = ((steps >= 0) & (steps < np.asarray(self.index.shape))).all(axis=2)
-        clipped = np.clip(steps, 0, np.asarray(self.index.shape) - 1)
-        return np.where(inside, self.index[clipped[..., 0], clipped[..., 1]], -1)
-
-
-def sight_mask(grid: ReachableGrid, position: tuple[float, float], depth_range: float | None,
-               lookup: FloorLookup | None = None) -> np.ndarray:
-    """Rule 1a for one scan position: the grid points within ``depth_range`` of it (no limit when None) whose
-    straight segment from the grid point nearest it stays on reachable cells."""
-    lookup = lookup or FloorLookup(grid)
-    origin = np.asarray(grid.nearest(*position))
-    reach = np.hypot(*(grid.points - origin).T)
-    near = np.flatnonzero(reach <= (math.inf if depth_range is None else depth_range + 1e-9))
-    on_grid = lookup.along(np.repeat(origin[None, :], len(near), axis=0), grid.points[near]) >= 0
-    mask = np.zeros(len(grid.points), dtype=bool)
-    mask[near[on_grid.all(axis=1)]] = True
-    return mask
-
-
-def ray_mask(observation: Observation, lookup: FloorLookup, points: int, depth_range: float | None) -> np.ndarray:
-    """Rule 1b for one frame: the grid points whose cell a depth ray (every ``RAY_STRIDE``-th pixel with valid
-    depth within the range) passes over or ends in, from the camera to what it hit, seen from above."""
-    mask = np.zeros(points, dtype=bool)
-    pixels = np.zeros(observation.depth.shape, dtype=bool)
-    pixels[RAY_STRIDE // 2::RAY_STRIDE, RAY_STRIDE // 2::RAY_STRIDE] = True
-    hits = backproject(observation.depth, observation.pose, observation.intrinsics, pixels, depth_range)
-    if len(hits):
-        camera = np.asarray(observation.pose.xz, dtype=float)
-        crossed = lookup.along(np.repeat(camera[None, :], len(hits), axis=0), hits[:, [0, 2]])
-        mask[crossed[crossed >= 0]] = True
-    return mask
+def segment_observed(grid: ReachableGrid, observed: np.ndarray) -> ObservedSegments:
+    """Rule 2: the observed grid points segmented into rooms (no observed point: no room)."""
+    points = grid.points[observed]
+    if len(points) == 0:
+        return ObservedSegments(points, np.zeros(0, dtype=np.int64), (), ())
+    segmentation = segment_rooms(points, grid.grid_size)
+    kept = _rooms_kept(segmentation.areas)
+    in_room = np.isin(segmentation.labels, kept)
+    return ObservedSegments(points[in_room], segmentation.labels[in_room], tuple(kept), segmentation.areas)
 
 
 def build_rooms(graph: HierarchicalSceneGraph, grid: ReachableGrid, observed: np.ndarray,
                 namer: RoomNamer | None) -> list[RoomNode]:
     """Rules 2-4: the observed points segmented into rooms, each workspace in the room of the observed point
     nearest it, each room named from what it holds. No observed point, no room."""
-    points = grid.points[observed]
-    if len(points) == 0:
+    return rooms_of(graph, segment_observed(grid, observed), namer)
+
+
+def rooms_of(graph: HierarchicalSceneGraph, segments: ObservedSegments, namer: RoomNamer | None) -> list[RoomNode]:
+    """Rules 3-4 on a segmentation: each workspace in the room of the observed point nearest it, each room named
+    from what it holds. One room takes every workspace without a search."""
+    points, labels = segments.points, segments.labels
+    if not segments.kept:
         return []
-    segmentation = segment_rooms(points, grid.grid_size)
-    kept = _rooms_kept(segmentation.areas)
-    in_room = np.isin(segmentation.labels, kept)
-    points, labels = points[in_room], segmentation.labels[in_room]
-    members: dict[int, list[str]] = {int(k): [] for k in kept}
-    for ws in graph.workspaces.values():
-        nearest = int(np.argmin(np.hypot(points[:, 0] - ws.position[0], points[:, 1] - ws.position[2])))
-        members[int(labels[nearest])].append(ws.id)
+    members: dict[int, list[str]] = {int(k): [] for k in segments.kept}
+    if len(members) == 1:
+        members[int(segments.kept[0])] = list(graph.workspaces)
+    else:
+        for ws in graph.workspaces.values():
+            nearest = int(np.argmin(np.hypot(points[:, 0] - ws.position[0], points[:, 1] - ws.position[2])))
+            members[int(labels[nearest])].append(ws.id)
     rooms = []
     for number, (label, workspace_ids) in enumerate(members.items()):
         names = [graph.workspaces[i].name for i in workspace_ids]
@@ -403,7 +393,7 @@ def build_rooms(graph: HierarchicalSceneGraph, grid: ReachableGrid, observed: np
         # One room's name is never used (no room level in the score or the prompt): no encoder call for it.
         named = namer is not None and names and len(members) > 1
         name = namer.name_room(names) if named else UNNAMED_ROOM  # type: ignore[union-attr]
-        rooms.append(RoomNode(f"room_{number}", name, workspace_ids, segmentation.areas[label]))
+        rooms.append(RoomNode(f"room_{number}", name, workspace_ids, segments.areas[label]))
     return rooms
 
 

@@ -32,9 +32,16 @@ class ReachableGrid:
         self.grid_size = grid_size
         points = np.asarray(points, dtype=float)
         self.points = points[np.lexsort((points[:, 1], points[:, 0]))]  # (x, z) order: nearest() ties are stable
-        self.cells: list[Cell] = [self.cell_of(x, z) for x, z in self.points]
+        # np.rint rounds half to even, as round() in cell_of does: the same cells, without a Python loop
+        self.cells: list[Cell] = [(i, j) for i, j in np.rint(self.points / grid_size).astype(np.int64).tolist()]
         self._cell_set = set(self.cells)
-        self._neighbours = {cell: self._cell_neighbours(cell) for cell in self.cells}
+        self._neighbour_cache: dict[Cell, list[tuple[Cell, float]]] = {}  # filled as searches reach cells
+
+    def _neighbours(self, cell: Cell) -> list[tuple[Cell, float]]:
+        found = self._neighbour_cache.get(cell)
+        if found is None:
+            found = self._neighbour_cache[cell] = self._cell_neighbours(cell)
+        return found
 
     def cell_of(self, x: float, z: float) -> Cell:
         return (round(x / self.grid_size), round(z / self.grid_size))
@@ -84,7 +91,7 @@ class ReachableGrid:
                 return self._unwind(came_from, cell)
             if so_far > cost[cell] + 1e-12:
                 continue
-            for neighbour, step in self._neighbours[cell]:
+            for neighbour, step in self._neighbours(cell):
                 new_cost = so_far + step
                 if new_cost < cost.get(neighbour, math.inf) - 1e-12:
                     cost[neighbour], came_from[neighbour] = new_cost, cell
@@ -114,7 +121,7 @@ class ReachableGrid:
             so_far, cell = heapq.heappop(frontier)
             if so_far > cost[cell] + 1e-12:
                 continue
-            for neighbour, step in self._neighbours[cell]:
+            for neighbour, step in self._neighbours(cell):
                 if so_far + step < cost.get(neighbour, math.inf) - 1e-12:
                     cost[neighbour] = so_far + step
                     heapq.heappush(frontier, (so_far + step, neighbour))

@@ -246,10 +246,12 @@ class RobotAgent:
             self.setting, self.steps, self._started = name, 0, True
 
     def update_free_space(self, free_space: Any, grid_size: float | None = None) -> None:
-        """A new free-space map (the robot's occupancy map grew): later decisions plan on it."""
+        """A new free-space map (the robot's occupancy map grew, shrank or was replaced): later decisions plan on
+        it, and what the agent observed of the old map stays observed where the new one has the same cell."""
         with self._lock:
             self._require_started()
-            self.agent.grid = as_grid(free_space, grid_size or self.agent.grid.grid_size)
+            grid = as_grid(free_space, self.agent.grid.grid_size if grid_size is None else grid_size)
+            self.agent.update_free_space(grid.points, grid.grid_size)
 
     def act(self, rgb: Any, depth: Any, pose: Pose | Mapping[str, Any],
             intrinsics: Intrinsics | Mapping[str, Any]) -> RobotAction:

@@ -80,7 +80,25 @@ def backproject(
         valid &= mask
     vs, us = np.nonzero(valid)
     d = depth[vs, us].astype(float)
-    vs, us = vs + row0, us + col0
+    return _world_points(d, vs + row0, us + col0, pose, intrinsics)
+
+
+def backproject_strided(depth: np.ndarray, pose: Pose, intrinsics: Intrinsics, stride: int,
+                        max_depth: float | None = None) -> np.ndarray:
+    """``backproject`` of every ``stride``-th pixel row and column (starting half a stride in), without building a
+    full-frame mask: the same points, in the same order, as ``backproject`` with that pixel mask."""
+    offset = stride // 2
+    sub = depth[offset::stride, offset::stride]
+    valid = np.isfinite(sub) & (sub > 0)
+    if max_depth is not None:
+        valid &= sub <= max_depth
+    rows, cols = np.nonzero(valid)
+    d = sub[rows, cols].astype(float)
+    return _world_points(d, rows * stride + offset, cols * stride + offset, pose, intrinsics)
+
+
+def _world_points(d: np.ndarray, vs: np.ndarray, us: np.ndarray, pose: Pose, intrinsics: Intrinsics) -> np.ndarray:
+    """World points (N, 3) of pixels (rows ``vs``, columns ``us``) at forward depths ``d``."""
     cam = np.stack(
         [
             (us + 0.5 - intrinsics.cx) / intrinsics.fx * d,

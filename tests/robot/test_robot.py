@@ -135,3 +135,30 @@ def test_depth_in_millimetres_and_metres_agree(config, env) -> None:
                   {"width": 224, "height": 224, "fy": observation.intrinsics.fy})
         runs.append(robot.graph())
     assert runs[0] == runs[1]
+
+
+def test_a_map_that_grows_shrinks_and_is_replaced_between_frames_keeps_working(config, env) -> None:
+    """Issue 21's crash: reset with half of FloorPlan1's free space, one frame, the whole free space, the next frame
+    raised a broadcast error (the agent's per-grid-point state was left on the old grid). Every change goes through
+    the agent's map now: growth, shrinking, another grid size and a full replacement, each followed by frames."""
+    points = env.grid.points
+    robot = RobotAgent(config)
+    robot.reset("bread", points[: len(points) // 2].tolist(), "constrained", 0, env.grid.grid_size)
+    robot.act_on(env.observe())
+    robot.update_free_space(points.tolist())  # growth
+    robot.act_on(env.rotate(30))
+    observed = {cell for cell, seen in zip(robot.agent.grid.cells, robot.agent.observed(), strict=True) if seen}
+    assert len(robot.agent.grid.points) == len(points) and observed
+    robot.update_free_space(points[::-1].tolist())  # the same map in another order: the same cells observed
+    assert observed <= {c for c, seen in zip(robot.agent.grid.cells, robot.agent.observed(), strict=True) if seen}
+    robot.update_free_space(points[len(points) // 3:].tolist())  # shrink
+    robot.act_on(env.rotate(30))
+    robot.update_free_space((points + 5.0).tolist(), grid_size=0.5)  # another map altogether, another grid size
+    assert robot.agent.grid.grid_size == 0.5
+    actions = [robot.act_on(env.rotate(30)) for _ in range(9)]
+    assert actions[-1].kind == "navigate_to"  # the scan ended in a decision on the replaced map
+    assert tuple(actions[-1].point) in {tuple(p) for p in robot.agent.grid.points.tolist()}
+    with pytest.raises(RobotInputError, match="free_space"):
+        robot.update_free_space([])
+    with pytest.raises(AttributeError):
+        robot.agent.grid = env.grid  # nothing assigns the grid from outside: it is the map's
