@@ -1,8 +1,8 @@
 """``hsgon serve``: the agent behind a local HTTP/JSON service (``hsgon_local.robot.serve``).
 
-Everything is checked before the port is bound: the run configuration (flags or ``--config``; without
-either, the ``local`` profile with ``--perception models``), that its perception can serve real frames (no
-oracle), the address and token rule, the limits. Ctrl-C or SIGTERM
+Everything is checked before the port is bound: the HTTP stack (the ``serve`` extra), the run configuration
+(flags or ``--config``; without either, the ``local`` profile with ``--perception models``), that its
+perception can serve real frames (no oracle), the address and token rule, the limits. Ctrl-C or SIGTERM
 stops the service (open episodes end with it) and exits 0.
 """
 
@@ -31,7 +31,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-body-mb", type=float, default=serve.DEFAULT_MAX_BODY / 2**20,
                         help="largest request body in MiB (default 32); larger ones get 413 unread")
     parser.add_argument("--max-connections", type=int, default=serve.DEFAULT_MAX_CONNECTIONS,
-                        help="connections served at once (default 16); more get 503")
+                        help="open connections at most (default 16); at the cap the one that has waited longest for "
+                             "its request is dropped to make room, and only when all are being served a new one gets 503")
+    parser.add_argument("--request-timeout", type=float, default=serve.DEFAULT_REQUEST_TIMEOUT_S, metavar="S",
+                        help="a whole request (head and body) must arrive within S seconds (default 30); else 408")
     parser.add_argument("--plugin", type=Path, action="append", default=[], metavar="FILE.py",
                         help="a Python file that registers adapters (register_adapter of hsgon_local.config.run_config) "
                         "for --config")
@@ -54,21 +57,26 @@ def load_plugins(paths: list[Path]) -> None:
             raise UserError(f"--plugin {path}: can't be imported")
         module = importlib.util.module_from_spec(spec)
         sys.modules[path.stem] = module
-        spec.loader.exec_module(module)
+        try:
+            spec.loader.exec_module(module)
+        except Exception as exc:  # noqa: BLE001 - the user's file: whatever it raises is theirs to fix
+            sys.modules.pop(path.stem, None)
+            raise UserError(f"--plugin {path}: importing it failed ({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
 def run(args: argparse.Namespace) -> int:
     import math
 
     from hsgon_local.cli import UserError
-    from hsgon_local.robot.serve import ServeOptions, check_options, check_servable, make_server
+    from hsgon_local.robot.serve import ServeOptions, check_options, check_servable, http_stack, make_server
 
     if not (math.isfinite(args.max_body_mb) and args.max_body_mb > 0):
         raise UserError(f"--max-body-mb must be a positive number, got {args.max_body_mb}")
     options = check_options(ServeOptions(
         host=args.host, port=args.port, token=args.token or os.environ.get(TOKEN_ENV) or None,
         max_body_bytes=int(args.max_body_mb * 2**20), max_episodes=args.max_episodes,
-        max_connections=args.max_connections))
+        max_connections=args.max_connections, request_timeout_s=args.request_timeout))
+    http_stack()  # the serve extra, before any model is loaded
     load_plugins(args.plugin)
     if not args.config and not args.perception and "models" in perception_presets():
         args.perception = "models"  # robot frames carry no simulator truth: the default is model perception
@@ -80,9 +88,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--host {args.host} --port {args.port}: can't listen there ({exc.strerror or exc})") from None
     host, port = server.server_address[:2]
     print(f"hsgon serve: http://{host}:{port} ({'token required' if options.token else 'no token'}; "
-          f"at most {options.max_episodes} episodes); Ctrl-C stops", file=sys.stderr, flush=True)
+          f"at most {options.max_episodes} episodes; schema at /openapi.json); Ctrl-C stops", file=sys.stderr, flush=True)
     try:
-        server.serve_forever(poll_interval=0.5)
+        server.serve_forever()  # uvicorn turns SIGTERM/Ctrl-C into a graceful stop, then re-raises it
     except KeyboardInterrupt:
         print("hsgon serve: stopped", file=sys.stderr)
     finally:

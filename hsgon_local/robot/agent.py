@@ -40,6 +40,8 @@ from hsgon_local.types.protocol import SETTINGS
 MAX_SIDE = 4096  # pixels; the largest frame side the run configuration accepts
 MAX_FREE_SPACE_POINTS = 200_000  # grid points; a 110 m x 110 m floor at 0.25 m
 MAX_TARGET_CHARS = 200
+MAX_COORDINATE_M = 1e4  # metres from the map origin (10 km): anything farther is a unit or frame mistake
+GRID_SIZE_RANGE_M = (0.01, 5.0)
 DEPTH_MM_TO_M = 0.001
 
 
@@ -106,7 +108,7 @@ def as_pose(pose: Pose | Mapping[str, Any], field: str = "pose") -> Pose:
     x, y, z = (_finite(values[k], f"{field}.{k}") for k in ("x", "y", "z"))
     yaw = _finite(values.get("yaw", 0.0), f"{field}.yaw")
     horizon = _finite(values.get("horizon", 0.0), f"{field}.horizon")
-    if max(abs(x), abs(y), abs(z)) > 1e4:
+    if max(abs(x), abs(y), abs(z)) > MAX_COORDINATE_M:
         raise RobotInputError(f"{field} lies more than 10 km from the origin; give metres in the map frame")
     if not -90.0 <= horizon <= 90.0:
         raise RobotInputError(f"{field}.horizon must be in [-90, 90] degrees, got {horizon}")
@@ -171,8 +173,8 @@ def _check_size(shape: Sequence[int], intrinsics: Intrinsics, field: str) -> Non
 def as_grid(free_space: Any, grid_size: float = 0.25, field: str = "free_space") -> ReachableGrid:
     """The free-space map: (N, 2) x, z points of reachable cells, ``grid_size`` metres apart."""
     size = _finite(grid_size, "grid_size")
-    if not 0.01 <= size <= 5.0:
-        raise RobotInputError(f"grid_size must be 0.01..5 metres, got {size}")
+    if not GRID_SIZE_RANGE_M[0] <= size <= GRID_SIZE_RANGE_M[1]:
+        raise RobotInputError(f"grid_size must be {GRID_SIZE_RANGE_M[0]:g}..{GRID_SIZE_RANGE_M[1]:g} metres, got {size}")
     try:
         points = np.asarray(free_space, dtype=float)
     except (TypeError, ValueError):
@@ -182,7 +184,7 @@ def as_grid(free_space: Any, grid_size: float = 0.25, field: str = "free_space")
     if len(points) > MAX_FREE_SPACE_POINTS:
         raise RobotInputError(f"{field} has {len(points)} points, more than {MAX_FREE_SPACE_POINTS}; "
                               "send a coarser grid")
-    if not np.isfinite(points).all() or np.abs(points).max() > 1e4:
+    if not np.isfinite(points).all() or np.abs(points).max() > MAX_COORDINATE_M:
         raise RobotInputError(f"{field} holds non-finite or far-off (> 10 km) points")
     return ReachableGrid(points, size)
 
@@ -320,6 +322,8 @@ def decode_png(data: bytes, field: str, depth: bool) -> np.ndarray:
         image.load()
     except RobotInputError:
         raise
+    except Image.DecompressionBombError:  # declared far beyond MAX_SIDE: refused from the header, nothing decoded
+        raise RobotInputError(f"{field} declares an image far larger than {MAX_SIDE}x{MAX_SIDE} pixels") from None
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
         raise RobotInputError(f"{field} is not a readable PNG image ({str(exc)[:80]})") from None
     if depth:

@@ -1,20 +1,24 @@
 """``hsgon serve``: a whole episode over HTTP answers what the library answers, and every bad request gets its
 documented status and a JSON error naming the field, after which the server still serves.
 
-The server runs in this process on 127.0.0.1 (port 0: a free one) with the flat-colour perception of
-``examples/flat_colour_perception.py`` (the frames' own colours: nothing a robot could not send), so decisions
-go to real workspaces. Every request loop is bounded.
+The server runs in this process on 127.0.0.1 (port 0: a free one) under uvicorn, with the flat-colour
+perception of ``examples/flat_colour_perception.py`` (the frames' own colours: nothing a robot could not send),
+so decisions go to real workspaces. Every request loop is bounded in count and time and stops by itself.
 """
 
 from __future__ import annotations
 
 import http.client
 import json
+import select
 import socket
+import struct
 import subprocess
 import sys
 import threading
+import time
 import uuid
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -30,7 +34,17 @@ import record_sequence  # noqa: E402
 
 from hsgon_local.evaluation.runs import make_environment  # noqa: E402
 from hsgon_local.robot import RobotAction, RobotAgent, depth_to_mm, encode_png  # noqa: E402
-from hsgon_local.robot.serve import ServeError, ServeOptions, check_options, check_servable, make_server  # noqa: E402
+from hsgon_local.robot.serve import (  # noqa: E402
+    DEFAULT_REQUEST_TIMEOUT_S,
+    EpisodeStore,
+    ServeError,
+    ServeOptions,
+    check_options,
+    check_servable,
+    http_stack,
+    make_server,
+)
+from hsgon_local.types.errors import MissingDependencyError  # noqa: E402
 from tests.conftest import skip_or_fail  # noqa: E402
 
 SCENE = "FloorPlan1"
@@ -39,33 +53,48 @@ MAX_BODY = 2 * 1024 * 1024
 
 
 @pytest.fixture(scope="module")
+def stack() -> Any:
+    try:
+        return http_stack()
+    except MissingDependencyError as exc:
+        skip_or_fail(f"the serve extra is not installed ({exc})")
+
+
+@pytest.fixture(scope="module")
 def config():
     return fcp.flat_colour_config(SCENE)
 
 
-def _start(config, **options: Any) -> Any:
-    server = make_server(config, ServeOptions(port=0, max_body_bytes=MAX_BODY, **options))
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    thread.start()
-    return server, thread
+class Running:
+    """A server serving in a thread, stopped by ``stop`` (bounded join)."""
+
+    def __init__(self, server: Any) -> None:
+        self.server = server
+        self.thread = threading.Thread(target=server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.server.shutdown()
+        self.thread.join(15)
+        self.server.server_close()
+
+
+def _start(config, **options: Any) -> Running:
+    return Running(make_server(config, ServeOptions(port=0, **{"max_body_bytes": MAX_BODY, **options})))
 
 
 @pytest.fixture(scope="module")
-def server(config) -> Iterator[Any]:
-    server, thread = _start(config, max_episodes=3)
-    yield server
-    server.shutdown()
-    server.server_close()
-    thread.join(5)
+def server(stack, config) -> Iterator[Any]:
+    running = _start(config, max_episodes=3)
+    yield running.server
+    running.stop()
 
 
 @pytest.fixture(scope="module")
-def token_server(config) -> Iterator[Any]:
-    server, thread = _start(config, token=TOKEN)
-    yield server
-    server.shutdown()
-    server.server_close()
-    thread.join(5)
+def token_server(stack, config) -> Iterator[Any]:
+    running = _start(config, token=TOKEN)
+    yield running.server
+    running.stop()
 
 
 @pytest.fixture()
@@ -81,20 +110,22 @@ class Client:
         self.token = token
 
     def request(self, method: str, path: str, body: bytes | None = None, headers: dict | None = None) -> tuple[int, Any]:
-        connection = http.client.HTTPConnection(self.host, self.port, timeout=30)
+        connection = http.client.HTTPConnection(self.host, self.port, timeout=60)
         all_headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
         all_headers.update(headers or {})
         try:
             connection.request(method, path, body=body, headers=all_headers)
             response = connection.getresponse()
-            return response.status, json.loads(response.read())
+            assert response.getheader("Content-Type") == "application/json", (method, path)
+            data = response.read()
+            return response.status, json.loads(data) if data else None
         finally:
             connection.close()
 
     def json(self, method: str, path: str, payload: Any) -> tuple[int, Any]:
         return self.request(method, path, json.dumps(payload).encode(), {"Content-Type": "application/json"})
 
-    def observe(self, episode: str, parts: dict[str, bytes]) -> tuple[int, Any]:
+    def observe(self, episode: str, parts: dict[str, bytes] | list[tuple[str, bytes]]) -> tuple[int, Any]:
         body, content_type = multipart(parts)
         return self.request("POST", f"/episodes/{episode}/observations", body, {"Content-Type": content_type})
 
@@ -104,10 +135,10 @@ class Client:
         return body
 
 
-def multipart(parts: dict[str, bytes]) -> tuple[bytes, str]:
+def multipart(parts: dict[str, bytes] | list[tuple[str, bytes]]) -> tuple[bytes, str]:
     boundary = uuid.uuid4().hex
     chunks = []
-    for name, data in parts.items():
+    for name, data in (parts.items() if isinstance(parts, dict) else parts):
         kind = "application/json" if name == "meta" else "image/png"
         chunks.append(f"--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}\"\r\n"
                       f"Content-Type: {kind}\r\n\r\n".encode() + data + b"\r\n")
@@ -199,9 +230,21 @@ def test_two_episodes_at_once_keep_their_own_state(server, config, env) -> None:
         client.request("DELETE", f"/episodes/{episode}")
 
 
-def _good_parts(env: Any) -> dict[str, bytes]:
+def _good_parts(env: Any, **meta: Any) -> dict[str, bytes]:
     observation = env.observe()
-    return frame_parts(observation.rgb, depth_to_mm(observation.depth), observation.pose, observation.intrinsics)
+    return frame_parts(observation.rgb, depth_to_mm(observation.depth), observation.pose, observation.intrinsics,
+                       **meta)
+
+
+def png_header(width: int, height: int) -> bytes:
+    """A PNG that declares ``width`` x ``height`` RGB pixels and holds none (what a decompression bomb declares)."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
+
+
+DEEP = b"[" * 100_000 + b"]" * 100_000
 
 
 def _bad_requests(env: Any) -> list[tuple[str, Any, int, str | None]]:
@@ -211,45 +254,105 @@ def _bad_requests(env: Any) -> list[tuple[str, Any, int, str | None]]:
     small = frame_parts(observation.rgb, depth_to_mm(observation.depth)[:100, :100], observation.pose,
                         observation.intrinsics)
     meta = json.loads(good["meta"])
+
+    def with_meta(**fields: Any) -> dict[str, bytes]:
+        return {**good, "meta": json.dumps({**meta, **fields}).encode()}
+
+    def post(payload: Any) -> Any:
+        return lambda c, e: c.json("POST", "/episodes", payload)
+
     return [
+        # POST /episodes: the schema refuses before any slot is held
         ("malformed JSON", lambda c, e: c.request("POST", "/episodes", b"{target: bread", {}), 400, "body"),
-        ("JSON not an object", lambda c, e: c.json("POST", "/episodes", ["bread"]), 400, "body"),
-        ("missing target", lambda c, e: c.json("POST", "/episodes", {"seed": 1}), 400, "target"),
-        ("unknown field", lambda c, e: c.json("POST", "/episodes", {"target": "x", "speed": 1}), 400, "speed"),
-        ("empty target", lambda c, e: c.json("POST", "/episodes", {"target": "", "free_space": [[0, 0]]}), 400, "target"),
+        ("100,000-deep JSON", lambda c, e: c.request("POST", "/episodes", DEEP, {}), 400, "body"),
+        ("JSON not an object", post(["bread"]), 422, "body"),
+        ("empty body", lambda c, e: c.request("POST", "/episodes", b"", {"Content-Length": "0"}), 422, "body"),
+        ("missing target", post({"seed": 1}), 422, "target"),
+        ("target a number", post({"target": 5}), 422, "target"),
+        ("empty target", post({"target": "", "free_space": [[0, 0]]}), 422, "target"),
+        ("blank target", post({"target": "   "}), 422, "target"),
+        ("unknown field", post({"target": "x", "speed": 1}), 422, "speed"),
+        ("seed as text", post({"target": "x", "seed": "3"}), 422, "seed"),
+        ("seed negative", post({"target": "x", "seed": -1}), 422, "seed"),
+        ("seed a float", post({"target": "x", "seed": 3.0}), 422, "seed"),
+        ("unknown setting", post({"target": "x", "setting": "bogus"}), 422, "setting"),
+        ("grid size 0", post({"target": "x", "grid_size": 0}), 422, "grid_size"),
+        ("free space as strings", post({"target": "x", "free_space": [["1", "2"]]}), 422, "free_space.0.0"),
+        ("free space of triples", post({"target": "x", "free_space": [[1, 2, 3]]}), 422, "free_space.0"),
+        ("free space far off", post({"target": "x", "free_space": [[0, 1e7]]}), 422, "free_space.0.1"),
         ("NaN in free space", lambda c, e: c.request("POST", "/episodes", b'{"target": "x", "free_space": [[NaN, 0]]}'),
-         400, "body"),
+         422, "free_space.0.0"),
+        ("JSON as text/plain", lambda c, e: c.request("POST", "/episodes", b'{"target": "x"}',
+                                                      {"Content-Type": "text/plain"}), 415, "Content-Type"),
+        # observations: parts, images and meta
         ("wrong-size depth", lambda c, e: c.observe(e, small), 400, "depth"),
         ("depth as 8-bit", lambda c, e: c.observe(e, {**good, "depth": encode_png(observation.rgb)}), 400, "depth"),
         ("rgb not a PNG", lambda c, e: c.observe(e, {**good, "rgb": b"\x89PNG garbage"}), 400, "rgb"),
+        ("rgb declaring 20000x20000", lambda c, e: c.observe(e, {**good, "rgb": png_header(20000, 20000)}), 400, "rgb"),
+        ("rgb declaring 10000x10000", lambda c, e: c.observe(e, {**good, "rgb": png_header(10000, 10000)}), 400, "rgb"),
         ("missing depth part", lambda c, e: c.observe(e, {"rgb": good["rgb"], "meta": good["meta"]}), 400, "depth"),
+        ("unknown part", lambda c, e: c.observe(e, {**good, "lidar": b"x"}), 400, "lidar"),
+        ("rgb part twice", lambda c, e: c.observe(e, [("rgb", good["rgb"]), *good.items()]), 400, "rgb"),
         ("meta not JSON", lambda c, e: c.observe(e, {**good, "meta": b"pose=1"}), 400, "meta"),
+        ("100,000-deep meta", lambda c, e: c.observe(e, {**good, "meta": DEEP}), 400, "meta"),
+        ("meta not an object", lambda c, e: c.observe(e, {**good, "meta": b"[1]"}), 422, "meta"),
         ("missing pose", lambda c, e: c.observe(e, {**good, "meta": json.dumps(
-            {"intrinsics": meta["intrinsics"]}).encode()}), 400, "meta.pose"),
-        ("pose without y", lambda c, e: c.observe(e, {**good, "meta": json.dumps(
-            {**meta, "pose": {"x": 0, "z": 0}}).encode()}), 400, "pose.y"),
+            {"intrinsics": meta["intrinsics"]}).encode()}), 422, "meta.pose"),
+        ("pose without y", lambda c, e: c.observe(e, with_meta(pose={"x": 0, "z": 0})), 422, "meta.pose.y"),
+        ("pose.x as text", lambda c, e: c.observe(e, with_meta(pose={**meta["pose"], "x": "1"})), 422, "meta.pose.x"),
+        ("horizon out of range", lambda c, e: c.observe(e, with_meta(pose={**meta["pose"], "horizon": 200})),
+         400, "pose.horizon"),
+        ("width a float", lambda c, e: c.observe(e, with_meta(intrinsics={**meta["intrinsics"], "width": 224.0})),
+         422, "meta.intrinsics.width"),
+        ("unknown meta field", lambda c, e: c.observe(e, with_meta(speed=1)), 422, "meta.speed"),
+        ("meta free space as strings", lambda c, e: c.observe(e, with_meta(free_space=[["0", "0"]])), 422,
+         "meta.free_space.0.0"),
+        ("blocked as text", lambda c, e: c.observe(e, with_meta(blocked="yes")), 422, "meta.blocked"),
         ("not multipart", lambda c, e: c.request("POST", f"/episodes/{e}/observations", b"{}",
                                                  {"Content-Type": "application/json"}), 415, "Content-Type"),
+        ("multipart without boundary", lambda c, e: c.request("POST", f"/episodes/{e}/observations", b"--x--\r\n",
+                                                              {"Content-Type": "multipart/form-data"}), 400, "body"),
+        # paths, methods, framing
         ("unknown episode", lambda c, e: c.request("GET", f"/episodes/{'0' * 32}/graph"), 404, "id"),
         ("unknown path", lambda c, e: c.request("GET", "/admin"), 404, "path"),
+        ("trailing slash", lambda c, e: c.request("GET", "/health/"), 404, "path"),
         ("wrong method", lambda c, e: c.request("GET", "/episodes"), 405, "method"),
-        ("no Content-Length", lambda c, e: _raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\n\r\n"), 411, "Content-Length"),
-        ("body cut short", lambda c, e: _raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\nContent-Length: 50\r\n\r\n{}"),
+        ("PATCH", lambda c, e: c.request("PATCH", "/health"), 405, "method"),
+        ("OPTIONS", lambda c, e: c.request("OPTIONS", "/episodes"), 405, "method"),
+        ("PUT on an episode", lambda c, e: c.request("PUT", f"/episodes/{e}", b"{}"), 405, "method"),
+        ("an unknown method", lambda c, e: c.request("BREW", "/health"), 405, "method"),
+        ("no Content-Length", lambda c, e: raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\n\r\n"), 411, "Content-Length"),
+        ("chunked body", lambda c, e: raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+                                              b"2\r\n{}\r\n0\r\n\r\n"), 411, "Content-Length"),
+        ("body cut short", lambda c, e: raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\nContent-Length: 50\r\n\r\n{}"),
          408, "Content-Length"),
+        ("150 headers", lambda c, e: raw(c, b"GET /health HTTP/1.1\r\nHost: x\r\n" + b"".join(
+            b"X-%d: y\r\n" % i for i in range(150)) + b"\r\n"), 431, "headers"),
+        ("HTTP/9.9", lambda c, e: raw(c, b"GET /health HTTP/9.9\r\nHost: x\r\n\r\n"), 505, None),
+        # what h11 can't parse: answered by our protocol before any application code, JSON all the same
+        ("a broken request line", lambda c, e: raw(c, b"GARBAGE\r\n\r\n"), 400, None),
+        ("two Content-Lengths", lambda c, e: raw(c, b"POST /episodes HTTP/1.1\r\nHost: x\r\nContent-Length: 5\r\n"
+                                                    b"Content-Length: 6\r\n\r\n{}"), 400, None),
+        ("a head over 16 KiB", lambda c, e: raw(c, b"GET /health HTTP/1.1\r\nHost: x\r\n" + b"X-Big: y\r\n" * 2000,
+                                                 finish=False), 431, None),
     ]
 
 
-def _raw(client: Client, data: bytes) -> tuple[int, Any]:
-    with socket.create_connection((client.host, client.port), timeout=30) as sock:
+def raw(client: Client, data: bytes, finish: bool = True) -> tuple[int, Any]:
+    """Bytes as sent, the (status, JSON body) answered; ``finish``: half-close after sending."""
+    with socket.create_connection((client.host, client.port), timeout=60) as sock:
         sock.sendall(data)
-        sock.shutdown(socket.SHUT_WR)
+        if finish:
+            sock.shutdown(socket.SHUT_WR)
         reply = b""
         while chunk := sock.recv(65536):
             reply += chunk
     head, _, body = reply.partition(b"\r\n\r\n")
+    assert b"content-type: application/json" in head.lower(), head
     return int(head.split()[1]), json.loads(body)
 
 
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")  # 10000 x 10000: refused all the same
 def test_bad_requests_get_the_documented_answer_and_the_server_keeps_serving(server, env) -> None:
     client = Client(server)
     episode = start_episode(client, env)
@@ -258,11 +361,27 @@ def test_bad_requests_get_the_documented_answer_and_the_server_keeps_serving(ser
         assert (got_status, body.get("field")) == (status, field), (what, body)
         assert isinstance(body["error"], str) and 0 < len(body["error"]) < 1000, what
         assert "Traceback" not in body["error"]
-        assert client.health()["status"] == "ok", what
+        assert client.health()["episodes"] == 1, what  # nothing refused held a slot
     # the episode was not disturbed by the refused frames: it still answers its first action
     status, body = client.observe(episode, _good_parts(env))
     assert status == 200 and body["frame"] == 1 and body["action"] == "rotate"
     client.request("DELETE", f"/episodes/{episode}")
+
+
+def test_a_long_request_line_is_refused_as_json(server) -> None:
+    """Whether the application (414) or h11 (431: the head arrived in pieces over 16 KiB) sees it first."""
+    status, body = raw(Client(server), b"GET /" + b"a" * 70_000 + b" HTTP/1.1\r\nHost: x\r\n\r\n")
+    assert status in (414, 431) and body["error"]
+
+
+def test_head_is_answered_by_the_application_without_a_body(server) -> None:
+    for path, status in (("/health", 405), ("/admin", 404), ("/openapi.json", 200)):
+        connection = http.client.HTTPConnection(*server.server_address[:2], timeout=30)
+        connection.request("HEAD", path)
+        response = connection.getresponse()
+        assert response.status == status and response.getheader("Content-Type") == "application/json", path
+        assert response.read() == b""
+        connection.close()
 
 
 def test_a_huge_body_is_refused_before_it_is_read(server) -> None:
@@ -292,18 +411,67 @@ def test_the_episode_cap(server, env) -> None:
     client.request("DELETE", f"/episodes/{episode}")
 
 
-def test_free_space_may_come_with_the_first_frame(server, env, config) -> None:
+def test_free_space_may_come_with_the_first_frame(server, env) -> None:
     client = Client(server)
     status, body = client.json("POST", "/episodes", {"target": "bread", "seed": 3})
     episode = body["id"]
     status, body = client.observe(episode, _good_parts(env))
     assert (status, body["field"]) == (400, "free_space")
-    observation = env.observe()
-    parts = frame_parts(observation.rgb, depth_to_mm(observation.depth), observation.pose, observation.intrinsics,
-                        free_space=env.grid.points.tolist(), grid_size=env.grid.grid_size)
+    parts = _good_parts(env, free_space=env.grid.points.tolist(), grid_size=env.grid.grid_size)
     status, body = client.observe(episode, parts)
     assert status == 200 and body["action"] == "rotate"
     client.request("DELETE", f"/episodes/{episode}")
+
+
+def test_meta_free_space_and_blocked_reach_the_agent(server, env) -> None:
+    """``free_space`` in a later frame goes to ``update_free_space`` (with ``grid_size``); ``blocked`` reaches
+    ``report_blocked`` where the agent has it, and is refused naming the field where it does not."""
+    client = Client(server)
+    episode = start_episode(client, env)
+    assert client.observe(episode, _good_parts(env, blocked=False))[0] == 200
+    robot = server.episodes.get(episode).robot
+    calls: list[tuple[list, Any]] = []
+    update = robot.update_free_space
+    robot.update_free_space = lambda points, grid_size=None: (calls.append((points, grid_size)),
+                                                              update(points, grid_size))[1]
+    points = env.grid.points.tolist()
+    status, body = client.observe(episode, _good_parts(env, free_space=points, grid_size=env.grid.grid_size))
+    assert status == 200 and body["frame"] == 2, body
+    assert calls == [(points, env.grid.grid_size)]
+    status, body = client.observe(episode, _good_parts(env, blocked=True))
+    if hasattr(RobotAgent, "report_blocked"):
+        assert status == 200 and body["frame"] == 3, body
+    else:
+        assert (status, body["field"]) == (422, "meta.blocked") and "not supported" in body["error"]
+    client.request("DELETE", f"/episodes/{episode}")
+
+
+def test_the_openapi_schema_describes_every_route_and_resolves(server) -> None:
+    status, schema = Client(server).request("GET", "/openapi.json")
+    assert status == 200 and schema["openapi"].startswith("3.")
+    assert set(schema["paths"]) == {"/health", "/episodes", "/episodes/{episode_id}/observations",
+                                    "/episodes/{episode_id}/graph", "/episodes/{episode_id}/timings",
+                                    "/episodes/{episode_id}"}
+    components = schema["components"]["schemas"]
+    start = components["EpisodeStart"]
+    assert start["required"] == ["target"] and start["additionalProperties"] is False
+    assert set(components["ObservationMeta"]["properties"]) == {"pose", "intrinsics", "free_space", "grid_size",
+                                                                "blocked"}
+    body = schema["paths"]["/episodes/{episode_id}/observations"]["post"]["requestBody"]["content"]
+    assert set(body["multipart/form-data"]["schema"]["required"]) == {"rgb", "depth", "meta"}
+    refs = set()
+
+    def collect(node: Any) -> None:
+        if isinstance(node, dict):
+            refs.update(v for k, v in node.items() if k == "$ref")
+            for value in node.values():
+                collect(value)
+        elif isinstance(node, list):
+            for value in node:
+                collect(value)
+
+    collect(schema)
+    assert refs and all(ref.removeprefix("#/components/schemas/") in components for ref in refs), refs
 
 
 @pytest.mark.parametrize("header", [None, "Bearer wrong-token-0123456789", f"Basic {TOKEN}", f"Bearer {TOKEN}x"])
@@ -311,9 +479,15 @@ def test_a_wrong_or_missing_token_gets_401(token_server, header: str | None) -> 
     client = Client(token_server)
     headers = {"Authorization": header} if header else {}
     for method, path, body in (("GET", "/health", None), ("POST", "/episodes", b'{"target": "bread"}'),
-                               ("GET", f"/episodes/{'a' * 32}/graph", None)):
+                               ("GET", f"/episodes/{'a' * 32}/graph", None), ("GET", "/openapi.json", None),
+                               ("PATCH", "/health", None), ("OPTIONS", "/episodes", None), ("BREW", "/health", None),
+                               ("GET", "/admin", None)):
         status, answer = client.request(method, path, body, headers)
-        assert (status, answer["field"]) == (401, "Authorization")
+        assert (status, answer["field"]) == (401, "Authorization"), (method, path)
+    connection = http.client.HTTPConnection(*token_server.server_address[:2], timeout=30)
+    connection.request("HEAD", "/health", headers=headers)
+    assert connection.getresponse().status == 401  # the token before the method, HEAD too
+    connection.close()
     assert Client(token_server, TOKEN).health()["episodes"] == 0  # nothing was opened by the refused POST
 
 
@@ -322,14 +496,176 @@ def test_the_right_token_is_served(token_server, env) -> None:
     episode = start_episode(client, env)
     assert client.observe(episode, _good_parts(env))[0] == 200
     assert client.request("DELETE", f"/episodes/{episode}")[0] == 200
+    status, _ = Client(token_server).request("GET", "/health", headers={"X-HSGON-Token": TOKEN})
+    assert status == 200
+
+
+# ---------------------------------------------------------------- slow and many clients
+
+
+def _trickle(address: tuple[str, int], head: bytes, every_s: float, most: int) -> tuple[int, int, dict]:
+    """Send ``head``, then one body byte every ``every_s`` until answered (at most ``most`` bytes):
+    (status, body bytes sent, JSON answer)."""
+    with socket.create_connection(address, timeout=60) as sock:
+        sock.sendall(head)
+        sent = 0
+        while sent < most:
+            readable, _, _ = select.select([sock], [], [], every_s)
+            if readable:
+                break
+            sock.sendall(b" ")
+            sent += 1
+        reply = b""
+        sock.settimeout(30)
+        while chunk := sock.recv(65536):
+            reply += chunk
+    head_bytes, _, body = reply.partition(b"\r\n\r\n")
+    return int(head_bytes.split()[1]), sent, json.loads(body)
+
+
+class SlowCrowd:
+    """``size`` clients trickling one header byte a second each, reconnecting whenever dropped (bounded)."""
+
+    def __init__(self, address: tuple[str, int], size: int) -> None:
+        self.address, self.sockets, self.dropped, self.answers = address, [], 0, set()
+        for _ in range(size):
+            self.sockets.append(self._open())
+
+    def _open(self) -> socket.socket:
+        sock = socket.create_connection(self.address, timeout=30)
+        sock.sendall(b"GET /health HTTP/1.1\r\n")
+        return sock
+
+    def tick(self) -> None:
+        for index, sock in enumerate(self.sockets):
+            readable, _, _ = select.select([sock], [], [], 0)
+            try:
+                if readable:
+                    raise ConnectionError
+                sock.sendall(b"X")
+            except OSError:
+                data = b""
+                try:
+                    sock.setblocking(False)
+                    data = sock.recv(4096)
+                except OSError:
+                    pass
+                if data.startswith(b"HTTP/1.1 "):
+                    self.answers.add(int(data.split()[1]))
+                sock.close()
+                self.dropped += 1
+                self.sockets[index] = self._open()
+
+    def close(self) -> None:
+        for sock in self.sockets:
+            sock.close()
+
+
+def test_slow_clients_get_408_and_never_lock_out_a_quick_one(server, stack, config) -> None:
+    """One body byte every 5 s gets 408 within the (default, 30 s) per-request deadline; meanwhile 64 clients
+    trickling header bytes at a server with the default 16-connection cap never stop /health from answering."""
+    assert server.options.request_timeout_s == DEFAULT_REQUEST_TIMEOUT_S == 30
+    head = b"POST /episodes HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n"
+    trickled: list[tuple[int, int, dict]] = []
+    trickler = threading.Thread(target=lambda: trickled.append(_trickle(server.server_address, head, 5.0, 19)))
+    trickler.start()
+    crowded = _start(config)  # every other option at its default: --max-connections 16
+    crowd = SlowCrowd(crowded.server.server_address, 64)
+    health = Client(crowded.server)
+    answered = 0
+    try:
+        for _ in range(90):  # about 45 s at most; the trickler ends after about 30
+            crowd.tick()
+            assert health.health()["status"] == "ok"
+            answered += 1
+            if not trickler.is_alive():
+                break
+            time.sleep(0.5)
+    finally:
+        crowd.close()
+        crowded.stop()
+        trickler.join(60)
+    status, sent, answer = trickled[0]
+    assert (status, answer["field"]) == (408, None) and "--request-timeout" in answer["error"]
+    assert sent <= 30 / 5 + 1  # answered within the 30 s deadline, long before its 100 bytes would have come
+    assert answered >= 20 and crowd.dropped >= 64 and crowd.answers == {408}
+
+
+def test_the_deadline_covers_the_head_and_a_connection_that_sends_nothing(stack, config) -> None:
+    running = _start(config, request_timeout_s=1)
+    try:
+        address = running.server.server_address
+        for opening in (b"", b"GET /hea", b"POST /episodes HTTP/1.1\r\nHost: x\r\nContent-Length: 9\r\n\r\n{"):
+            status, sent, answer = _trickle(address, opening, 5.0, 3)
+            assert (status, sent) == (408, 0) and "1 s" in answer["error"], opening
+        assert Client(running.server).health()["status"] == "ok"
+    finally:
+        running.stop()
+
+
+def test_when_every_connection_is_being_served_a_new_one_gets_503(stack) -> None:
+    """Requests whole and in the agent's hands are never dropped; only then is a new connection refused."""
+    release = threading.Event()
+    building = threading.Semaphore(0)
+
+    def slow_robot() -> Any:
+        building.release()
+        release.wait(60)
+        raise RuntimeError("the test's robot is never built")
+
+    options = ServeOptions(port=0, max_connections=2)
+    running = Running(stack.AgentServer(options, EpisodeStore(4, slow_robot), {}))
+    client = Client(running.server)
+    answers: list[tuple[int, Any]] = []
+    posts = [threading.Thread(target=lambda: answers.append(client.json("POST", "/episodes", {"target": "x"})))
+             for _ in range(2)]
+    try:
+        for post in posts:
+            post.start()
+        assert building.acquire(timeout=60) and building.acquire(timeout=60)
+        status, body = raw(client, b"GET /health HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert status == 503 and "--max-connections" in body["error"]
+    finally:
+        release.set()
+        for post in posts:
+            post.join(60)
+        running.stop()
+    assert [status for status, _ in answers] == [500, 500]  # our own error: one line, JSON, the service goes on
+
+
+def test_an_error_in_our_code_is_a_json_500_and_the_service_goes_on(stack, capfd) -> None:
+    def broken_robot() -> Any:
+        raise RuntimeError("boom")
+
+    running = Running(stack.AgentServer(ServeOptions(port=0), EpisodeStore(4, broken_robot), {}))
+    try:
+        client = Client(running.server)
+        status, body = client.json("POST", "/episodes", {"target": "x"})
+        assert (status, body["field"]) == (500, None) and "RuntimeError" in body["error"]
+        assert client.health()["episodes"] == 0
+    finally:
+        running.stop()
+    stderr = capfd.readouterr().err
+    assert "internal error on POST /episodes: RuntimeError: boom" in stderr and "Traceback" not in stderr
+
+
+# ---------------------------------------------------------------- options and the command line
 
 
 @pytest.mark.parametrize(("options", "word"), [
     ({"host": "0.0.0.0"}, "--token"),
     ({"host": "192.168.1.5", "token": "short"}, "--token"),
+    ({"token": " " * 16}, "whitespace"),
+    ({"token": "\t" * 20}, "whitespace"),
+    ({"token": " " + "a" * 20}, "ends"),
+    ({"token": "é" * 20}, "ASCII"),
+    ({"token": "a" * 10 + "\n" + "b" * 10}, "ASCII"),
     ({"port": 70000}, "--port"),
     ({"max_episodes": 0}, "--max-episodes"),
     ({"max_body_bytes": 10}, "--max-body-mb"),
+    ({"max_connections": 0}, "--max-connections"),
+    ({"request_timeout_s": 0.5}, "--request-timeout"),
+    ({"request_timeout_s": float("nan")}, "--request-timeout"),
 ])
 def test_unsafe_options_are_refused(options: dict, word: str) -> None:
     with pytest.raises(ServeError, match=word):
@@ -351,14 +687,35 @@ def _hsgon(*args: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize(("args", "word"), [
     (["serve", "--perception", "oracle", "--port", "0"], "oracle"),
     (["serve", "--host", "0.0.0.0", "--port", "0"], "--token"),
+    (["serve", "--token", " " * 16, "--port", "0"], "--token"),
     (["serve", "--port", "-5"], "--port"),
     (["serve", "--max-body-mb", "nan"], "--max-body-mb"),
+    (["serve", "--request-timeout", "0"], "--request-timeout"),
     (["serve", "--plugin", "/nonexistent.py"], "--plugin"),
 ])
 def test_cli_refuses_before_binding(args: list[str], word: str) -> None:
     result = _hsgon(*args)
     assert result.returncode == 2, result.stderr
     assert word in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_plugin_that_does_not_import_is_named(tmp_path: Path) -> None:
+    plugin = tmp_path / "broken_plugin.py"
+    plugin.write_text("import no_such_module_anywhere\n")
+    result = _hsgon("serve", "--port", "0", "--plugin", str(plugin))
+    assert result.returncode == 2, result.stderr
+    assert "--plugin" in result.stderr and "no_such_module_anywhere" in result.stderr
+    assert "Traceback" not in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_without_the_serve_extra_one_line_names_it() -> None:
+    """``hsgon serve`` without FastAPI: exit 2 naming the extra; the servability check (ROS 2 node) still imports."""
+    code = ("import sys; sys.modules['fastapi'] = None; from hsgon_local.robot.serve import check_servable; "
+            "from hsgon_local.cli import main; raise SystemExit(main(['serve', '--port', '0']))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 2, result.stderr
+    assert "hsgon-local[serve]" in result.stderr and "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
 
 
 def _free_port() -> int:
@@ -368,8 +725,6 @@ def _free_port() -> int:
 
 
 def _wait_for_health(port: int, process: subprocess.Popen) -> dict:
-    import time
-
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and process.poll() is None:
         try:
@@ -383,7 +738,7 @@ def _wait_for_health(port: int, process: subprocess.Popen) -> dict:
     pytest.fail("hsgon serve did not answer within 60 s")
 
 
-def test_cli_default_is_model_perception(tmp_path: Path) -> None:
+def test_cli_default_is_model_perception(stack, tmp_path: Path) -> None:
     import signal
 
     from hsgon_local.config.run_config import perception_presets
@@ -402,7 +757,7 @@ def test_cli_default_is_model_perception(tmp_path: Path) -> None:
     assert process.returncode == 0 and "Traceback" not in stderr
 
 
-def test_cli_serves_with_a_plugin_and_stops_on_sigterm(tmp_path: Path) -> None:
+def test_cli_serves_with_a_plugin_and_stops_on_sigterm(stack, tmp_path: Path) -> None:
     """The real command: a plugin registers the adapters, a config file names them, SIGTERM ends it with 0."""
     import signal
 
