@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     import math
 
     from hsgon_local.cli import UserError
-    from hsgon_local.robot.serve import ServeOptions, check_options, check_servable, http_stack, make_server
+    from hsgon_local.robot.serve import ServeOptions, check_options, check_servable, make_server
 
     if not (math.isfinite(args.max_body_mb) and args.max_body_mb > 0):
         raise UserError(f"--max-body-mb must be a positive number, got {args.max_body_mb}")
@@ -76,14 +76,13 @@ def run(args: argparse.Namespace) -> int:
         host=args.host, port=args.port, token=args.token or os.environ.get(TOKEN_ENV) or None,
         max_body_bytes=int(args.max_body_mb * 2**20), max_episodes=args.max_episodes,
         max_connections=args.max_connections, request_timeout_s=args.request_timeout))
-    http_stack()  # the serve extra, before any model is loaded
     load_plugins(args.plugin)
     if not args.config and not args.perception and "models" in perception_presets():
         args.perception = "models"  # robot frames carry no simulator truth: the default is model perception
     config = episode_config(args)
     check_servable(config)
     try:
-        server = make_server(config, options, log=args.log)
+        server = make_server(config, options, log=args.log)  # the serve extra is checked first, then models load
     except OSError as exc:
         raise UserError(f"--host {args.host} --port {args.port}: can't listen there ({exc.strerror or exc})") from None
     host, port = server.server_address[:2]

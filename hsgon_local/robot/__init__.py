@@ -1,4 +1,5 @@
-"""What a robot process embeds: the library API (``RobotAgent``) and the HTTP service (``hsgon_local.robot.serve``).
+"""What a robot process embeds: the library API (``RobotAgent``) and the HTTP service (``hsgon_local.robot.serve``;
+its FastAPI/uvicorn side, ``serve_http``, only with the ``serve`` extra and only when serving).
 
 May import: every layer a configured run needs (types ... agent, config, models); never bench, world's truth
 or cli. ``from hsgon_local.robot import RobotAgent`` loads no benchmark, evaluation or CLI module.

@@ -333,7 +333,7 @@ def make_app(store: EpisodeStore, options: ServeOptions, describe: dict[str, Any
     _install_error_answers(app)
 
     @app.get("/health", response_model=Health)
-    def health() -> dict[str, Any]:
+    async def health() -> dict[str, Any]:  # async: answered on the event loop, never queued behind agent threads
         return {"status": "ok", "episodes": len(store), "max_episodes": store.cap, "config": describe}
 
     @app.post("/episodes", status_code=201, response_model=EpisodeOpened, responses=_errors(415, 429),
