@@ -31,7 +31,7 @@ from typing import Annotated, Any, Literal
 import h11
 import python_multipart  # noqa: F401 - Starlette's form parser: imported here so its absence fails at start
 import uvicorn
-from fastapi import Depends, FastAPI, Request
+from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
@@ -169,6 +169,8 @@ def _errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {status: {"model": ErrorBody, "description": HTTPStatus(status).phrase} for status in statuses}
 
 
+EPISODE_BODY = {"requestBody": {"required": True, "content": {"application/json": {
+    "schema": {"$ref": "#/components/schemas/EpisodeStart"}}}}}
 OBSERVATION_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {
     "schema": {"type": "object", "required": list(PARTS), "properties": {
         "rgb": {"type": "string", "format": "binary", "description": "8-bit RGB PNG"},
@@ -226,8 +228,6 @@ def _http_error_answer(request: Request, exc: HTTPException) -> JsonAnswer:
         allowed = (exc.headers or {}).get("Allow", "")
         return error_answer(405, f"{request.method[:20]} is not served at {request.url.path[:100]}; use {allowed}",
                             "method", {"Allow": allowed})
-    if isinstance(exc.__cause__, RecursionError):
-        return error_answer(400, "the body nests JSON deeper than the parser allows", "body")
     return error_answer(exc.status_code, str(exc.detail)[:300], "body")
 
 
@@ -268,7 +268,7 @@ def _media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
 
 
-def _json_body(request: Request) -> None:
+def _check_json(request: Request) -> None:
     """``POST /episodes`` takes JSON: no Content-Type (read as JSON) or application/json."""
     kind = _media_type(request)
     if kind and kind not in JSON_TYPES and not kind.endswith("+json"):
@@ -302,15 +302,24 @@ async def _observation_parts(request: Request, max_body: int) -> dict[str, bytes
         await form.close()
 
 
-def _meta(data: bytes) -> dict[str, Any]:
+def validated(schema: type[_Schema], data: bytes, root: str) -> Any:
+    """JSON bytes checked against ``schema`` in one pass (pydantic's own parser: bounded nesting, no NaN)."""
     try:
-        meta = ObservationMeta.model_validate_json(data)
+        return schema.model_validate_json(data)
     except ValidationError as exc:
-        raise RequestValidationError([{**error, "loc": ("meta", *error["loc"])} for error in exc.errors()]) from None
-    return meta.model_dump(exclude_none=True)  # the library sees only what the robot sent (vfov_deg or fy)
+        raise RequestValidationError([{**error, "loc": (root, *error["loc"])} for error in exc.errors()]) from None
 
 
-def _observe(store: EpisodeStore, episode_id: str, parts: dict[str, bytes], meta: dict[str, Any]) -> dict[str, Any]:
+# Parsing, validation and decoding run in worker threads (run_in_threadpool): a 30 MB body is seconds of work
+# that would otherwise stall every other connection's answers, /health's included.
+
+
+def _open(store: EpisodeStore, body: bytes) -> str:
+    return store.open(validated(EpisodeStart, body, "body").model_dump())
+
+
+def _observe(store: EpisodeStore, episode_id: str, parts: dict[str, bytes]) -> dict[str, Any]:
+    meta = validated(ObservationMeta, parts["meta"], "meta").model_dump(exclude_none=True)  # as sent: vfov_deg or fy
     rgb = decode_png(parts["rgb"], "rgb", depth=False)
     depth = decode_png(parts["depth"], "depth", depth=True)
     return store.get(episode_id).step(rgb, depth, meta)
@@ -328,7 +337,6 @@ def _package_version() -> str:
 def make_app(store: EpisodeStore, options: ServeOptions, describe: dict[str, Any]) -> FastAPI:
     """The routes over ``store``; what the request's framing needs is checked outside, by ``Guard``."""
     app = FastAPI(title="hsgon serve", version=_package_version(), docs_url=None, redoc_url=None, redirect_slashes=False,
-                  strict_content_type=False,  # a JSON body without Content-Type is read as JSON (as before)
                   default_response_class=JsonAnswer, responses=_errors(400, 401, 404, 405, 408, 411, 413, 422, 431))
     _install_error_answers(app)
 
@@ -337,17 +345,18 @@ def make_app(store: EpisodeStore, options: ServeOptions, describe: dict[str, Any
         return {"status": "ok", "episodes": len(store), "max_episodes": store.cap, "config": describe}
 
     @app.post("/episodes", status_code=201, response_model=EpisodeOpened, responses=_errors(415, 429),
-              dependencies=[Depends(_json_body)])
-    def open_episode(start: EpisodeStart) -> dict[str, Any]:
-        return {"id": store.open(start.model_dump())}
+              openapi_extra=EPISODE_BODY)
+    async def open_episode(request: Request) -> JsonAnswer:
+        _check_json(request)
+        body = await request.body()
+        return JsonAnswer({"id": await run_in_threadpool(_open, store, body)}, status_code=201)
 
     @app.post("/episodes/{episode_id}/observations", response_model=ActionOut, response_model_exclude_unset=True,
               responses=_errors(415), openapi_extra=OBSERVATION_BODY)
     async def observe(episode_id: str, request: Request) -> JsonAnswer:
         store.get(episode_id)  # an unknown episode is refused before its body is read
         parts = await _observation_parts(request, options.max_body_bytes)
-        meta = _meta(parts["meta"])
-        return JsonAnswer(await run_in_threadpool(_observe, store, episode_id, parts, meta))
+        return JsonAnswer(await run_in_threadpool(_observe, store, episode_id, parts))
 
     @app.get("/episodes/{episode_id}/graph", response_model=dict[str, Any])
     def graph(episode_id: str) -> dict[str, Any]:
@@ -363,13 +372,14 @@ def make_app(store: EpisodeStore, options: ServeOptions, describe: dict[str, Any
         return {"id": episode_id, "closed": True}
 
     def openapi() -> dict[str, Any]:
-        """FastAPI's schema, plus the observation's ``meta`` model (a multipart part, so no route declares it)."""
+        """FastAPI's schema, plus the request schemas the routes validate themselves (in worker threads)."""
         if app.openapi_schema is None:
             schema = get_openapi(title=app.title, version=app.version, routes=app.routes)
-            meta = ObservationMeta.model_json_schema(ref_template="#/components/schemas/{model}")
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            components.update(meta.pop("$defs", {}))
-            components["ObservationMeta"] = meta
+            for model in (EpisodeStart, ObservationMeta):
+                model_schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                components.update(model_schema.pop("$defs", {}))
+                components[model.__name__] = model_schema
             app.openapi_schema = schema
         return app.openapi_schema
 

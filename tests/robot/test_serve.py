@@ -266,7 +266,7 @@ def _bad_requests(env: Any) -> list[tuple[str, Any, int, str | None]]:
         ("malformed JSON", lambda c, e: c.request("POST", "/episodes", b"{target: bread", {}), 400, "body"),
         ("100,000-deep JSON", lambda c, e: c.request("POST", "/episodes", DEEP, {}), 400, "body"),
         ("JSON not an object", post(["bread"]), 422, "body"),
-        ("empty body", lambda c, e: c.request("POST", "/episodes", b"", {"Content-Length": "0"}), 422, "body"),
+        ("empty body", lambda c, e: c.request("POST", "/episodes", b"", {"Content-Length": "0"}), 400, "body"),
         ("missing target", post({"seed": 1}), 422, "target"),
         ("target a number", post({"target": 5}), 422, "target"),
         ("empty target", post({"target": "", "free_space": [[0, 0]]}), 422, "target"),
