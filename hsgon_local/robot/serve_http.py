@@ -64,7 +64,8 @@ MAX_HEAD_BYTES = 16 * 1024  # request line and headers together (h11's own defau
 MAX_HEADERS = 100  # the standard library's http.client cap
 MAX_TARGET_BYTES = 8 * 1024  # the request line's path and query
 BODY_METHODS = ("POST",)  # the only method any route reads a body with: it must say how long the body is
-LINGER_S = 2.0  # after a refusal, what the client still sends is read and dropped this long (no reset)
+LINGER_S = 5.0  # after an answer sent before the request was whole, what the client still sends is read and
+# dropped this long, so the answer isn't lost to a reset (at 10 MB/s, a whole --max-body-mb 32 body)
 KEEP_ALIVE_S = 5  # an idle connection between requests is closed after this (uvicorn's default)
 PARTS = ("rgb", "depth", "meta")
 MAX_PARTS = 8  # parsed at most (so an unknown or repeated part can be named); more: refused by the parser
@@ -474,6 +475,23 @@ def _raw_answer(status: int, message: str, field: str | None) -> bytes:
             f"content-length: {len(body)}\r\nconnection: close\r\n\r\n").encode() + body
 
 
+class _LingeringTransport:
+    """The transport uvicorn's request cycles write to: its ``close`` goes through ``protocol.close_gently``,
+    so an answer sent before the body was read (401, 411, 413, ...) is not lost to a reset."""
+
+    def __init__(self, transport: asyncio.Transport, protocol: Any) -> None:
+        self._transport, self._protocol = transport, protocol
+
+    def close(self) -> None:
+        self._protocol.close_gently()
+
+    def is_closing(self) -> bool:
+        return self._protocol.lingering or self._transport.is_closing()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)
+
+
 def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
     """uvicorn's h11 protocol with a per-request deadline, an evicting connection cap and JSON parse errors."""
     timeout, cap = options.request_timeout_s, options.max_connections
@@ -481,10 +499,12 @@ def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
     class GuardedH11Protocol(H11Protocol):
         _timer: asyncio.TimerHandle | None = None
         _ready_at = 0.0  # when the connection became ready for its current request (opened, or last answered)
-        _lingering = False  # answered and half-closed: what the client still sends is read and dropped
+        lingering = False  # answered and half-closed: what the client still sends is read and dropped
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
+            self._raw = transport
+            self.transport = _LingeringTransport(transport, self)  # type: ignore[assignment]
             self._arm()
             self._make_room()
 
@@ -493,7 +513,7 @@ def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
             super().connection_lost(exc)
 
         def data_received(self, data: bytes) -> None:
-            if not self._lingering:
+            if not self.lingering:
                 super().data_received(data)
 
         def eof_received(self) -> None:
@@ -506,7 +526,7 @@ def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
-            if not self.transport.is_closing() and not self._lingering:
+            if not self.transport.is_closing():
                 self._arm()  # the next request's deadline starts now
 
         def send_400_response(self, msg: str) -> None:
@@ -518,7 +538,7 @@ def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
                                  "different Content-Length headers)")
 
         def live(self) -> bool:
-            return not self._lingering and not self.transport.is_closing()
+            return not self.transport.is_closing()
 
         def answering(self) -> bool:
             return self.cycle is not None and self.cycle.response_started and not self.cycle.response_complete
@@ -538,17 +558,29 @@ def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
                 self.cycle.disconnected = True  # nothing more from the application reaches this connection
                 self.cycle.message_event.set()
                 if answering:
-                    self.transport.close()
+                    self._raw.close()
                     return
-            self.transport.write(_raw_answer(status, message, field))
-            self._lingering = True
-            self._disarm()
-            if not self.transport.can_write_eof():
-                self.transport.close()
+            self._raw.write(_raw_answer(status, message, field))
+            self._linger()
+
+        def close_gently(self) -> None:
+            """uvicorn closing after an answer: linger if the client may still be sending its body."""
+            if self.lingering or self._raw.is_closing():
                 return
-            self.transport.write_eof()
+            if self.conn.their_state is h11.SEND_BODY:
+                self._linger()
+            else:
+                self._raw.close()
+
+        def _linger(self) -> None:
+            self.lingering = True
+            self._disarm()
+            if not self._raw.can_write_eof():
+                self._raw.close()
+                return
+            self._raw.write_eof()
             self.flow.resume_reading()
-            self._timer = self.loop.call_later(LINGER_S, self.transport.close)
+            self._timer = self.loop.call_later(LINGER_S, self._raw.close)
 
         def _arm(self) -> None:
             self._disarm()
@@ -567,7 +599,7 @@ def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
             if self.awaiting_request():
                 self.refuse(408, f"the request did not arrive whole within {timeout:g} s (--request-timeout)")
             elif self.flow.write_paused:
-                self.transport.close()  # its answer has waited a whole deadline for the client to read it
+                self._raw.close()  # its answer has waited a whole deadline for the client to read it
             else:
                 self._timer = self.loop.call_later(timeout, self._expire)  # the agent is working on it: no limit
 

@@ -399,6 +399,15 @@ def test_a_huge_body_is_refused_before_it_is_read(server) -> None:
     assert client.health()["status"] == "ok"
 
 
+def test_a_client_that_sends_its_whole_body_first_still_reads_the_refusal(server, token_server) -> None:
+    """A refusal sent before the body is read (413, 401) lingers: the body is read and dropped, no reset."""
+    oversized = b'{"target": "' + b"x" * (2 * MAX_BODY) + b'"}'
+    status, body = Client(server).request("POST", "/episodes", oversized)  # http.client sends it all, then reads
+    assert (status, body["field"]) == (413, "Content-Length")
+    status, body = Client(token_server).request("POST", "/episodes", b'{"target": "' + b"x" * MAX_BODY + b'"}')
+    assert (status, body["field"]) == (401, "Authorization")
+
+
 def test_the_episode_cap(server, env) -> None:
     client = Client(server)
     opened = [start_episode(client, env) for _ in range(server.episodes.cap - len(server.episodes))]
