@@ -599,7 +599,7 @@ def guarded_protocol(options: ServeOptions) -> type[H11Protocol]:
             if self.awaiting_request():
                 self.refuse(408, f"the request did not arrive whole within {timeout:g} s (--request-timeout)")
             elif self.flow.write_paused:
-                self._raw.close()  # its answer has waited a whole deadline for the client to read it
+                self._raw.abort()  # a client that doesn't read its answer: close() would wait for it forever
             else:
                 self._timer = self.loop.call_later(timeout, self._expire)  # the agent is working on it: no limit
 

@@ -612,6 +612,31 @@ def test_the_deadline_covers_the_head_and_a_connection_that_sends_nothing(stack,
         running.stop()
 
 
+def test_a_client_that_does_not_read_its_answers_is_dropped(stack, config) -> None:
+    """1000 pipelined /openapi.json requests (20 MB of answers) and nothing read: once the answer has been
+    stuck for a deadline the connection is aborted, and the server serves on."""
+    running = _start(config, request_timeout_s=1)
+    try:
+        request = b"GET /openapi.json HTTP/1.1\r\nHost: x\r\n\r\n"
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.settimeout(30)
+        sock.connect(running.server.server_address)
+        with sock:
+            sock.sendall(request * 1000)
+            time.sleep(4)  # reads nothing for four deadlines
+            received = 0
+            try:
+                while chunk := sock.recv(1 << 20):
+                    received += len(chunk)
+            except ConnectionResetError:
+                pass
+        whole = len(json.dumps(Client(running.server).request("GET", "/openapi.json")[1]))
+        assert received < 1000 * whole / 2, received  # cut off, far short of the answers asked for
+    finally:
+        running.stop()
+
+
 def test_when_every_connection_is_being_served_a_new_one_gets_503(stack) -> None:
     """Requests whole and in the agent's hands are never dropped; only then is a new connection refused."""
     release = threading.Event()
