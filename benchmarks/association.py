@@ -31,8 +31,8 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-from hsgon_local.adapters.minilm import MiniLMTextEncoder
-from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
+from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
 from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
 from hsgon_local.envs.offline import OfflineEnvironment

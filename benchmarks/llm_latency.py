@@ -53,13 +53,10 @@ def smaller(graph: HierarchicalSceneGraph, drop: int = 2) -> HierarchicalSceneGr
 
 
 def make_ranker(variant: str, path: str, threads: int, policy: str):
-    from hsgon_local.adapters.llamacpp import (
-        LlamaCppConfig,
-        LlamaCppCooccurrenceRanker,
-        LlamaCppLikelihoodRanker,
-        LlamaCppObjectRanker,
-        LlamaCppRanker,
-    )
+    from hsgon_local.adapters.llamacpp.lgx import LlamaCppObjectRanker
+    from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker, LlamaCppLikelihoodRanker
+    from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
+    from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
 
     config = LlamaCppConfig(path, n_threads=threads, timeout_s=None, max_tokens=64, prefix_cache=policy)
     if variant == "cooc":

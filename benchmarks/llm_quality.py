@@ -99,7 +99,7 @@ def build_decisions(scenes_path: Path, count: int, seed: int = 0) -> list[Decisi
 
 
 def make_semantic():
-    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
     from hsgon_local.ranking.rankers import SemanticRanker
 
@@ -107,8 +107,9 @@ def make_semantic():
 
 
 def make_model_ranker(variant: str, model_path: str, threads: int):
-    from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppLikelihoodRanker, LlamaCppRanker
-    from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker
+    from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker, LlamaCppLikelihoodRanker
+    from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
+    from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
 
     config = LlamaCppConfig(model_path, n_threads=threads, timeout_s=None, max_tokens=64)
     if variant == "cooc":

@@ -24,10 +24,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter
-from hsgon_local.adapters.onnx_detectors import CenterNetDetector, NanoDetDetector, YoloOnnxDetector
-from hsgon_local.adapters.oracle import OracleDetector
-from hsgon_local.adapters.support import SupportWorkspaceNamer
+from hsgon_local.adapters.depth.depth_plane import DepthPlaneSegmenter
+from hsgon_local.adapters.depth.support import SupportWorkspaceNamer
+from hsgon_local.adapters.onnx.detectors import CenterNetDetector, NanoDetDetector, YoloOnnxDetector
+from hsgon_local.adapters.oracle.perception import OracleDetector
 from PIL import Image
 
 from hsgon_local.envs.offline import OfflineEnvironment

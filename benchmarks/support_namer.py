@@ -26,8 +26,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from hsgon_local.adapters.oracle import OracleDetector
-from hsgon_local.adapters.support import SupportWorkspaceNamer
+from hsgon_local.adapters.depth.support import SupportWorkspaceNamer
+from hsgon_local.adapters.oracle.perception import OracleDetector
 
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.types import Pose
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Same instance: the centroid of the plane the namer picked lies in the oracle parent's box (+5 cm). "
         "Same name: the namer's word is the oracle's. A detection with no answer counts as wrong in both. "
-        "See the benchmark's and `adapters/support.py`'s docstrings for the method.",
+        "See the benchmark's and `adapters/depth/support.py`'s docstrings for the method.",
         "",
         *sections,
         "Notes:",
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         "- The namer's constants were chosen on these same frames (no held-out set): read the rates as a fit, "
         "not a generalisation estimate.",
         "- 'assumed floor': furniture cut off by the frame's bottom edge, named 'floor' by a prior (see "
-        "`adapters/support.py`, step 0), counted in the rates like any answer.",
+        "`adapters/depth/support.py`, step 0), counted in the rates like any answer.",
         "- Objects on the floor (bed, chair, fridge, dining table themselves, things on the floor) are the easy "
         "case; the row 'all but floor parents' leaves them out.",
         "- Shelves and shelving units mostly fail (under 30 % same instance); why has not been analysed yet.",

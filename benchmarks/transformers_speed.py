@@ -157,7 +157,7 @@ def save_openclip(folder: Path) -> Path:
 
 
 def time_grounding(t: Any, root: Path, frames: dict[int, list[Observation]], rows: Rows, threads: int) -> None:
-    from hsgon_local.adapters.transformers_models import LangSamSegmenter
+    from hsgon_local.adapters.transformers.models import LangSamSegmenter
 
     langsam = LangSamSegmenter(save_grounding_dino(t, root / "gd"), save_sam2_tiny(t, root / "sam2"), threads=threads)
     images = {size: [Image.fromarray(o.rgb) for o in observations] for size, observations in frames.items()}
@@ -171,7 +171,7 @@ def time_grounding(t: Any, root: Path, frames: dict[int, list[Observation]], row
 
 
 def time_masks(t: Any, root: Path, frames: dict[int, list[Observation]], rows: Rows, threads: int) -> None:
-    from hsgon_local.adapters.transformers_models import LangSamSegmenter
+    from hsgon_local.adapters.transformers.models import LangSamSegmenter
 
     gd = root / "gd" if (root / "gd").is_dir() else save_grounding_dino(t, root / "gd")
     sam2 = root / "sam2" if (root / "sam2").is_dir() else save_sam2_tiny(t, root / "sam2")
@@ -185,8 +185,8 @@ def time_masks(t: Any, root: Path, frames: dict[int, list[Observation]], rows: R
 
 def time_encoders(t: Any, root: Path, frames: dict[int, list[Observation]], rows: Rows, threads: int,
                   stages: set[str]) -> None:
-    from hsgon_local.adapters.openclip import OpenClipImageEncoder, OpenClipTextEncoder
-    from hsgon_local.adapters.transformers_models import BlipImageEncoder, BlipTextEncoder, TextCache
+    from hsgon_local.adapters.openclip.encoders import OpenClipImageEncoder, OpenClipTextEncoder
+    from hsgon_local.adapters.transformers.models import BlipImageEncoder, BlipTextEncoder, TextCache
 
     blip, clip = save_blip(t, root / "blip"), save_openclip(root / "clip")
     if "image" in stages:

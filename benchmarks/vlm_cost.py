@@ -142,7 +142,8 @@ def _query(adapter: Any, timings: MtmdTimings, width: int, height: int) -> dict[
 
 
 def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any]:
-    from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM
+    from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
+    from hsgon_local.adapters.llamacpp.vlm import LlamaCppWorkspaceLVLM
 
     config = LlamaCppConfig(model, n_threads=threads, n_ctx=8192, n_batch=512, timeout_s=None)
     start = time.perf_counter()

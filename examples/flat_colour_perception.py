@@ -26,14 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.config.run_config import (
-    AdapterConfig,
-    BuildContext,
-    RunConfig,
-    adapter_types,
-    make_run_config,
-    register_adapter,
-)
+from hsgon_local.config.adapter_registry import BuildContext, register_adapter
+from hsgon_local.config.run_config import AdapterConfig, RunConfig, adapter_types, make_run_config
 from hsgon_local.types import Detection, Observation, Segment
 from hsgon_local.types.geometry import backproject
 from hsgon_local.types.vocabulary import THOR_TO_COCO, natural_name

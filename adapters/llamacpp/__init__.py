@@ -6,23 +6,9 @@
 - ``likelihood``: ``LlamaCppLikelihoodRanker`` (``name = "likelihood"``), log-probability scoring
   (optionally calibrated, PMI), and ``LlamaCppCooccurrenceRanker`` (``name = "cooccurrence"``);
 - ``lgx``: ``LlamaCppObjectRanker`` (``name = "lgx"``), the LGX-style baseline choosing an object;
-- ``vlm``: ``LlamaCppWorkspaceLVLM`` (``name = "llamacpp-vlm"``), LLaVA / Qwen-VL workspace naming.
+- ``vlm``: ``LlamaCppWorkspaceLVLM`` (``name = "llamacpp-vlm"``), LLaVA / Qwen-VL workspace naming;
+- ``config``: the adapters' registered configs (names resolve through ``hsgon_local.models.registry``).
 
-Model files are paths here; names resolve through ``hsgon_local.models.registry`` (the run configuration
-does that). ``llama_cpp`` is imported lazily, never by importing this package.
+Model files are paths in the adapters; the configs resolve names. ``llama_cpp`` is imported lazily, never by
+importing this package; importing it or its ``config`` loads no adapter code.
 """
-
-from hsgon_local.adapters.llamacpp.lgx import LlamaCppObjectRanker
-from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker, LlamaCppLikelihoodRanker
-from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
-from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
-from hsgon_local.adapters.llamacpp.vlm import LlamaCppWorkspaceLVLM
-
-__all__ = [
-    "LlamaCppConfig",
-    "LlamaCppCooccurrenceRanker",
-    "LlamaCppLikelihoodRanker",
-    "LlamaCppObjectRanker",
-    "LlamaCppRanker",
-    "LlamaCppWorkspaceLVLM",
-]

@@ -155,8 +155,8 @@ class _Worker:
         self.caches: dict[str, Any] = {}
 
     def backend(self, job: Job) -> Any:
-        from hsgon_local.config.backends import make_backend
-        from hsgon_local.config.run_config import BuildContext
+        from hsgon_local.agent.assembly import make_backend
+        from hsgon_local.config.adapter_registry import BuildContext
 
         if job.digest not in self.backends:
             key = json.dumps(job.config.text_encoder.to_dict(), sort_keys=True)

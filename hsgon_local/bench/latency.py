@@ -36,6 +36,7 @@ from typing import Any
 from hsgon_local.config.run_config import RunConfig
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.files import replacing
+from hsgon_local.types.interfaces import ModelBacked
 
 COMPONENTS = ("detect", "lvlm", "segment", "encode", "rank", "graph", "plan", "render")
 ROLE_OF = {"detect": "detector", "lvlm": "lvlm", "segment": "segmenter", "encode": "text_encoder", "rank": "ranker"}
@@ -235,7 +236,7 @@ class Inputs:
 
     def perceived(self) -> list[tuple[Any, list, dict[int, str]]]:
         """(observation, oracle detections, oracle workspace names) per frame."""
-        from hsgon_local.adapters.oracle import OracleDetector, OracleWorkspaceLVLM
+        from hsgon_local.adapters.oracle.perception import OracleDetector, OracleWorkspaceLVLM
 
         detector, lvlm = OracleDetector(), OracleWorkspaceLVLM()
         out = []
@@ -267,7 +268,7 @@ def _depth_range(config: RunConfig) -> float | None:
 
 
 def _build(config: RunConfig, role: str) -> tuple[float, Any]:
-    from hsgon_local.config.run_config import BuildContext
+    from hsgon_local.config.adapter_registry import BuildContext
 
     context = BuildContext(seed=config.seed)
     if role in ("ranker",) and _needs_encoder(config.ranker):
@@ -277,7 +278,7 @@ def _build(config: RunConfig, role: str) -> tuple[float, Any]:
 
 
 def _needs_encoder(adapter: Any) -> bool:
-    return adapter.type_name in ("semantic", "nonhier") or not getattr(type(adapter), "is_model", False)
+    return adapter.type_name in ("semantic", "nonhier") or not isinstance(adapter, ModelBacked)
 
 
 def _cycle(items: Sequence[Any], count: int) -> list[Any]:
@@ -371,13 +372,13 @@ def child_rank(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]
     result = {"cold_s": cold, "first_call_s": first, "warm": summarise(fresh + follow),
               "adapter": config.ranker_label(), "per_call": "one decision on an iTHOR receptacle graph",
               "model_bytes": model_bytes(config.ranker)}
-    if getattr(type(config.ranker), "is_model", False):
+    if isinstance(config.ranker, ModelBacked):
         result["variants"] = {"fresh": summarise(fresh), "follow_up": summarise(follow)}
     return result
 
 
 def child_graph(config: RunConfig, inputs: Inputs, repeat: int) -> dict[str, Any]:
-    from hsgon_local.adapters.oracle import OracleSegmenter
+    from hsgon_local.adapters.oracle.perception import OracleSegmenter
     from hsgon_local.graph.local_graph import build_local_graph, detection_clouds
     from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 

@@ -41,14 +41,14 @@ def scene_files(path: str | None) -> list[Path]:
 
 def provenance(config: RunConfig) -> dict[str, Any]:
     """The config as data, plus sha256 of every model and scene file it uses (files must exist)."""
-    from hsgon_local.config.adapter_configs import redact_url
-
     data = config.to_dict()
     data.pop("on_model_failure")  # a policy for failures, not what produced a result: a resume may change it
     scenes = scene_files(config.environment.scenes)
     data["environment"]["scenes"] = "<built-in>" if config.environment.scenes is None else scenes[0].name
     for role in ("ranker", "lvlm"):
         if data[role].get("base_url"):
+            from hsgon_local.adapters.openai.urls import redact_url  # only the OpenAI-compatible configs have one
+
             data[role]["base_url"] = redact_url(data[role]["base_url"])
         data[role].pop("cache_dir", None)  # where answers are cached does not change them
     models = {}

@@ -30,10 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hsgon_local.agent.assembly import make_agent, make_backend
     from hsgon_local.bench.provenance import provenance
     from hsgon_local.cli import UserError
-    from hsgon_local.config.backends import make_backend
-    from hsgon_local.evaluation.runs import close_environment, make_agent, make_environment, run_configured_episode
+    from hsgon_local.evaluation.runs import close_environment, make_environment, run_configured_episode
 
     if len(args.target) > MAX_TARGET or not args.target.strip():
         raise UserError(f"--target must be an object type name of 1..{MAX_TARGET} characters (e.g. Bread)")

@@ -202,7 +202,7 @@ def scene_observation(name: str, config: RunConfig, rgb: np.ndarray, intrinsics:
 
 def perceive(config: RunConfig, observation: Observation) -> Perceived:
     """What the agent does with a frame (``HSGONAgent._perceive``), each role timed."""
-    from hsgon_local.config.backends import make_backend
+    from hsgon_local.agent.assembly import make_backend
     from hsgon_local.types.interfaces import UsesDetections
 
     perception = make_backend(config).perception

@@ -36,8 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--request-timeout", type=float, default=serve.DEFAULT_REQUEST_TIMEOUT_S, metavar="S",
                         help="a whole request (head and body) must arrive within S seconds (default 30); else 408")
     parser.add_argument("--plugin", type=Path, action="append", default=[], metavar="FILE.py",
-                        help="a Python file that registers adapters (register_adapter of hsgon_local.config.run_config) "
-                        "for --config")
+                        help="a Python file that registers adapters (register_adapter of "
+                        "hsgon_local.config.adapter_registry) for --config")
     parser.add_argument("--log", action="store_true", help="log every request on stderr")
     add_run_options(parser)
     parser.set_defaults(handler=run)

@@ -1,150 +1,37 @@
-"""The run configuration: one typed dataclass per adapter, registered by name, and the ``RunConfig`` that
-combines them with the environment and the episode protocol.
+"""The run configuration: the ``RunConfig`` that combines one config per role with the environment and the
+episode protocol, the flags built from the configs, and the profiles that name a run's adapters.
 
 An adapter config is data (print it, save it as TOML, compare it, hash it) and knows how to ``build()``
-its adapter; heavy packages are imported only inside ``build()``. Model names are resolved only through
-the model registry (``hsgon_local.models.registry``). Profiles (``local``, ``openai``) and perception presets are
-named, overridable ``RunConfig`` pieces in the tables at the end of this module. What this module refuses:
-an unknown adapter, a field an adapter does not have, a value of the wrong type, non-finite numbers.
+its adapter; heavy packages are imported only inside ``build()``. Each lives beside its adapter and is found
+through ``hsgon_local.config.adapter_registry``; profiles, perception presets and ranker tables are data
+(``hsgon_local.config.profiles``). What this module refuses: an unknown key, profile, preset or ranker
+choice, a value of the wrong type, non-finite numbers, environment and protocol values out of range.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields, replace
-from typing import Any, ClassVar, get_type_hints
+from typing import Any, get_type_hints
 
-from hsgon_local.types.errors import UserError
+from hsgon_local.config.adapter_registry import (
+    ROLES,
+    AdapterConfig,
+    ConfigError,
+    adapter_class,
+    adapter_types,
+    check_value,
+    flag,
+    load_all_adapter_configs,
+    short_model_name,
+)
+from hsgon_local.config.profiles import PERCEPTION_PRESETS, PROFILE_LVLM, PROFILES, RANKERS
 
-ROLES = ("detector", "lvlm", "segmenter", "text_encoder", "ranker")
 # oracle and random are the upper and lower bounds of every benchmark; vlfm is the VLFM-style frontier baseline
 RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood", "cooccurrence", "lgx", "oracle", "vlfm")
 FAILURE_POLICIES = ("fail", "fallback")
-
-
-class ConfigError(UserError, ValueError):
-    """A configuration (file, flag or table) that can't be used; names the field and the fix."""
-
-
-def flag(name: str, help: str, **extra: Any) -> dict[str, Any]:  # noqa: A002 - argparse's word
-    """Field metadata: the command-line flag that sets this field in every adapter that declares it."""
-    return {"flag": name, "help": help, **extra}
-
-
-# ---------------------------------------------------------------- adapter configs
-
-
-_REGISTRY: dict[str, type[AdapterConfig]] = {}
-
-
-def register_adapter(name: str, role: str) -> Callable[[type[AdapterConfig]], type[AdapterConfig]]:
-    """Register a config class under its adapter name (the ``type`` key of its TOML table)."""
-    if role not in ROLES:
-        raise ValueError(f"unknown role {role!r}")
-
-    def decorate(cls: type[AdapterConfig]) -> type[AdapterConfig]:
-        if name in _REGISTRY and _REGISTRY[name] is not cls:
-            raise ValueError(f"adapter name {name!r} registered twice")
-        cls.type_name, cls.role = name, role
-        _REGISTRY[name] = cls
-        return cls
-
-    return decorate
-
-
-def adapter_types(role: str | None = None) -> list[str]:
-    return sorted(n for n, c in _REGISTRY.items() if role is None or c.role == role)
-
-
-def adapter_class(name: str, role: str | None = None, where: str = "") -> type[AdapterConfig]:
-    cls = _REGISTRY.get(name)
-    if cls is None or (role is not None and cls.role != role):
-        known = ", ".join(adapter_types(role))
-        raise ConfigError(f"{where or 'config'}: unknown {role or 'adapter'} {name!r}; known: {known}")
-    return cls
-
-
-@dataclass(frozen=True)
-class AdapterConfig:
-    """Base of every adapter's config. Subclasses are frozen dataclasses of plain values."""
-
-    type_name: ClassVar[str] = ""
-    role: ClassVar[str] = ""
-
-    def build(self, context: BuildContext) -> Any:
-        raise NotImplementedError(f"{type(self).__name__}.build")
-
-    def model_files(self) -> dict[str, tuple[str, str]]:
-        """Model files this adapter loads: field -> (registry name or path, role word for messages)."""
-        return {}
-
-    def label(self) -> str:
-        """A short human label: the adapter name, plus its model where it has one."""
-        model = getattr(self, "model", None)
-        return f"{self.type_name} ({_short_model(model)})" if model else self.type_name
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"type": self.type_name, **{f.name: getattr(self, f.name) for f in fields(self)}}
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any], where: str) -> AdapterConfig:
-        known = {f.name: f for f in fields(cls)}
-        hints = get_type_hints(cls)
-        values = {}
-        for key, value in data.items():
-            if key == "type":
-                continue
-            if key not in known:
-                raise ConfigError(f"{where}: {cls.type_name} has no field {key!r}; its fields: {', '.join(known) or 'none'}")
-            values[key] = check_value(value, hints[key], f"{where}.{key}")
-        return cls(**values)
-
-    def with_field(self, name: str, value: Any) -> AdapterConfig:
-        return replace(self, **{name: value})
-
-
-def _short_model(model: str) -> str:
-    text = str(model).rstrip("/").rsplit("/", 1)[-1]
-    return text.removesuffix(".gguf")
-
-
-def check_value(value: Any, hint: Any, where: str) -> Any:
-    """Coerce a TOML/flag value to a field's declared type, refusing what doesn't fit."""
-    text = str(hint)
-    optional = "None" in text
-    if value is None:
-        if optional:
-            return None
-        raise ConfigError(f"{where} must not be empty")
-    if "bool" in text:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where} must be true or false, got {value!r}")
-    if "float" in text:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ConfigError(f"{where} must be a finite number, got {value!r}")
-        return float(value)
-    if "int" in text:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be a whole number, got {value!r}")
-        return value
-    if "str" in text:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    return value
-
-
-@dataclass(frozen=True)
-class BuildContext:
-    """What adapters may need from the run when they are built: the shared text encoder and the seed."""
-
-    text_encoder: Any = None
-    seed: int = 0
 
 
 # ---------------------------------------------------------------- environment and protocol
@@ -262,7 +149,7 @@ class RunConfig:
     def ranker_label(self) -> str:
         """How reports name this run's method: the choice, plus the model where one serves it."""
         model = getattr(self.ranker, "model", None)
-        return f"{self.ranker_choice} ({_short_model(model)})" if model else self.ranker_choice
+        return f"{self.ranker_choice} ({short_model_name(model)})" if model else self.ranker_choice
 
 
 def _section_from_dict(section: type, data: Any, where: str, base: Any) -> Any:
@@ -337,7 +224,7 @@ def field_flags() -> list[FieldFlag]:
     """Every flag that adapter configs and sections declare, merged by flag name (one flag, many targets)."""
     merged: dict[str, FieldFlag] = {}
     owners: list[tuple[str, type]] = [(name, cls) for name, cls in SECTIONS.items()]
-    owners += [(name, cls) for name, cls in sorted(_REGISTRY.items())]
+    owners += [(name, cls) for name, cls in sorted(load_all_adapter_configs().items())]
     for owner, cls in owners:
         hints = get_type_hints(cls)
         for f in fields(cls):
@@ -370,67 +257,59 @@ def apply_field_flag(config: RunConfig, spec: FieldFlag, value: Any) -> tuple[Ru
 # ---------------------------------------------------------------- profiles and presets
 
 
-def _registered_builtin_adapters() -> None:
-    """Import the modules whose adapter configs register themselves (cheap: no heavy imports)."""
-    import hsgon_local.config.adapter_configs  # noqa: F401
-
-
 ENVIRONMENTS = ("offline", "ai2thor")
+
+
+def _default(name: str, role: str, where: str) -> AdapterConfig:
+    return adapter_class(name, role, where)()
 
 
 def profile(name: str, where: str = "--backend") -> RunConfig:
     """A named profile's default run: SmolLM2 stays the local LLM; oracle perception, semantic ranker."""
-    _registered_builtin_adapters()
-    from hsgon_local.config.adapter_configs import PROFILES
-
     if name not in PROFILES:
         raise ConfigError(f"{where}: unknown backend {name!r}; choose one of: {', '.join(PROFILES)}")
-    return PROFILES[name]()
+    data = PROFILES[name]
+    choice = data["ranker_choice"]
+    return RunConfig(backend=name, perception=data["perception"], **_preset_roles(data["perception"], name),
+                     text_encoder=_default(data["text_encoder"], "text_encoder", where),
+                     ranker=_default(RANKERS[name][choice], "ranker", where), ranker_choice=choice)
 
 
 def profile_names() -> list[str]:
-    _registered_builtin_adapters()
-    from hsgon_local.config.adapter_configs import PROFILES
-
     return list(PROFILES)
 
 
 def perception_presets() -> list[str]:
-    _registered_builtin_adapters()
-    from hsgon_local.config.adapter_configs import PERCEPTION_PRESETS
-
     return list(PERCEPTION_PRESETS)
 
 
-def with_perception(config: RunConfig, preset: str) -> RunConfig:
-    _registered_builtin_adapters()
-    from hsgon_local.config.adapter_configs import PERCEPTION_PRESETS, profile_lvlm
+def _preset_roles(preset: str, backend: str) -> dict[str, AdapterConfig]:
+    roles = PERCEPTION_PRESETS[preset][backend]
+    return {role: _default(name or PROFILE_LVLM[backend], role, "--perception") for role, name in roles.items()}
 
+
+def with_perception(config: RunConfig, preset: str) -> RunConfig:
     if preset not in PERCEPTION_PRESETS:
         raise ConfigError(f"--perception: unknown preset {preset!r}; choose one of: {', '.join(PERCEPTION_PRESETS)}")
-    roles = dict(PERCEPTION_PRESETS[preset](config.backend))
-    if roles.get("lvlm") is None:
-        roles["lvlm"] = profile_lvlm(config.backend)
-    return replace(config, perception=preset, **roles)
+    return replace(config, perception=preset, **_preset_roles(preset, config.backend))
 
 
 def ranker_for(backend: str, choice: str, current: AdapterConfig | None = None) -> AdapterConfig:
     """The adapter that serves a ranker choice on a backend (``llm`` is SmolLM2 locally, GPT-4o on openai).
 
     When the current ranker is of the same adapter type (its model set by a flag), it is kept."""
-    _registered_builtin_adapters()
-    from hsgon_local.config.adapter_configs import ranker_table
-
-    table = ranker_table(backend)
+    table = RANKERS.get(backend)
+    if table is None:
+        raise ConfigError(f"unknown backend {backend!r}")
     if choice not in table:
         served = [c for c in RANKER_CHOICES if c in table]
         raise ConfigError(f"--ranker {choice!r} is not served by the {backend} backend; it serves: {', '.join(served)}")
-    chosen = table[choice]
-    return current if current is not None and current.type_name == chosen.type_name else chosen
+    if current is not None and current.type_name == table[choice]:
+        return current
+    return _default(table[choice], "ranker", "--ranker")
 
 
 def with_adapter(config: RunConfig, role: str, name: str) -> RunConfig:
-    _registered_builtin_adapters()
     cls = adapter_class(name, role, f"--{role.replace('_', '-')}")
     return replace(config, **{role: cls()})
 
@@ -447,7 +326,7 @@ def iter_model_files(config: RunConfig) -> Iterable[tuple[str, str, str, str]]:
 def with_options(config: RunConfig, **options: Any) -> RunConfig:
     """Set flag-declared fields by their flag's name (``base_url=...`` for ``--base-url``) on every part of the
     run that takes them; an option no part takes is an error, as on the command line."""
-    specs = {spec.flag.lstrip("-").replace("-", "_"): spec for spec in field_flags()}
+    specs = {spec.flag.lstrip("-").replace("-", "_"): spec for spec in field_flags()} if options else {}
     for name, value in options.items():
         if name not in specs:
             raise ConfigError(f"unknown option {name!r}; options: {', '.join(sorted(specs))}")

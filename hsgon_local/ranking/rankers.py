@@ -75,8 +75,8 @@ class TextRoomNamer:
         return self.room_names[int(np.argmax((rooms @ things.T).mean(axis=1)))]
 
 
-def _sorted(candidates: list[Candidate]) -> list[Candidate]:
-    # Highest score first; ties broken by id so the order never depends on dict order or luck.
+def sort_candidates(candidates: list[Candidate]) -> list[Candidate]:
+    """Highest score first; ties broken by id, so the order never depends on dict order or luck (every ranker's)."""
     return sorted(candidates, key=lambda c: (-c.score, _id_order(c.node_id)))
 
 
@@ -117,7 +117,7 @@ class SemanticRanker:
             if rooms:
                 score += self.room_weight * (sims[rooms[w.id]] - best_room)
             candidates.append(Candidate(w.id, w.name, score, w.position))
-        return Ranking(_sorted(candidates), ranker=self.name)
+        return Ranking(sort_candidates(candidates), ranker=self.name)
 
     def open_rooms(self, graph: HierarchicalSceneGraph, workspace_ids: Sequence[str]) -> dict[str, str]:
         """Workspace id -> its room's name when the room term applies (w_room > 0, the open workspaces in two
@@ -150,7 +150,7 @@ class NonHierarchicalRanker:
                 continue
             near = np.linalg.norm(positions - positions[j], axis=1) <= self.radius
             candidates.append(Candidate(obj.id, obj.name, float(values[near].mean()), obj.position))
-        return Ranking(_sorted(candidates), ranker=self.name)
+        return Ranking(sort_candidates(candidates), ranker=self.name)
 
 
 class RandomRanker:
@@ -193,7 +193,7 @@ class NearestRanker:
             for w in graph.workspaces.values()
             if w.id not in visited
         ]
-        return Ranking(_sorted(candidates), ranker=self.name)
+        return Ranking(sort_candidates(candidates), ranker=self.name)
 
 
 class FallbackRanker:

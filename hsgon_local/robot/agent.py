@@ -210,8 +210,7 @@ class RobotAgent:
     """One HSG-ON agent behind a robot's inputs. Thread-safe: calls are serialised by a lock."""
 
     def __init__(self, config: RunConfig, backend: Any = None, text_encoder: Any = None) -> None:
-        from hsgon_local.config.backends import make_backend
-        from hsgon_local.evaluation.runs import make_agent
+        from hsgon_local.agent.assembly import make_agent, make_backend
 
         self.config = config.validated()
         self.backend = backend or make_backend(self.config, text_encoder=text_encoder)

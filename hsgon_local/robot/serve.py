@@ -245,8 +245,8 @@ def finite_json(value: Any) -> Any:
 def make_server(config: RunConfig, options: ServeOptions, log: bool = False) -> Any:
     """A bound (not yet serving) ``serve_http.AgentServer``; every episode gets its own agent over the run's
     adapters. The run's models are built once here, so a bad model file fails now, not at the first episode."""
-    from hsgon_local.config.backends import make_backend
-    from hsgon_local.config.run_config import BuildContext
+    from hsgon_local.agent.assembly import make_backend
+    from hsgon_local.config.adapter_registry import BuildContext
 
     check_options(options)
     stack = http_stack()

@@ -120,6 +120,18 @@ class Segment:
     score: float = 1.0
 
 
+@dataclass(frozen=True, eq=False)
+class FittedSurface:
+    """A horizontal surface fitted under detected objects (``interfaces.SurfaceSource``), as a workspace segment
+    needs it."""
+
+    name: str
+    height: float  # world y of the plane, metres
+    mask: np.ndarray  # (H, W) bool: the frame's pixels on the plane
+    detections: tuple[int, ...]  # indices of the detections it supports
+    score: float  # the highest score among those detections
+
+
 @dataclass
 class Candidate:
     """One place a ranker proposes to go: a workspace (or, for the non-hierarchical baseline, an object)."""

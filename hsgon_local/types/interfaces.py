@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
-from hsgon_local.types import Action, AgentSummary, Detection, Observation, Pose, Ranking, Segment
+from hsgon_local.types import Action, AgentSummary, Detection, FittedSurface, Observation, Pose, Ranking, Segment
 
 if TYPE_CHECKING:
     from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
@@ -192,6 +192,36 @@ class InstanceKeyed(Protocol):
     """An LVLM front that takes the graph object each detection matches and remembers answers per object."""
 
     def remember(self, instance_key: str, workspace: str) -> None: ...
+
+
+@runtime_checkable
+class SurfaceSource(Protocol):
+    """Fits horizontal surfaces under a frame's detections (the ``support`` namer); a fit of the frame it last
+    measured is answered without fitting again."""
+
+    def surfaces_in(self, observation: Observation, detections: Sequence[Detection]) -> Sequence[FittedSurface]: ...
+
+
+@runtime_checkable
+class SurfaceConsumer(Protocol):
+    """A segmenter that segments the surfaces a ``SurfaceSource`` fitted (``depth-plane``): a run hands it the
+    LVLM when that is a source, so each frame is fitted once (``agent.assembly.share_fitted_surfaces``)."""
+
+    def use_surfaces_of(self, source: SurfaceSource) -> None: ...
+
+
+# ---------------------------------------------------------------- capabilities of adapter configs
+
+
+@runtime_checkable
+class ModelBacked(Protocol):
+    """The config of an adapter that asks a learned model at run time (llama.cpp, an OpenAI-compatible server, a
+    torch network), whose answers are slow and may fail: a run keeps one answer per object instance for such an
+    LVLM and gives such a ranker the semantic fallback (``agent.assembly.make_backend``)."""
+
+    def model_name(self) -> str:
+        """The model that answers, as messages name it (a file's base name, a server's model name)."""
+        ...
 
 
 def usage_of(adapter: object) -> dict[str, float]:

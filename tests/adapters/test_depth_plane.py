@@ -9,8 +9,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hsgon_local.adapters.depth_plane import DepthPlaneSegmenter, SegmenterInputError
-from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer
+from hsgon_local.adapters.depth.depth_plane import DepthPlaneSegmenter, SegmenterInputError
+from hsgon_local.adapters.depth.support import FrameError, SupportWorkspaceNamer
 
 from hsgon_local.graph.local_graph import build_local_graph
 from hsgon_local.types import Detection, Intrinsics, Observation
@@ -195,7 +195,7 @@ def test_without_a_surface_source_only_boxes_are_refined(table_frame) -> None:
 
 
 def test_the_source_measures_the_frame_when_the_namer_did_not(table_frame) -> None:
-    """A segmenter with its own namer (how adapter_configs builds it) gives what a shared one gives."""
+    """A segmenter with its own namer (how its config builds it) gives what a shared one gives."""
     observation, _, clutter = table_frame
     detections = cups(clutter)
     shared = SupportWorkspaceNamer()

@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 from conftest import skip_or_fail
 from fakes import workspace_graph
-from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppLikelihoodRanker, LlamaCppRanker, likelihood, runtime
-from hsgon_local.adapters.llamacpp.likelihood import ANSWER_PREFIX
+from hsgon_local.adapters.llamacpp import likelihood, runtime
+from hsgon_local.adapters.llamacpp.likelihood import ANSWER_PREFIX, LlamaCppLikelihoodRanker
+from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
+from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
 
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.models.registry import ModelNotFoundError, load_registry
@@ -491,7 +493,7 @@ def test_calibration_arithmetic():
 
 
 def test_cooccurrence_ranker_scores_the_target_after_each_workspace(smol_config):
-    from hsgon_local.adapters.llamacpp import LlamaCppCooccurrenceRanker
+    from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker
 
     graph = build_graph(KITCHEN)
     ranker = LlamaCppCooccurrenceRanker(smol_config)
@@ -506,7 +508,7 @@ def test_cooccurrence_ranker_scores_the_target_after_each_workspace(smol_config)
 
 
 def test_lgx_baseline_approaches_the_object_the_model_names(fake):
-    from hsgon_local.adapters.llamacpp import LlamaCppObjectRanker
+    from hsgon_local.adapters.llamacpp.lgx import LlamaCppObjectRanker
 
     llama = fake('{"object": "laptop(obj_3)"}')
     graph = build_graph(KITCHEN)
@@ -525,7 +527,7 @@ def test_lgx_baseline_approaches_the_object_the_model_names(fake):
 
 
 def test_lgx_baseline_on_the_real_model_names_a_seen_object(smol_config):
-    from hsgon_local.adapters.llamacpp import LlamaCppObjectRanker
+    from hsgon_local.adapters.llamacpp.lgx import LlamaCppObjectRanker
 
     graph = build_graph(KITCHEN)
     ranking = LlamaCppObjectRanker(smol_config).rank("mouse", graph, set())

@@ -17,9 +17,10 @@ import json
 import numpy as np
 import pytest
 from conftest import skip_or_fail
-from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM, runtime
+from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp import vlm as vlm_module
-from hsgon_local.adapters.llamacpp.runtime import LlamaRuntime
+from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig, LlamaRuntime
+from hsgon_local.adapters.llamacpp.vlm import LlamaCppWorkspaceLVLM
 from PIL import Image
 
 from hsgon_local.models.registry import ModelNotFoundError, load_registry

@@ -11,8 +11,8 @@ import pytest
 from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp import vlm as vlm_module
 
+from hsgon_local.agent.assembly import make_backend
 from hsgon_local.agent.hsgon_agent import HSGONAgent
-from hsgon_local.config.backends import make_backend
 from hsgon_local.config.run_config import make_run_config
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode

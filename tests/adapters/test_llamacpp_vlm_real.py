@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import skip_or_fail
-from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppWorkspaceLVLM
 from hsgon_local.adapters.llamacpp import vlm as vlm_module
+from hsgon_local.adapters.llamacpp.config import LlamaCppVLMConfig
+from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
+from hsgon_local.adapters.llamacpp.vlm import LlamaCppWorkspaceLVLM
 
-from hsgon_local.config.adapter_configs import LlamaCppVLMConfig
-from hsgon_local.config.run_config import BuildContext
+from hsgon_local.config.adapter_registry import BuildContext
 from hsgon_local.models.files import cache_dir, resolve_model
 from hsgon_local.models.tools import vlm_builder
 from hsgon_local.types import Detection, Intrinsics, Observation, Pose

@@ -21,7 +21,7 @@ from hsgon_local.types.interfaces import TextEncoder
 pytest.importorskip("onnxruntime", reason="needs the onnx extra: pip install 'hsgon-local[onnx]'")
 pytest.importorskip("tokenizers", reason="needs the onnx extra: pip install 'hsgon-local[onnx]'")
 
-from hsgon_local.adapters.minilm import MiniLMTextEncoder  # noqa: E402
+from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder  # noqa: E402
 
 REGISTRY_JSON = Path(__file__).resolve().parents[2] / "models" / "registry.json"
 WORDS = ["bread", "toast", "pillow", "bed", "countertop", "fridge", "refrigerator", "sink", "dining table"]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import SHARED, skip_or_fail
-from hsgon_local.adapters.onnx_detectors import (
+from hsgon_local.adapters.onnx.detectors import (
     CenterNetDetector,
     DetectorInputError,
     DetectorModelError,

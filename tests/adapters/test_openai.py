@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 from fake_openai_server import FakeOpenAIServer, Scripted, error, reply
-from hsgon_local.adapters import openai as backend
-from hsgon_local.adapters.openai import (
+from hsgon_local.adapters.openai import client as backend
+from hsgon_local.adapters.openai.client import (
     ChatClient,
     OpenAIBackendError,
     OpenAIClientConfig,
@@ -240,7 +240,7 @@ def test_429_then_success_honours_retry_after(server, caplog):
     server.script(error(429, "rate limited", headers={"Retry-After": "2"}), reply(ranking_answer("countertop(ws_0)")))
     sleeps: list[float] = []
     ranker = make_ranker(make_config(server), sleeps)
-    with caplog.at_level(logging.DEBUG, logger="hsgon_local.adapters.openai"):
+    with caplog.at_level(logging.DEBUG, logger="hsgon_local.adapters.openai.client"):
         ranking = ranker.rank("bread", make_graph(), set())
     assert [c.node_id for c in ranking.candidates] == ["ws_0"]
     assert sleeps == [2.0]

@@ -13,8 +13,8 @@ from dataclasses import replace
 import pytest
 from fake_openai_server import FakeOpenAIServer, Scripted, completion_body
 
+from hsgon_local.agent.assembly import make_backend
 from hsgon_local.agent.hsgon_agent import HSGONAgent
-from hsgon_local.config.backends import make_backend
 from hsgon_local.config.run_config import make_run_config
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode

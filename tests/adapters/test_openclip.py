@@ -62,7 +62,7 @@ def frame(width: int = 90, height: int = 60, seed: int = 0) -> Observation:
 
 
 def test_text_rows_are_unit_deterministic_and_batch_independent(folder):
-    from hsgon_local.adapters.openclip import OpenClipTextEncoder
+    from hsgon_local.adapters.openclip.encoders import OpenClipTextEncoder
 
     encoder = OpenClipTextEncoder(folder)
     assert isinstance(encoder, TextEncoder) and encoder.dim == 16
@@ -75,8 +75,8 @@ def test_text_rows_are_unit_deterministic_and_batch_independent(folder):
 
 
 def test_image_rows_per_box(folder):
-    from hsgon_local.adapters.openclip import OpenClipImageEncoder
-    from hsgon_local.adapters.transformers_models import BoxError
+    from hsgon_local.adapters.openclip.encoders import OpenClipImageEncoder
+    from hsgon_local.adapters.transformers.models import BoxError
 
     encoder = OpenClipImageEncoder(folder)
     assert isinstance(encoder, ImageEncoder)
@@ -90,7 +90,7 @@ def test_image_rows_per_box(folder):
 
 
 def test_a_bare_checkpoint_loads_with_its_architecture(folder, clip_modules, tmp_path):
-    from hsgon_local.adapters.openclip import OpenClipModelError, OpenClipTextEncoder
+    from hsgon_local.adapters.openclip.encoders import OpenClipModelError, OpenClipTextEncoder
 
     _, open_clip = clip_modules
     config_dir = tmp_path / "configs"
@@ -109,7 +109,7 @@ def test_a_bare_checkpoint_loads_with_its_architecture(folder, clip_modules, tmp
 
 
 def test_folders_without_config_or_weights_are_refused(folder, tmp_path):
-    from hsgon_local.adapters.openclip import OpenClipModelError, OpenClipTextEncoder
+    from hsgon_local.adapters.openclip.encoders import OpenClipModelError, OpenClipTextEncoder
 
     (tmp_path / "open_clip_config.json").write_text((folder / "open_clip_config.json").read_text())
     with pytest.raises(OpenClipModelError, match="holds no weights"):  # open_clip itself goes on with random weights
@@ -128,7 +128,7 @@ def mug_view(embedding: np.ndarray, dx: float) -> LocalSceneGraph:
 
 
 def test_image_embeddings_decide_association(folder):
-    from hsgon_local.adapters.openclip import OpenClipImageEncoder
+    from hsgon_local.adapters.openclip.encoders import OpenClipImageEncoder
 
     encoder = OpenClipImageEncoder(folder)
     observation = frame(seed=2)
@@ -150,8 +150,10 @@ def test_image_embeddings_decide_association(folder):
 def test_run_config_builds_from_a_registry_name_and_names_it_when_absent(folder, monkeypatch, tmp_path):
     import shutil
 
-    from hsgon_local.config.adapter_configs import OpenClipImageConfig, OpenClipTextConfig
-    from hsgon_local.config.run_config import BuildContext, adapter_class
+    from hsgon_local.adapters.openclip.config import OpenClipImageConfig, OpenClipTextConfig
+
+    from hsgon_local.config.adapter_registry import BuildContext
+    from hsgon_local.config.run_config import adapter_class
     from hsgon_local.models.registry import REPO_REGISTRY
 
     registry = json.loads(REPO_REGISTRY.read_text())
@@ -178,7 +180,7 @@ def test_run_config_builds_from_a_registry_name_and_names_it_when_absent(folder,
 
 
 def test_missing_packages_name_the_extra(monkeypatch, folder):
-    from hsgon_local.adapters.openclip import OpenClipImageEncoder
+    from hsgon_local.adapters.openclip.encoders import OpenClipImageEncoder
 
     monkeypatch.setitem(sys.modules, "open_clip", None)
     with pytest.raises(MissingDependencyError) as info:

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hsgon_local.adapters.oracle import (
+from hsgon_local.adapters.oracle.perception import (
     DISTRACTOR_WORKSPACES,
     OracleDetector,
     OracleSegmenter,

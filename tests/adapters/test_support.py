@@ -10,9 +10,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from conftest import SHARED, skip_or_fail
-from hsgon_local.adapters.onnx_detectors import CenterNetDetector
-from hsgon_local.adapters.oracle import OracleDetector
-from hsgon_local.adapters.support import FrameError, SupportWorkspaceNamer, name_surface, world_points
+from hsgon_local.adapters.depth.support import FrameError, SupportWorkspaceNamer, name_surface, world_points
+from hsgon_local.adapters.onnx.detectors import CenterNetDetector
+from hsgon_local.adapters.oracle.perception import OracleDetector
 from PIL import Image
 
 from hsgon_local.envs.offline import OfflineEnvironment

@@ -140,7 +140,7 @@ def frame(width: int = 90, height: int = 60, seed: int = 0) -> Observation:
 
 
 def segmenter(models, sam: str = "sam2", **options):
-    from hsgon_local.adapters.transformers_models import LangSamSegmenter
+    from hsgon_local.adapters.transformers.models import LangSamSegmenter
 
     return LangSamSegmenter(models["grounding"], models[sam], **options)
 
@@ -210,7 +210,7 @@ def test_thresholds_nms_and_the_instance_cap(models):
 
 
 def test_same_name_overlaps_are_suppressed_best_first():
-    from hsgon_local.adapters.transformers_models import suppress_overlaps
+    from hsgon_local.adapters.transformers.models import suppress_overlaps
 
     found = [("cup", 0.5, (0, 0, 10, 10)), ("cup", 0.9, (1, 0, 11, 10)), ("bowl", 0.4, (0, 0, 10, 10)),
              ("cup", 0.7, (30, 30, 40, 40)), ("cup", 0.6, (5, 0, 15, 10))]
@@ -239,7 +239,7 @@ def test_many_names_are_split_into_prompts_that_fit(models):
 
 
 def test_bad_frames_and_folders_are_refused(models, tmp_path):
-    from hsgon_local.adapters.transformers_models import FrameError, TransformersModelError
+    from hsgon_local.adapters.transformers.models import FrameError, TransformersModelError
 
     langsam = segmenter(models)
     grey = frame()
@@ -272,7 +272,7 @@ def test_bad_frames_and_folders_are_refused(models, tmp_path):
 
 
 def test_blip_text_encoder_rows_are_unit_and_deterministic(models):
-    from hsgon_local.adapters.transformers_models import BlipTextEncoder
+    from hsgon_local.adapters.transformers.models import BlipTextEncoder
 
     for kind in ("blip", "blip-model"):
         encoder = BlipTextEncoder(models[kind])
@@ -287,7 +287,7 @@ def test_blip_text_encoder_rows_are_unit_and_deterministic(models):
 
 
 def test_blip_image_encoder_rows_per_box(models):
-    from hsgon_local.adapters.transformers_models import BlipImageEncoder, BoxError
+    from hsgon_local.adapters.transformers.models import BlipImageEncoder, BoxError
 
     encoder = BlipImageEncoder(models["blip"])
     assert isinstance(encoder, ImageEncoder)
@@ -312,7 +312,7 @@ def local_mug(embedding: np.ndarray, dx: float = 0.0) -> LocalSceneGraph:
 def test_image_embeddings_decide_association(models):
     """Two views of the same label and overlapping points: one node while their crops' embeddings agree,
     two when the cosine falls below the graph's gate."""
-    from hsgon_local.adapters.transformers_models import BlipImageEncoder
+    from hsgon_local.adapters.transformers.models import BlipImageEncoder
 
     encoder = BlipImageEncoder(models["blip"])
     observation = frame(90, 60, seed=2)
@@ -341,8 +341,10 @@ def place(folder: Path, models_dir: Path, name: str) -> None:
 
 
 def test_configs_build_from_registry_names(models, monkeypatch, tmp_path):
-    from hsgon_local.config.adapter_configs import BlipImageConfig, BlipTextConfig, LangSamConfig
-    from hsgon_local.config.run_config import BuildContext, adapter_class
+    from hsgon_local.adapters.transformers.config import BlipImageConfig, BlipTextConfig, LangSamConfig
+
+    from hsgon_local.config.adapter_registry import BuildContext
+    from hsgon_local.config.run_config import adapter_class
 
     for name, kind in [("grounding-dino-tiny", "grounding"), ("sam2-hiera-tiny", "sam2"), ("blip-itm-base-coco", "blip")]:
         place(models[kind], tmp_path, name)
@@ -362,8 +364,9 @@ def test_configs_build_from_registry_names(models, monkeypatch, tmp_path):
 
 @pytest.mark.parametrize("field, name", [("grounding_model", "grounding-dino-tiny"), ("sam_model", "sam2-hiera-tiny")])
 def test_missing_weights_is_one_line_naming_the_registry_entry(models, monkeypatch, tmp_path, field, name):
-    from hsgon_local.config.adapter_configs import BlipTextConfig, LangSamConfig
-    from hsgon_local.config.run_config import BuildContext
+    from hsgon_local.adapters.transformers.config import BlipTextConfig, LangSamConfig
+
+    from hsgon_local.config.adapter_registry import BuildContext
 
     monkeypatch.setenv("HSGON_MODELS_DIR", str(tmp_path))
     monkeypatch.setenv("HSGON_SHARED", str(tmp_path / "no-shared"))
@@ -381,7 +384,7 @@ def test_missing_weights_is_one_line_naming_the_registry_entry(models, monkeypat
 
 
 def test_missing_packages_name_the_extra(monkeypatch, models):
-    from hsgon_local.adapters.transformers_models import BlipTextEncoder, LangSamSegmenter
+    from hsgon_local.adapters.transformers.models import BlipTextEncoder, LangSamSegmenter
 
     monkeypatch.setitem(sys.modules, "transformers", None)
     with pytest.raises(MissingDependencyError) as info:

@@ -14,7 +14,8 @@ import pytest
 from conftest import SHARED, skip_or_fail
 from PIL import Image
 
-from hsgon_local.config.run_config import BuildContext, ConfigError
+from hsgon_local.config.adapter_registry import BuildContext
+from hsgon_local.config.run_config import ConfigError
 from hsgon_local.types import Intrinsics, Observation, Pose
 from hsgon_local.types.interfaces import Detector
 from hsgon_local.types.vocabulary import COCO80_CLASSES
@@ -70,7 +71,7 @@ def checkpoint(offline_ultralytics: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def detector(checkpoint: Path):
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector
 
     # random weights score every class near 0.0002: a threshold below it keeps boxes for NMS to sort out
     return UltralyticsDetector(checkpoint, score_threshold=0.0001, max_detections=40, input_size=320)
@@ -120,13 +121,13 @@ def test_random_weights_give_well_formed_deterministic_detections(detector) -> N
 
 
 def test_a_higher_threshold_keeps_none_of_the_random_scores(checkpoint: Path) -> None:
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector
 
     assert UltralyticsDetector(checkpoint, score_threshold=0.5, input_size=320).detect(photo()) == []
 
 
 def test_a_segmentation_checkpoint_gives_masks_at_the_frame_size(offline_ultralytics: Path) -> None:
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector
 
     segmenter = UltralyticsDetector(random_checkpoint(offline_ultralytics, "yolov8n-seg.yaml"), score_threshold=0.0001,
                                     max_detections=10, input_size=320)
@@ -139,7 +140,8 @@ def test_a_segmentation_checkpoint_gives_masks_at_the_frame_size(offline_ultraly
 
 
 def test_the_run_configuration_builds_it(checkpoint: Path) -> None:
-    from hsgon_local.config.adapter_configs import UltralyticsConfig
+    from hsgon_local.adapters.ultralytics.config import UltralyticsConfig
+
     from hsgon_local.config.run_config import adapter_types
 
     assert "ultralytics" in adapter_types("detector")
@@ -164,7 +166,7 @@ class Marker:
 
 def test_a_pickle_that_runs_code_is_refused_and_never_run(offline_ultralytics: Path, tmp_path: Path) -> None:
     import torch
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector, UltralyticsModelError
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector, UltralyticsModelError
 
     marker = tmp_path / "ran"
     path = tmp_path / "evil.pt"
@@ -193,7 +195,7 @@ def bad_files(folder: Path, checkpoint: Path) -> dict[str, Path]:
                                              ("state_dict", "no Ultralytics model"), ("onnx", "yolo-onnx"),
                                              ("folder", "not a file")])
 def test_bad_checkpoint_files_are_refused_naming_the_file(checkpoint: Path, tmp_path: Path, case: str, named: str) -> None:
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector, UltralyticsModelError
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector, UltralyticsModelError
 
     from hsgon_local.types.errors import UserError
 
@@ -204,7 +206,7 @@ def test_bad_checkpoint_files_are_refused_naming_the_file(checkpoint: Path, tmp_
 
 
 def test_a_bare_name_is_refused_not_downloaded(offline_ultralytics: Path, tmp_path: Path, monkeypatch) -> None:
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector, UltralyticsModelError
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector, UltralyticsModelError
 
     monkeypatch.chdir(tmp_path)
     for name in ("yolov8n.pt", "yolo11n.pt", "", "   "):
@@ -214,14 +216,14 @@ def test_a_bare_name_is_refused_not_downloaded(offline_ultralytics: Path, tmp_pa
 
 
 def test_a_classifier_checkpoint_is_refused(offline_ultralytics: Path) -> None:
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector, UltralyticsModelError
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector, UltralyticsModelError
 
     with pytest.raises(UltralyticsModelError, match="'classify' model"):
         UltralyticsDetector(random_checkpoint(offline_ultralytics, "yolov8n-cls.yaml"))
 
 
 def test_bad_options_and_frames_are_refused(detector, checkpoint: Path) -> None:
-    from hsgon_local.adapters.ultralytics_pt import UltralyticsDetector, UltralyticsModelError
+    from hsgon_local.adapters.ultralytics.detector import UltralyticsDetector, UltralyticsModelError
 
     for options in ({"score_threshold": 1.0}, {"nms_iou": 0.0}, {"max_detections": 0}, {"input_size": 100},
                     {"input_size": 100_000}):

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
-from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
 from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, Perception, PerceptionCache
 from hsgon_local.envs.offline import OfflineEnvironment
@@ -29,7 +29,7 @@ from hsgon_local.world.scenes import load_scenes
 def encoder():
     pytest.importorskip("onnxruntime")
     pytest.importorskip("tokenizers")
-    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
     return MiniLMTextEncoder()
 

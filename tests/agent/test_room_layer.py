@@ -95,8 +95,8 @@ def test_a_room_weight_that_is_negative_or_not_a_number_is_refused() -> None:
     for weight in (-0.5, math.nan, math.inf):
         with pytest.raises(ValueError, match="room_weight"):
             SemanticRanker(TableEncoder("bread", COSINES), room_weight=weight)
-    from hsgon_local.config.adapter_configs import SemanticConfig
-    from hsgon_local.config.run_config import BuildContext
+    from hsgon_local.config.adapter_registry import BuildContext
+    from hsgon_local.ranking.config import SemanticConfig
 
     with pytest.raises(ConfigError, match="--room-weight"):
         SemanticConfig(room_weight=-1.0).build(BuildContext(text_encoder=TableEncoder("bread", COSINES)))
@@ -280,7 +280,7 @@ def test_the_llm_dictionary_has_the_room_level_with_two_rooms_and_not_with_one()
 def encoder():
     pytest.importorskip("onnxruntime")
     pytest.importorskip("tokenizers")
-    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
     try:
         return MiniLMTextEncoder()
@@ -289,7 +289,7 @@ def encoder():
 
 
 def _oracle_agent(ranker):
-    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+    from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
     from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
 

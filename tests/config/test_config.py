@@ -127,7 +127,7 @@ def test_provenance_pins_files_and_never_records_credentials() -> None:
 
 
 def test_a_bug_in_our_code_exits_1_with_a_traceback_behind_debug(capsys, monkeypatch) -> None:
-    import hsgon_local.config.adapter_configs as tables
+    import hsgon_local.ranking.config as tables
 
     monkeypatch.setattr(tables.NearestConfig, "build", lambda self, context: BuggyRanker())
     argv = ["episode", "--scene", "DemoKitchen", "--target", "Bread", "--ranker", "nearest"]

@@ -333,13 +333,13 @@ class RayCastOfflineEnvironment(OfflineEnvironment):
 def encoder():
     pytest.importorskip("onnxruntime")
     pytest.importorskip("tokenizers")
-    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
     return MiniLMTextEncoder()
 
 
 def _agent(encoder):
-    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+    from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
     from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
     from hsgon_local.ranking.rankers import SemanticRanker

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
 from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, Perception, PerceptionCache
 from hsgon_local.envs.offline import OfflineEnvironment
@@ -45,7 +45,7 @@ FAR_EPISODE = ("FloorPlan311", "Mug")  # more than 5 x 1.2 m of path from the st
 def encoder():
     pytest.importorskip("onnxruntime")
     pytest.importorskip("tokenizers")
-    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
     return MiniLMTextEncoder()
 

@@ -11,18 +11,13 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hsgon_local.agent.assembly import make_agent, make_backend
 from hsgon_local.agent.hsgon_agent import HSGONAgent
-from hsgon_local.config.backends import make_backend
 from hsgon_local.config.run_config import RANKER_CHOICES, make_run_config
 from hsgon_local.envs.offline import OfflineEnvironment
+from hsgon_local.evaluation.oracle import OracleOutsideRunnerError, OracleRanker, OracleSlot
 from hsgon_local.evaluation.runner import EpisodeSpec, distance_to_target
-from hsgon_local.evaluation.runs import (
-    OracleOutsideRunnerError,
-    OracleRanker,
-    OracleSlot,
-    make_agent,
-    run_configured_episode,
-)
+from hsgon_local.evaluation.runs import run_configured_episode
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.types import Intrinsics, NavigateTo, Observation
 from hsgon_local.world.scenes import Scene, load_scenes

@@ -10,13 +10,13 @@ from __future__ import annotations
 import pytest
 from conftest import skip_or_fail
 
-from hsgon_local.config.backends import Backend, make_backend
+from hsgon_local.agent.assembly import Backend, make_backend
 from hsgon_local.config.run_config import make_run_config
 from hsgon_local.evaluation.runner import EpisodeResult, EpisodeSpec
 from hsgon_local.evaluation.runs import make_environment, run_configured_episode
 from hsgon_local.types.errors import UserError
 
-# what the support namer can answer: its surface names and the furniture words (adapters/support.py)
+# what the support namer can answer: its surface names and the furniture words (adapters/depth/support.py)
 NAMER_WORDS = {"floor", "shelf", "dresser", "desk", "side table", "countertop", "table", "dining table", "bed", "sofa",
                "chair", "bench", "toilet", "sink", "fridge", "microwave", "television"}
 

@@ -312,7 +312,7 @@ def test_to_json_structure():
 
 def test_real_frames_give_graph_ids_never_derived_from_simulator_ids(ithor_scenes):
     """A 360 degree scan of FloorPlan1 with oracle perception: ids are ws_k/obj_k, no simulator id anywhere."""
-    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+    from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
     from hsgon_local.envs.offline import OfflineEnvironment
 
@@ -491,7 +491,7 @@ class _TrueInstances:
 def _scan(env, scene: str, pose: Pose, graph: HierarchicalSceneGraph, tally: _TrueInstances,
           max_depth: float | None) -> None:
     """A 360 degree scan (12 views) from ``pose``, merged into ``graph`` as the agent does."""
-    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+    from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
     detector, lvlm, segmenter = OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()
     observation = env.reset(scene, pose)
@@ -507,7 +507,7 @@ def _scan(env, scene: str, pose: Pose, graph: HierarchicalSceneGraph, tally: _Tr
 
 def test_real_fridge_is_one_node_in_the_floorplan1_kettle_episode(ithor_scenes):
     """The issue's case: `hsgon episode --scene FloorPlan1 --target Kettle` made three refrigerator nodes."""
-    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+    from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
     from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
     from hsgon_local.envs.offline import OfflineEnvironment
@@ -515,7 +515,7 @@ def test_real_fridge_is_one_node_in_the_floorplan1_kettle_episode(ithor_scenes):
     from hsgon_local.ranking.rankers import SemanticRanker
 
     try:
-        from hsgon_local.adapters.minilm import MiniLMTextEncoder
+        from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
         encoder = MiniLMTextEncoder()
     except Exception as exc:  # noqa: BLE001 - any missing runtime or model file: the semantic ranker can't run
@@ -642,7 +642,7 @@ def test_index_gives_identical_merges_on_real_episodes(ithor_scenes):
     """Every frame of 12 real iTHOR episodes (6 scenes, both settings), merged with and without the index."""
     from pathlib import Path
 
-    from hsgon_local.adapters.oracle import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
+    from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
     from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
     from hsgon_local.envs.offline import OfflineEnvironment

@@ -36,7 +36,8 @@ def kitchen() -> HierarchicalSceneGraph:
 
 def test_quantize_round_trip_on_smollm2(user_dir):
     try:
-        from hsgon_local.adapters.llamacpp import LlamaCppConfig, LlamaCppRanker
+        from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
+        from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
 
         load_registry().get(SMOLLM2).resolve()
         copy = quantize(SMOLLM2, "q4_0", folder=user_dir)

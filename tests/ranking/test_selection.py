@@ -65,7 +65,7 @@ def scores(ranking: Ranking) -> dict[str, float]:
 def minilm():
     pytest.importorskip("onnxruntime")
     pytest.importorskip("tokenizers")
-    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
     return MiniLMTextEncoder()
 

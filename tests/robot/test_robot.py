@@ -15,8 +15,11 @@ import flat_colour_perception as fcp  # noqa: E402
 import record_sequence  # noqa: E402
 import robot_loop  # noqa: E402
 
-from hsgon_local.config.backends import make_backend  # noqa: E402
-from hsgon_local.evaluation.runs import make_agent, make_environment  # noqa: E402
+from hsgon_local.agent.assembly import (
+    make_agent,  # noqa: E402
+    make_backend,  # noqa: E402
+)
+from hsgon_local.evaluation.runs import make_environment
 from hsgon_local.robot import RobotAgent, RobotInputError, depth_to_mm  # noqa: E402
 from hsgon_local.types import Observation  # noqa: E402
 from hsgon_local.types.protocol import SETTINGS  # noqa: E402

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hsgon_local.adapters.openai.urls import redact_url
+
 from hsgon_local.ranking import prompts
 from hsgon_local.types import Candidate, Detection, Observation, Ranking
 from hsgon_local.types.files import write_atomic
@@ -333,8 +335,6 @@ class ChatClient:
         return OpenAIBackendError(message, status=status, fatal=True)
 
     def _where(self) -> str:
-        from hsgon_local.config.adapter_configs import redact_url
-
         return f"the OpenAI-compatible server at {redact_url(self.base_url or DEFAULT_ENDPOINT)}"
 
     def _detail(self, exc: Exception) -> str:

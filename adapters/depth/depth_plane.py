@@ -25,7 +25,7 @@ Surfaces no detector boxes (``surfaces``): a COCO detector has no countertop, sh
 names the ``support`` namer gives most. Built with ``surfaces=`` a ``SurfaceSource`` (the support
 namer: ``SupportWorkspaceNamer.surfaces_in``), the segmenter also returns one segment per surface
 that source fitted under the frame's detections whose name is asked for: its mask is the fitted
-plane's pixels (adapters/support.py), its score the best score of the detections standing on it.
+plane's pixels (adapters/depth/support.py), its score the best score of the detections standing on it.
 Handed the same namer object the agent names workspaces with, nothing is fitted twice; another
 instance fits the frame again (same constants, same answer; about 15 ms a 224 x 224 frame).
 
@@ -36,33 +36,20 @@ merge boxes.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol
 
 import numpy as np
-from hsgon_local.adapters.support import (
-    WORKSPACE_WORD,
-    FittedSurface,
-    estimate_floor,
-    horizontal_pixels,
-    world_points,
-)
+from hsgon_local.adapters.depth.support import WORKSPACE_WORD, estimate_floor, horizontal_pixels, world_points
 
 from hsgon_local.types import Detection, Observation, Segment
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.geometry import box_mask
-from hsgon_local.types.interfaces import Detector
+from hsgon_local.types.interfaces import Detector, SurfaceSource
 
-CAMERA_ABOVE_FLOOR = 1.576  # metres: AI2-THOR's default agent; the floor prior (see adapters/support.py)
+CAMERA_ABOVE_FLOOR = 1.576  # metres: AI2-THOR's default agent; the floor prior (see adapters/depth/support.py)
 
 
 class SegmenterInputError(UserError, ValueError):
     """The depth-plane segmenter was given no boxes to refine, or an option out of range."""
-
-
-class SurfaceSource(Protocol):
-    """What fits horizontal surfaces under a frame's detections (``SupportWorkspaceNamer``)."""
-
-    def surfaces_in(self, observation: Observation, detections: Sequence[Detection]) -> Sequence[FittedSurface]: ...
 
 
 class DepthPlaneSegmenter:
@@ -92,6 +79,12 @@ class DepthPlaneSegmenter:
         self.max_tilt_deg = max_tilt_deg
         self.surfaces = surfaces
         self._handed: list[Detection] | None = None
+
+    def use_surfaces_of(self, source: SurfaceSource) -> None:
+        """Segment the surfaces ``source`` fits in place of this segmenter's own source (a run hands over its
+        support namer, so each frame is fitted once); a segmenter built without fitted surfaces ignores it."""
+        if self.surfaces is not None:
+            self.surfaces = source
 
     def use_detections(self, detections: Sequence[Detection]) -> None:
         """The current frame's detections, for the next ``segment`` call only."""

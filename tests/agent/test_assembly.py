@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from fakes import TinyEncoder
 
-from hsgon_local.config.backends import make_backend
+from hsgon_local.agent.assembly import make_backend
 from hsgon_local.config.run_config import ConfigError, make_run_config
 from hsgon_local.models.files import ModelFileProblem, resolve_model
 from hsgon_local.perception.lvlm_cache import InstanceCachedLVLM

@@ -59,7 +59,7 @@ Fitted surfaces as workspace segments (``surfaces_in`` / ``surfaces_of_last_fram
 boxes no countertop, shelf or desk, so a segmenter that refines detection boxes has nothing to cut
 for the names step 3 gives. The namer keeps, for the last frame it measured, every surface it
 fitted (``FittedSurface``: name, height, the pixel region of the plane and the detections on it),
-and ``adapters/depth_plane.py`` returns a workspace segment for each one whose name is asked for.
+and ``adapters/depth/depth_plane.py`` returns a workspace segment for each one whose name is asked for.
 The pixel region is the frame's pixels on the fitted plane's height (+-3 cm), facing up (normal
 within 20 degrees of vertical: a wall crossing that height is not the surface) and inside the
 patch's x-z cells; surfaces of one name at one height whose regions touch are one surface (three
@@ -81,7 +81,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from hsgon_local.types import Detection, Intrinsics, Observation
+from hsgon_local.types import Detection, FittedSurface, Intrinsics, Observation
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.geometry import box_mask, camera_to_world, pixel_rays_camera
 
@@ -124,17 +124,6 @@ class Support:
     centre: tuple[float, float, float]  # world centroid of the supporting plane's points
     extent: tuple[float, float]  # longer and shorter x-z size of that plane's points, metres
     furniture: int | None = None  # index of the furniture detection, for kind "furniture"
-
-
-@dataclass(frozen=True, eq=False)
-class FittedSurface:
-    """A horizontal surface fitted under detected objects, as a workspace segment needs it."""
-
-    name: str
-    height: float  # world y of the plane, metres
-    mask: np.ndarray  # (H, W) bool: the frame's pixels on the plane
-    detections: tuple[int, ...]  # indices of the detections it supports
-    score: float  # the highest score among those detections
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """An Ultralytics YOLO ``.pt`` checkpoint the user has, as a ``Detector`` (``name = "ultralytics"``), on PyTorch.
 
 For users who trained or downloaded YOLOv8 / YOLO11 weights and have no ONNX export
-(``adapters/onnx_detectors.py`` runs those). ``UltralyticsDetector(model_path)`` loads the file with
+(``adapters/onnx/detectors.py`` runs those). ``UltralyticsDetector(model_path)`` loads the file with
 ``ultralytics.YOLO(path)`` and runs its own predictor on the CPU (its letterbox, NMS and scaling
 back to the frame): boxes in frame pixels, rounded outward to whole pixels (x2/y2 exclusive),
 labels from the checkpoint's ``names``. A segmentation checkpoint (task ``segment``) also gives

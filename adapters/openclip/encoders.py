@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hsgon_local.adapters.transformers_models import TextCache, crop_boxes, encode_in_batches, frame_image, set_threads
+from hsgon_local.adapters.transformers.models import TextCache, crop_boxes, encode_in_batches, frame_image, set_threads
 from PIL import Image
 
 from hsgon_local.types import Observation

@@ -1,0 +1,131 @@
+"""Configs of the llama.cpp adapters: the LLM rankers (``llamacpp-llm``, ``-cooccurrence``, ``-lgx``,
+``-likelihood``) and the VLM workspace namer (``llamacpp-vlm``). Model names resolve through the registry."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hsgon_local.config.adapter_registry import (
+    LVLM_MODE_FLAG,
+    AdapterConfig,
+    BuildContext,
+    ConfigError,
+    check_lvlm_mode,
+    check_threads,
+    flag,
+    register_adapter,
+    short_model_name,
+)
+from hsgon_local.models.files import resolve_model
+
+DEFAULT_LOCAL_LLM = "smollm2-135m-instruct-q4_1"
+
+_LLM_MODEL = flag("--llm-model", f"GGUF path or registry name for the local LLM rankers (default {DEFAULT_LOCAL_LLM})",
+                  metavar="GGUF")
+_THREADS = flag("--llm-threads", "CPU threads for llama.cpp models (default 2)")
+
+
+@dataclass(frozen=True)
+class _LlamaCppRankerConfig(AdapterConfig):
+    model: str = field(default=DEFAULT_LOCAL_LLM, metadata=_LLM_MODEL)
+    threads: int = field(default=2, metadata=_THREADS)
+    # "longest": a decision reuses the KV cache of the episode's previous prompt (the graph grows at its end),
+    # which cut decisions from ~3-5 s to ~1-1.8 s here; the agent resets the ranker, and so the cache, at every
+    # episode start, so an answer depends only on its own episode.
+    prefix_cache: str = "longest"
+
+    def model_name(self) -> str:
+        return short_model_name(self.model)
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "llm")}
+
+    def llama_config(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
+
+        check_threads(self.threads, "--llm-threads")
+        path = resolve_model(self.model, "llm", "--llm-model", "gguf")
+        return LlamaCppConfig(model_path=str(path), n_threads=self.threads, seed=context.seed,
+                              prefix_cache=self.prefix_cache)
+
+
+@register_adapter("llamacpp-llm", "ranker")
+@dataclass(frozen=True)
+class LlamaCppLLMConfig(_LlamaCppRankerConfig):
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
+
+        return LlamaCppRanker(self.llama_config(context))
+
+
+@register_adapter("llamacpp-cooccurrence", "ranker")
+@dataclass(frozen=True)
+class LlamaCppCooccurrenceConfig(_LlamaCppRankerConfig):
+    """How likely the model finds the target among each workspace's objects: chosen by measurement
+    (hit@1 0.37 vs semantic 0.23 on 100 real graphs, benchmarks/reports/llm_quality.md)."""
+
+    prefix_cache: str = "static"  # each decision runs the same evaluations whatever came before
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker
+
+        return LlamaCppCooccurrenceRanker(self.llama_config(context))
+
+
+@register_adapter("llamacpp-lgx", "ranker")
+@dataclass(frozen=True)
+class LlamaCppLGXConfig(_LlamaCppRankerConfig):
+    """The LGX-style baseline: the LLM picks the seen *object* to approach (the paper's Table 3 row)."""
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp.lgx import LlamaCppObjectRanker
+
+        return LlamaCppObjectRanker(self.llama_config(context))
+
+
+@register_adapter("llamacpp-likelihood", "ranker")
+@dataclass(frozen=True)
+class LlamaCppLikelihoodConfig(_LlamaCppRankerConfig):
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.llamacpp.likelihood import LlamaCppLikelihoodRanker
+
+        return LlamaCppLikelihoodRanker(self.llama_config(context))
+
+
+@register_adapter("llamacpp-vlm", "lvlm")
+@dataclass(frozen=True)
+class LlamaCppVLMConfig(AdapterConfig):
+    model: str | None = field(default=None, metadata=flag(
+        "--vlm-model", "local vision-language GGUF (path or registry name) for the llama.cpp LVLM", metavar="GGUF"))
+    mmproj: str | None = field(default=None, metadata=flag("--mmproj", "the VLM's multimodal projector", metavar="GGUF"))
+    family: str = field(default="llava", metadata=flag("--vlm-family", "chat handler family: llava, qwen2vl, smolvlm "
+                                                                            "(tested); qwen25vl, llava16, moondream, ..."))
+    mode: str = field(default="per_object", metadata=LVLM_MODE_FLAG)
+    threads: int = field(default=2, metadata=_THREADS)
+
+    def model_name(self) -> str:
+        return short_model_name(self.model or "")
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model or "", "lvlm"), "mmproj": (self.mmproj or "", "mmproj")}
+
+    def build(self, context: BuildContext) -> Any:
+        if not self.model or not self.mmproj:
+            raise ConfigError(
+                "the local backend's workspace LVLM needs a vision-language GGUF and its projector: "
+                "--vlm-model PATH --mmproj PATH (e.g. Qwen2-VL-2B-Instruct or LLaVA-1.5; `hsgon models list` "
+                "says where to get them), or use --perception oracle"
+            )
+        check_lvlm_mode(self.mode)
+        check_threads(self.threads, "--llm-threads")
+        from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
+        from hsgon_local.adapters.llamacpp.vlm import VLM_FAMILIES, LlamaCppWorkspaceLVLM, check_vlm_files
+
+        if self.family not in VLM_FAMILIES:
+            raise ConfigError(f"--vlm-family must be one of {', '.join(sorted(VLM_FAMILIES))}, got {self.family!r}")
+        model = resolve_model(self.model, "lvlm", "--vlm-model", "gguf")
+        mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
+        check_vlm_files(str(model), str(mmproj), self.family)  # a wrong pair fails now, not at the first query
+        config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
+        return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode)

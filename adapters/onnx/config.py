@@ -1,0 +1,89 @@
+"""Configs of the ONNX adapters: ``minilm`` (text encoder) and the ``centernet-onnx``, ``nanodet-onnx`` and
+``yolo-onnx`` detectors. Model names resolve through the registry (``hsgon_local.models.files.resolve_model``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from hsgon_local.config.adapter_registry import (
+    DETECTOR_MODEL_FLAG,
+    DETECTOR_THRESHOLD_FLAG,
+    PERCEPTION_THREADS_FLAG,
+    AdapterConfig,
+    BuildContext,
+    ConfigError,
+    check_threads,
+    register_adapter,
+)
+from hsgon_local.models.files import resolve_model
+
+
+@register_adapter("minilm", "text_encoder")
+@dataclass(frozen=True)
+class MiniLMConfig(AdapterConfig):
+    threads: int = 1
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": ("minilm-l6-v2-int8", "text_encoder"), "tokenizer": ("minilm-l6-v2-tokenizer", "tokenizer")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
+
+        check_threads(self.threads, "text_encoder.threads")
+        return MiniLMTextEncoder(threads=self.threads)
+
+
+@dataclass(frozen=True)
+class _OnnxDetectorConfig(AdapterConfig):
+    detector_class: ClassVar[str] = ""  # the adapter class in hsgon_local.adapters.onnx.detectors
+    model: str = ""
+    score_threshold: float = field(default=0.25, metadata=DETECTOR_THRESHOLD_FLAG)
+    nms_iou: float = 0.45
+    threads: int = field(default=1, metadata=PERCEPTION_THREADS_FLAG)
+    max_detections: int = 100
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "detector")}
+
+    def options(self) -> dict[str, Any]:
+        if not 0.0 < self.score_threshold < 1.0 or not 0.0 < self.nms_iou <= 1.0:
+            raise ConfigError("--detector-threshold must be in (0, 1) and detector.nms_iou in (0, 1]")
+        check_threads(self.threads, "--perception-threads")
+        path = resolve_model(self.model, "detector", "--detector-model", "onnx")
+        return {"model_path": path, "score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
+                "threads": self.threads, "max_detections": self.max_detections}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.onnx import detectors
+
+        return getattr(detectors, self.detector_class)(**self.options())
+
+
+@register_adapter("centernet-onnx", "detector")
+@dataclass(frozen=True)
+class CenterNetConfig(_OnnxDetectorConfig):
+    model: str = field(default="centernet-coco80", metadata=DETECTOR_MODEL_FLAG)
+    detector_class: ClassVar[str] = "CenterNetDetector"
+
+
+@register_adapter("nanodet-onnx", "detector")
+@dataclass(frozen=True)
+class NanoDetConfig(_OnnxDetectorConfig):
+    model: str = field(default="nanodet-coco80", metadata=DETECTOR_MODEL_FLAG)
+    detector_class: ClassVar[str] = "NanoDetDetector"
+
+
+@register_adapter("yolo-onnx", "detector")
+@dataclass(frozen=True)
+class YoloOnnxConfig(_OnnxDetectorConfig):
+    """The paper's detector: an Ultralytics YOLOv8/YOLO11 ONNX export the user brings (no trained weights ship)."""
+
+    model: str = field(default="yolov8n", metadata=DETECTOR_MODEL_FLAG)
+    max_detections: int = 300
+    input_size: int = 640
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.onnx.detectors import YoloOnnxDetector
+
+        return YoloOnnxDetector(**self.options(), input_size=self.input_size)

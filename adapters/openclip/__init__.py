@@ -1,0 +1,1 @@
+"""OpenCLIP text and image encoders on torch (extra ``openclip``: ``encoders``); their configs in ``config``."""

@@ -1,0 +1,96 @@
+"""Configs of the transformers adapters: the ``langsam`` segmenter and the ``blip-text`` encoder (and the BLIP
+image encoder, not a run role yet). A model is a registry name (its folder found by the registry) or a folder
+path; the folder format "hf" lets ``resolve_model`` accept a directory."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hsgon_local.config.adapter_registry import (
+    TORCH_THREADS_FLAG,
+    AdapterConfig,
+    BuildContext,
+    ConfigError,
+    check_fraction,
+    check_threads,
+    flag,
+    register_adapter,
+    short_model_name,
+)
+from hsgon_local.models.files import resolve_model
+
+_BLIP_MODEL = flag("--blip-model", "BLIP model folder (path or registry name; default blip-itm-base-coco)", metavar="DIR")
+
+
+@register_adapter("langsam", "segmenter")
+@dataclass(frozen=True)
+class LangSamConfig(AdapterConfig):
+    grounding_model: str = field(default="grounding-dino-tiny", metadata=flag(
+        "--grounding-model", "GroundingDINO folder for the langsam segmenter (path or registry name)", metavar="DIR"))
+    sam_model: str = field(default="sam2-hiera-tiny", metadata=flag(
+        "--sam-model", "SAM or SAM2 folder for the langsam segmenter (path or registry name)", metavar="DIR"))
+    box_threshold: float = 0.3  # LangSAM's default box threshold
+    nms_iou: float = 0.5
+    max_instances: int = 16  # boxes sent to SAM per frame, best first: bounds the mask decoder's cost
+    threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
+
+    def model_name(self) -> str:
+        return " + ".join(short_model_name(m) for m in (self.grounding_model, self.sam_model))
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"grounding_model": (self.grounding_model, "grounding"), "sam_model": (self.sam_model, "segmenter")}
+
+    def label(self) -> str:
+        return f"langsam ({self.model_name()})"
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.transformers.models import LangSamSegmenter
+
+        check_fraction(self.box_threshold, "segmenter.box_threshold")
+        check_fraction(self.nms_iou, "segmenter.nms_iou")
+        if not 1 <= self.max_instances <= 1000:
+            raise ConfigError(f"segmenter.max_instances must be 1..1000, got {self.max_instances}")
+        check_threads(self.threads, "--torch-threads")
+        grounding = resolve_model(self.grounding_model, "grounding", "--grounding-model", "hf")
+        sam = resolve_model(self.sam_model, "segmenter", "--sam-model", "hf")
+        return LangSamSegmenter(grounding, sam, box_threshold=self.box_threshold, nms_iou=self.nms_iou,
+                                max_instances=self.max_instances, threads=self.threads)
+
+
+@register_adapter("blip-text", "text_encoder")
+@dataclass(frozen=True)
+class BlipTextConfig(AdapterConfig):
+    model: str = field(default="blip-itm-base-coco", metadata=_BLIP_MODEL)
+    threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
+
+    def model_name(self) -> str:
+        return short_model_name(self.model)
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "text_encoder")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.transformers.models import BlipTextEncoder
+
+        check_threads(self.threads, "--torch-threads")
+        return BlipTextEncoder(resolve_model(self.model, "text_encoder", "--blip-model", "hf"), threads=self.threads)
+
+
+# Image encoders are not a run role yet (adapter_registry.ROLES has no "image_encoder"): this builds the adapter
+# for code and benchmarks (``BlipImageConfig().build(BuildContext())``) and is not registered.
+
+
+@dataclass(frozen=True)
+class BlipImageConfig(AdapterConfig):
+    model: str = "blip-itm-base-coco"
+    threads: int = 1
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, "text_encoder")}
+
+    def build(self, context: BuildContext) -> Any:
+        from hsgon_local.adapters.transformers.models import BlipImageEncoder
+
+        check_threads(self.threads, "image_encoder.threads")
+        return BlipImageEncoder(resolve_model(self.model, "text_encoder", "image_encoder.model", "hf"), threads=self.threads)

@@ -1,0 +1,1 @@
+"""An Ultralytics YOLO ``.pt`` checkpoint on PyTorch (extra ``torch``: ``detector``); its config in ``config``."""

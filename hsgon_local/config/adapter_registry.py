@@ -1,0 +1,202 @@
+"""The registry of adapter configs: the ``AdapterConfig`` base, ``register_adapter``, and where each built-in
+adapter's config lives.
+
+Every adapter family keeps its config beside its code (``hsgon_local/adapters/<family>/config.py``; the core's
+own rankers in ``hsgon_local/ranking/config.py``, the oracle bound in ``hsgon_local/evaluation/oracle.py``) and
+registers it by name with ``@register_adapter``. This module imports none of them: ``BUILTIN_CONFIG_MODULES``
+says which module registers which name, and a name is imported the first time it is looked up, so a run
+loads only the configs it names (a robot's ``RunConfig`` loads no benchmark or unused adapter's config).
+Listing every adapter (``adapter_types``, the CLI's flags) loads them all. What this module refuses: an
+unknown adapter, a field an adapter does not have, a value of the wrong type, non-finite numbers.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any, ClassVar, get_type_hints
+
+from hsgon_local.types.errors import UserError
+
+ROLES = ("detector", "lvlm", "segmenter", "text_encoder", "ranker")
+
+# Which module registers which built-in adapter (the ``type`` key of its TOML table); a test checks that each
+# module registers exactly these names. An adapter of your own registers itself when its module is imported.
+BUILTIN_CONFIG_MODULES: dict[str, tuple[str, ...]] = {
+    "hsgon_local.adapters.oracle.config": ("oracle-detector", "oracle-lvlm", "oracle-segmenter"),
+    "hsgon_local.adapters.onnx.config": ("minilm", "centernet-onnx", "nanodet-onnx", "yolo-onnx"),
+    "hsgon_local.adapters.depth.config": ("support", "depth-plane"),
+    "hsgon_local.adapters.llamacpp.config": ("llamacpp-llm", "llamacpp-cooccurrence", "llamacpp-lgx",
+                                             "llamacpp-likelihood", "llamacpp-vlm"),
+    "hsgon_local.adapters.openai.config": ("openai-llm", "openai-lvlm"),
+    "hsgon_local.adapters.transformers.config": ("langsam", "blip-text"),
+    "hsgon_local.adapters.openclip.config": ("openclip-text",),
+    "hsgon_local.adapters.ultralytics.config": ("ultralytics",),
+    "hsgon_local.ranking.config": ("semantic", "nonhier", "random", "nearest", "vlfm"),
+    "hsgon_local.evaluation.oracle": ("oracle",),  # the upper bound: only the episode runner fills it
+}
+_MODULE_OF = {name: module for module, names in BUILTIN_CONFIG_MODULES.items() for name in names}
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration (file, flag or table) that can't be used; names the field and the fix."""
+
+
+def flag(name: str, help: str, **extra: Any) -> dict[str, Any]:  # noqa: A002 - argparse's word
+    """Field metadata: the command-line flag that sets this field in every adapter that declares it."""
+    return {"flag": name, "help": help, **extra}
+
+
+_REGISTRY: dict[str, type[AdapterConfig]] = {}
+
+
+def register_adapter(name: str, role: str) -> Callable[[type[AdapterConfig]], type[AdapterConfig]]:
+    """Register a config class under its adapter name (the ``type`` key of its TOML table)."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r}")
+
+    def decorate(cls: type[AdapterConfig]) -> type[AdapterConfig]:
+        if name in _REGISTRY and _REGISTRY[name] is not cls:
+            raise ValueError(f"adapter name {name!r} registered twice")
+        cls.type_name, cls.role = name, role
+        _REGISTRY[name] = cls
+        return cls
+
+    return decorate
+
+
+def load_all_adapter_configs() -> dict[str, type[AdapterConfig]]:
+    """Every registered config by name, the built-in ones imported first (for listings and the CLI's flags)."""
+    for module in BUILTIN_CONFIG_MODULES:
+        importlib.import_module(module)
+    return dict(_REGISTRY)
+
+
+def adapter_types(role: str | None = None) -> list[str]:
+    return sorted(n for n, c in load_all_adapter_configs().items() if role is None or c.role == role)
+
+
+def adapter_class(name: str, role: str | None = None, where: str = "") -> type[AdapterConfig]:
+    """The config class registered under ``name`` (its module imported on first use)."""
+    if name not in _REGISTRY and name in _MODULE_OF:
+        importlib.import_module(_MODULE_OF[name])
+    cls = _REGISTRY.get(name)
+    if cls is None or (role is not None and cls.role != role):
+        known = ", ".join(adapter_types(role))
+        raise ConfigError(f"{where or 'config'}: unknown {role or 'adapter'} {name!r}; known: {known}")
+    return cls
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """Base of every adapter's config. Subclasses are frozen dataclasses of plain values."""
+
+    type_name: ClassVar[str] = ""
+    role: ClassVar[str] = ""
+
+    def build(self, context: BuildContext) -> Any:
+        raise NotImplementedError(f"{type(self).__name__}.build")
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        """Model files this adapter loads: field -> (registry name or path, role word for messages)."""
+        return {}
+
+    def label(self) -> str:
+        """A short human label: the adapter name, plus its model where it has one."""
+        model = getattr(self, "model", None)
+        return f"{self.type_name} ({short_model_name(model)})" if model else self.type_name
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": self.type_name, **{f.name: getattr(self, f.name) for f in fields(self)}}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str) -> AdapterConfig:
+        known = {f.name: f for f in fields(cls)}
+        hints = get_type_hints(cls)
+        values = {}
+        for key, value in data.items():
+            if key == "type":
+                continue
+            if key not in known:
+                raise ConfigError(f"{where}: {cls.type_name} has no field {key!r}; its fields: {', '.join(known) or 'none'}")
+            values[key] = check_value(value, hints[key], f"{where}.{key}")
+        return cls(**values)
+
+    def with_field(self, name: str, value: Any) -> AdapterConfig:
+        return replace(self, **{name: value})
+
+
+def short_model_name(model: str) -> str:
+    """A model path or name as reports print it: its base name without ``.gguf``."""
+    text = str(model).rstrip("/").rsplit("/", 1)[-1]
+    return text.removesuffix(".gguf")
+
+
+def check_value(value: Any, hint: Any, where: str) -> Any:
+    """Coerce a TOML/flag value to a field's declared type, refusing what doesn't fit."""
+    text = str(hint)
+    optional = "None" in text
+    if value is None:
+        if optional:
+            return None
+        raise ConfigError(f"{where} must not be empty")
+    if "bool" in text:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where} must be true or false, got {value!r}")
+    if "float" in text:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} must be a finite number, got {value!r}")
+        return float(value)
+    if "int" in text:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be a whole number, got {value!r}")
+        return value
+    if "str" in text:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    return value
+
+
+@dataclass(frozen=True)
+class BuildContext:
+    """What adapters may need from the run when they are built: the shared text encoder and the seed."""
+
+    text_encoder: Any = None
+    seed: int = 0
+
+
+# ---------------------------------------------------------------- checks and flags several families share
+
+
+def check_fraction(value: float, where: str) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{where} must be in [0, 1], got {value}")
+
+
+def check_threads(value: int, where: str) -> None:
+    if not 1 <= value <= 256:
+        raise ConfigError(f"{where} must be 1..256, got {value}")
+
+
+LVLM_MODES = ("per_object", "batched")
+LVLM_MODE_FLAG = flag("--lvlm-mode", "one LVLM query per object (the paper) or one per frame", choices=LVLM_MODES)
+
+
+def check_lvlm_mode(mode: str) -> None:
+    if mode not in LVLM_MODES:
+        raise ConfigError(f"--lvlm-mode must be one of {', '.join(LVLM_MODES)}, got {mode!r}")
+
+
+# the detectors (ONNX exports, Ultralytics checkpoints) share their flags
+DETECTOR_MODEL_FLAG = flag("--detector-model", "detector weights: a registry name or a path (.onnx; with --detector "
+                           "ultralytics a local .pt)", metavar="FILE")
+DETECTOR_THRESHOLD_FLAG = flag("--detector-threshold", "detector score threshold (default 0.25)")
+PERCEPTION_THREADS_FLAG = flag("--perception-threads", "CPU threads for each ONNX perception model (default 1)")
+# torch threads are process-wide (1 stays steady on a busy 2-core machine): one flag for every torch model
+TORCH_THREADS_FLAG = flag("--torch-threads", "CPU threads for the torch models (LangSAM, BLIP, OpenCLIP; default 1)")
