@@ -13,6 +13,8 @@
 A family's config registers itself by name (``hsgon_local.config.adapter_registry``, which lists the module of
 each built-in name and imports it on first use); its ``build()`` imports the family's code and heavy packages.
 
-May import: hsgon_local.types, graph, ranking (prompts and the ranker helpers), models, config; never agent,
-world, envs, evaluation, robot, bench or cli (an adapter sees a frame, never the simulator's truth).
+May import: types, graph, ranking (prompts), models (the registry), config (the adapter registry).
+
+Never agent, world, envs, evaluation, robot, bench or cli: an adapter sees a frame, never the simulator's truth
+(the oracle family reads the observation's ground-truth channel, the one door the truth has into perception).
 """

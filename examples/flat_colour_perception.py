@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.config.adapter_registry import BuildContext, register_adapter
-from hsgon_local.config.run_config import AdapterConfig, RunConfig, adapter_types, make_run_config
+from hsgon_local.config.adapter_registry import AdapterConfig, BuildContext, adapter_types, register_adapter
+from hsgon_local.config.run_config import RunConfig, make_run_config
 from hsgon_local.types import Detection, Observation, Segment
 from hsgon_local.types.geometry import backproject
 from hsgon_local.types.vocabulary import THOR_TO_COCO, natural_name
@@ -140,7 +140,7 @@ class FlatColourSegmenter:
 def _register(name: str, role: str) -> Any:
     """Register once: a test module and an example may both import this file."""
     if name in adapter_types(role):
-        from hsgon_local.config.run_config import adapter_class
+        from hsgon_local.config.adapter_registry import adapter_class
 
         existing = adapter_class(name, role)
         return lambda cls: existing
@@ -182,7 +182,7 @@ class FlatColourSegmenterConfig(AdapterConfig):
 def flat_colour_config(scene: str, scenes: str | None = None, ranker: str = "semantic",
                        setting: str = "constrained") -> RunConfig:
     """The local profile with flat-colour perception of one scene (the frames must come from that scene)."""
-    from hsgon_local.config.run_config import adapter_class
+    from hsgon_local.config.adapter_registry import adapter_class
 
     base = make_run_config("local", ranker, "oracle", setting=setting)
     return replace(base, perception="flat-colour",

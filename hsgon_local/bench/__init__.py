@@ -1,4 +1,5 @@
 """Benchmarks: runs over episode sets, results files, provenance, statistics, reports, latency, cost.
 
-May import: everything but cli.
+May import: types, mapping, graph, perception, ranking, agent, config, models, models.tools, adapters, world, envs,
+evaluation.
 """

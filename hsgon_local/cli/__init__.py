@@ -4,6 +4,11 @@ Exit codes: 0 done, 1 the run failed (a model that answered nothing, a disk that
 our code), 2 bad input (the message names the option, file or field and the fix), 130 interrupted
 (Ctrl-C or SIGTERM; results written so far are whole and ``--resume`` continues them). A bug shows
 a one-line summary; ``--debug`` (or ``HSGON_DEBUG=1``) shows its traceback.
+
+May import: types, mapping, graph, perception, ranking, agent, config, models, models.tools, adapters, world, envs,
+evaluation, robot, bench.
+
+Nothing imports it but ``python -m hsgon_local``.
 """
 
 from __future__ import annotations

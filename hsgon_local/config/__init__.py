@@ -1,4 +1,5 @@
-"""The run configuration: typed configs, the registry of adapter configs, profiles, TOML.
+"""The run configuration: ``RunConfig`` and its TOML, the registry of adapter configs (each family's config
+lives beside its code and registers itself; the registry imports it on first lookup), profiles as data.
 
-May import: hsgon_local.types, hsgon_local.models (and the layers its builders assemble).
+May import: types.
 """

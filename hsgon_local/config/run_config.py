@@ -264,15 +264,19 @@ def _default(name: str, role: str, where: str) -> AdapterConfig:
     return adapter_class(name, role, where)()
 
 
-def profile(name: str, where: str = "--backend") -> RunConfig:
-    """A named profile's default run: SmolLM2 stays the local LLM; oracle perception, semantic ranker."""
+def profile(name: str, where: str = "--backend", perception: str | None = None) -> RunConfig:
+    """A named profile's default run: SmolLM2 stays the local LLM; oracle perception, semantic ranker.
+
+    ``perception`` names another preset (as ``with_perception``), so only the configs that preset names load."""
     if name not in PROFILES:
         raise ConfigError(f"{where}: unknown backend {name!r}; choose one of: {', '.join(PROFILES)}")
     data = PROFILES[name]
+    preset = perception or data["perception"]
+    _check_preset(preset)
     choice = data["ranker_choice"]
-    return RunConfig(backend=name, perception=data["perception"], **_preset_roles(data["perception"], name),
-                     text_encoder=_default(data["text_encoder"], "text_encoder", where),
-                     ranker=_default(RANKERS[name][choice], "ranker", where), ranker_choice=choice)
+    roles = {"text_encoder": _default(data["text_encoder"], "text_encoder", where), **_preset_roles(preset, name)}
+    return RunConfig(backend=name, perception=preset, **roles, ranker=_default(RANKERS[name][choice], "ranker", where),
+                     ranker_choice=choice)
 
 
 def profile_names() -> list[str]:
@@ -288,9 +292,13 @@ def _preset_roles(preset: str, backend: str) -> dict[str, AdapterConfig]:
     return {role: _default(name or PROFILE_LVLM[backend], role, "--perception") for role, name in roles.items()}
 
 
-def with_perception(config: RunConfig, preset: str) -> RunConfig:
+def _check_preset(preset: str) -> None:
     if preset not in PERCEPTION_PRESETS:
         raise ConfigError(f"--perception: unknown preset {preset!r}; choose one of: {', '.join(PERCEPTION_PRESETS)}")
+
+
+def with_perception(config: RunConfig, preset: str) -> RunConfig:
+    _check_preset(preset)
     return replace(config, perception=preset, **_preset_roles(preset, config.backend))
 
 
@@ -339,7 +347,7 @@ def with_options(config: RunConfig, **options: Any) -> RunConfig:
 def make_run_config(backend: str = "local", ranker: str = "semantic", perception: str = "oracle",
                     **options: Any) -> RunConfig:
     """A run from a profile, a ranker choice, a perception preset and flag options (the CLI's path, in code)."""
-    config = with_perception(profile(backend), perception).with_ranker(ranker)
+    config = profile(backend, perception=perception).with_ranker(ranker)
     return with_options(config, **options)
 
 

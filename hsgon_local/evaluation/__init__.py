@@ -1,4 +1,5 @@
-"""The episode runner, its metrics, the episode sets and the oracle reference.
+"""The episode runner, its metrics, the episode sets, configured episodes, and the oracle reference (the upper
+bound, filled from the truth by the runner alone).
 
-May import: everything below it (types ... envs, config), never bench, robot or cli.
+May import: types, mapping, graph, perception, ranking, agent, config, world, envs.
 """

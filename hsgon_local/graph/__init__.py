@@ -1,4 +1,5 @@
-"""The hierarchical scene graph (room -> workspace -> object): nodes, association, merge, spatial index.
+"""The hierarchical scene graph (room -> workspace -> object): points, nodes, the local graph of a frame,
+association, merge, spatial index.
 
-May import: hsgon_local.types.
+May import: types.
 """

@@ -1,4 +1,4 @@
-"""Where the agent can go: the reachable grid and its planner, rooms and doorways.
+"""Where the agent can go: the reachable grid and its planner, the agent's free-space map, rooms and doorways.
 
-May import: hsgon_local.types.
+May import: types.
 """

@@ -1,4 +1,5 @@
-"""The model registry: which file serves which role, where it comes from, its checksum; tools for model files.
+"""The model registry: which file serves which role, where it comes from, its checksum (``registry``,
+``locations``, ``files``); developer tools for model files in ``tools``.
 
-May import: hsgon_local.types.
+May import: types.
 """

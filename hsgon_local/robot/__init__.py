@@ -1,8 +1,10 @@
 """What a robot process embeds: the library API (``RobotAgent``) and the HTTP service (``hsgon_local.robot.serve``;
 its FastAPI/uvicorn side, ``serve_http``, only with the ``serve`` extra and only when serving).
 
-May import: every layer a configured run needs (types ... agent, config, models); never bench, world's truth
-or cli. ``from hsgon_local.robot import RobotAgent`` loads no benchmark, evaluation or CLI module.
+May import: types, mapping, graph, perception, ranking, agent, config, models.
+
+Never bench, evaluation, world, envs or cli: ``from hsgon_local.robot import RobotAgent`` loads no benchmark,
+evaluation, truth or CLI module, and building one loads only the adapter configs its run names.
 """
 
 from hsgon_local.robot.agent import (

@@ -1,8 +1,15 @@
-"""Plain data types shared by the core, the adapters and the environments.
+"""Plain data types shared by the core, the adapters and the environments (this module), and the rest of the
+core: geometry, errors, the interfaces (the roles' and capabilities' Protocols, the ``Agent``), the protocol's
+settings, timing, vocabulary and file writing.
 
 Conventions follow AI2-THOR / Unity: metres, y up, left-handed; yaw 0 looks to +z,
 yaw 90 to +x; a positive horizon looks down. Boxes in image space are
 ``(x1, y1, x2, y2)`` pixel coordinates, x2/y2 exclusive.
+
+May import: nothing of hsgon_local (numpy, Pillow and the standard library only).
+
+Type annotations may also name: graph, mapping, world (the Protocols take the scene graph, the reachable grid and
+the evaluator's truth: ``TYPE_CHECKING`` imports, never run).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The offline world: scenes, houses, scene preparation, the box renderer and the evaluator's truth.
+"""The offline world: scenes, houses, scene preparation, the box renderer, the evaluator's truth and the
+receptacle graphs built from it.
 
-May import: hsgon_local.types, hsgon_local.mapping.
+May import: types, mapping, graph.
 """
