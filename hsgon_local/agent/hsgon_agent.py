@@ -42,6 +42,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from hsgon_local.agent.navigator import AgentMap, Navigator, beyond
 from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph, build_local_graph, detection_clouds
 from hsgon_local.graph.nodes import RoomNode
 from hsgon_local.graph.points import PointCloud
@@ -55,6 +56,7 @@ from hsgon_local.mapping.free_space import (  # noqa: F401 - FloorLookup, sight_
     sight_mask,
 )
 from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.mapping.occupancy import DEFAULT_CAMERA_HEIGHT, ObservedMap
 from hsgon_local.mapping.rooms import MIN_ROOM_AREA, segment_rooms
 from hsgon_local.ranking.rankers import UNNAMED_ROOM, RoomNamer
 from hsgon_local.types import Action, AgentSummary, NavigateTo, Observation, Rotate
@@ -141,15 +143,24 @@ class HSGONAgent:
         # Rooms are named by the namer given, else by a ranker that can name them (one with a text encoder).
         self._room_namer = room_namer or (ranker if isinstance(ranker, RoomNamer) else None)
 
-    def reset(self, target: str, grid: ReachableGrid, setting: Setting | None = None, seed: int = 0) -> None:
+    def reset(self, target: str, grid: ReachableGrid | None, setting: Setting | None = None, seed: int = 0,
+              grid_size: float = 0.25, camera_height: float = DEFAULT_CAMERA_HEIGHT) -> None:
         """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed.
-        The timer starts afresh, so ``summary`` covers this episode only."""
+
+        ``grid`` is the given map (``map = "given"``); None builds the agent's own from depth alone
+        (``map = "observed"``: an occupancy grid on ``grid_size`` cells, the floor ``camera_height`` below the
+        camera)."""
         if not target.strip():
             raise ValueError("the target name is empty")
         self.timer.reset()
         self.target = target
         self.depth_range = setting.depth_range if setting is not None else None
-        self.map = FreeSpaceMap(grid, self.depth_range)  # the grid and what was observed of it: changed only here
+        # The grid and what was observed of it: the map is the only owner, nothing assigns the grid.
+        self.map: AgentMap = (FreeSpaceMap(grid, self.depth_range) if grid is not None
+                              else ObservedMap(grid_size, self.depth_range, camera_height))
+        step = setting.max_step_metres if setting is not None else None
+        self.navigator = Navigator(self.map, self.config.arrive_tolerance, step)
+        self._report_blocked = False
         self.graph = HierarchicalSceneGraph()
         self.visited: set[str] = set()
         self.scan_positions: list[tuple[float, float]] = []
@@ -164,17 +175,35 @@ class HSGONAgent:
         """The grid the agent plans on (its map's; change it through ``self.map``)."""
         return self.map.grid
 
+    @property
+    def map_mode(self) -> str:
+        return "observed" if isinstance(self.map, ObservedMap) else "given"
+
     def update_free_space(self, points: np.ndarray, grid_size: float | None = None) -> None:
         """A new free-space map (grown, shrunk or replaced): later decisions plan on it; what was observed of
-        the old one stays observed where the new one has the same cell."""
+        the old one stays observed where the new one has the same cell. An agent that built its own map from
+        depth plans on the given one from now on (its blocked goals stay blocked)."""
+        if isinstance(self.map, ObservedMap):
+            self.map = FreeSpaceMap(ReachableGrid(np.asarray(points, dtype=float), grid_size or self.map.grid_size),
+                                    self.depth_range)
+            self.navigator.map = self.map
+            return
         self.map.replace(points, grid_size)
 
+    def report_blocked(self) -> None:
+        """The last ``NavigateTo`` could not be finished (the robot stopped short): the next ``act`` marks the first
+        cell of the way it did not enter as occupied and chooses again at once, never the same goal."""
+        if self._goal is None:
+            raise ValueError("no move to report as blocked: report_blocked() follows a navigate-to answer")
+        self._report_blocked = True
+
     def act(self, observation: Observation) -> Action:
+        rechoose = False
         if self._goal is not None:
-            self._arrive(observation)
+            rechoose = self._arrive(observation)
         self.integrate(observation)
         self._views_left -= 1
-        if self._views_left > 0:
+        if self._views_left > 0 and not rechoose:
             return Rotate(self.config.scan_step_deg)
         self._views_left = self.config.scan_views  # the next act() after a move starts a new scan
         self._goal = self.decide(observation)
@@ -185,13 +214,20 @@ class HSGONAgent:
         timing = totals_dict(self.timer)
         return AgentSummary(self.ranker.name, self.graph.to_paper_dict(), query_counts(timing), timing)
 
-    def _arrive(self, observation: Observation) -> None:
+    def _arrive(self, observation: Observation) -> bool:
+        """The last move is over; whether it was reported blocked (then the agent chooses again at once)."""
         goal = self._goal
         assert goal is not None
-        reached = math.dist(observation.pose.xz, goal.point) <= self.config.arrive_tolerance
+        self._goal = None
+        here = observation.pose.xz
+        reported, self._report_blocked = self._report_blocked, False
+        if reported or (goal.path is not None and math.dist(here, self.navigator.expected_stop(goal.path)) > 1e-6):
+            self.navigator.note_blocked(goal.point, goal.path, here)  # the environment refused a step of it
+            return reported
+        reached = math.dist(here, goal.point) <= self.config.arrive_tolerance
         if reached and goal.node_id is not None:
             self.visited.add(goal.node_id)
-        self._goal = None
+        return False
 
     # -------------------------------------------------------------- perception
 
@@ -291,22 +327,26 @@ class HSGONAgent:
         if self._pose_aware is not None:
             self._pose_aware.set_pose(observation.pose)
         if self._exploration_aware is not None:
-            self._exploration_aware.set_exploration(self.grid, tuple(self.scan_positions), self.depth_range)
+            self._exploration_aware.set_exploration(self.grid, tuple(self.scan_positions), self.depth_range,
+                                                    self.map.frontier_mask())
         with self.timer.span("rooms", "segment"):
             self.graph.set_rooms(rooms_of(self.graph, self._observed_segments(), self._room_namer))
         with self.timer.span("rank", self.ranker.name) as span:
             ranking = self.ranker.rank(self.target, self.graph, self.visited)
             span.add(decisions=1, **usage_of(self.ranker))
+        here = observation.pose.xz
         for best in ranking.candidates:
             if best.node_id in self.visited:
                 continue  # a ranker that ignores `visited` must not send us back
-            point = self.grid.nearest(best.position[0], best.position[2])
-            if math.dist(point, observation.pose.xz) > self.config.arrive_tolerance:
-                kind = _goal_kind(best.node_id)
+            kind = _goal_kind(best.node_id)
+            point = self.navigator.approach(best.position[0], best.position[2], here, exact=kind == "frontier")
+            if point is None:
+                continue  # no way there on the agent's own map (or only to a blocked goal)
+            if math.dist(point, here) > self.config.arrive_tolerance:
                 look_at = (best.position[0], best.position[2])
                 if kind == "frontier":  # a frontier is a floor point: face onwards, into the unobserved side
-                    look_at = _beyond(observation.pose.xz, point)
-                return NavigateTo(point, look_at, kind, best.node_id, ranking)
+                    look_at = beyond(here, point)
+                return NavigateTo(point, look_at, kind, best.node_id, ranking, self.navigator.path(here, point))
             # Its approach point is where we stand and we have just scanned here: it is visited.
             self.visited.add(best.node_id)
         return self._explore(observation)
@@ -322,24 +362,17 @@ class HSGONAgent:
         return self._segments[1]
 
     def _explore(self, observation: Observation) -> NavigateTo:
-        """Towards the least-observed reachable area: the grid point farthest from every scan position."""
-        scans = np.asarray(self.scan_positions)
-        gaps = np.min(np.linalg.norm(self.grid.points[:, None, :] - scans[None, :, :], axis=2), axis=1)
-        point = tuple(self.grid.points[int(np.argmax(gaps))])
-        return NavigateTo(point, point, "explore")  # type: ignore[arg-type]
+        """Given map: the grid point farthest from every scan position; observed map: a frontier
+        (``agent/navigator.py``)."""
+        here = observation.pose.xz
+        point, look_at = self.navigator.explore(here, self.scan_positions)
+        return NavigateTo(point, look_at, "explore", path=self.navigator.path(here, point))
 
 
 def _goal_kind(node_id: str) -> str:
     if node_id.startswith("obj_"):
         return "object"
     return "frontier" if node_id.startswith("frontier_") else "workspace"
-
-
-def _beyond(origin: tuple[float, float], point: tuple[float, float], metres: float = 1.0) -> tuple[float, float]:
-    """A floor point ``metres`` past ``point`` on the line from ``origin`` (what to face on arriving there)."""
-    dx, dz = point[0] - origin[0], point[1] - origin[1]
-    length = math.hypot(dx, dz) or 1.0
-    return (point[0] + metres * dx / length, point[1] + metres * dz / length)
 
 
 # ---------------------------------------------------------------- the room layer (module docstring, rules 1-4)

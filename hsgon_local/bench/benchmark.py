@@ -320,6 +320,9 @@ def pending_jobs(plan: BenchmarkPlan, out: Path, resume: bool) -> list[Job]:
 
 
 def _changed(out: Path, field: str, old: Any, new: Any, where: str = "") -> str:
+    if field.endswith("protocol.map"):  # recorded only when not the default: absent means given
+        old, new = ("given" if v == "<absent>" else v for v in (old, new))
+        field += " (--map)"
     return (f"--resume: {out}{where} was made with a different configuration: {field} was {old!r}, this run has "
             f"{new!r}; resume with the same options, or choose another --out")
 

@@ -95,12 +95,14 @@ def run_benchmark(args: argparse.Namespace) -> int:
     check_executor(args)
     out = check_output_file(args.out, "--out")
     base = base_config(args)
+    from dataclasses import replace
+
+    from hsgon_local.evaluation.episodes import episode_set_map, episode_set_max_steps
+
     if args.max_steps is None:  # the episode set fixes its movement budget (rooms 5, houses 10) unless asked
-        from dataclasses import replace
-
-        from hsgon_local.evaluation.episodes import episode_set_max_steps
-
         base = replace(base, protocol=replace(base.protocol, max_steps=episode_set_max_steps(args.episodes)))
+    if args.map is None:  # and its map: rooms the given grid, houses the agent's own (issue 21) unless asked
+        base = replace(base, protocol=replace(base.protocol, map=episode_set_map(args.episodes)))
     flags = given_field_flags(args)
     used: set[str] = set()
     episodes = load_episodes(args.episodes)[: args.limit]

@@ -82,13 +82,18 @@ def story(result: EpisodeResult, backend: dict[str, str]) -> str:
     for step in result.steps:
         goal = step["goal"]
         if step["kind"] == "explore":
-            choice = "no unvisited workspace left, so it explores the least-observed area"
+            where = "a frontier of the map it has seen" if "blocked" in step else "the least-observed area"
+            choice = f"no unvisited workspace left, so it explores {where}"
         else:
             choice = f"it heads for {goal['name']} ({goal['id']}, score {goal['score']:.3f})"
             if step["runner_up"]:
                 runner = step["runner_up"]
                 choice += f" over {runner['name']} ({runner['id']}, {runner['score']:.3f})"
-        walked = f"walks {step['walked']:.2f} m" + (" (stopped by the per-step distance limit)" if step["cut"] else "")
+        if step.get("blocked"):  # observed map only: the world refused a step of the agent's own path
+            stop = " (a step of its path was not reachable: blocked there)"
+        else:
+            stop = " (stopped by the per-step distance limit)" if step["cut"] else ""
+        walked = f"walks {step['walked']:.2f} m{stop}"
         outcome = "and sees it: success" if step["success"] else f"{step['distance_to_target']:.2f} m from the target"
         lines.append(f"Step {step['step']}: {choice}; {walked}, {outcome}.")
         if step["fallback"]:

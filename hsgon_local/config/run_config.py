@@ -28,6 +28,7 @@ from hsgon_local.config.adapter_registry import (
     short_model_name,
 )
 from hsgon_local.config.profiles import PERCEPTION_PRESETS, PROFILE_LVLM, PROFILES, RANKERS
+from hsgon_local.types.protocol import MAP_MODES
 
 # oracle and random are the upper and lower bounds of every benchmark; vlfm is the VLFM-style frontier baseline
 RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood", "cooccurrence", "lgx", "oracle", "vlfm")
@@ -70,6 +71,17 @@ class ProtocolConfig:
     success_distance: float = 1.2
     scan_step_deg: float = 30.0
     arrive_tolerance: float = 0.3
+    map: str = field(default="given", metadata=flag(
+        "--map", "the agent's free-space map: given (the whole reachable grid, the paper's room protocol) or observed "
+        "(its own occupancy grid from depth; houses use it)", choices=MAP_MODES))
+
+    def to_dict(self) -> dict[str, Any]:
+        """As data; ``map`` only when it is not ``given``, so configurations from before the field keep their
+        digest (and the committed results their bytes)."""
+        data = dataclasses.asdict(self)
+        if data["map"] == "given":
+            del data["map"]
+        return data
 
 
 SECTIONS: dict[str, type] = {"environment": EnvironmentConfig, "protocol": ProtocolConfig}
@@ -102,7 +114,7 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         top = {"backend": self.backend, "perception": self.perception, "ranker_choice": self.ranker_choice,
                "on_model_failure": self.on_model_failure, "lvlm_cache": self.lvlm_cache, "seed": self.seed}
-        sections = {name: dataclasses.asdict(getattr(self, name)) for name in SECTIONS}
+        sections = {"environment": dataclasses.asdict(self.environment), "protocol": self.protocol.to_dict()}
         return {**top, **sections, **{role: cfg.to_dict() for role, cfg in self.adapters().items()}}
 
     @classmethod
@@ -205,6 +217,8 @@ def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:
         raise ConfigError(f"{where}.protocol.scan_step_deg must divide 360, got {protocol.scan_step_deg}")
     if not 0.0 < protocol.arrive_tolerance <= 2.0:
         raise ConfigError(f"{where}.protocol.arrive_tolerance must be in (0, 2] m")
+    if protocol.map not in MAP_MODES:
+        raise ConfigError(f"--map must be one of {', '.join(MAP_MODES)}, got {str(protocol.map)[:40]!r}")
 
 
 # ---------------------------------------------------------------- flags built from the configs

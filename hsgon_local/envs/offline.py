@@ -42,6 +42,7 @@ class OfflineEnvironment:
         self._pose = self._on_grid(start)
         self._walked = 0.0
         self.trajectory: list[tuple[float, float]] = [self._pose.xz]
+        self.refusals: list[tuple[tuple[float, float], tuple[float, float]]] = []
         return self.observe()
 
     def start_pose(self, scene: str) -> Pose:
@@ -113,13 +114,22 @@ class OfflineEnvironment:
         return self.observe()
 
     def follow_path(self, path: Sequence[tuple[float, float]], max_metres: float | None = None) -> float:
-        """Walk along a grid path (cut after ``max_metres``); returns the metres walked now."""
+        """Walk along a grid path (cut after ``max_metres``); returns the metres walked now.
+
+        A step that is not an edge of the reachable grid (onto a point that isn't reachable, or cutting a corner)
+        is refused and ends the walk where the agent stands, as AI2-THOR refuses a blocked teleport; the refusal
+        is recorded in ``refusals`` (from and to)."""
         if not path:
             return 0.0
         if math.dist(path[0], self.pose.xz) > 1e-6:
             raise ValueError(f"the path starts at {tuple(path[0])}, not at the agent's position {self.pose.xz}")
         if max_metres is not None:
             path = cut_path(path, max_metres)
+        for k in range(1, len(path)):
+            if not self.grid.can_step(path[k - 1], path[k]):
+                self.refusals.append((tuple(path[k - 1]), tuple(path[k])))
+                path = path[:k]
+                break
         walked = path_length([self.pose.xz, *path[1:]]) if len(path) > 1 else 0.0
         end = path[-1]
         self._pose = self._on_grid(self.pose.moved_to(end[0], end[1]))

@@ -22,7 +22,9 @@ are more than two rooms), so rule 5 measures from that start, and each episode r
 
 The protocol of a set is written with it (``protocol``: ``kind``, ``max_steps``): 5 movement steps for
 rooms (the paper's), 10 for houses (issue 11, fixed before any ranker ran on the set); the success
-distance and the constrained/unconstrained settings are the rooms'.
+distance and the constrained/unconstrained settings are the rooms'. The agent's map follows the kind unless the
+file's ``protocol.map`` names one: ``given`` (the whole reachable grid) for rooms, ``observed`` (its own map from
+depth, issue 21) for houses, where a given map would show the agent the rooms it has not seen.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from hsgon_local.evaluation.runner import MAX_STEPS, SCAN_HORIZON, SUCCESS_DISTA
 from hsgon_local.types import Intrinsics, Pose
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.files import write_atomic
+from hsgon_local.types.protocol import MAP_MODES
 from hsgon_local.types.vocabulary import STRUCTURAL_TYPES, is_detectable
 from hsgon_local.world.houses import room_of_object
 from hsgon_local.world.render import Renderer
@@ -55,6 +58,7 @@ DROP_REASONS = ("structural", "detectable", "inside closed container", "unreacha
 HOUSE_DROP_REASONS = (*DROP_REASONS[:2], "in several rooms", *DROP_REASONS[2:])
 KINDS = ("room", "house")
 MAX_STEPS_BY_KIND = {"room": MAX_STEPS, "house": 10}  # the house protocol: 10 movements (issue 11, item 7)
+MAP_BY_KIND = {"room": "given", "house": "observed"}  # issue 21: a house's agent knows only the floor it has seen
 
 
 def small_or_large(scene: Scene, target: str) -> str:
@@ -229,6 +233,18 @@ def _episode(scene: Scene, target: str, start: Pose, seed: int) -> dict[str, Any
         "start": {"x": start.x, "y": start.y, "z": start.z, "yaw": start.yaw},
         "seed": _episode_seed(seed, scene.name, target),
     }
+
+
+def episode_set_map(path: Path) -> str:
+    """The set's map mode (``protocol.map``, else by ``protocol.kind``: rooms ``given``, houses ``observed``)."""
+    content = json.loads(Path(path).read_text())
+    protocol = content.get("protocol") if isinstance(content, dict) else None
+    if not isinstance(protocol, dict):
+        return MAP_BY_KIND["room"]
+    mode = protocol.get("map", MAP_BY_KIND.get(protocol.get("kind"), MAP_BY_KIND["room"]))
+    if mode not in MAP_MODES:
+        raise EpisodeFileError(f"{path}: protocol.map must be one of {', '.join(MAP_MODES)}, got {str(mode)[:40]!r}")
+    return mode
 
 
 def episode_set_max_steps(path: Path) -> int:

@@ -10,6 +10,12 @@ Protocol: a 360° scan at the start and after each movement, top-1 workspace,
 at most 5 movement steps, success when the agent stands within 1.2 m (horizontal) of any instance
 of the target type after a movement. Distance-constrained: each movement stops after 1.2 m and the
 effective depth range is 1.2 m. Unconstrained: no movement limit and a 10 m depth range.
+
+Map modes (``map``): with ``given`` the agent is handed the environment's reachable grid and the runner
+plans each move on it (the paper's room protocol). With ``observed`` the agent gets no map: it builds its own
+from depth, and each ``NavigateTo`` carries the path it planned on it; the runner walks that path on the
+environment, which refuses a step onto a point that isn't really reachable and ends the move there (the step
+record says ``blocked``). Either way the evaluator's shortest path and success use the full grid.
 """
 
 from __future__ import annotations
@@ -20,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.mapping.grid import ReachableGrid, cut_path
 from hsgon_local.types import NavigateTo, Pose, Rotate
 from hsgon_local.types.interfaces import Agent, Environment, GroundTruthSource
-from hsgon_local.types.protocol import SETTINGS, Setting
+from hsgon_local.types.protocol import MAP_MODES, SETTINGS, Setting
 from hsgon_local.types.timing import Timer, combined_timing, totals_dict
 from hsgon_local.types.vocabulary import natural_name
 from hsgon_local.world.truth import EpisodeError, SceneTruth
@@ -124,10 +130,14 @@ def run_episode(
     scan_horizon: float = SCAN_HORIZON,
     truth: SceneTruth | None = None,
     success_distance: float = SUCCESS_DISTANCE,
+    map_mode: str = "given",
 ) -> EpisodeResult:
     """One episode: the agent is reset for it, so the result holds this episode's time only.
 
-    ``truth`` is the evaluator's view of the scene; by default the environment's (``env.truth()``)."""
+    ``truth`` is the evaluator's view of the scene; by default the environment's (``env.truth()``). ``map_mode``:
+    ``given`` hands the agent the environment's grid, ``observed`` none (module docstring)."""
+    if map_mode not in MAP_MODES:
+        raise ValueError(f"map_mode must be one of {', '.join(MAP_MODES)}, got {map_mode!r}")
     start_pose = spec.start or env.start_pose(spec.scene)
     observation = env.reset(spec.scene, Pose(start_pose.x, start_pose.y, start_pose.z, start_pose.yaw, scan_horizon))
     truth = truth or _truth_of(env)
@@ -140,7 +150,10 @@ def run_episode(
     if distance_to_target(*start, targets) <= success_distance:
         raise EpisodeError(f"the start {start} is already within {success_distance} m of a {spec.target}")
     shortest = shortest_path_length(env.grid, start, targets, success_distance)
-    agent.reset(natural_name(spec.target), env.grid, setting=setting, seed=spec.seed)
+    if map_mode == "given":
+        agent.reset(natural_name(spec.target), env.grid, setting=setting, seed=spec.seed)
+    else:  # the lattice spacing only: what the agent plans on it builds itself
+        agent.reset(natural_name(spec.target), None, setting=setting, seed=spec.seed, grid_size=env.grid.grid_size)
     timer = Timer()
     env_name = env.name
     steps: list[dict[str, Any]] = []
@@ -156,12 +169,12 @@ def run_episode(
             if not isinstance(action, NavigateTo):
                 raise TypeError(f"the agent answered {type(action).__name__}: act() must return a Rotate or a NavigateTo")
             with timer.span("move", "planner"):
-                walked, cut = _move(env, action, setting)
+                walked, cut, blocked = _move(env, action, setting, map_mode)
             gap = distance_to_target(*env.pose.xz, targets)
             success = gap <= success_distance
             fallback = action.ranking.fallback if action.ranking else None
             fallbacks += fallback is not None
-            steps.append(_step_record(len(steps) + 1, action, walked, cut, env, gap, success, fallback))
+            steps.append(_step_record(len(steps) + 1, action, walked, cut, env, gap, success, fallback, blocked))
             with timer.span("render", env_name):
                 observation = env.look_at(*action.look_at)
     summary = agent.summary()
@@ -188,15 +201,22 @@ def _truth_of(env: Environment) -> SceneTruth:
     return env.truth()
 
 
-def _move(env: Environment, action: NavigateTo, setting: Setting) -> tuple[float, bool]:
-    path = env.grid.path(env.pose.xz, action.point)
-    walked = env.follow_path(path, setting.max_step_metres)
-    return walked, math.dist(env.pose.xz, action.point) > 1e-6
+def _move(env: Environment, action: NavigateTo, setting: Setting, map_mode: str) -> tuple[float, bool, bool | None]:
+    """Walk one move: metres walked, whether it stopped short of the goal, and (observed map only) whether the
+    environment refused a step of the agent's own path."""
+    if map_mode == "given":
+        walked = env.follow_path(env.grid.path(env.pose.xz, action.point), setting.max_step_metres)
+        return walked, math.dist(env.pose.xz, action.point) > 1e-6, None
+    if action.path is None:
+        raise ValueError(f"a {action.kind} move on the observed map carries no path: the agent plans it on its own map")
+    walk = cut_path(action.path, setting.max_step_metres) if setting.max_step_metres is not None else action.path
+    walked = env.follow_path(action.path, setting.max_step_metres)
+    return walked, math.dist(env.pose.xz, action.point) > 1e-6, math.dist(env.pose.xz, walk[-1]) > 1e-6
 
 
 def _step_record(
     number: int, action: NavigateTo, walked: float, cut: bool, env: Environment, gap: float, success: bool,
-    fallback: str | None,
+    fallback: str | None, blocked: bool | None = None,
 ) -> dict[str, Any]:
     def brief(candidate: Any) -> dict[str, Any] | None:
         if candidate is None:
@@ -216,4 +236,5 @@ def _step_record(
         "distance_to_target": round(gap, 6),
         "success": success,
         "fallback": fallback,
+        **({} if blocked is None else {"blocked": blocked}),  # observed map only: the given map's records stay as they were
     }

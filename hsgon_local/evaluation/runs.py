@@ -68,7 +68,7 @@ def run_configured_episode(env: Environment, backend: Backend, spec: EpisodeSpec
     with oracle_for_episode(agent.ranker, truth, spec.target):
         result = run_episode(env, agent, spec, SETTINGS[config.protocol.setting], max_steps=config.protocol.max_steps,
                              scan_horizon=config.environment.horizon, truth=truth,
-                             success_distance=config.protocol.success_distance)
+                             success_distance=config.protocol.success_distance, map_mode=config.protocol.map)
     check_model_served(backend, result)
     return result
 

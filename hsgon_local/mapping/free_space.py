@@ -111,6 +111,7 @@ class FreeSpaceMap:
     def __init__(self, grid: ReachableGrid, depth_range: float | None = None) -> None:
         self.depth_range = depth_range
         self.positions: list[Position] = []  # scan positions, in order, each once
+        self.blocked: set[tuple[int, int]] = set()  # cells the robot could not enter: kept off every later grid
         self.version = 0
         self._install(grid, self._lookup_for(grid), np.zeros(len(grid.points), dtype=bool))
 
@@ -175,7 +176,11 @@ class FreeSpaceMap:
         """A new set of free points (grown, shrunk or another map, maybe on another grid size): each new point is
         observed when an observed old point lies in its cell."""
         size = self.grid_size if grid_size is None else grid_size
-        grid = ReachableGrid(_unique_cells(np.asarray(points, dtype=float).reshape(-1, 2), size), size)
+        kept = _unique_cells(np.asarray(points, dtype=float).reshape(-1, 2), size)
+        if self.blocked:
+            free = np.array([cell not in self.blocked for cell in map(tuple, np.rint(kept / size).astype(int).tolist())])
+            kept = kept[free] if free.any() else kept  # never an empty map: a robot stands somewhere
+        grid = ReachableGrid(kept, size)
         lookup = self._lookup_for(grid)
         old = self._grid.points[self._observed]
         observed = np.zeros(len(grid.points), dtype=bool)
@@ -184,13 +189,18 @@ class FreeSpaceMap:
             observed[indices[indices >= 0]] = True
         self._install(grid, lookup, observed)
 
-    def without(self, cells: Iterable[tuple[int, int]]) -> None:
-        """The grid less some cells (ones the robot could not enter); refuses to leave it empty."""
-        gone = set(cells)
-        keep = np.array([cell not in gone for cell in self._grid.cells])
-        if keep.all() or not keep.any():
-            return
-        self.replace(self._grid.points[keep])
+    def block(self, cells: Iterable[tuple[int, int]]) -> None:
+        """Cells the robot could not enter: off the grid now and after every later ``replace``/``grow`` (a map
+        left with no cell keeps its last one)."""
+        fresh = {(int(i), int(j)) for i, j in cells} - self.blocked
+        if fresh:
+            self.blocked |= fresh
+            self.replace(self._grid.points)
+
+    def frontier_mask(self) -> np.ndarray | None:
+        """A given map has no unknown cells to border: no frontiers of its own (the ``vlfm`` ranker draws its
+        own from the depth range)."""
+        return None
 
 
 def _unique_cells(points: np.ndarray, grid_size: float) -> np.ndarray:

@@ -61,6 +61,11 @@ class ReachableGrid:
                 result.append(((i + di, j + dj), SQRT2 if di and dj else 1.0))
         return result
 
+    def can_step(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
+        """Whether one move from point ``a`` to point ``b`` is an edge of the grid (8-connected, no corner cutting)."""
+        source, target = self.cell_of(*a), self.cell_of(*b)
+        return source in self._cell_set and any(cell == target for cell, _ in self._neighbours(source))
+
     def nearest(self, x: float, z: float) -> tuple[float, float]:
         """The reachable grid point nearest (straight line) to a world point; ties go to the first in (x, z) order."""
         distances = np.hypot(self.points[:, 0] - x, self.points[:, 1] - z)

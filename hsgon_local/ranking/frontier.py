@@ -13,7 +13,11 @@ baseline"):
   cos²(θ / half-angle · π/2) (1 on the line of sight, 0 at the edge); a cell's value is the
   confidence-weighted mean of what was painted on it, 0 where nothing was;
 * candidates are the unvisited frontiers (``frontier_<grid index>``), highest value first, then nearest to
-  the agent's latest scan position, then by grid index. With no frontier left (the whole grid observed, as
+  the agent's latest scan position, then by grid index.
+* with the agent's own occupancy map (``map = "observed"``) the grid is the free floor it has seen, and the
+  frontiers are the ones the agent gives (free cells with an unknown neighbour: ``ExplorationAware``'s
+  ``frontier``), named by their cell (``frontier_<i>_<j>``: the grid changes between decisions, a cell does not);
+  nothing of the true reachable set enters. With no frontier left (the whole grid observed, as
   after one scan in the unconstrained setting), the unvisited observed objects by cosine stand in for VLFM's
   "go to the detected target" (our detector never names a zero-shot target).
 
@@ -107,12 +111,16 @@ class FrontierRanker:
         self._grid: ReachableGrid | None = None
         self._scans = np.zeros((0, 2))
         self._depth_range: float | None = None
+        self._frontier: np.ndarray | None = None
 
     def set_exploration(self, grid: ReachableGrid, scan_positions: Sequence[tuple[float, float]],
-                        depth_range: float | None) -> None:
+                        depth_range: float | None, frontier: np.ndarray | None = None) -> None:
+        if frontier is not None and frontier.shape != (len(grid.points),):
+            raise ValueError(f"frontier must be a mask over the grid's {len(grid.points)} points, got {frontier.shape}")
         self._grid = grid
         self._scans = np.asarray(scan_positions, dtype=float).reshape(-1, 2)
         self._depth_range = depth_range
+        self._frontier = frontier
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         if self._grid is None:
@@ -131,16 +139,17 @@ class FrontierRanker:
         assert grid is not None
         points = grid.points
         observed = observed_mask(points, self._scans, self._depth_range)
-        frontier = frontier_mask(grid, observed)
+        frontier = frontier_mask(grid, observed) if self._frontier is None else self._frontier
+        names = ([f"{FRONTIER_PREFIX}{i}" for i in range(len(points))] if self._frontier is None
+                 else [f"{FRONTIER_PREFIX}{i}_{j}" for i, j in grid.cells])
         positions = np.array([(o.position[0], o.position[2]) for o in objects]).reshape(-1, 2)
         values = value_map(points, self._scans, self._depth_range, positions,
                            np.array([sims[o.name] for o in objects]), self.view_half_angle)
         here = self._scans[-1] if len(self._scans) else points[0]
         order = []
         for i in np.flatnonzero(frontier):
-            node_id = f"{FRONTIER_PREFIX}{i}"
-            if node_id not in visited:
+            if names[i] not in visited:
                 order.append((-round(float(values[i]), 9), round(math.dist(points[i], here), 9), int(i)))
         order.sort()
-        return [Candidate(f"{FRONTIER_PREFIX}{i}", "frontier", -negative, (float(points[i, 0]), 0.0, float(points[i, 1])))
+        return [Candidate(names[i], "frontier", -negative, (float(points[i, 0]), 0.0, float(points[i, 1])))
                 for negative, _, i in order]

@@ -173,11 +173,12 @@ class Rotate:
 
 @dataclass(frozen=True)
 class NavigateTo:
-    point: tuple[float, float]  # the approach point on the reachable grid
+    point: tuple[float, float]  # the approach point on the agent's free-space map
     look_at: tuple[float, float]  # what to face on arrival
     kind: str  # "workspace", "object" (non-hierarchical baseline), "frontier" (VLFM-style baseline) or "explore"
     node_id: str | None = None
     ranking: Ranking | None = None
+    path: tuple[tuple[float, float], ...] | None = None  # planned on the agent's observed map; None: the runner plans
 
 
 Action = Rotate | NavigateTo

@@ -128,8 +128,10 @@ class Agent(Protocol):
     attributes, so any object with these three members runs the protocol (``HSGONAgent``, a test's fake).
     """
 
-    def reset(self, target: str, grid: ReachableGrid, setting: Setting | None = None, seed: int = 0) -> None:
-        """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed."""
+    def reset(self, target: str, grid: ReachableGrid | None, setting: Setting | None = None, seed: int = 0) -> None:
+        """A new episode: the target's name, the free-space map, the setting (its depth range) and a seed. With
+        ``map = "observed"`` the grid is None and the runner adds ``grid_size=`` (the lattice spacing): the agent
+        builds its own map and each ``NavigateTo`` carries the path it planned on it."""
         ...
 
     def act(self, observation: Observation) -> Action: ...
@@ -174,10 +176,12 @@ class PoseAware(Protocol):
 @runtime_checkable
 class ExplorationAware(Protocol):
     """Wants what the agent knows of free space before each decision (e.g. the VLFM-style frontier baseline):
-    its planning grid, the positions it has scanned from, and the setting's depth range (None: unlimited)."""
+    its planning grid, the positions it has scanned from, the setting's depth range (None: unlimited) and, when
+    the agent keeps its own occupancy map (``map = "observed"``), which grid points are its frontiers (free cells
+    with an unknown neighbour; None with a given map, where the ranker draws its own from the depth range)."""
 
     def set_exploration(self, grid: ReachableGrid, scan_positions: Sequence[tuple[float, float]],
-                        depth_range: float | None) -> None: ...
+                        depth_range: float | None, frontier: np.ndarray | None = None) -> None: ...
 
 
 @runtime_checkable

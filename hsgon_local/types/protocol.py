@@ -19,3 +19,7 @@ SETTINGS = {
     "constrained": Setting("constrained", 1.2, 1.2),
     "unconstrained": Setting("unconstrained", None, 10.0),
 }
+
+# The agent's free-space map: the whole reachable grid handed in (the paper's room protocol), or only what its
+# depth frames showed it (its own occupancy grid; houses use it). Recorded in a result only when not "given".
+MAP_MODES = ("given", "observed")

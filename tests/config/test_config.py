@@ -285,3 +285,48 @@ def test_provenance_prints_as_toml_and_json_alike(capsys) -> None:
     as_toml = loads(capsys.readouterr().out, "stdout")
     assert as_toml["scenes"] == as_json["scenes"] and len(as_toml["scenes"]["files"]) == 2
     assert as_toml["digest"] == as_json["digest"]
+
+
+# ---------------------------------------------------------------- the map mode (issue 21)
+
+
+def test_the_map_mode_is_recorded_only_when_observed_so_given_digests_stay() -> None:
+    given, explicit = make_run_config("local"), make_run_config("local", map="given")
+    observed = make_run_config("local", map="observed")
+    assert "map" not in given.to_dict()["protocol"] and given.to_dict() == explicit.to_dict()
+    assert digest(provenance(given)) == digest(provenance(explicit))
+    record = provenance(observed)
+    assert record["config"]["protocol"]["map"] == "observed"
+    assert digest(record) != digest(provenance(given))
+    assert first_difference(provenance(given), record)[0] == "config.protocol.map"
+    assert load_config_file_text(config_to_toml(observed)).protocol.map == "observed"
+
+
+def load_config_file_text(text: str) -> RunConfig:
+    return RunConfig.from_dict(loads(text, "test"), "test")
+
+
+def test_a_bad_map_mode_is_refused_naming_the_field(capsys) -> None:
+    with pytest.raises(ConfigError, match="--map"):
+        make_run_config("local", map="seen")
+    with pytest.raises(ConfigError, match="--map"):
+        load_config_file_text('backend = "local"\n[protocol]\nmap = "partial"\n')
+    with pytest.raises(SystemExit) as exit_info:
+        main(["episode", "--scene", "FloorPlan1", "--target", "Kettle", "--map", "seen"])
+    assert exit_info.value.code == EXIT_BAD_INPUT and "--map" in capsys.readouterr().err
+
+
+def test_house_sets_default_to_the_observed_map_and_resume_across_modes_is_refused(tmp_path: Path, capsys) -> None:
+    houses = ROOT / "benchmarks" / "episodes_houses_v1.json"
+    out = tmp_path / "h.jsonl"
+    argv = ["benchmark", "run", "--episodes", str(houses), "--scenes", str(ROOT / "benchmarks" / "houses_v1.json.gz"),
+            "--rankers", "random", "--settings", "constrained", "--limit", "1", "--width", "64", "--height", "64"]
+    assert main([*argv, "--out", str(out)]) == 0
+    header = json.loads(out.read_text().splitlines()[0])["header"]
+    assert header["config"]["protocol"]["map"] == "observed"  # a house's agent knows only what it has seen
+    assert "blocked" in json.loads(out.read_text().splitlines()[1])["steps"][0]
+    capsys.readouterr()
+    assert main([*argv, "--out", str(out), "--resume", "--map", "given"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "protocol.map (--map) was 'observed', this run has 'given'" in err and len(err.splitlines()) == 1
+    assert main([*argv, "--out", str(out), "--resume"]) == 0  # the same mode resumes (nothing left to run)

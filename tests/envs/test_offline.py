@@ -201,3 +201,23 @@ def test_before_reset(env):
         env.pose  # noqa: B018
     with pytest.raises(RuntimeError, match="reset"):
         env.scene  # noqa: B018
+
+
+def test_a_step_off_the_reachable_grid_is_refused_and_ends_the_walk_there(env):
+    """The observed map's paths are the agent's own: the world refuses a step onto a point that is not reachable
+    (or one cutting a corner), ends the walk at the last point reached, and records the refusal."""
+    env.reset("FloorPlan1")
+    start = env.pose.xz
+    cells = set(env.grid.cells)
+    size = env.grid.grid_size
+    step = next((dx, dz) for dx, dz in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                if env.grid.cell_of(start[0] + dx * size, start[1] + dz * size) in cells)
+    inside = (start[0] + step[0] * size, start[1] + step[1] * size)
+    outside = next((inside[0] + k * step[0] * size, inside[1] + k * step[1] * size) for k in range(1, 200)
+                   if env.grid.cell_of(inside[0] + k * step[0] * size, inside[1] + k * step[1] * size) not in cells)
+    path = [start, inside]
+    while path[-1] != outside:
+        path.append((path[-1][0] + step[0] * size, path[-1][1] + step[1] * size))
+    walked = env.follow_path(path)
+    assert env.refusals == [(path[-2], outside)]
+    assert env.pose.xz == path[-2] and walked == pytest.approx(path_length(path[:-1]))

@@ -63,14 +63,16 @@ def test_a_point_given_twice_in_one_cell_is_one_grid_point() -> None:
     assert len(space.grid.points) == 9
 
 
-def test_an_empty_map_is_refused_and_blocking_cells_never_empties_it() -> None:
+def test_an_empty_map_is_refused_and_blocked_cells_stay_off_it() -> None:
     space = FreeSpaceMap(ReachableGrid(square(0, 2)))
     with pytest.raises(ValueError, match="empty"):
         space.replace(np.zeros((0, 2)))
-    space.without([(0, 0), (0, 1), (1, 0), (1, 1)])
-    assert len(space.grid.points) == 4
-    space.without([(0, 0)])
+    space.block([(0, 0)])
     assert (0, 0) not in space.grid.cells and len(space.grid.points) == 3
+    space.grow(square(0, 3))  # the robot's next map has the cell again: it stays off
+    assert (0, 0) not in space.grid.cells and len(space.grid.points) == 8
+    space.block(space.grid.cells)
+    assert len(space.grid.points) == 8  # blocking everything leaves the map as it was, never empty
 
 
 def test_strided_backprojection_equals_the_masked_one() -> None:

@@ -180,3 +180,20 @@ def test_vlfm_is_a_ranker_choice_of_both_backends() -> None:
     bad = make_run_config("local", "vlfm").ranker.with_field("view_half_angle", 0.0)
     with pytest.raises(ConfigError, match="view_half_angle"):
         bad.build(BuildContext(text_encoder=TinyEncoder()))
+
+
+def test_with_the_agents_own_frontiers_it_ranks_those_named_by_their_cell() -> None:
+    """map = "observed": the agent gives its frontiers (free cells with an unknown neighbour); the ranker uses them,
+    not the depth-range frontiers of the grid it is given, and names them by cell (the grid changes each decision)."""
+    ranker, graph, grid = ranker_on_corridor([("obj_0", "toaster", (2.6, 0.9, 0.25))], depth=None)
+    frontier = np.zeros(len(grid.points), dtype=bool)
+    ends = [i for i, (x, _) in enumerate(grid.points) if x in (grid.points[:, 0].min(), grid.points[:, 0].max())]
+    frontier[ends] = True
+    ranker.set_exploration(grid, [(2.0, 0.25)], None, frontier)
+    ranking = ranker.rank("bread", graph, set())
+    assert len(ranking.candidates) == len(ends) and ranking.info["frontiers"] == len(ends)
+    for candidate in ranking.candidates:
+        i, j = (int(v) for v in candidate.node_id.removeprefix("frontier_").split("_"))
+        assert grid.point_of((i, j)) == (candidate.position[0], candidate.position[2])
+    with pytest.raises(ValueError, match="frontier"):
+        ranker.set_exploration(grid, [(2.0, 0.25)], None, frontier[:-1])
