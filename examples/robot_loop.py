@@ -6,7 +6,11 @@ and the answer printed: a rotation to make, or a point to drive to. On a recordi
 move, so the loop checks that every answer equals the one recorded (the agent is deterministic) and says
 where it would have driven. The graph and the per-stage timings are printed at the end.
 
-    .venv/bin/python examples/robot_loop.py [FOLDER] [--config run.toml]
+    .venv/bin/python examples/robot_loop.py [FOLDER] [--config run.toml] [--growing-map]
+
+``--growing-map`` (recorded with ``record_sequence.py --growing-map``, or on the fly): every frame carries only
+the free space the robot had seen so far; the loop hands it to ``RobotAgent.update_free_space`` before the frame,
+as a robot whose occupancy map grows while it drives would, and the answers must still equal the recorded ones.
 
 Without FOLDER a sequence is recorded on the fly into a temporary folder. Without ``--config`` the agent
 uses the flat-colour perception of the recorded scene (a real robot names its detector, LVLM and segmenter
@@ -38,15 +42,25 @@ def replay(folder: Path, robot: RobotAgent) -> list[dict]:
         rgb = decode_png((folder / f"frame_{i:03d}_rgb.png").read_bytes(), "rgb", depth=False)
         depth_mm = decode_png((folder / f"frame_{i:03d}_depth.png").read_bytes(), "depth", depth=True)
         meta = json.loads((folder / f"frame_{i:03d}_meta.json").read_text())
+        if "free_space" in meta:  # a growing map: the free space seen so far comes with the frame
+            robot.update_free_space(meta["free_space"])
         action = robot.act(rgb, depth_mm, meta["pose"], meta["intrinsics"])
         answers.append({"frame": i, "action": action.to_json(), "recorded": meta.get("action")})
     return answers
+
+
+def frame_free_space(folder: Path, frame: int) -> list[list[float]]:
+    """The free space a recorded frame carries (a growing-map recording), or the sequence's own."""
+    meta = json.loads((folder / f"frame_{frame:03d}_meta.json").read_text())
+    return meta.get("free_space") or json.loads((folder / "sequence.json").read_text())["free_space"]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folder", type=Path, nargs="?", help="a recorded sequence (default: record one now)")
     parser.add_argument("--config", type=Path, help="run configuration TOML (default: flat-colour perception)")
+    parser.add_argument("--growing-map", action="store_true",
+                        help="record the sequence (without FOLDER) with only the free space seen so far at each frame")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="hsgon-sequence-") as tmp:
         folder = args.folder
@@ -54,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             import record_sequence
 
             folder = Path(tmp)
-            record_sequence.record(folder, "FloorPlan1", "Bread")
+            record_sequence.record(folder, "FloorPlan1", "Bread", growing_map=args.growing_map)
         scene = json.loads((folder / "sequence.json").read_text())["scene"]
         robot = (RobotAgent.from_config_file(args.config) if args.config
                  else RobotAgent(flat_colour_perception.flat_colour_config(scene)))

@@ -33,6 +33,7 @@ import numpy as np
 from hsgon_local.agent.hsgon_agent import HSGONAgent
 from hsgon_local.config.run_config import RunConfig
 from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.mapping.occupancy import DEFAULT_CAMERA_HEIGHT
 from hsgon_local.types import Action, Intrinsics, NavigateTo, Observation, Pose, Rotate
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.protocol import SETTINGS
@@ -61,12 +62,16 @@ class RobotAction:
     goal: str | None = None  # "workspace", "object" or "explore"
     node_id: str | None = None
     node_name: str | None = None
+    path: tuple[tuple[float, float], ...] | None = None  # an agent without a given map: the way it planned there
 
     def to_json(self) -> dict[str, Any]:
         if self.kind == "rotate":
             return {"action": "rotate", "degrees": self.degrees}
-        return {"action": "navigate_to", "point": list(self.point or ()), "look_at": list(self.look_at or ()),
-                "goal": self.goal, "node_id": self.node_id, "node_name": self.node_name}
+        answer = {"action": "navigate_to", "point": list(self.point or ()), "look_at": list(self.look_at or ()),
+                  "goal": self.goal, "node_id": self.node_id, "node_name": self.node_name}
+        if self.path is not None:  # only without a given map: answers on a given map stay as they were
+            answer["path"] = [list(p) for p in self.path]
+        return answer
 
 
 def robot_action(action: Action) -> RobotAction:
@@ -77,7 +82,8 @@ def robot_action(action: Action) -> RobotAction:
     name = best.name if best is not None and best.node_id == action.node_id else None
     return RobotAction("navigate_to", point=(float(action.point[0]), float(action.point[1])),
                        look_at=(float(action.look_at[0]), float(action.look_at[1])), goal=action.kind,
-                       node_id=action.node_id, node_name=name)
+                       node_id=action.node_id, node_name=name,
+                       path=None if action.path is None else tuple((float(x), float(z)) for x, z in action.path))
 
 
 # ---------------------------------------------------------------- input checks
@@ -219,6 +225,7 @@ class RobotAgent:
         self.steps = 0
         self._lock = threading.RLock()
         self._started = False
+        self._last_navigate = False
 
     @classmethod
     def from_config_file(cls, path: str | Path) -> RobotAgent:
@@ -233,18 +240,38 @@ class RobotAgent:
 
         return cls(make_run_config(backend, ranker, perception, **options))
 
-    def reset(self, target: str, free_space: Any, setting: str | None = None, seed: int = 0,
-              grid_size: float = 0.25) -> None:
-        """A new episode: the target's name, the free-space map, the setting and a seed."""
+    def reset(self, target: str, free_space: Any = None, setting: str | None = None, seed: int = 0,
+              grid_size: float = 0.25, camera_height: float | None = None) -> None:
+        """A new episode: the target's name, the free-space map, the setting and a seed.
+
+        Without ``free_space`` the agent builds its own map from the depth frames (an occupancy grid on
+        ``grid_size`` cells, the floor ``camera_height`` metres below the camera: default AI2-THOR's 1.576 m) and
+        each ``navigate_to`` answer carries the ``path`` it planned on it."""
         target = as_target(target)
-        grid = as_grid(free_space, grid_size)
+        grid = as_grid(free_space, grid_size) if free_space is not None else None
+        size = _finite(grid_size, "grid_size")
+        if not 0.01 <= size <= 5.0:
+            raise RobotInputError(f"grid_size must be 0.01..5 metres, got {size}")
+        height = DEFAULT_CAMERA_HEIGHT if camera_height is None else _finite(camera_height, "camera_height")
+        if not 0.05 <= height <= 5.0:
+            raise RobotInputError(f"camera_height must be 0.05..5 metres above the floor, got {height}")
         name = as_setting(setting or self.config.protocol.setting)
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
             raise RobotInputError(f"seed must be a whole number in 0..2**32-1, got {seed!r}")
         with self._lock:
-            self.agent.timer.reset()
-            self.agent.reset(target, grid, setting=SETTINGS[name], seed=seed)
+            self.agent.reset(target, grid, setting=SETTINGS[name], seed=seed, grid_size=size, camera_height=height)
             self.setting, self.steps, self._started = name, 0, True
+            self._last_navigate = False
+
+    def report_blocked(self) -> None:
+        """The robot could not finish the last ``navigate_to``: the agent marks the first cell of the way it did not
+        enter as occupied and, at the next frame, chooses again at once, never the same goal point."""
+        with self._lock:
+            self._require_started()
+            if not self._last_navigate:
+                raise RobotInputError("blocked: the last answer was not a navigate_to, so no move can be blocked")
+            self.agent.report_blocked()
+            self._last_navigate = False
 
     def update_free_space(self, free_space: Any, grid_size: float | None = None) -> None:
         """A new free-space map (the robot's occupancy map grew, shrank or was replaced): later decisions plan on
@@ -267,6 +294,7 @@ class RobotAgent:
             self._require_started()
             action = robot_action(self.agent.act(observation))
             self.steps += 1
+            self._last_navigate = action.kind == "navigate_to"
             return action
 
     def graph(self) -> dict[str, Any]:

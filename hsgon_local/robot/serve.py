@@ -14,6 +14,11 @@ timer: nothing leaks between episodes); its requests are served one at a time, e
     GET    /episodes/{id}/timings         per-stage calls, seconds and counters
     DELETE /episodes/{id}                 ends the episode (frees its slot)
 
+An episode whose first frame brings no ``free_space`` (nor its start) runs without a given map: the agent builds
+its own from the depth frames, and each ``navigate_to`` answer carries the ``path`` it planned on it. A later
+``free_space`` replaces the map (growth, shrinking or a new one); ``blocked: true`` says the last ``navigate_to``
+was not finished (the agent marks the cell it could not enter occupied and chooses again, never the same goal).
+
 The HTTP side (a FastAPI application under uvicorn, the ``serve`` extra) is ``hsgon_local.robot.serve_http``,
 imported only by ``make_server``; this module holds what needs no HTTP stack: the options and their checks,
 the servability check the ROS 2 node shares, and the episodes. It binds to 127.0.0.1 unless told otherwise,
@@ -157,14 +162,10 @@ class Episode:
     def step(self, rgb: Any, depth: Any, meta: dict[str, Any]) -> dict[str, Any]:
         """One observation (decoded images and a validated meta) in, the next action out."""
         with self.lock:
-            if meta.get("free_space") is not None:
-                if self.started:
-                    self.robot.update_free_space(meta["free_space"], meta.get("grid_size"))
-                else:
-                    self.begin(meta["free_space"], meta.get("grid_size") or self.start["grid_size"])
-            if not self.started:
-                raise RequestError(400, "no free-space grid yet: send free_space in POST /episodes or in this meta",
-                                   "free_space")
+            if meta.get("free_space") is not None and self.started:
+                self.robot.update_free_space(meta["free_space"], meta.get("grid_size"))
+            elif not self.started:  # no free_space at all: the agent builds its own map from depth
+                self.begin(meta.get("free_space"), meta.get("grid_size") or self.start["grid_size"])
             if meta.get("blocked"):
                 if not isinstance(self.robot, ReportsBlocked):
                     raise RequestError(422, "meta.blocked is not supported by this agent (no report_blocked)",

@@ -165,3 +165,49 @@ def test_a_map_that_grows_shrinks_and_is_replaced_between_frames_keeps_working(c
         robot.update_free_space([])
     with pytest.raises(AttributeError):
         robot.agent.grid = env.grid  # nothing assigns the grid from outside: it is the map's
+
+
+def test_without_a_map_the_robot_maps_from_depth_and_answers_with_its_path(config, env) -> None:
+    """reset(target) with no free_space: the agent's map is its own occupancy grid from the depth frames; a
+    navigate_to carries the path it planned, every point of it on the floor it saw; the path drives in the world."""
+    robot = RobotAgent(config)
+    robot.reset("bread", None, "constrained", 0, env.grid.grid_size)
+    log = record_sequence.drive(env, robot.act, max_moves=2, max_step_metres=1.2)
+    moves = [e["action"] for e in log if e["action"]["action"] == "navigate_to"]
+    assert moves and all(m["path"] and m["path"][-1] == m["point"] for m in moves)
+    assert robot.agent.map_mode == "observed"
+    with pytest.raises(RobotInputError, match="camera_height"):
+        robot.reset("bread", None, "constrained", 0, 0.25, camera_height=-1.0)
+
+
+def test_report_blocked_marks_the_cell_and_chooses_again_never_the_same_goal(config, env) -> None:
+    robot = RobotAgent(config)
+    robot.reset("bread", env.grid.points.tolist(), "constrained", 0, env.grid.grid_size)
+    with pytest.raises(RobotInputError, match="blocked"):
+        robot.report_blocked()  # nothing to report before a navigate_to
+    observation = env.observe()
+    actions = [robot.act_on(observation)]
+    while actions[-1].kind == "rotate":
+        observation = env.rotate(actions[-1].degrees)
+        actions.append(robot.act_on(observation))
+    first = actions[-1]
+    cells_before = len(robot.agent.grid.points)
+    robot.report_blocked()  # the robot could not leave: the next frame from the same place
+    again = robot.act_on(observation)
+    assert again.kind == "navigate_to" and again.point != first.point  # chosen again at once, not the same goal
+    assert len(robot.agent.grid.points) == cells_before - 1  # the cell it could not enter is off its map
+    robot.update_free_space(env.grid.points.tolist())  # the robot's next map has the cell: it stays blocked
+    assert len(robot.agent.grid.points) == cells_before - 1
+    robot.report_blocked()
+    with pytest.raises(RobotInputError, match="blocked"):
+        robot.report_blocked()  # once per move
+
+
+def test_a_growing_map_replay_answers_as_recorded(tmp_path: Path, config) -> None:
+    """examples/robot_loop.py --growing-map: every frame carries only the free space observed so far (several
+    growths), the replay feeds it through update_free_space and answers exactly as the recorded run did."""
+    sequence = record_sequence.record(tmp_path / "seq", SCENE, "Bread", moves=2, growing_map=True)
+    grids = [len(m) for m in (robot_loop.frame_free_space(tmp_path / "seq", i) for i in range(sequence["frames"]))]
+    assert len(set(grids)) >= 2 and grids == sorted(grids)  # the map grew along the way, never shrank
+    answers = robot_loop.replay(tmp_path / "seq", RobotAgent(config))
+    assert [a["action"] for a in answers] == [a["recorded"] for a in answers]

@@ -420,15 +420,24 @@ def test_the_episode_cap(server, env) -> None:
     client.request("DELETE", f"/episodes/{episode}")
 
 
-def test_free_space_may_come_with_the_first_frame(server, env) -> None:
+def test_free_space_may_come_with_the_first_frame_or_never(server, env) -> None:
     client = Client(server)
     status, body = client.json("POST", "/episodes", {"target": "bread", "seed": 3})
     episode = body["id"]
-    status, body = client.observe(episode, _good_parts(env))
-    assert (status, body["field"]) == (400, "free_space")
     parts = _good_parts(env, free_space=env.grid.points.tolist(), grid_size=env.grid.grid_size)
     status, body = client.observe(episode, parts)
     assert status == 200 and body["action"] == "rotate"
+    assert server.episodes.get(episode).robot.agent.map_mode == "given"
+    client.request("DELETE", f"/episodes/{episode}")
+    status, body = client.json("POST", "/episodes", {"target": "bread", "seed": 3})
+    episode = body["id"]  # no free_space anywhere: the agent maps the floor from depth
+    answers = [client.observe(episode, _good_parts(env)) for _ in range(12)]
+    assert all(status == 200 for status, _ in answers)
+    assert server.episodes.get(episode).robot.agent.map_mode == "observed"
+    last = answers[-1][1]
+    assert last["action"] == "navigate_to" and last["path"][0] == [env.pose.x, env.pose.z]
+    status, body = client.observe(episode, _good_parts(env, blocked=True))  # it never moved: the move is blocked
+    assert status == 200 and body["action"] == "navigate_to" and body["point"] != last["point"]
     client.request("DELETE", f"/episodes/{episode}")
 
 
@@ -448,10 +457,7 @@ def test_meta_free_space_and_blocked_reach_the_agent(server, env) -> None:
     assert status == 200 and body["frame"] == 2, body
     assert calls == [(points, env.grid.grid_size)]
     status, body = client.observe(episode, _good_parts(env, blocked=True))
-    if hasattr(RobotAgent, "report_blocked"):
-        assert status == 200 and body["frame"] == 3, body
-    else:
-        assert (status, body["field"]) == (422, "meta.blocked") and "not supported" in body["error"]
+    assert (status, body["field"]) == (400, "blocked") and "not a navigate_to" in body["error"]  # it answered rotate
     client.request("DELETE", f"/episodes/{episode}")
 
 
