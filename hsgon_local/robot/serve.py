@@ -34,7 +34,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 from hsgon_local.config.run_config import RunConfig
 from hsgon_local.robot.agent import RobotAgent
@@ -128,13 +128,6 @@ def http_stack() -> ModuleType:
 # ---------------------------------------------------------------- episodes
 
 
-@runtime_checkable
-class ReportsBlocked(Protocol):
-    """An agent told that the last NavigateTo goal was not reached (``meta.blocked``)."""
-
-    def report_blocked(self) -> None: ...
-
-
 class _LockedEncoder:
     """One text encoder shared by every episode's backend, used by one thread at a time."""
 
@@ -167,9 +160,6 @@ class Episode:
             elif not self.started:  # no free_space at all: the agent builds its own map from depth
                 self.begin(meta.get("free_space"), meta.get("grid_size") or self.start["grid_size"])
             if meta.get("blocked"):
-                if not isinstance(self.robot, ReportsBlocked):
-                    raise RequestError(422, "meta.blocked is not supported by this agent (no report_blocked)",
-                                       "meta.blocked")
                 self.robot.report_blocked()
             action = self.robot.act(rgb, depth, meta["pose"], meta["intrinsics"])
             return {**action.to_json(), "frame": self.robot.steps}

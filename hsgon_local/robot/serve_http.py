@@ -8,8 +8,9 @@ schema at ``/openapi.json`` that robot integrators generate clients from. Outerm
   a whole request (head and body) must arrive within ``--request-timeout`` of the connection being ready for it
   (408 otherwise), and at the ``--max-connections`` cap the connection that has waited longest for its request
   is dropped (408) to make room, so slow clients can never lock out a quick one (503 only when every
-  connection is a request being served). What h11 itself can't parse gets a JSON 400 (431: a head over
-  ``MAX_HEAD_BYTES``) from here, before any application code.
+  connection is a request being served); a client that stops reading its answer is dropped after a deadline.
+  What h11 itself can't parse gets a JSON 400 (431: a head over ``MAX_HEAD_BYTES``) from here, before any
+  application code. Every answer given before the request was whole closes lingering (no reset).
 - ``Guard`` (ASGI): the token first, then the HTTP version, the request-target and header caps and the body's
   framing and size, each refused as JSON before a byte of the body is read; and a last catch that turns an
   error in our own code into a JSON 500 (the service goes on).
@@ -163,6 +164,7 @@ class ActionOut(BaseModel):
     goal: Literal["workspace", "object", "explore"] | None = None
     node_id: str | None = None
     node_name: str | None = None
+    path: list[list[float]] | None = Field(None, description="the planned way [[x, z], ...] (only without a given map)")
     frame: int
 
 
