@@ -817,3 +817,29 @@ def test_cli_serves_with_a_plugin_and_stops_on_sigterm(stack, tmp_path: Path) ->
         _, stderr = process.communicate(timeout=30)
     assert process.returncode == 0, stderr
     assert "stopped" in stderr and "Traceback" not in stderr
+
+
+def test_a_map_that_grows_several_times_and_is_replaced_over_http(server, env) -> None:
+    """Frames whose meta carries a growing free space (three growths), then a different one altogether: every
+    answer is an action, the agent plans on the latest map, and what it observed stays observed where cells stay."""
+    client = Client(server)
+    points = env.grid.points
+    order = np.argsort(np.hypot(points[:, 0] - env.pose.x, points[:, 1] - env.pose.z))
+    status, body = client.json("POST", "/episodes", {"target": "bread", "seed": 3,
+                                                      "free_space": points[order[:20]].tolist()})
+    episode = body["id"]
+    robot = server.episodes.get(episode).robot
+    for size in (40, 80, len(points)):  # growth, three times
+        status, body = client.observe(episode, _good_parts(env, free_space=points[order[:size]].tolist()))
+        assert status == 200 and len(robot.agent.grid.points) == size, body
+    seen = {c for c, on in zip(robot.agent.grid.cells, robot.agent.observed(), strict=True) if on}
+    assert seen
+    moved = (points + 1.0).tolist()  # a full replacement: the same shape one metre away
+    status, body = client.observe(episode, _good_parts(env, free_space=moved))
+    assert status == 200 and len(robot.agent.grid.points) == len(points)
+    shared = set(robot.agent.grid.cells)
+    assert {c for c, on in zip(robot.agent.grid.cells, robot.agent.observed(), strict=True) if on} >= seen & shared
+    answers = [client.observe(episode, _good_parts(env)) for _ in range(8)]
+    assert all(status == 200 for status, _ in answers) and answers[-1][1]["action"] == "navigate_to"
+    assert tuple(answers[-1][1]["point"]) in {tuple(p) for p in robot.agent.grid.points.tolist()}
+    client.request("DELETE", f"/episodes/{episode}")
