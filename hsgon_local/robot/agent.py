@@ -10,6 +10,12 @@
         else:                         drive_to(action.point); face(action.look_at)
         robot.graph(); robot.timings()                     # readable at any time
 
+The free-space map is optional: ``robot.reset("mug")`` builds the agent's own from the depth frames (an occupancy
+grid on ``grid_size`` cells, the floor ``camera_height`` below the camera) and each navigate-to then carries the
+``path`` it planned. ``robot.update_free_space(points)`` hands it a grown, shrunk or new map at any time (what it
+observed stays observed where the cells stay); ``robot.report_blocked()`` says the last navigate-to could not be
+finished: the next ``act`` marks the cell not entered occupied and chooses again, never the same goal.
+
 One ``RobotAgent`` is one agent (one episode at a time); two episodes at once need two of them. The
 agent never sees simulator truth here: the observation has no ground-truth channel, so the oracle
 perception of the default profile can't serve real frames (its error says so) and a robot needs model
