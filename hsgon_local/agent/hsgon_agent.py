@@ -36,13 +36,20 @@ from scene labels. It plans on the full reachable grid, but its rooms come only 
 from __future__ import annotations
 
 import math
-import zlib
-from collections.abc import Hashable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from hsgon_local.agent.navigator import AgentMap, Navigator, beyond
+from hsgon_local.agent.perception_cache import (
+    CachedFrame,
+    Counters,
+    PerceptionCache,
+    ScanState,
+    chain_start,
+    frame_key,
+)
 from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph, build_local_graph, detection_clouds
 from hsgon_local.graph.nodes import RoomNode
 from hsgon_local.graph.points import PointCloud
@@ -99,24 +106,6 @@ class AgentConfig:
         return round(360.0 / self.scan_step_deg)
 
 
-@dataclass
-class _CachedFrame:
-    local: LocalSceneGraph
-    counters: dict[str, dict[str, float]]
-
-
-@dataclass
-class PerceptionCache:
-    """Local graphs by camera pose, for deterministic perception only (oracle without noise).
-
-    A hit replays the query counters of the original computation, so results count the same
-    queries with or without the cache; only wall time changes.
-    """
-
-    frames: dict[Hashable, _CachedFrame] = field(default_factory=dict)
-    hits: int = 0
-
-
 class HSGONAgent:
     def __init__(
         self,
@@ -142,6 +131,8 @@ class HSGONAgent:
         self._detections_to_segmenter = perception.segmenter if isinstance(perception.segmenter, UsesDetections) else None
         # Rooms are named by the namer given, else by a ranker that can name them (one with a text encoder).
         self._room_namer = room_namer or (ranker if isinstance(ranker, RoomNamer) else None)
+        # Whole scans are shared only where perception keeps no state of its own (a keyed LVLM remembers instances).
+        self._may_share_scans = cache is not None and cache.share_scans and self._keyed_lvlm is None
 
     def reset(self, target: str, grid: ReachableGrid | None, setting: Setting | None = None, seed: int = 0,
               grid_size: float = 0.25, camera_height: float = DEFAULT_CAMERA_HEIGHT) -> None:
@@ -162,6 +153,12 @@ class HSGONAgent:
         self.navigator = Navigator(self.map, self.config.arrive_tolerance, step)
         self._report_blocked = False
         self.graph = HierarchicalSceneGraph()
+        # Scan sharing (perception_cache) on a given map, whose state then follows from the frames alone.
+        self._shares_scans = self._may_share_scans and isinstance(self.map, FreeSpaceMap)
+        self._chain = chain_start(grid, self.depth_range) if self._shares_scans else ()
+        self._chain_grid = grid
+        self._chain_counters: list[Counters] = []  # each frame's perception counters since reset, in order
+        self._deferred: list[Observation] = []  # frames put off while another job's scan is expected to match
         self.visited: set[str] = set()
         self.scan_positions: list[tuple[float, float]] = []
         self._segments: tuple[int, ObservedSegments] | None = None  # (map version, its segmentation)
@@ -231,8 +228,36 @@ class HSGONAgent:
 
     # -------------------------------------------------------------- perception
 
+    @property
+    def graph(self) -> HierarchicalSceneGraph:
+        """The global graph (frames put off by scan sharing are integrated first: whoever reads it sees them)."""
+        if self._deferred:
+            self._catch_up()
+        return self._graph
+
+    @graph.setter
+    def graph(self, graph: HierarchicalSceneGraph) -> None:
+        self._graph = graph
+
     def integrate(self, observation: Observation) -> None:
         """One frame into the global graph (detect, name workspaces, segment, build, merge)."""
+        key = None
+        if self._shares_scans:
+            self._stop_sharing_if_the_map_changed()
+        if self._shares_scans:
+            key = frame_key(observation, self.depth_range)
+            self._chain += (key,)
+            assert self.cache is not None
+            if self.cache.saw(self._chain):  # another job integrated these very frames: restore its state later
+                self._deferred.append(observation)
+                return
+            self._catch_up()
+        counters = self._integrate_now(observation, key)
+        if self._shares_scans:
+            self._chain_counters.append(counters)
+
+    def _integrate_now(self, observation: Observation, key: tuple | None = None) -> Counters:
+        """``integrate`` without scan sharing; returns the frame's perception counters."""
         pose = observation.pose
         if not self.scan_positions or self.scan_positions[-1] != pose.xz:
             self.scan_positions.append(pose.xz)
@@ -240,22 +265,69 @@ class HSGONAgent:
             self.map.look_from(pose.xz)
             self.map.mark_rays(observation)
         if self.cache is None:
-            local, _ = self._perceive(observation)
+            local, counters = self._perceive(observation)
         else:
-            # The frame's bytes are part of the key: a cache shared across scenes or cameras never mixes them up.
-            digest = zlib.crc32(np.ascontiguousarray(observation.rgb).data)
-            key = (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, self.depth_range, digest)
+            key = key or frame_key(observation, self.depth_range)
             cached = self.cache.frames.get(key)
             if cached is not None:
                 self.cache.hits += 1
                 self._replay_counters(cached.counters)
-                local = cached.local
+                local, counters = cached.local, cached.counters
             else:
                 local, counters = self._perceive(observation)
-                self.cache.frames[key] = _CachedFrame(local, counters)
+                self.cache.frames[key] = CachedFrame(local, counters)
         with self.timer.span("graph", "hsg"):
-            report = self.graph.merge(local)
+            report = self._graph.merge(local)
         self._remember_new_instances(local, report)
+        return counters
+
+    # -------------------------------------------------------------- scan sharing (agent.perception_cache)
+
+    # All that integrating frames changes; each value's copy() is independent where it matters (the graph copies its
+    # nodes, the map its observed floor; the lists hold values that are replaced, never changed in place).
+    _SCAN_STATE = ("_graph", "scan_positions", "map")
+
+    def _scan_state(self) -> dict[str, Any]:
+        return {name: getattr(self, name).copy() for name in self._SCAN_STATE}
+
+    def _stop_sharing_if_the_map_changed(self) -> None:
+        """A map changed by something other than frames (a blocked cell, a new free-space map) leaves the frames
+        short of a key: this episode shares no more scans."""
+        assert isinstance(self.map, FreeSpaceMap)
+        if self.map.blocked or self.map.grid is not self._chain_grid:
+            self._catch_up()
+            self._shares_scans = False
+
+    def _catch_up(self) -> None:
+        """Integrate the frames put off: no job's state can stand in for them after all."""
+        frames, self._deferred = self._deferred, []
+        for observation in frames:
+            self._chain_counters.append(self._integrate_now(observation))
+
+    def _settle_scan(self) -> None:
+        """At a decision: restore the state another job reached after these frames, or keep this one for others."""
+        if self._shares_scans:
+            self._stop_sharing_if_the_map_changed()
+        if not self._shares_scans:
+            return
+        assert self.cache is not None
+        state = self.cache.scans.get(self._chain) if self._deferred else None
+        if state is None:
+            self._catch_up()
+            if self._chain not in self.cache.scans:
+                with self.timer.span("graph", "hsg"):
+                    self.cache.store_scan(self._chain, ScanState(self._scan_state(), tuple(self._chain_counters)))
+            return
+        with self.timer.span("graph", "hsg"):
+            for name, value in state.fields.items():
+                setattr(self, name, value.copy())
+        self.navigator.map = self.map
+        self._segments = None  # the restored map's segmentation is computed for it
+        for counters in state.counters[len(self._chain_counters):]:  # the frames put off, as they counted
+            self._replay_counters(counters)
+        self._chain_counters = list(state.counters)
+        self._deferred = []
+        self.cache.scan_hits += 1
 
     def _remember_new_instances(self, local: LocalSceneGraph, report: MergeReport) -> None:
         """Tell a caching LVLM which graph object each freshly named detection became, so the next
@@ -324,6 +396,7 @@ class HSGONAgent:
 
     def decide(self, observation: Observation) -> NavigateTo:
         """The next place to go: the best unvisited candidate, else an exploration move."""
+        self._settle_scan()
         if self._pose_aware is not None:
             self._pose_aware.set_pose(observation.pose)
         if self._exploration_aware is not None:
@@ -353,6 +426,8 @@ class HSGONAgent:
 
     def observed(self) -> np.ndarray:
         """Which reachable grid points the agent has observed (rule 1 of the module docstring), as a mask."""
+        if self._deferred:
+            self._catch_up()
         return self.map.observed.copy()
 
     def _observed_segments(self) -> ObservedSegments:

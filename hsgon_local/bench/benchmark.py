@@ -144,12 +144,14 @@ def timing_path(results: Path) -> Path:
 
 
 class _Worker:
-    """One process's world: the environment, text encoders, backends and caches, built once."""
+    """One process's world: the environment, text encoders, backends and caches, built once. ``share_work=False``
+    turns off what jobs share (rendered frames, perception, scans), which changes nothing but wall time."""
 
-    def __init__(self, environment: EnvironmentConfig) -> None:
+    def __init__(self, environment: EnvironmentConfig, share_work: bool = True) -> None:
         from hsgon_local.evaluation.runs import make_environment
 
-        self.env = make_environment(environment)
+        self.env = make_environment(environment, share_frames=share_work)
+        self.share_work = share_work
         self.encoders: dict[str, Any] = {}
         self.backends: dict[str, Any] = {}
         self.caches: dict[str, Any] = {}
@@ -165,15 +167,27 @@ class _Worker:
             self.backends[job.digest] = make_backend(job.config, text_encoder=self.encoders[key])
         return self.backends[job.digest]
 
+    def perception_cache(self, job: Job) -> Any:
+        """The cache of the job's scene and perception configuration (``agent.perception_cache``), or None where
+        perception isn't deterministic or the run shares no work. One scene at a time bounds memory."""
+        from hsgon_local.agent.perception_cache import PerceptionCache
+        from hsgon_local.evaluation.runs import perception_is_deterministic
+
+        if not self.share_work or not perception_is_deterministic(job.config):
+            return None
+        roles = (job.config.detector, job.config.lvlm, job.config.segmenter)
+        key = json.dumps([job.episode.scene, *(role.to_dict() for role in roles)], sort_keys=True)
+        if key not in self.caches:
+            scene = job.episode.scene
+            self.caches = {k: v for k, v in self.caches.items() if json.loads(k)[0] == scene}
+            self.caches[key] = PerceptionCache()
+        return self.caches[key]
+
     def run(self, job: Job) -> tuple[str, str]:
-        from hsgon_local.agent.hsgon_agent import PerceptionCache
-        from hsgon_local.evaluation.runs import perception_is_deterministic, run_configured_episode
+        from hsgon_local.evaluation.runs import run_configured_episode
 
         backend = self.backend(job)
-        if job.episode.scene not in self.caches:
-            self.caches = {job.episode.scene: PerceptionCache()}  # one scene at a time bounds memory
-        cache = self.caches[job.episode.scene] if perception_is_deterministic(job.config) else None
-        result = run_configured_episode(self.env, backend, job.episode, cache=cache)
+        result = run_configured_episode(self.env, backend, job.episode, cache=self.perception_cache(job))
         record = {"job": job.key, "config_digest": job.digest, "label": job.config.ranker_label(), "config": job.own,
                   **result.to_json(with_timing=False)}
         timing = {"job": job.key, "seconds": round(result.seconds, 6), "timing": result.timing}
@@ -183,10 +197,10 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(environment: EnvironmentConfig) -> None:
+def _init_worker(environment: EnvironmentConfig, share_work: bool = True) -> None:
     global _WORKER
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _WORKER = _Worker(environment)
+    _WORKER = _Worker(environment, share_work)
 
 
 def _run_job(job: Job) -> tuple[str, str]:
@@ -216,14 +230,14 @@ def _scene_groups(jobs: Sequence[Job]) -> list[list[Job]]:
 EXECUTORS = ("local", "ray")
 
 
-_RAY_WORKER_ENVIRONMENT: list[EnvironmentConfig] = []  # what this Ray worker process's world was built for
+_RAY_WORKER_ENVIRONMENT: list[tuple[EnvironmentConfig, bool]] = []  # what this Ray worker's world was built for
 
 
-def _ray_scene(environment: EnvironmentConfig, jobs: list[Job]) -> list[tuple[str, str]]:
+def _ray_scene(environment: EnvironmentConfig, jobs: list[Job], share_work: bool = True) -> list[tuple[str, str]]:
     """A Ray task: one scene's jobs in a Ray worker process, whose world is built once and kept."""
-    if _WORKER is None or _RAY_WORKER_ENVIRONMENT != [environment]:
-        _init_worker(environment)
-        _RAY_WORKER_ENVIRONMENT[:] = [environment]
+    if _WORKER is None or _RAY_WORKER_ENVIRONMENT != [(environment, share_work)]:
+        _init_worker(environment, share_work)
+        _RAY_WORKER_ENVIRONMENT[:] = [(environment, share_work)]
     for job in {job.digest: job for job in jobs}.values():
         _check_same_files(job)
     return _run_scene(jobs)
@@ -240,7 +254,7 @@ def _check_same_files(job: Job) -> None:
 
 
 def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, workers: int,
-                 address: str | None) -> Iterator[tuple[str, str]]:
+                 address: str | None, share_work: bool = True) -> Iterator[tuple[str, str]]:
     """Result lines in job order from Ray tasks, one per scene; a scene's lines are yielded when it and every
     scene before it are done (as the local pool does). Pending tasks are cancelled when the run stops."""
     try:
@@ -255,7 +269,7 @@ def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, worker
         ray.init(**options, include_dashboard=False, log_to_driver=False, configure_logging=False,
                  runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
     task = ray.remote(num_cpus=1, max_retries=0)(_ray_scene)
-    refs = [task.remote(environment, group) for group in groups]
+    refs = [task.remote(environment, group, share_work) for group in groups]
     done = 0
     try:
         for ref in refs:
@@ -270,18 +284,18 @@ def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, worker
 
 
 def _results_in_order(jobs: Sequence[Job], environment: EnvironmentConfig, workers: int, executor: str = "local",
-                      ray_address: str | None = None) -> Iterator[tuple[str, str]]:
+                      ray_address: str | None = None, share_work: bool = True) -> Iterator[tuple[str, str]]:
     """Result lines in job order. One worker yields each job as it ends; several yield a scene's
     jobs when that scene (and every scene before it) is done; Ray tasks take one scene each."""
     if executor == "ray":
-        yield from _ray_results(_scene_groups(jobs), environment, workers, ray_address)
+        yield from _ray_results(_scene_groups(jobs), environment, workers, ray_address, share_work)
         return
     if workers <= 1:
-        _init_worker(environment)
+        _init_worker(environment, share_work)
         for job in jobs:
             yield _run_job(job)
         return
-    with get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(environment,)) as pool:
+    with get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(environment, share_work)) as pool:
         for lines in pool.imap(_run_scene, _scene_groups(jobs), chunksize=1):
             yield from lines
 
@@ -410,9 +424,11 @@ def run_benchmark(
     progress: Callable[[int, int, float], None] | None = None,
     executor: str = "local",
     ray_address: str | None = None,
+    share_work: bool = True,
 ) -> int:
     """Run the pending jobs, appending each result line as soon as it is in order; returns how many ran.
-    ``executor="ray"`` runs each scene's jobs as a Ray task (a local cluster, or the one at ``ray_address``)."""
+    ``executor="ray"`` runs each scene's jobs as a Ray task (a local cluster, or the one at ``ray_address``).
+    ``share_work=False`` renders and perceives every job afresh: the same bytes, slower (a check of the caches)."""
     if executor not in EXECUTORS:
         raise UserError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -428,7 +444,8 @@ def run_benchmark(
         try:
             if finished == 0 and os.fstat(results_fd).st_size == 0:
                 append_whole_line(results_fd, header_line(plan).encode(), out)
-            lines = _results_in_order(todo, environment, min(workers, len(_scene_groups(todo))), executor, ray_address)
+            lines = _results_in_order(todo, environment, min(workers, len(_scene_groups(todo))), executor, ray_address,
+                                      share_work)
             for record, timing in lines:
                 append_whole_line(results_fd, record.encode(), out)  # a kill leaves whole lines only
                 try:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 
 from hsgon_local.mapping.grid import ReachableGrid, cut_path, path_length
 from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
@@ -17,17 +17,58 @@ from hsgon_local.world.render import Frame, Renderer
 from hsgon_local.world.scenes import Scene, SceneSet
 from hsgon_local.world.truth import SceneTruth
 
+FRAME_CACHE_BYTES = 192 * 2**20  # ~350 frames at 224 x 224: a benchmark scene's shared frames, per worker
+
+
+class FrameCache:
+    """Rendered frames by scene and pose, bounded by the bytes of their arrays (the least recently used go first).
+
+    Rendering is pure, so a pose seen again (the start scan of every episode in a scene, the scans of two rankers
+    that chose alike) costs nothing the second time. Cached arrays are read-only: every holder sees one frame."""
+
+    def __init__(self, max_bytes: int = FRAME_CACHE_BYTES) -> None:
+        if max_bytes < 0:
+            raise ValueError(f"the frame cache's size must be >= 0 bytes, got {max_bytes}")
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self._frames: OrderedDict[Hashable, Frame] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def get(self, key: Hashable) -> Frame | None:
+        frame = self._frames.get(key)
+        if frame is not None:
+            self._frames.move_to_end(key)
+        return frame
+
+    def put(self, key: Hashable, frame: Frame) -> None:
+        size = _frame_bytes(frame)
+        if key in self._frames or size > self.max_bytes:
+            return
+        for array in (frame.rgb, frame.depth, frame.instance):
+            array.flags.writeable = False
+        self._frames[key] = frame
+        self.bytes += size
+        while self.bytes > self.max_bytes:
+            self.bytes -= _frame_bytes(self._frames.popitem(last=False)[1])
+
+
+def _frame_bytes(frame: Frame) -> int:
+    return frame.rgb.nbytes + frame.depth.nbytes + frame.instance.nbytes
+
 
 class OfflineEnvironment:
-    """Environment over a SceneSet. Frames are cached by pose: rendering is pure, so a pose seen
-    again (the start scan of every episode in a scene) costs nothing the second time."""
+    """Environment over a SceneSet; rendered frames are kept in a ``FrameCache`` of ``cache_bytes``
+    (0: none), across scenes."""
 
     name = "offline"
 
-    def __init__(self, scenes: SceneSet, intrinsics: Intrinsics | None = None, cache_frames: int = 512) -> None:
+    def __init__(self, scenes: SceneSet, intrinsics: Intrinsics | None = None,
+                 cache_bytes: int = FRAME_CACHE_BYTES) -> None:
         self.scenes = scenes
         self.intrinsics = intrinsics or Intrinsics()
-        self._cache_size = cache_frames
+        self.frames = FrameCache(cache_bytes)
         self._scene: Scene | None = None
         self._pose: Pose | None = None
         self._walked = 0.0
@@ -56,7 +97,6 @@ class OfflineEnvironment:
         self._scene = scene
         self.grid = ReachableGrid(scene.reachable, scene.grid_size)
         self.renderer = Renderer(scene, self.intrinsics)
-        self._frames: OrderedDict[tuple[float, ...], Frame] = OrderedDict()
         parents = [scene.furniture_parent(obj) for obj in scene.objects]
         self._truth_ids = [obj.id for obj in scene.objects]
         self._truth_types = [obj.type for obj in scene.objects]
@@ -90,16 +130,13 @@ class OfflineEnvironment:
         return Observation(frame.rgb, frame.depth, self.pose, self.intrinsics, truth)
 
     def _frame(self, pose: Pose) -> Frame:
-        key = (round(pose.x, 3), round(pose.z, 3), round(pose.yaw, 3), round(pose.horizon, 3), round(pose.y, 3))
-        frame = self._frames.get(key)
+        key = (self.scene.name, round(pose.x, 3), round(pose.z, 3), round(pose.yaw, 3), round(pose.horizon, 3),
+               round(pose.y, 3))
+        frame = self.frames.get(key)
         if frame is None:
             frame = self.renderer.render(pose)
             self.frames_rendered += 1
-            self._frames[key] = frame
-            if len(self._frames) > self._cache_size:
-                self._frames.popitem(last=False)
-        else:
-            self._frames.move_to_end(key)
+            self.frames.put(key, frame)
         return frame
 
     def rotate(self, degrees: float) -> Observation:

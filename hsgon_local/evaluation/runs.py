@@ -28,13 +28,14 @@ class ModelRankerFailure(RuntimeError):
     Not a ``UserError``: the input may be fine and the server down; the CLI exits 1 and names the cause."""
 
 
-def make_environment(config: EnvironmentConfig) -> Environment:
+def make_environment(config: EnvironmentConfig, share_frames: bool = True) -> Environment:
+    """The world a config names; ``share_frames=False`` renders every frame afresh (the offline world's cache off)."""
     intrinsics = Intrinsics(config.width, config.height, config.fov)
     if config.type == "offline":
-        from hsgon_local.envs.offline import OfflineEnvironment
+        from hsgon_local.envs.offline import FRAME_CACHE_BYTES, OfflineEnvironment
         from hsgon_local.world.scenes import load_scenes
 
-        return OfflineEnvironment(load_scenes(config.scenes), intrinsics)
+        return OfflineEnvironment(load_scenes(config.scenes), intrinsics, FRAME_CACHE_BYTES if share_frames else 0)
     if config.type == "ai2thor":
         from hsgon_local.envs.ai2thor import Ai2ThorEnvironment, Ai2ThorOptions
 

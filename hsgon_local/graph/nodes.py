@@ -4,12 +4,15 @@ rooms of the agent's own floor segmentation."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 from hsgon_local.graph.points import CloudGeometry, PointCloud
 from hsgon_local.graph.spatial_index import IndexedNode
 from hsgon_local.types import Box2D
+
+_N = TypeVar("_N", bound="_Node")
 
 
 class _Node(CloudGeometry, IndexedNode):
@@ -27,6 +30,12 @@ class _Node(CloudGeometry, IndexedNode):
     def cloud(self, value: PointCloud) -> None:
         self._cloud = value
         self._refile()
+
+    def copy(self: _N) -> _N:
+        """The same node, in no table yet; its cloud is shared (a value: merges replace it, never change it)."""
+        twin = object.__new__(type(self))
+        twin.__dict__.update((k, v) for k, v in self.__dict__.items() if k != "_tables")
+        return twin
 
 
 class ObjectNode(_Node):
@@ -47,6 +56,11 @@ class WorkspaceNode(_Node):
         self.id, self.name, self.box = id, name, box
         self.cloud = points if isinstance(points, PointCloud) else PointCloud.of(points)
         self.embedding, self.object_ids, self.views = embedding, list(object_ids or []), views
+
+    def copy(self) -> WorkspaceNode:
+        twin = super().copy()
+        twin.object_ids = list(self.object_ids)
+        return twin
 
     @property
     def key(self) -> str:

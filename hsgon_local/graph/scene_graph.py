@@ -33,10 +33,11 @@ there are two rooms or more; ``to_paper_dict`` stays flat (results record it).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from hsgon_local.graph.association import OBJECT_MATCH_COSINE, OBJECT_MATCH_DISTANCE, association_score
@@ -97,6 +98,17 @@ class HierarchicalSceneGraph:
         self.objects: dict[str, ObjectNode] = NodeTable(by_name=True)
         self._next_ws = 0
         self._next_obj = 0
+
+    def copy(self) -> HierarchicalSceneGraph:
+        """An independent graph equal to this one: merging into either leaves the other as it was. The nodes
+        are new, their point clouds shared (values: a merge replaces a node's cloud, never changes it)."""
+        twin = copy.copy(self)
+        twin.workspaces, twin.objects = (
+            table.with_copies() if isinstance(table, NodeTable) else {k: v.copy() for k, v in table.items()}
+            for table in (self.workspaces, self.objects))
+        twin.rooms = {k: replace(room, workspace_ids=list(room.workspace_ids)) for k, room in self.rooms.items()}
+        twin._room_of = dict(self._room_of)
+        return twin
 
     def _workspaces_near(self, local: LocalWorkspace | WorkspaceNode) -> list[WorkspaceNode]:
         """Every workspace the 0.5 m or shared-surface test could accept (all of them without the index)."""

@@ -98,6 +98,19 @@ class NodeTable(dict):  # type: ignore[type-arg]
             self[key] = default
         return dict.__getitem__(self, key)
 
+    def with_copies(self) -> NodeTable:
+        """A table of copies of the nodes (their ``copy()``), filed in the same cells and order without
+        recomputing them: what a copied graph holds."""
+        twin = NodeTable(self._by_name)
+        dict.update(twin, ((key, node.copy()) for key, node in self.items()))
+        twin._cells = {cell: set(keys) for cell, keys in self._cells.items()}
+        twin._filed = dict(self._filed)  # lists that are replaced, never changed in place
+        twin._order, twin._sequence = dict(self._order), self._sequence
+        for key, node in dict.items(twin):
+            if isinstance(node, IndexedNode):
+                node._watch(twin, key)
+        return twin
+
     def refile(self, key: str, node: Any) -> None:
         """The node's extent changed: move it to the cells of the new one."""
         if key in self and dict.__getitem__(self, key) is node:

@@ -22,6 +22,7 @@ what it segments changed.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Iterable
 
@@ -114,6 +115,13 @@ class FreeSpaceMap:
         self.blocked: set[tuple[int, int]] = set()  # cells the robot could not enter: kept off every later grid
         self.version = 0
         self._install(grid, self._lookup_for(grid), np.zeros(len(grid.points), dtype=bool))
+
+    def copy(self) -> FreeSpaceMap:
+        """The same map with its own observed floor, scan positions and blocked cells (the grid and its lookup
+        are shared: ``replace`` installs new ones, nothing changes them)."""
+        twin = copy.copy(self)
+        twin.positions, twin.blocked, twin._observed = list(self.positions), set(self.blocked), self._observed.copy()
+        return twin
 
     @property
     def grid(self) -> ReachableGrid:

@@ -368,7 +368,7 @@ def test_agent_runs_with_models_that_need_no_ground_truth(demo, encoder):
 
 def test_perception_cache_changes_nothing_but_counts_hits(ithor_scenes, encoder):
     spec = EpisodeSpec("FloorPlan1", "Kettle", seed=3)
-    cache = PerceptionCache()
+    cache = PerceptionCache(share_scans=False)  # frames only: whole scans are the next test's
     results = []
     for use_cache in (False, True, True):
         agent = HSGONAgent(oracle(), SemanticRanker(encoder), cache=cache if use_cache else None)
@@ -376,6 +376,63 @@ def test_perception_cache_changes_nothing_but_counts_hits(ithor_scenes, encoder)
     assert cache.hits > 0 and len(cache.frames) > 0
     assert _result_json(results[0]) == _result_json(results[1]) == _result_json(results[2])
     assert results[2].timing["detect"]["cache_replays"] == results[2].queries["frames"]
+
+
+def test_scan_sharing_changes_no_result_and_restores_scans(ithor_scenes):
+    """Rankers that part ways after the first scan, two targets from one start, both settings: with one cache
+    (scans shared), with scans not shared and without any cache, the same result JSON, and the later jobs restore
+    the earlier jobs' scans instead of merging the frames again."""
+    episodes = [(EpisodeSpec("FloorPlan1", target, seed=3), setting, ranker)
+                for target in ("Kettle", "Lettuce") for setting in ("constrained", "unconstrained")
+                for ranker in (NearestRanker, RandomRanker)]
+    runs = {}
+    for mode in ("shared", "frames only", "none"):
+        cache = None if mode == "none" else PerceptionCache(share_scans=mode == "shared")
+        env = OfflineEnvironment(ithor_scenes)
+        results = []
+        for spec, setting, ranker in episodes:
+            agent = HSGONAgent(oracle(), ranker(), cache=cache)
+            results.append(run_episode(env, agent, spec, SETTINGS[setting]))
+        runs[mode] = ([_result_json(r) for r in results], cache, results)
+    assert runs["shared"][0] == runs["frames only"][0] == runs["none"][0]
+    shared, frames_only = runs["shared"][1], runs["frames only"][1]
+    assert shared.scan_hits >= len(episodes) - 2 and frames_only.scan_hits == 0 and not frames_only.scans
+    merges = [sum(r.timing["graph"]["calls"] for r in runs[mode][2]) for mode in ("shared", "frames only")]
+    assert merges[0] < merges[1]  # frames that were not merged again
+    for shared_result, plain in zip(runs["shared"][2], runs["none"][2], strict=True):
+        assert shared_result.queries == plain.queries  # the frames put off still count as perceived
+
+
+def test_the_graph_is_current_in_the_middle_of_a_shared_scan(ithor_scenes):
+    """A frame run another agent integrated is put off, but reading the graph (or the observed floor) first
+    integrates what was put off."""
+    env = OfflineEnvironment(ithor_scenes)
+    cache = PerceptionCache()
+    graphs, observed = [], []
+    for shared in (cache, cache, None):
+        obs = env.reset("FloorPlan1")
+        agent = HSGONAgent(oracle(), RandomRanker(), cache=shared)
+        agent.reset("kettle", env.grid, SETTINGS["constrained"])
+        for _ in range(5):
+            agent.integrate(obs)
+            obs = env.rotate(30.0)
+        observed.append(agent.observed())
+        graphs.append(agent.graph.dumps())
+    assert graphs[0] == graphs[1] == graphs[2] and len(json.loads(graphs[0])["objects"]) > 0
+    np.testing.assert_array_equal(observed[0], observed[1])
+    np.testing.assert_array_equal(observed[1], observed[2])
+
+
+def test_a_scan_state_copy_is_independent(ithor_scenes):
+    """What a stored scan holds doesn't change when the agent that stored it (or one restoring it) merges on."""
+    env = OfflineEnvironment(ithor_scenes)
+    cache = PerceptionCache()
+    spec = EpisodeSpec("FloorPlan1", "Kettle", seed=3)
+    run_episode(env, HSGONAgent(oracle(), RandomRanker(), cache=cache), spec, SETTINGS["constrained"])
+    before = {chain: state.fields["_graph"].dumps() for chain, state in cache.scans.items()}
+    run_episode(env, HSGONAgent(oracle(), NearestRanker(), cache=cache), spec, SETTINGS["constrained"])
+    assert cache.scan_hits > 0
+    assert all(cache.scans[chain].fields["_graph"].dumps() == dumped for chain, dumped in before.items())
 
 
 def test_perception_cache_shared_across_scenes(ithor_scenes):

@@ -234,6 +234,19 @@ def test_two_workers_give_the_same_bytes(tiny: dict[str, Any], tmp_path: Path) -
     assert [json.loads(t)["job"] for t in timing_path(out).read_text().splitlines()] == [j.key for j in tiny["jobs"]]
 
 
+def test_shared_work_changes_no_byte(tiny: dict[str, Any], tmp_path: Path) -> None:
+    """Rendering, perceiving and merging every job afresh gives the bytes of the run that shares frames, local
+    graphs and whole scans between the jobs of a scene (it merged fewer frames: the scans it restored)."""
+    out = tmp_path / "unshared.jsonl"
+    assert run_benchmark(tiny["plan"], out, workers=1, share_work=False) == len(tiny["jobs"])
+    assert out.read_bytes() == tiny["bytes"]
+
+    def graph_spans(path: Path) -> int:
+        return sum(json.loads(line)["timing"]["graph"]["calls"] for line in timing_path(path).read_text().splitlines())
+
+    assert graph_spans(tiny["out"]) < graph_spans(out)
+
+
 def test_resume_after_a_simulated_kill(tiny: dict[str, Any], tmp_path: Path) -> None:
     jobs, n = tiny["jobs"], len(tiny["jobs"])
     k = random.Random(os.getpid()).randint(1, n - 1)

@@ -186,9 +186,53 @@ def test_cached_frame_matches_a_fresh_render(ithor_scenes):
     cached.reset("FloorPlan1")
     cached.rotate(90)
     repeat = cached.rotate(-90)
-    fresh = OfflineEnvironment(ithor_scenes, INTRINSICS, cache_frames=0).reset("FloorPlan1")
+    fresh = OfflineEnvironment(ithor_scenes, INTRINSICS, cache_bytes=0).reset("FloorPlan1")
     np.testing.assert_array_equal(repeat.rgb, fresh.rgb)
     np.testing.assert_array_equal(repeat.depth, fresh.depth)
+
+
+FRAME_BYTES = 96 * 72 * (3 + 4 + 4)  # rgb, depth and instance of one INTRINSICS frame
+
+
+def test_the_frame_cache_is_bounded_by_bytes_and_drops_the_least_recently_used(ithor_scenes):
+    env = OfflineEnvironment(ithor_scenes, INTRINSICS, cache_bytes=3 * FRAME_BYTES)
+    env.reset("FloorPlan1")
+    for _ in range(5):  # six different yaws: twice what the cache holds
+        env.rotate(60)
+    assert env.frames_rendered == 6 and len(env.frames) == 3 and env.frames.bytes == 3 * FRAME_BYTES
+    rendered = env.frames_rendered
+    env.rotate(-60)  # the last three yaws are kept
+    env.rotate(-60)
+    assert env.frames_rendered == rendered
+    env.rotate(-60)  # the fourth newest was dropped
+    assert env.frames_rendered == rendered + 1 and len(env.frames) == 3 and env.frames.bytes <= 3 * FRAME_BYTES
+
+
+def test_the_frame_cache_keeps_scenes_apart_and_its_frames_read_only(ithor_scenes):
+    kitchens = [set(map(tuple, ithor_scenes[name].reachable)) for name in ("FloorPlan1", "FloorPlan2")]
+    x, z = sorted(kitchens[0] & kitchens[1])[0]
+    pose = Pose(x, 0.9, z, 0.0, 30.0)
+    env = OfflineEnvironment(ithor_scenes, INTRINSICS)
+    first = env.reset("FloorPlan1", pose)
+    other = env.reset("FloorPlan2", pose)  # the same pose in another scene is another frame
+    assert env.frames_rendered == 2 and not np.array_equal(first.rgb, other.rgb)
+    again = env.reset("FloorPlan1", pose)  # kept across the change of scene
+    assert env.frames_rendered == 2
+    np.testing.assert_array_equal(again.rgb, first.rgb)
+    with pytest.raises(ValueError, match="read-only"):
+        again.depth[0, 0] = 0.0  # a holder changing a cached frame would change it for everyone
+
+
+def test_a_frame_bigger_than_the_cache_is_not_kept(ithor_scenes):
+    env = OfflineEnvironment(ithor_scenes, INTRINSICS, cache_bytes=FRAME_BYTES - 1)
+    env.reset("FloorPlan1")
+    env.observe()
+    assert env.frames_rendered == 2 and len(env.frames) == 0 and env.frames.bytes == 0
+
+
+def test_the_frame_cache_refuses_a_negative_size(ithor_scenes):
+    with pytest.raises(ValueError, match="frame cache.*>= 0"):
+        OfflineEnvironment(ithor_scenes, INTRINSICS, cache_bytes=-1)
 
 
 def test_unknown_scene(env):

@@ -377,7 +377,7 @@ def test_same_seed_same_result_json_with_and_without_cache(ithor_scenes, encoder
     cache = PerceptionCache()
     cached_a, _ = run(ithor_scenes, encoder, *spec, ranker=ranker(), seed=11, cache=cache)
     cached_b, _ = run(ithor_scenes, encoder, *spec, ranker=ranker(), seed=11, cache=cache)
-    assert cache.hits > 0
+    assert cache.scan_hits > 0  # the second run restores the first one's scans
     assert _json(plain_a) == _json(plain_b) == _json(cached_a) == _json(cached_b)
 
 
