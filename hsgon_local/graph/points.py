@@ -25,17 +25,37 @@ def bound_points(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
     return points[index]
 
 
+def sorted_unique(codes: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D integer array, by sorting: numpy 2's hash-based ``unique`` is 20-40x slower on
+    voxel codes."""
+    ordered = np.sort(codes)
+    if len(ordered) < 2:
+        return ordered
+    first = np.empty(len(ordered), dtype=bool)
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    return ordered[first]
+
+
+def members(codes: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Which of ``codes`` (any shape) are in ``keys``, a non-empty sorted unique array (a binary search each)."""
+    found = np.searchsorted(keys, codes)
+    np.minimum(found, len(keys) - 1, out=found)
+    return keys[found] == codes
+
+
 def voxel_keys(points: np.ndarray, voxel: float = VOXEL) -> np.ndarray:
     """Sorted unique int64 codes of the voxels the points occupy (21 bits per axis: +-52 km at 5 cm)."""
     cells = np.floor(np.asarray(points) / voxel).astype(np.int64) + (1 << 20)
-    return np.unique((cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2])
+    return sorted_unique((cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2])
 
 
 def voxel_overlap(keys_a: np.ndarray, keys_b: np.ndarray) -> float:
     """Share of the smaller voxel set that the other also occupies (0..1)."""
     if len(keys_a) == 0 or len(keys_b) == 0:
         return 0.0
-    return len(np.intersect1d(keys_a, keys_b, assume_unique=True)) / min(len(keys_a), len(keys_b))
+    small, large = (keys_a, keys_b) if len(keys_a) <= len(keys_b) else (keys_b, keys_a)
+    return int(np.count_nonzero(members(small, large))) / len(small)
 
 
 def point_overlap(a: np.ndarray, b: np.ndarray, voxel: float = VOXEL) -> float:
@@ -55,13 +75,13 @@ def voxel_contact(keys_a: np.ndarray, keys_b: np.ndarray) -> int:
     small, large = (keys_a, keys_b) if len(keys_a) <= len(keys_b) else (keys_b, keys_a)
     if len(small) == 0:
         return 0
-    near = np.isin(small[:, None] + _NEIGHBOUR_OFFSETS[None, :], large, kind="sort" if len(large) > 64 else None)
+    near = members(small[:, None] + _NEIGHBOUR_OFFSETS[None, :], large)
     return int(near.any(axis=1).sum())
 
 
 def footprint_keys(keys: np.ndarray) -> np.ndarray:
     """Sorted unique x-z cells (the horizontal footprint) of a voxel set."""
-    return np.unique(keys & ~_Y_BITS)
+    return sorted_unique(keys & ~_Y_BITS)
 
 
 def interval_overlap(a: tuple[float, float], b: tuple[float, float]) -> float:
@@ -114,7 +134,8 @@ class PointCloud:
             raise ValueError(f"a node's points must be a non-empty (N, 3) array, got shape {full.shape}")
         if not np.isfinite(full).all():
             raise ValueError("a node's points hold NaN or infinite coordinates: drop invalid depth before building nodes")
-        extent = ((full.min(axis=0) - VOXEL).tolist(), (full.max(axis=0) + VOXEL).tolist())
+        columns = [full[:, k] for k in range(3)]  # three column reductions: ~10x faster than one along axis 0
+        extent = ([float(c.min()) - VOXEL for c in columns], [float(c.max()) + VOXEL for c in columns])
         voxels = voxel_keys(full)  # before the bound: a subsample leaves holes in a big face's occupancy
         points = bound_points(full)
         return cls(points, voxels, extent, tuple(float(v) for v in points.mean(axis=0)))  # type: ignore[arg-type]
@@ -129,7 +150,8 @@ class PointCloud:
         extent = ([min(a, b) for a, b in zip(self.extent[0], other.extent[0], strict=True)],
                   [max(a, b) for a, b in zip(self.extent[1], other.extent[1], strict=True)])
         position = tuple(float(v) for v in points.mean(axis=0))
-        return PointCloud(points, np.union1d(self.voxels, other.voxels), extent, position)  # type: ignore[arg-type]
+        voxels = sorted_unique(np.concatenate([self.voxels, other.voxels]))  # np.union1d, faster
+        return PointCloud(points, voxels, extent, position)  # type: ignore[arg-type]
 
 
 class CloudGeometry:

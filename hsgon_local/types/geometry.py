@@ -65,22 +65,22 @@ def backproject(
     ``depth`` is the forward (z) distance in metres; zero, negative, non-finite or beyond
     ``max_depth`` readings are invalid and dropped.
     """
-    row0, col0 = 0, 0
     if mask is not None:
-        # Work on the mask's bounding rectangle only: masks are small, frames are not.
-        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-        if len(rows) == 0:
-            return np.empty((0, 3))
-        row0, col0 = rows[0], cols[0]
-        depth, mask = depth[row0 : rows[-1] + 1, col0 : cols[-1] + 1], mask[row0 : rows[-1] + 1, col0 : cols[-1] + 1]
-    valid = np.isfinite(depth) & (depth > 0)
-    if max_depth is not None:
-        valid &= depth <= max_depth
-    if mask is not None:
-        valid &= mask
-    vs, us = np.nonzero(valid)
-    d = depth[vs, us].astype(float)
-    return _world_points(d, vs + row0, us + col0, pose, intrinsics)
+        # Test only the mask's pixels (masks are small, frames are not), in row-major order as a whole-frame pass.
+        pixels = np.flatnonzero(mask)
+        d = depth.reshape(-1)[pixels]
+        valid = np.isfinite(d) & (d > 0)
+        if max_depth is not None:
+            valid &= d <= max_depth
+        vs, us = np.divmod(pixels[valid], depth.shape[1])
+        d = d[valid].astype(float)
+    else:
+        valid = np.isfinite(depth) & (depth > 0)
+        if max_depth is not None:
+            valid &= depth <= max_depth
+        vs, us = np.nonzero(valid)
+        d = depth[vs, us].astype(float)
+    return _world_points(d, vs, us, pose, intrinsics)
 
 
 def backproject_strided(depth: np.ndarray, pose: Pose, intrinsics: Intrinsics, stride: int,
