@@ -38,11 +38,14 @@ def _box_of(mask: np.ndarray) -> tuple[int, int, int, int]:
     return (int(x1), int(y1), int(x2), int(y2))
 
 
-def _instances(ground_truth: GroundTruth, min_pixels: int) -> list[tuple[int, np.ndarray]]:
-    """(instance index, mask) of every instance owning at least ``min_pixels`` pixels, by index."""
-    mask = ground_truth.instance_mask
-    indices, counts = np.unique(mask[mask >= 0], return_counts=True)
-    return [(int(i), mask == i) for i, n in zip(indices, counts, strict=True) if n >= min_pixels]
+def _instances(ground_truth: GroundTruth, min_pixels: int) -> list[int]:
+    """The index of every instance owning at least ``min_pixels`` pixels, in order (its mask: ``_mask``)."""
+    pixels = ground_truth.instance_mask.reshape(-1)
+    return np.flatnonzero(np.bincount(pixels[pixels >= 0]) >= min_pixels).tolist()
+
+
+def _mask(ground_truth: GroundTruth, index: int) -> np.ndarray:
+    return ground_truth.instance_mask == index
 
 
 class OracleDetector:
@@ -73,10 +76,11 @@ class OracleDetector:
     def detect(self, observation: Observation) -> list[Detection]:
         truth = _ground_truth(observation, "detector")
         detections = []
-        for index, mask in _instances(truth, self.min_pixels):
+        for index in _instances(truth, self.min_pixels):
             label = self.vocabulary.get(truth.object_types[index])
             if label is None or (self.miss_rate and self._rng.random() < self.miss_rate):
                 continue
+            mask = _mask(truth, index)
             if self.jitter:
                 # A jittered box, without the mask: what a box-only detector gives (its pixels bleed into the background).
                 detections.append(Detection(label=label, box=self._jittered(_box_of(mask), mask.shape), score=1.0))
@@ -147,8 +151,9 @@ class OracleSegmenter:
         truth = _ground_truth(observation, "segmenter")
         wanted = set(names)
         segments = []
-        for index, mask in _instances(truth, self.min_pixels):
+        for index in _instances(truth, self.min_pixels):
             name = natural_name(truth.object_types[index])
             if name in wanted:
+                mask = _mask(truth, index)
                 segments.append(Segment(name=name, box=_box_of(mask), mask=mask))
         return segments

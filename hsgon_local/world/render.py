@@ -55,6 +55,7 @@ FLOOR_COLOUR = (122, 96, 70)
 CEILING_COLOUR = (232, 232, 226)
 DEFAULT_INTRINSICS = Intrinsics()  # 224 x 224, vertical field of view 90 degrees
 
+_AXES = tuple(np.uint8(axis) for axis in range(3))  # a face value per world axis, as the face buffer holds it
 _EDGES = np.array([(k, k | (1 << a)) for k in range(8) for a in range(3) if not k & (1 << a)])  # (12, 2)
 
 
@@ -196,18 +197,20 @@ class Renderer:
         with np.errstate(divide="ignore"):
             inv = 1.0 / dirs  # +-inf where a ray runs parallel to a plane: the slab tests stay right
         positive = inv > 0  # also right for a signed zero
-        signs = (positive[0] | (positive[1] << 1) | (positive[2] << 2)).astype(np.uint8)
+        bits = positive.view(np.uint8)  # 0 or 1: shifts stay in bytes
+        signs = bits[0] | (bits[1] << 1) | (bits[2] << 2)
 
         # the room shell, from the inside; widened to hold the camera if it strays outside
         lo = (np.minimum(self._shell_min, origin - 0.01) - origin).astype(f32)
         hi = (np.maximum(self._shell_max, origin + 0.01) - origin).astype(f32)
-        t_exit = np.where(positive, hi[:, None], lo[:, None]) * inv
+        t_exit = np.where(positive, hi[:, None], lo[:, None])
+        t_exit *= inv
         t_xy = np.minimum(t_exit[0], t_exit[1])
         depth = np.minimum(t_xy, t_exit[2])
         wall_z = t_exit[2] < t_xy
         vertical = t_exit[1] < t_exit[0]
         vertical &= ~wall_z
-        face = wall_z.astype(np.uint8) * 2
+        face = wall_z.view(np.uint8) << 1
         face |= vertical
         n = self._n
         index = np.full(depth.shape, n, dtype=np.int32)
@@ -258,14 +261,16 @@ class Renderer:
                     t_in = iv * f32(near)
                     t_out = iv * f32(far)
                     if t_near is None:
-                        t_near, hit_axis = t_in, axis
+                        t_near, hit_axis = t_in, _AXES[axis]
                     else:
-                        later = t_in > t_near
-                        t_near = np.maximum(t_near, t_in)
-                        hit_axis = np.where(later, axis, hit_axis)
+                        hit_axis = np.where(t_in > t_near, _AXES[axis], hit_axis)
+                        np.maximum(t_near, t_in, out=t_near)  # arrays made here: updated in place
                 else:
                     t_out = np.maximum(iv * f32(a), iv * f32(b))
-                t_far = t_out if t_far is None else np.minimum(t_far, t_out)
+                if t_far is None:
+                    t_far = t_out
+                else:
+                    np.minimum(t_far, t_out, out=t_far)
             if t_near is None:  # the camera is inside: not drawn
                 return
             closer = t_near <= z
