@@ -36,7 +36,9 @@ def scene_files(path: str | None) -> list[Path]:
         from hsgon_local.world.scenes import builtin_scene_files
 
         return builtin_scene_files()
-    return [Path(path).expanduser()]
+    from hsgon_local.world.scenes import scene_file_paths
+
+    return scene_file_paths(path)
 
 
 def provenance(config: RunConfig) -> dict[str, Any]:
@@ -44,7 +46,7 @@ def provenance(config: RunConfig) -> dict[str, Any]:
     data = config.to_dict()
     data.pop("on_model_failure")  # a policy for failures, not what produced a result: a resume may change it
     scenes = scene_files(config.environment.scenes)
-    data["environment"]["scenes"] = "<built-in>" if config.environment.scenes is None else scenes[0].name
+    data["environment"]["scenes"] = "<built-in>" if config.environment.scenes is None else ",".join(f.name for f in scenes)
     for role in ("ranker", "lvlm"):
         if data[role].get("base_url"):
             from hsgon_local.adapters.openai.urls import redact_url  # only the OpenAI-compatible configs have one

@@ -17,9 +17,10 @@ from hsgon_local.world.scenes import SCENES_ENV_VAR, SceneSet, default_scenes_pa
 def add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scenes",
-        metavar="PATH",
+        metavar="PATH[,PATH...]",
         default=None,
-        help=f"scene file (.json/.json.gz); default ${SCENES_ENV_VAR}, else the built-in demo scenes",
+        help=f"scene file (.json/.json.gz), or several separated by commas (a packaged file by its bare name, e.g. "
+             f"ithor_livingrooms_bathrooms_v1.json.gz); default ${SCENES_ENV_VAR}, else the built-in scenes",
     )
     parser.add_argument("--json", action="store_true", help="machine-readable output on stdout")
 

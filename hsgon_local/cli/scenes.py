@@ -213,7 +213,7 @@ def compose_houses_command(args: argparse.Namespace) -> int:
         raise ComposeError(f"--scenes {scenes.source}: holds no rooms to compose (only houses)")
     houses = compose_houses(rooms, count=args.count, room_range=room_range, seed=args.seed)
     generator = {"seed": args.seed, "rooms": list(room_range), "count": args.count,
-                 "scenes_source": Path(scenes.source).name, "command": "hsgon scenes compose"}
+                 "scenes_source": scenes.source_names, "command": "hsgon scenes compose"}
     write_house_file(house_file_content(houses, generator), out)
     rows = [{"scene": h.name, "rooms": [r.name for r in h.house.rooms] if h.house else [], "objects": len(h.objects),
              "reachable": len(h.reachable)} for h in houses]

@@ -43,7 +43,8 @@ class EnvironmentConfig:
     type: str = field(default="offline", metadata=flag(
         "--env", "offline (the built-in box world) or ai2thor (the paper's simulator)", choices=("offline", "ai2thor")))
     scenes: str | None = field(default=None, metadata=flag(
-        "--scenes", "scene file (.json/.json.gz); default $HSGON_ITHOR_SCENES, else the built-in scenes", metavar="PATH"))
+        "--scenes", "scene file (.json/.json.gz), or several separated by commas; default $HSGON_ITHOR_SCENES, else the "
+        "built-in scenes", metavar="PATH[,PATH...]"))
     width: int = field(default=224, metadata=flag("--width", "camera image width in pixels (default 224)"))
     height: int = field(default=224, metadata=flag("--height", "camera image height in pixels (default 224)"))
     fov: float = field(default=90.0, metadata=flag("--fov", "vertical field of view in degrees (default 90)"))

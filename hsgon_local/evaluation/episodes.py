@@ -194,7 +194,7 @@ def generate_episodes(
         "generator": {"seed": seed, "targets_per_scene": per_scene, "rules": list(reasons),
                       "success_distance": SUCCESS_DISTANCE, "scan_horizon": SCAN_HORIZON},
         "protocol": {"kind": kind, "max_steps": MAX_STEPS_BY_KIND[kind]},
-        "scenes_source": Path(scenes.source).name,
+        "scenes_source": scenes.source_names,
         "summary": {
             "scenes": len(chosen_scenes),
             "types_considered": considered,

@@ -27,7 +27,11 @@ SCENES_ENV_VAR = "HSGON_ITHOR_SCENES"
 SUSPECT_REACHABLE_BIT = 64
 DEMO_SCENES = "demo_scenes.json"
 ITHOR_SCENES = "ithor_kitchens_bedrooms_v1.json.gz"  # the real iTHOR rooms, shipped as benchmark data (NOTICE)
+# the second room set (living rooms FloorPlan201-215, bathrooms FloorPlan401-415): packaged beside the first but not
+# built in, so the room benchmark's default set (and its committed numbers) stays the kitchens and bedrooms
+ITHOR_LIVINGROOMS_BATHROOMS = "ithor_livingrooms_bathrooms_v1.json.gz"
 BUILTIN_SCENE_FILES = (ITHOR_SCENES, DEMO_SCENES)
+PACKAGED_SCENE_FILES = (ITHOR_SCENES, ITHOR_LIVINGROOMS_BATHROOMS, DEMO_SCENES)
 
 
 class SceneError(UserError, ValueError):
@@ -191,6 +195,11 @@ class SceneSet(Mapping[str, Scene]):
     def __len__(self) -> int:
         return len(self._scenes)
 
+    @property
+    def source_names(self) -> str:
+        """The base names of the files the scenes came from, comma-separated (no local paths, for result files)."""
+        return ",".join(Path(part).name for part in self.source.split(","))
+
 
 # ---------------------------------------------------------------- loading
 
@@ -201,16 +210,35 @@ def default_scenes_path() -> str | None:
 
 
 def builtin_scene_files() -> list[Path]:
-    """The packaged scene files: the 60 real iTHOR kitchens and bedrooms, then the demo scenes."""
+    """The built-in scene files: the 60 real iTHOR kitchens and bedrooms, then the demo scenes."""
     folder = Path(str(resources.files("hsgon_local.data")))
     return [folder / name for name in BUILTIN_SCENE_FILES]
+
+
+def scene_file_paths(spec: str | os.PathLike[str]) -> list[Path]:
+    """The files of a ``--scenes`` value: one path, or several separated by commas. A bare name of a packaged scene
+    file (e.g. ``ithor_livingrooms_bathrooms_v1.json.gz``) that is no file here means the packaged one."""
+    folder = Path(str(resources.files("hsgon_local.data")))
+    parts = [part.strip() for part in str(spec).split(",")] if not isinstance(spec, Path) else [str(spec)]
+    if not all(parts):
+        raise SceneError(f"--scenes {str(spec)!r}: an empty file name (separate several files with commas)")
+    paths = []
+    for part in parts:
+        path = Path(part).expanduser()
+        if not path.exists() and part in PACKAGED_SCENE_FILES:
+            path = folder / part
+        paths.append(path)
+    if len(set(paths)) < len(paths):
+        raise SceneError(f"--scenes {str(spec)!r}: names a file twice")
+    return paths
 
 
 _BUILTIN: SceneSet | None = None
 
 
 def load_scenes(path: str | os.PathLike[str] | None = None) -> SceneSet:
-    """Load a scene file (``.json`` or ``.json.gz``); None loads the built-in scenes (iTHOR + demo)."""
+    """Load a scene file (``.json`` or ``.json.gz``), or several separated by commas (their scenes in that order;
+    a scene name twice across them is refused); None loads the built-in scenes (iTHOR + demo)."""
     global _BUILTIN
     if path is None:
         if _BUILTIN is None:  # parsed once per process: 60 rooms take ~0.3 s
@@ -219,9 +247,16 @@ def load_scenes(path: str | os.PathLike[str] | None = None) -> SceneSet:
                 scenes.extend(parse_scene_file(_read_json(file), source=f"<built-in {file.name}>").values())
             _BUILTIN = SceneSet(scenes, source="<built-in scenes>")
         return _BUILTIN
-    source = str(path)
-    data = _read_json(Path(path))
-    return parse_scene_file(data, source=source)
+    files = scene_file_paths(path)
+    if len(files) == 1:
+        return parse_scene_file(_read_json(files[0]), source=str(path))
+    merged: dict[str, Scene] = {}
+    for file in files:
+        for scene in parse_scene_file(_read_json(file), source=str(file)).values():
+            if scene.name in merged:
+                raise SceneError(f"{file}: scene {scene.name!r} is also in an earlier --scenes file")
+            merged[scene.name] = scene
+    return SceneSet(list(merged.values()), source=",".join(str(file) for file in files))
 
 
 def _read_json(path: Path) -> Any:

@@ -550,3 +550,65 @@ def test_furniture_parent_is_never_the_object_itself(ithor_scenes):
         if (parent := scene.furniture_parent(obj)) is not None and parent.id == obj.id
     ]
     assert selfish == []
+
+
+# ---------------------------------------------------------------- several scene files (the second room set)
+
+FOUR_TYPES = {"Kitchen": 30, "Bedroom": 30, "LivingRoom": 15, "Bathroom": 15}
+
+
+def test_both_packaged_room_sets_load_together(ithor_path):
+    from hsgon_local.world.scenes import ITHOR_LIVINGROOMS_BATHROOMS, scene_file_paths
+
+    second = scene_file_paths(ITHOR_LIVINGROOMS_BATHROOMS)[0]
+    assert second.is_file() and second.parent == ithor_path.parent  # packaged beside the first
+    both = load_scenes(f"{ithor_path},{ITHOR_LIVINGROOMS_BATHROOMS}")
+    assert len(both) == 90 and len(set(both)) == 90
+    counts: dict[str, int] = {}
+    for scene in both.values():
+        counts[scene.room_type] = counts.get(scene.room_type, 0) + 1
+    assert counts == FOUR_TYPES
+    assert list(both)[:60] == EXPECTED_NAMES  # the files' order is kept
+    assert list(both)[60:] == [f"FloorPlan{i}" for i in range(201, 216)] + [f"FloorPlan{i}" for i in range(401, 416)]
+    for name in ("FloorPlan210", "FloorPlan405"):
+        assert len(both[name].reachable) > 0 and both[name].objects
+
+
+def test_builtin_scenes_stay_kitchens_and_bedrooms():
+    names = list(load_scenes())
+    assert not any(200 <= int(n.removeprefix("FloorPlan")) < 300 or int(n.removeprefix("FloorPlan")) >= 400
+                   for n in names if n.startswith("FloorPlan"))
+
+
+@pytest.mark.parametrize("spec, problem", [("{a},", "empty file name"), ("{a},{a}", "twice"),
+                                           ("{a},{tmp}/nope.json", "no such scene file")])
+def test_bad_scene_file_lists(ithor_path, tmp_path, spec, problem):
+    with pytest.raises(SceneError, match=problem):
+        load_scenes(spec.format(a=ithor_path, tmp=tmp_path))
+
+
+def test_a_scene_in_two_files_is_refused(raw_file, ithor_path, tmp_path):
+    other = tmp_path / "one.json"
+    other.write_text(json.dumps({**raw_file, "scenes": raw_file["scenes"][:1]}))
+    with pytest.raises(SceneError, match="FloorPlan1.*also in an earlier"):
+        load_scenes(f"{ithor_path},{other}")
+
+
+def test_cli_lists_both_room_sets_and_refuses_a_missing_one(ithor_path, tmp_path, capsys):
+    from hsgon_local.cli import main
+
+    assert main(["scenes", "list", "--json", "--scenes", f"{ithor_path},ithor_livingrooms_bathrooms_v1.json.gz"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert len(listed["scenes"]) == 90
+    assert main(["scenes", "list", "--scenes", f"{ithor_path},{tmp_path / 'gone.json'}"]) == 2
+    assert "gone.json: no such scene file" in capsys.readouterr().err
+
+
+def test_provenance_pins_every_scene_file(ithor_path):
+    from hsgon_local.bench.provenance import provenance
+    from hsgon_local.config.run_config import make_run_config
+
+    config = make_run_config(scenes=f"{ithor_path},ithor_livingrooms_bathrooms_v1.json.gz")
+    record = provenance(config)
+    assert [f["file"] for f in record["scenes"]["files"]] == [ithor_path.name, "ithor_livingrooms_bathrooms_v1.json.gz"]
+    assert record["config"]["environment"]["scenes"] == f"{ithor_path.name},ithor_livingrooms_bathrooms_v1.json.gz"
