@@ -12,12 +12,18 @@ Rules (every threshold is a constant below):
    built-in scenes only the real iTHOR rooms (``FloorPlan*``), not the demo rooms. A house has 2 to 4
    rooms (``--rooms``), each room type at most once, drawn with a seeded generator; the same set of
    rooms in the same order is never drawn twice.
-2. Placement. The rooms form a chain: each stands beside the previous one, across one of its four
-   walls, never overlapping a room already placed (bounds at least ``MIN_WALL`` apart). Each room is
-   translated by a whole number of grid steps (0.25 m) along x and z, so every reachable grid stays on
-   one lattice, and vertically so that its floor (the top of its ``Floor`` object) is at y = 0. The new
-   room's near wall stands the fewest grid steps that leave at least ``MIN_WALL`` (0.1 m) beyond the
-   previous room's wall; the wall between them fills that gap.
+2. Placement. Two rooms stand side by side, across one of the first room's four walls. A house of 3-4 rooms is
+   laid out as flats are: a hub that the other rooms open onto. The hub is the living room when one is drawn,
+   else the room with the most reachable points; it is placed first, and each other room, in the order drawn,
+   stands beside the hub. Where no side and shift of the hub's walls can take a room (the hub's walls are full, or
+   the room would overlap one placed), the room falls back to the chain: it stands beside the room placed just
+   before it (then any room placed earlier, latest first); a house where some room finds no place at all is not
+   composed (another draw is tried). A room never overlaps a room already placed (bounds at least ``MIN_WALL``
+   apart). Each room is translated by a whole number of grid steps (0.25 m) along x and z, so every reachable
+   grid stays on one lattice, and vertically so that its floor (the top of its ``Floor`` object) is at y = 0. The
+   new room's near wall stands the fewest grid steps that leave at least ``MIN_WALL`` (0.1 m) beyond its
+   neighbour's wall; the wall between them fills that gap. Every room joins the house through exactly one doorway,
+   so a house of n rooms has n - 1 doorways and every room is reachable.
 3. Doorways. A doorway is ``DOOR_WIDTH`` (0.9 m) wide and ``DOOR_HEIGHT`` (2.1 m) high, centred on a
    grid row that crosses both walls. A row can hold a door on a room's wall when (a) the room's
    reachable point on that row nearest the wall is within ``DOOR_REACH`` (0.25 m, one grid step) of
@@ -188,19 +194,30 @@ def _overlap(a: _Placed, b: _Placed) -> bool:
                for k in (0, 2))
 
 
-def _place_chain(
+def hub_first(rooms: list[Scene]) -> list[Scene]:
+    """Rule 2's order: 2 rooms as drawn; 3-4 rooms the hub (the living room, else the most reachable points) first."""
+    if len(rooms) < 3:
+        return list(rooms)
+    living = [room for room in rooms if room.room_type == "LivingRoom"]
+    hub = living[0] if living else max(rooms, key=lambda room: len(room.reachable))  # max keeps the first of ties
+    return [hub] + [room for room in rooms if room is not hub]
+
+
+def _place_rooms(
     rooms: list[Scene], rng: random.Random
 ) -> tuple[list[_Placed], list[Doorway], list[tuple[float, float]]] | None:
-    """Rules 2-4: each room beside the previous one, through one doorway; None when some pair can't be joined."""
+    """Rules 2-4: rooms[0] is the hub; each other room beside it, else beside the latest placed room that takes it,
+    through one doorway; None when some room can't be joined to any."""
     grid = rooms[0].grid_size
     placed = [_Placed(rooms[0], (0.0, -floor_top(rooms[0]), 0.0))]
     doors: list[Doorway] = []
     passage: list[tuple[float, float]] = []
     for room in rooms[1:]:
-        prev = placed[-1]
-        options = _attachments(prev, room, placed)
-        if not options:
+        neighbours = [placed[0]] + placed[:0:-1]  # the hub, then the chain: latest placed first
+        found = next(((prev, options) for prev in neighbours if (options := _attachments(prev, room, placed))), None)
+        if found is None:
             return None
+        prev, options = found
         pick = rng.choice(options)
         row = rng.choice(pick.rows)
         axis, other = pick.axis, 2 - pick.axis
@@ -247,11 +264,12 @@ def _moved_pose(pose: Pose, place: _Placed) -> Pose:
 
 
 def compose_house(name: str, rooms: list[Scene], rng: random.Random) -> Scene | None:
-    """One house from rooms in this order, each beside the previous; None when two neighbours can't be joined."""
+    """One house from the rooms drawn (rule 2: ordered hub first); None when some room can't be joined."""
     grids = {room.grid_size for room in rooms}
     if len(grids) != 1:
         raise ComposeError(f"rooms {', '.join(r.name for r in rooms)} have different grid sizes {sorted(grids)}")
-    layout = _place_chain(rooms, rng)
+    rooms = hub_first(rooms)
+    layout = _place_rooms(rooms, rng)
     if layout is None:
         return None
     placed, doors, passage = layout
@@ -277,10 +295,18 @@ def compose_house(name: str, rooms: list[Scene], rng: random.Random) -> Scene | 
         bounds_min=tuple(float(v) for v in lows),  # type: ignore[arg-type]
         bounds_max=tuple(float(v) for v in highs),  # type: ignore[arg-type]
         agent_start=_moved_pose(rooms[0].agent_start, placed[0]),
-        notes=[f"composed from {' + '.join(f'{r.name} ({r.room_type})' for r in rooms)}, each room beside the "
-               "previous one through a doorway"],
+        notes=[_layout_note(rooms, doors)],
         house=HouseLayout(house_rooms, tuple(doors)),
     )
+
+
+def _layout_note(rooms: list[Scene], doors: list[Doorway]) -> str:
+    listed = " + ".join(f"{r.name} ({r.room_type})" for r in rooms)
+    if len(rooms) < 3:
+        return f"composed from {listed}, each room beside the previous one through a doorway"
+    onto_hub = sum(rooms[0].name in door.rooms for door in doors)
+    return (f"composed from {listed}: {onto_hub} of the other {len(rooms) - 1} rooms open onto the hub "
+            f"{rooms[0].name}, the rest onto a room placed before them, each through one doorway")
 
 
 def parse_room_range(text: str) -> tuple[int, int]:

@@ -181,3 +181,35 @@ def test_empty_and_tiny_inputs() -> None:
     assert line.count == 1
     apart = segment_rooms(np.array([[0.0, 0.0], [2.0, 0.0]]), GRID)  # two unconnected points
     assert apart.count == 2 and apart.labels.tolist() == [0, 1]
+
+
+def test_apartments_come_back_room_by_room() -> None:
+    """3-4 room apartments from the four real room types: no segment spans two composed rooms, and the house has
+    the segments its rooms have on their own (three real living rooms, FloorPlan201, 209 and 212, are two rooms on
+    their own grid: a furniture-narrowed alcove or half) plus one segmented doorway per composed one."""
+    from hsgon_local.world.houses import compose_houses
+    from hsgon_local.world.scenes import ITHOR_LIVINGROOMS_BATHROOMS, ITHOR_SCENES
+
+    rooms = load_scenes(f"{ITHOR_SCENES},{ITHOR_LIVINGROOMS_BATHROOMS}")
+    alone = {name: segment_rooms(scene.reachable, scene.grid_size) for name, scene in rooms.items()}
+    assert sorted(name for name, seg in alone.items() if seg.count != 1) == ["FloorPlan201", "FloorPlan209", "FloorPlan212"]
+    for house in compose_houses(list(rooms.values()), count=40, room_range=(3, 4), seed=7):
+        seg = segment_rooms(house.reachable, house.grid_size)
+        own = _own_keys(house, rooms)
+        passage = _passage(house, own)
+        keys = _keys(house.reachable)
+        near_door = np.hypot(house.reachable[:, None, 0] - passage[None, :, 0],
+                             house.reachable[:, None, 1] - passage[None, :, 1]).min(axis=1) <= DOOR_SLACK + 1e-9
+        owner: dict[int, str] = {}
+        for name, cells in own.items():
+            mine = np.array([k in cells for k in keys])
+            labels = set(seg.labels[mine & ~near_door].tolist())
+            assert len(labels) == alone[name].count, f"{house.name}: {name} in segments {sorted(labels)}"
+            for label in labels:
+                assert owner.setdefault(label, name) == name, f"{house.name}: {name} and {owner[label]} share a segment"
+        assert seg.count == sum(alone[name].count for name in own), house.name
+        own_doors = sum(len(alone[name].doorways) for name in own)
+        assert len(seg.doorways) == len(house.house.doorways) + own_doors, house.name  # type: ignore[union-attr]
+        on_passage = [d for d in seg.doorways
+                      if np.hypot(passage[:, 0] - d.point[0], passage[:, 1] - d.point[1]).min() < 1e-6]
+        assert len(on_passage) == len(house.house.doorways), house.name  # type: ignore[union-attr]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import random
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +21,10 @@ from hsgon_local.world.houses import (
     JAMB,
     MIN_WALL,
     ComposeError,
+    compose_house,
     compose_houses,
     house_file_content,
+    hub_first,
     ithor_rooms,
     parse_room_range,
     room_of_object,
@@ -29,6 +32,8 @@ from hsgon_local.world.houses import (
 )
 from hsgon_local.world.render import Renderer
 from hsgon_local.world.scenes import (
+    ITHOR_LIVINGROOMS_BATHROOMS,
+    ITHOR_SCENES,
     Scene,
     SceneError,
     SceneSet,
@@ -101,7 +106,7 @@ def test_houses_use_each_room_type_once_and_only_ithor_rooms(houses: SceneSet, b
     assert len(seen) == COMMITTED_COUNT
 
 
-def test_doorways_are_where_the_walls_were(houses: SceneSet, builtin: SceneSet) -> None:
+def _check_doorways_where_the_walls_were(houses: SceneSet, builtin: SceneSet) -> None:
     for house in houses.values():
         layout = house.house
         assert layout is not None and len(layout.doorways) == len(layout.rooms) - 1
@@ -134,6 +139,10 @@ def test_doorways_are_where_the_walls_were(houses: SceneSet, builtin: SceneSet) 
                 expected.add((step, row) if u == 0 else (row, step))
             assert any((p[u] - door.center[u] / grid) * (p[u] - door.center[u] / grid) < 1.0 for p in expected)
         assert added == expected, house.name
+
+
+def test_doorways_are_where_the_walls_were(houses: SceneSet, builtin: SceneSet) -> None:
+    _check_doorways_where_the_walls_were(houses, builtin)
 
 
 def test_objects_keep_their_room_relative_pose(houses: SceneSet, builtin: SceneSet) -> None:
@@ -216,8 +225,9 @@ def test_more_room_types_give_bigger_houses(builtin: SceneSet) -> None:
         assert layout is not None and len(layout.rooms) == 4 and len(layout.doorways) == 3
         assert sorted(r.room_type for r in layout.rooms) == ["Bathroom", "Bedroom", "Kitchen", "LivingRoom"]
         assert len(largest_component(house.reachable, house.grid_size)) == len(house.reachable)
-        names = [r.name for r in layout.rooms]  # a chain: each room joined to the one before it
-        assert [set(d.rooms) for d in layout.doorways] == [set(p) for p in zip(names, names[1:], strict=False)]
+        assert layout.rooms[0].room_type == "LivingRoom"  # the hub (rule 2) ...
+        for door, room in zip(layout.doorways, layout.rooms[1:], strict=True):  # ... or a room placed earlier
+            assert room.name in door.rooms and (set(door.rooms) - {room.name}) <= {r.name for r in layout.rooms}
         renderer = Renderer(house, Intrinsics(48, 48))
         for door in layout.doorways:  # every door is open, also on a wall with two doors
             u = 0 if door.normal == "x" else 1
@@ -338,3 +348,73 @@ def test_cli_compose_bad_output_paths(tmp_path: Path, capsys: pytest.CaptureFixt
         (tmp_path / "a_file").write_text("x")
         assert main(["scenes", "compose", "--out", str(out), "--count", "1"]) == 2, out
         assert "--out" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- apartments of 3-4 rooms from the four real room types
+
+
+@pytest.fixture(scope="module")
+def four_types() -> SceneSet:
+    return load_scenes(f"{ITHOR_SCENES},{ITHOR_LIVINGROOMS_BATHROOMS}")
+
+
+@pytest.fixture(scope="module")
+def apartments(four_types: SceneSet) -> SceneSet:
+    made = compose_houses(list(four_types.values()), count=40, room_range=(3, 4), seed=7)
+    return SceneSet(made, source="<apartments>")
+
+
+def test_apartments_take_each_type_once_around_a_hub(apartments: SceneSet, four_types: SceneSet) -> None:
+    sizes = set()
+    onto_hub = 0
+    for house in apartments.values():
+        layout = house.house
+        assert layout is not None and 3 <= len(layout.rooms) <= 4 and len(layout.doorways) == len(layout.rooms) - 1
+        sizes.add(len(layout.rooms))
+        types = [r.room_type for r in layout.rooms]
+        assert len(set(types)) == len(types), house.name
+        hub = layout.rooms[0]
+        if "LivingRoom" in types:
+            assert hub.room_type == "LivingRoom", house.name
+        else:
+            assert len(four_types[hub.name].reachable) == max(len(four_types[r.name].reachable) for r in layout.rooms)
+        placed = set()
+        for door, room in zip(layout.doorways, layout.rooms[1:], strict=True):  # each room joins a room before it
+            placed.add(layout.rooms[0].name)
+            assert room.name in door.rooms and next(iter(set(door.rooms) - {room.name})) in placed, house.name
+            placed.add(room.name)
+            onto_hub += hub.name in door.rooms
+            assert (door.width, door.height) == (DOOR_WIDTH, DOOR_HEIGHT)
+        assert house.notes and hub.name in house.notes[0]
+    assert sizes == {3, 4}
+    assert onto_hub >= 0.75 * sum(len(h.house.rooms) - 1 for h in apartments.values())  # type: ignore[union-attr]
+
+
+def test_every_apartment_is_one_connected_grid_the_planner_crosses(apartments: SceneSet) -> None:
+    test_every_house_is_one_connected_grid_the_planner_crosses(apartments)
+
+
+def test_apartment_doorways_are_where_the_walls_were(apartments: SceneSet, four_types: SceneSet) -> None:
+    _check_doorways_where_the_walls_were(apartments, four_types)
+
+
+def test_two_room_houses_keep_the_chain(four_types: SceneSet) -> None:
+    """Two rooms are laid out as drawn (the committed v1 set stays byte-identical): no hub reordering."""
+    rooms = [four_types["FloorPlan301"], four_types["FloorPlan201"]]
+    house = compose_house("H", rooms, random.Random(1))
+    assert house is not None and [r.name for r in house.house.rooms] == ["FloorPlan301", "FloorPlan201"]  # type: ignore[union-attr]
+    assert hub_first(rooms) == rooms
+    three = rooms + [four_types["FloorPlan1"]]
+    assert hub_first(three)[0].name == "FloorPlan201"
+
+
+def test_cli_composes_apartments_from_both_room_sets(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "flats.json.gz"
+    scenes = f"{ITHOR_SCENES},{ITHOR_LIVINGROOMS_BATHROOMS}"
+    assert main(["scenes", "compose", "--rooms", "3-4", "--count", "3", "--seed", "5", "--scenes", scenes,
+                 "--out", str(out), "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert all(3 <= len(row["rooms"]) <= 4 for row in listed["houses"])
+    content = json.loads(gzip.decompress(out.read_bytes()))
+    assert content["generator"]["scenes_source"] == scenes
+    assert len(load_scenes(out)) == 3
