@@ -12,7 +12,7 @@ from hsgon_local.config.adapter_registry import (
     PERCEPTION_THREADS_FLAG,
     AdapterConfig,
     BuildContext,
-    ConfigError,
+    check_detector_options,
     check_threads,
     register_adapter,
 )
@@ -47,9 +47,7 @@ class _OnnxDetectorConfig(AdapterConfig):
         return {"model": (self.model, "detector")}
 
     def options(self) -> dict[str, Any]:
-        if not 0.0 < self.score_threshold < 1.0 or not 0.0 < self.nms_iou <= 1.0:
-            raise ConfigError("--detector-threshold must be in (0, 1) and detector.nms_iou in (0, 1]")
-        check_threads(self.threads, "--perception-threads")
+        check_detector_options(self.score_threshold, self.nms_iou, self.threads)
         path = resolve_model(self.model, "detector", "--detector-model", "onnx")
         return {"model_path": path, "score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
                 "threads": self.threads, "max_detections": self.max_detections}

@@ -12,7 +12,7 @@ from hsgon_local.config.adapter_registry import (
     AdapterConfig,
     BuildContext,
     ConfigError,
-    check_threads,
+    check_detector_options,
     register_adapter,
 )
 
@@ -38,9 +38,7 @@ class UltralyticsConfig(AdapterConfig):
 
         if not self.model:
             raise ConfigError("--detector ultralytics needs --detector-model PATH.pt (a local Ultralytics checkpoint)")
-        if not 0.0 < self.score_threshold < 1.0 or not 0.0 < self.nms_iou <= 1.0:
-            raise ConfigError("--detector-threshold must be in (0, 1) and detector.nms_iou in (0, 1]")
-        check_threads(self.threads, "--perception-threads")
+        check_detector_options(self.score_threshold, self.nms_iou, self.threads)
         return UltralyticsDetector(self.model, score_threshold=self.score_threshold, nms_iou=self.nms_iou,
                                    max_detections=self.max_detections, input_size=self.input_size,
                                    threads=self.threads)

@@ -198,5 +198,12 @@ DETECTOR_MODEL_FLAG = flag("--detector-model", "detector weights: a registry nam
                            "ultralytics a local .pt)", metavar="FILE")
 DETECTOR_THRESHOLD_FLAG = flag("--detector-threshold", "detector score threshold (default 0.25)")
 PERCEPTION_THREADS_FLAG = flag("--perception-threads", "CPU threads for each ONNX perception model (default 1)")
+
+
+def check_detector_options(score_threshold: float, nms_iou: float, threads: int) -> None:
+    if not 0.0 < score_threshold < 1.0 or not 0.0 < nms_iou <= 1.0:
+        raise ConfigError("--detector-threshold must be in (0, 1) and detector.nms_iou in (0, 1]")
+    check_threads(threads, "--perception-threads")
+
 # torch threads are process-wide (1 stays steady on a busy 2-core machine): one flag for every torch model
 TORCH_THREADS_FLAG = flag("--torch-threads", "CPU threads for the torch models (LangSAM, BLIP, OpenCLIP; default 1)")

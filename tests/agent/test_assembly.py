@@ -98,3 +98,48 @@ def test_model_folders_are_accepted_and_digested(tmp_path) -> None:
     assert folder_sha256(folder) != before
     with pytest.raises(ModelFileProblem, match="is a directory"):
         resolve_model(str(tmp_path) + "/", "text_encoder", "--blip-model")  # no config: not a model folder
+
+
+# ---------------------------------------------------------------- capabilities wired through Protocols
+
+
+def test_model_backed_configs_are_exactly_the_model_adapters() -> None:
+    from hsgon_local.config.adapter_registry import load_all_adapter_configs
+    from hsgon_local.types.interfaces import ModelBacked
+
+    backed = sorted(name for name, cls in load_all_adapter_configs().items() if isinstance(cls(), ModelBacked))
+    assert backed == ["blip-text", "langsam", "llamacpp-cooccurrence", "llamacpp-lgx", "llamacpp-likelihood",
+                      "llamacpp-llm", "llamacpp-vlm", "openai-llm", "openai-lvlm", "openclip-text"]
+    assert make_run_config("openai", "llm").ranker.model_name() == "gpt-4o"
+    assert make_run_config("local", "llm").ranker.model_name() == "smollm2-135m-instruct-q4_1"
+
+
+def test_the_support_namer_hands_its_fitted_surfaces_to_the_depth_plane_segmenter() -> None:
+    from hsgon_local.adapters.depth.depth_plane import DepthPlaneSegmenter
+    from hsgon_local.adapters.depth.support import SupportWorkspaceNamer
+
+    from hsgon_local.agent.assembly import share_fitted_surfaces
+    from hsgon_local.agent.hsgon_agent import Perception
+    from hsgon_local.types.interfaces import SurfaceConsumer, SurfaceSource
+
+    namer, own = SupportWorkspaceNamer(), SupportWorkspaceNamer()
+    assert isinstance(namer, SurfaceSource) and isinstance(DepthPlaneSegmenter(), SurfaceConsumer)
+    segmenter = DepthPlaneSegmenter(surfaces=own)
+    share_fitted_surfaces(Perception(object(), namer, segmenter))  # type: ignore[arg-type]
+    assert segmenter.surfaces is namer  # the run's own namer: each frame is fitted once
+    plain = DepthPlaneSegmenter()  # built without fitted surfaces: it stays without
+    share_fitted_surfaces(Perception(object(), namer, plain))  # type: ignore[arg-type]
+    assert plain.surfaces is None
+    other = DepthPlaneSegmenter(surfaces=own)  # an LVLM that fits nothing leaves the segmenter its own source
+    share_fitted_surfaces(Perception(object(), TinyEncoder(), other))  # type: ignore[arg-type]
+    assert other.surfaces is own
+
+
+def test_the_local_models_preset_shares_one_support_namer() -> None:
+    pytest.importorskip("onnxruntime")
+    try:
+        resolve_model("centernet-coco80", "detector", "--detector-model", "onnx")
+    except (ModelFileProblem, UserError) as exc:
+        pytest.skip(f"CenterNet weights absent: {exc}")
+    backend = make_backend(make_run_config("local", "semantic", "models"), text_encoder=TinyEncoder())
+    assert backend.perception.segmenter.surfaces is backend.perception.lvlm
