@@ -1,7 +1,7 @@
 """An LGX-style baseline (the paper's Table 3 row): the LLM chooses the seen *object* to approach.
 
 LGX reasons at the object level: no workspaces, no hierarchy. The candidates are the graph's object
-nodes (as ``selection.NonHierarchicalRanker``'s), the question lists every unvisited one as
+nodes (as ``ranking.rankers.NonHierarchicalRanker``'s), the question lists every unvisited one as
 ``name(id)`` and the answer is constrained by a grammar to exactly one of them. The named object
 comes first (score 1); the others follow with score 0 in id order, so the agent still has somewhere
 to go when the named object can't be reached. This is a baseline to compare against, not a method

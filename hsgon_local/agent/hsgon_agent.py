@@ -28,7 +28,7 @@ from scene labels. It plans on the full reachable grid, but its rooms come only 
 3. **workspaces**: each workspace goes to the room of the observed grid point nearest (straight line, x-z)
    its position; ties go to the first point in (x, z) order. So every workspace is in exactly one room;
 4. **names**: each room is named by the agent's room namer from the names of its workspaces and their
-   objects (``selection.TextRoomNamer``: the text encoder against ``selection.ROOM_NAMES``); a room with
+   objects (``ranking.rankers.TextRoomNamer``: the text encoder against ``ranking.rankers.ROOM_NAMES``); a room with
    nothing in it, the only room, or an agent without a namer gives ``"room"``. Room ids are renumbered at
    every build.
 """
