@@ -14,9 +14,10 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from hsgon_local.adapters.llamacpp import runtime
-from hsgon_local.adapters.llamacpp.runtime import PROMPT_MODES, Deadline, LlamaCppConfig, ModelAdapter, id_order
+from hsgon_local.adapters.llamacpp.runtime import PROMPT_MODES, Deadline, LlamaCppConfig, ModelAdapter
 
 from hsgon_local.ranking import prompts
+from hsgon_local.ranking.rankers import id_order
 from hsgon_local.types import Candidate, Ranking
 from hsgon_local.types.interfaces import RankerError
 

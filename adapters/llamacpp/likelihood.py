@@ -24,11 +24,11 @@ from hsgon_local.adapters.llamacpp.runtime import (
     LlamaRuntime,
     ModelAdapter,
     cached_prefix,
-    id_order,
     unvisited_ids,
 )
 
 from hsgon_local.ranking import prompts
+from hsgon_local.ranking.rankers import id_order, sort_candidates
 from hsgon_local.types import Candidate, Ranking
 from hsgon_local.types.interfaces import RankerError
 
@@ -289,11 +289,10 @@ class LlamaCppLikelihoodRanker(PromptedRanker):
         unconditional: dict | None,
         seconds: float,
     ) -> Ranking:
-        candidates = [
+        candidates = sort_candidates([
             Candidate(ws_id, graph.workspaces[ws_id].name, score, graph.workspaces[ws_id].position)
             for ws_id, score in zip(unvisited, scores, strict=True)
-        ]
-        candidates.sort(key=lambda c: (-c.score, id_order(c.node_id)))
+        ])
         top = max(scores)
         weights = {c.node_id: math.exp(c.score - top) for c in candidates}
         total = sum(weights.values())
@@ -348,11 +347,10 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
         model = self.runtime
         scores, prompt_tokens, evaluated = self._scores(model, target, graph, unvisited, check)
         seconds = time.perf_counter() - start
-        candidates = [
+        candidates = sort_candidates([
             Candidate(ws_id, graph.workspaces[ws_id].name, score, graph.workspaces[ws_id].position)
             for ws_id, score in zip(unvisited, scores, strict=True)
-        ]
-        candidates.sort(key=lambda c: (-c.score, id_order(c.node_id)))
+        ])
         info = {"raw": "", "prompt_tokens": prompt_tokens, "evaluated_tokens": evaluated, "completion_tokens": 0,
                 "cached_prompt_tokens": prompt_tokens - evaluated, "seconds": seconds, "model": self.model_name}
         return Ranking(candidates, self.name, info=info)

@@ -293,9 +293,3 @@ class ModelAdapter:
 
 def unvisited_ids(graph: HierarchicalSceneGraph, visited: set[str]) -> list[str]:
     return [ws_id for ws_id in graph.workspaces if ws_id not in visited]
-
-
-def id_order(node_id: str) -> tuple[str, int]:
-    """``ws_10`` after ``ws_9``: ties between scores are broken by id, numerically."""
-    prefix, _, number = node_id.rpartition("_")
-    return (prefix, int(number) if number.isdigit() else 0)

@@ -34,10 +34,7 @@ import numpy as np
 
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.mapping.grid import ReachableGrid
-from hsgon_local.ranking.rankers import (
-    SimilarityTable,
-    sort_candidates,  # best first, ties by id (one order for all rankers)
-)
+from hsgon_local.ranking.rankers import SimilarityTable, sort_candidates
 from hsgon_local.types import Candidate, Ranking
 from hsgon_local.types.interfaces import TextEncoder
 

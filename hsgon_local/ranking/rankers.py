@@ -75,12 +75,14 @@ class TextRoomNamer:
         return self.room_names[int(np.argmax((rooms @ things.T).mean(axis=1)))]
 
 
-def sort_candidates(candidates: list[Candidate]) -> list[Candidate]:
-    """Highest score first; ties broken by id, so the order never depends on dict order or luck (every ranker's)."""
-    return sorted(candidates, key=lambda c: (-c.score, _id_order(c.node_id)))
+def sort_candidates(candidates: Sequence[Candidate]) -> list[Candidate]:
+    """Highest score first; ties broken by id (``id_order``) so the order never depends on dict order or luck: the
+    one order of every ranker's candidates."""
+    return sorted(candidates, key=lambda c: (-c.score, id_order(c.node_id)))
 
 
-def _id_order(node_id: str) -> tuple[str, int]:
+def id_order(node_id: str) -> tuple[str, int]:
+    """``ws_10`` after ``ws_9``: ids compare by prefix, then numerically."""
     prefix, _, number = node_id.rpartition("_")
     return (prefix, int(number) if number.isdigit() else 0)
 
