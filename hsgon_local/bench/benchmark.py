@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import errno
 import json
+import math
 import os
 import sys
 import time
@@ -138,6 +139,46 @@ def read_results_file(path: Path) -> tuple[dict[str, Any] | None, list[dict[str,
 
 def timing_path(results: Path) -> Path:
     return results.with_name(results.name.removesuffix(".jsonl") + ".timing.jsonl")
+
+
+def read_timing_file(results: Path) -> dict[str, dict[str, Any]]:
+    """Job key -> its line of the ``.timing.jsonl`` beside a results file (``seconds``, per-stage ``timing``).
+
+    Wall times are best effort; the results are what must be whole. So an absent file gives nothing, and a line
+    that is torn, not JSON or not a timing entry (a job key, finite seconds, each stage a table with finite
+    seconds) is skipped, not refused."""
+    path = timing_path(Path(results))
+    if not path.is_file():
+        return {}
+    entries: dict[str, dict[str, Any]] = {}
+    for raw in path.read_text(errors="replace").splitlines():
+        try:
+            entry = json.loads(raw)
+        except json.JSONDecodeError:
+            continue  # a torn last line of a killed run
+        if _is_timing_entry(entry):
+            entries[entry["job"]] = entry
+    return entries
+
+
+def _is_timing_entry(entry: Any) -> bool:
+    def seconds(value: Any) -> bool:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+    if not isinstance(entry, dict) or not isinstance(entry.get("job"), str) or not seconds(entry.get("seconds")):
+        return False
+    stages = entry.get("timing")
+    return isinstance(stages, dict) and all(isinstance(v, dict) and seconds(v.get("seconds")) for v in stages.values())
+
+
+def mean_stage_seconds(entries: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """Seconds per stage (all but the whole ``episode``) summed over timing entries, over their number."""
+    stages: dict[str, float] = {}
+    for entry in entries:
+        for stage, values in entry["timing"].items():
+            if stage != "episode":
+                stages[stage] = stages.get(stage, 0.0) + float(values["seconds"])
+    return {stage: total / len(entries) for stage, total in stages.items()} if entries else {}
 
 
 # ---------------------------------------------------------------- the worker side

@@ -119,24 +119,6 @@ def paper_priced(record: dict[str, Any]) -> dict[str, float]:
     return {"lvlm": lvlm * PAPER["lvlm_seconds"], "llm": llm * PAPER["llm_seconds"]}
 
 
-def read_timing(results: Path) -> dict[str, dict[str, Any]]:
-    """Job key -> its timing line (wall seconds, per-stage seconds); an absent file gives nothing."""
-    from hsgon_local.bench.benchmark import timing_path
-
-    path = timing_path(Path(results))
-    lines: dict[str, dict[str, Any]] = {}
-    if not path.is_file():
-        return lines
-    for raw in path.read_text(errors="replace").splitlines():
-        try:
-            entry = json.loads(raw)
-        except json.JSONDecodeError:
-            continue  # a torn last line: timing is best effort
-        if isinstance(entry, dict) and "job" in entry:
-            lines[entry["job"]] = entry
-    return lines
-
-
 def _groups(records: Sequence[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for record in records:
@@ -149,12 +131,12 @@ def _round(values: dict[str, float]) -> dict[str, float]:
 
 
 def cost_report(results: Path, reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    from hsgon_local.bench.benchmark import read_results
+    from hsgon_local.bench.benchmark import read_results, read_timing_file
 
     records = read_results(Path(results))
     if not records:
         raise CostModelError(f"{results}: holds no episode results")
-    timing = read_timing(Path(results))
+    timing = read_timing_file(Path(results))
     rows = []
     for (label, setting), group in _groups(records).items():
         counts = {key: round(mean(float((r.get("queries") or {}).get(key, 0)) for r in group), 4)
@@ -179,15 +161,13 @@ def cost_report(results: Path, reports: Sequence[dict[str, Any]]) -> dict[str, A
 
 
 def _measured(timings: Sequence[dict[str, Any]], episodes: int) -> dict[str, Any] | None:
+    from hsgon_local.bench.benchmark import mean_stage_seconds
+
     if not timings:
         return None
-    stages: dict[str, float] = {}
-    for entry in timings:
-        for stage, values in (entry.get("timing") or {}).items():
-            if stage != "episode" and isinstance(values, dict):
-                stages[stage] = stages.get(stage, 0.0) + float(values.get("seconds", 0.0))
+    stages = mean_stage_seconds(timings)
     return {"episodes": len(timings), "of": episodes, "seconds": round(mean(float(t["seconds"]) for t in timings), 6),
-            "stages": {k: round(v / len(timings), 6) for k, v in stages.items()}}
+            "stages": {k: round(v, 6) for k, v in stages.items()}}
 
 
 def _backend_name(report: dict[str, Any]) -> str:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw
 
-from hsgon_local.bench.benchmark import ResultsFileError, read_results_file, timing_path
+from hsgon_local.bench.benchmark import ResultsFileError, mean_stage_seconds, read_results_file, read_timing_file
 from hsgon_local.bench.stats import by_step, compare, success_at, verdict
 from hsgon_local.types.files import replacing, write_atomic
 
@@ -168,31 +168,11 @@ def _add_timing(row: dict[str, Any], timings: list[dict[str, Any]]) -> None:
     if not timings:
         return
     row["seconds_per_episode"] = _mean([t["seconds"] for t in timings])
-    stages: dict[str, list[float]] = defaultdict(list)
-    for t in timings:
-        for stage, values in t["timing"].items():
-            if stage != "episode":
-                stages[stage].append(values["seconds"])
-    row["stage_seconds"] = {stage: sum(v) / len(timings) for stage, v in stages.items()}
+    row["stage_seconds"] = mean_stage_seconds(timings)
 
 
 def _mean(values: list[float]) -> float:
     return float(np.mean(values)) if values else 0.0
-
-
-def load_timings(results: Path) -> dict[str, dict[str, Any]]:
-    path = timing_path(results)
-    if not path.exists():
-        return {}
-    timings = {}
-    for line in path.read_text().splitlines():
-        try:
-            entry = json.loads(line)
-            if isinstance(entry.get("seconds"), (int, float)) and isinstance(entry.get("timing"), dict):
-                timings[entry["job"]] = entry
-        except (json.JSONDecodeError, KeyError, TypeError, AttributeError):
-            continue  # wall times are best effort; results are what must be whole
-    return timings
 
 
 def _ci(value: float, interval: tuple[float, float] | list[float], digits: int = 4) -> str:
@@ -543,7 +523,7 @@ def read_many(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, dict[s
                                        "a report would count it twice; give each result once")
             first_file[record["job"]] = path
             records.append(_with_run_facts(record, shared))
-        timings.update(load_timings(path))
+        timings.update(read_timing_file(path))
     return records, timings
 
 

@@ -356,3 +356,22 @@ def test_resume_with_other_jobs_is_an_error(tiny: dict[str, Any], tmp_path: Path
         assert code == EXIT_BAD_INPUT, extra
         assert str(out) in err and words in err, (extra, err)
         assert out.read_text() == "".join(lines[:4])
+
+
+def test_one_timing_file_reader_keeps_whole_entries_and_skips_the_rest(tmp_path: Path) -> None:
+    """The report and the cost model read the ``.timing.jsonl`` through one reader: a damaged line never stops them,
+    and an entry they could not add up (no job, non-finite or missing seconds, a stage that is no table) is left out."""
+    from hsgon_local.bench.benchmark import mean_stage_seconds, read_timing_file, timing_path
+
+    results = tmp_path / "results.jsonl"
+    good = {"job": "a", "seconds": 2.0, "timing": {"rank": {"seconds": 0.5}, "episode": {"seconds": 2.0}}}
+    lines = [good, {"job": "b", "seconds": 1.0, "timing": {"rank": {"seconds": 1.5}, "detect": {"seconds": 0.25}}},
+             {"seconds": 1.0, "timing": {}}, {"job": "c", "seconds": "1", "timing": {}},
+             {"job": "d", "seconds": True, "timing": {}}, {"job": "e", "seconds": 1.0, "timing": {"rank": 0.5}},
+             {"job": "f", "seconds": 1.0, "timing": {"rank": {"seconds": None}}}, ["job", "g"]]
+    text = "".join(json.dumps(line) + "\n" for line in lines) + '{"job": "h", "seconds": NaN, "timing": {}}\n{"job": "to'
+    timing_path(results).write_text(text)
+    entries = read_timing_file(results)
+    assert list(entries) == ["a", "b"] and entries["a"] == good
+    assert mean_stage_seconds(list(entries.values())) == {"rank": 1.0, "detect": 0.125}  # the whole episode left out
+    assert read_timing_file(tmp_path / "absent.jsonl") == {} and mean_stage_seconds([]) == {}
