@@ -19,7 +19,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import random
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -28,11 +27,17 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from hsgon_local.bench.benchmark import ResultsFileError, mean_stage_seconds, read_results_file, read_timing_file
-from hsgon_local.bench.stats import by_step, compare, success_at, verdict
+from hsgon_local.bench.stats import (
+    BOOTSTRAP_SAMPLES,
+    BOOTSTRAP_SEED,
+    bootstrap_interval,
+    by_step,
+    compare,
+    success_at,
+    verdict,
+)
 from hsgon_local.types.files import replacing, write_atomic
 
-BOOTSTRAP_SAMPLES = 1000
-BOOTSTRAP_SEED = 0
 RANKER_LABELS = {
     "semantic": "HSG-ON-semantic", "llm": "HSG-ON-LLM", "likelihood": "HSG-ON-likelihood",
     "nonhier": "Non-hierarchical", "random": "Random workspace (lower bound)", "nearest": "Nearest workspace",
@@ -49,16 +54,6 @@ PAPER_TABLE3 = {
     ("semantic", "unconstrained"): (0.6854, 0.4433),
 }
 PAPER_BASELINES_CONSTRAINED_SR = {"VLFM": 0.3833, "PixNav": 0.3764, "LGX": 0.3202, "GAMap": 0.2090}
-
-
-def bootstrap_interval(values: list[float], seed: int = BOOTSTRAP_SEED) -> tuple[float, float]:
-    """95 % percentile bootstrap interval of the mean."""
-    if not values:
-        return (0.0, 0.0)
-    rng = random.Random(seed)
-    n = len(values)
-    means = sorted(sum(values[rng.randrange(n)] for _ in range(n)) / n for _ in range(BOOTSTRAP_SAMPLES))
-    return (means[int(0.025 * BOOTSTRAP_SAMPLES)], means[int(0.975 * BOOTSTRAP_SAMPLES) - 1])
 
 
 def method_label(record: dict[str, Any]) -> str:

@@ -81,20 +81,29 @@ def by_step(records: Sequence[Mapping[str, Any]], budget: int) -> tuple[list[flo
 # ---------------------------------------------------------------- paired comparisons
 
 
+def bootstrap_interval(values: Sequence[float], seed: int = BOOTSTRAP_SEED,
+                       samples: int = BOOTSTRAP_SAMPLES) -> tuple[float, float]:
+    """The 95 % percentile interval of the mean of ``values`` over ``samples`` resamples with replacement (seeded):
+    the one bootstrap of the reports, for a method's SR and SPL and for a paired difference alike."""
+    if len(values) == 0:
+        return (0.0, 0.0)
+    array = np.asarray(values, dtype=float)
+    rng = np.random.default_rng(seed)
+    means = np.sort(array[rng.integers(0, len(array), size=(samples, len(array)))].mean(axis=1))
+    tail = (1.0 - LEVEL) / 2
+    return (float(means[int(tail * samples)]), float(means[int((1.0 - tail) * samples) - 1]))
+
+
 def paired_bootstrap(a: Sequence[float], b: Sequence[float], seed: int = BOOTSTRAP_SEED,
                      samples: int = BOOTSTRAP_SAMPLES) -> tuple[float, float, float]:
-    """(mean(a) - mean(b), low, high): the 95 % percentile interval of the difference over ``samples``
-    resamples of the episode pairs (the same indices for both methods)."""
+    """(mean(a) - mean(b), low, high): the interval of the difference over resamples of the episode pairs (the
+    same indices for both methods)."""
     if len(a) != len(b):
         raise ValueError(f"paired values need the same episodes: {len(a)} vs {len(b)}")
     if not a:
         return (0.0, 0.0, 0.0)
     differences = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    rng = np.random.default_rng(seed)
-    means = np.sort(differences[rng.integers(0, len(differences), size=(samples, len(differences)))].mean(axis=1))
-    tail = (1.0 - LEVEL) / 2
-    low, high = means[int(tail * samples)], means[int((1.0 - tail) * samples) - 1]
-    return (float(differences.mean()), float(low), float(high))
+    return (float(differences.mean()), *bootstrap_interval(differences, seed, samples))
 
 
 def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> float:

@@ -21,7 +21,6 @@ from hsgon_local.bench.report import (
     PAPER_TABLE3,
     RANKER_LABELS,
     bar_chart,
-    bootstrap_interval,
     by_step_chart,
     curve_colours,
     findings,
@@ -106,28 +105,6 @@ def test_category_split_counts(tmp_path: Path) -> None:
         uncategorised = sum(r["category"] not in (SMALL, LARGE) for r in group)
         assert row[f"{SMALL} n"] + row[f"{LARGE} n"] + uncategorised == row["episodes"]
     assert summarise(records)[0][f"{SMALL} n"] == 6 and summarise(records)[0][f"{LARGE} n"] == 3
-
-
-def test_bootstrap_interval() -> None:
-    rng = random.Random(11)
-    for n in (1, 2, 5, 30, 180):
-        for p in (0.1, 0.5, 0.9):
-            values = [1.0 if rng.random() < p else 0.0 for _ in range(n)]
-            mean = sum(values) / n
-            lo, hi = bootstrap_interval(values)
-            assert min(values) <= lo <= mean <= hi <= max(values), (n, p, lo, mean, hi)
-            assert bootstrap_interval(values) == (lo, hi)  # seeded: the same every time
-            assert bootstrap_interval(list(values), seed=0) == (lo, hi)
-        spl = [rng.uniform(0, 1) for _ in range(n)]
-        lo, hi = bootstrap_interval(spl)
-        assert lo <= sum(spl) / n <= hi
-    assert bootstrap_interval([]) == (0.0, 0.0)
-    assert bootstrap_interval([0.25] * 7) == (0.25, 0.25)
-    spread = [rng.uniform(0, 1) for _ in range(40)]
-    assert bootstrap_interval(spread, seed=1) != bootstrap_interval(spread, seed=2)  # the seed is used
-    many = [float(i % 2) for i in range(40)]
-    wide, narrow = bootstrap_interval(many[:10]), bootstrap_interval(many * 10)
-    assert wide[1] - wide[0] > narrow[1] - narrow[0]
 
 
 def test_timings_give_seconds_per_episode() -> None:

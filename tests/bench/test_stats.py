@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+import random
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from hsgon_local.bench.stats import (
+    bootstrap_interval,
     by_step,
     compare,
     mcnemar_exact,
@@ -142,3 +144,27 @@ def test_spl_at_the_budget_equals_the_recorded_spl_on_real_results() -> None:
     for record in records:
         assert success_at(record, budget) == record["success"]
         assert math.isclose(spl_at(record, budget), record["spl"], abs_tol=2e-6), record["job"]
+
+
+def test_bootstrap_interval() -> None:
+    rng = random.Random(11)
+    for n in (1, 2, 5, 30, 180):
+        for p in (0.1, 0.5, 0.9):
+            values = [1.0 if rng.random() < p else 0.0 for _ in range(n)]
+            mean = sum(values) / n
+            lo, hi = bootstrap_interval(values)
+            assert min(values) <= lo <= mean <= hi <= max(values), (n, p, lo, mean, hi)
+            assert bootstrap_interval(values) == (lo, hi)  # seeded: the same every time
+            assert bootstrap_interval(list(values), seed=0) == (lo, hi)
+        spl = [rng.uniform(0, 1) for _ in range(n)]
+        lo, hi = bootstrap_interval(spl)
+        assert lo <= sum(spl) / n <= hi
+    assert bootstrap_interval([]) == (0.0, 0.0)
+    assert bootstrap_interval([0.25] * 7) == (0.25, 0.25)
+    spread = [rng.uniform(0, 1) for _ in range(40)]
+    assert bootstrap_interval(spread, seed=1) != bootstrap_interval(spread, seed=2)  # the seed is used
+    many = [float(i % 2) for i in range(40)]
+    wide, narrow = bootstrap_interval(many[:10]), bootstrap_interval(many * 10)
+    assert wide[1] - wide[0] > narrow[1] - narrow[0]
+    a, b = [rng.uniform(0, 1) for _ in range(30)], [rng.uniform(0, 1) for _ in range(30)]
+    assert paired_bootstrap(a, b)[1:] == bootstrap_interval([x - y for x, y in zip(a, b, strict=True)])  # one resampler
