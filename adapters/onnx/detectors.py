@@ -42,11 +42,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from hsgon_local.adapters import onnx_session
 from PIL import Image
 
 from hsgon_local.models.registry import ModelError, load_registry
 from hsgon_local.types import Detection, Observation
-from hsgon_local.types.errors import UserError, missing_extra
+from hsgon_local.types.errors import UserError
 from hsgon_local.types.vocabulary import COCO80_CLASSES
 
 CENTERNET_MODEL = "centernet-coco80"
@@ -63,14 +64,6 @@ class DetectorInputError(UserError, ValueError):
 
 
 # --------------------------------------------------------------------------------------------- shared
-
-
-def _import_onnxruntime() -> Any:
-    try:
-        import onnxruntime
-    except ImportError:
-        raise missing_extra("onnxruntime", "onnx", "the ONNX detectors") from None
-    return onnxruntime
 
 
 def resolve_model_path(model_path: str | Path | None, registry_name: str | None, what: str) -> Path:
@@ -91,20 +84,13 @@ def resolve_model_path(model_path: str | Path | None, registry_name: str | None,
 
 
 def open_session(path: Path, threads: int, what: str) -> Any:
-    """An onnxruntime CPU session on ``path``; any load failure becomes one line naming the file."""
+    """An onnxruntime CPU session on ``path`` (``onnx_session``); any load failure becomes one line naming the file."""
     if threads < 1:
         raise DetectorModelError(f"threads must be >= 1 for the {what}, got {threads}")
-    ort = _import_onnxruntime()
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.log_severity_level = 3
-    try:
-        return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
-    except Exception as exc:  # onnxruntime raises its own exception types (InvalidProtobuf, Fail, ...)
-        detail = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
-        raise DetectorModelError(f"{path} is not a loadable ONNX model for the {what}: {detail}") from None
+    def load_error(detail: str) -> DetectorModelError:
+        return DetectorModelError(f"{path} is not a loadable ONNX model for the {what}: {detail}")
+
+    return onnx_session.open_session(path, threads, what, load_error)
 
 
 def check_thresholds(score_threshold: float, nms_iou: float, max_detections: int) -> None:

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from hsgon_local.adapters.onnx_session import open_session
 
 from hsgon_local.models.registry import ModelFileError, load_registry
 
@@ -29,13 +30,13 @@ INSTALL_HINT = "pip install 'hsgon-local[onnx]'"
 
 def _import_runtime():
     try:
-        import onnxruntime
+        import onnxruntime  # noqa: F401 - checked here so both missing packages get the one message
         import tokenizers
     except ImportError as exc:
         raise ImportError(
             f"the MiniLM text encoder needs onnxruntime and tokenizers ({exc.name} is missing): {INSTALL_HINT}"
         ) from None
-    return onnxruntime, tokenizers
+    return tokenizers
 
 
 class MiniLMTextEncoder:
@@ -60,7 +61,7 @@ class MiniLMTextEncoder:
             raise ValueError(f"threads must be >= 1, got {threads}")
         if cache_size < 0:
             raise ValueError(f"cache_size must be >= 0, got {cache_size}")
-        ort, tokenizers = _import_runtime()
+        tokenizers = _import_runtime()
         registry = load_registry()
         # A path the caller gives is trusted as is; a file the registry finds is checked (sha256).
         self.model_path = registry.get(MODEL_NAME).resolve(model_path, verify=model_path is None)
@@ -71,18 +72,9 @@ class MiniLMTextEncoder:
         self._tokenizer.enable_truncation(max_length=MAX_TOKENS)
         self._tokenizer.enable_padding(pad_id=0, pad_type_id=0, pad_token="[PAD]")  # to the batch's longest
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.log_severity_level = 3
-        try:
-            self._session = ort.InferenceSession(
-                str(self.model_path), sess_options=options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as exc:  # onnxruntime raises its own exception types
-            detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ModelFileError(f"cannot load the MiniLM ONNX model {self.model_path}: {detail}") from None
+        model = self.model_path
+        self._session = open_session(model, threads, "MiniLM text encoder",
+                                     lambda detail: ModelFileError(f"cannot load the MiniLM ONNX model {model}: {detail}"))
         inputs = {i.name for i in self._session.get_inputs()}
         expected = {"input_ids", "attention_mask", "token_type_ids"}
         if not expected <= inputs:
