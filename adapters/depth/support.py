@@ -77,13 +77,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
-from hsgon_local.types import Detection, FittedSurface, Intrinsics, Observation
+from hsgon_local.types import Detection, FittedSurface, Observation
 from hsgon_local.types.errors import UserError
-from hsgon_local.types.geometry import box_mask, camera_to_world, pixel_rays_camera
+from hsgon_local.types.geometry import backproject_image, box_mask
 
 FURNITURE = frozenset(
     {"dining table", "bed", "couch", "chair", "bench", "toilet", "sink", "refrigerator", "oven", "microwave", "tv"}
@@ -378,27 +377,15 @@ class SupportWorkspaceNamer:
 
 
 def world_points(observation: Observation, max_depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W, 3) world coordinates of every pixel (NaN without a valid depth) and the (H, W) validity mask."""
+    """(H, W, 3) world coordinates of every pixel (NaN without a valid depth) and the (H, W) validity mask: the
+    frame checked, then ``geometry.backproject_image``."""
     depth = np.asarray(observation.depth, dtype=np.float32)
     frame_size = np.asarray(observation.rgb).shape[:2]
     if depth.ndim != 2 or depth.shape != frame_size:
         raise FrameError(
             f"observation.depth must be an (H, W) map in metres the size of the RGB frame {frame_size}, got {depth.shape}"
         )
-    valid = np.isfinite(depth) & (depth > 0)
-    if max_depth is not None:
-        valid &= depth <= max_depth
-    # geometry.backproject's arithmetic on the whole image at once (its rays times the depth, then the
-    # camera-to-world transform), kept image-shaped: 10x faster than gathering the valid pixels first.
-    transform = camera_to_world(observation.pose)
-    cam = _rays(observation.intrinsics) * np.where(valid, depth, np.nan)[..., None]
-    points = cam @ transform[:3, :3].T + transform[:3, 3]
-    return points, valid
-
-
-@lru_cache(maxsize=8)
-def _rays(intrinsics: Intrinsics) -> np.ndarray:
-    return pixel_rays_camera(intrinsics)
+    return backproject_image(depth, observation.pose, observation.intrinsics, max_depth)
 
 
 def horizontal_pixels(points: np.ndarray, max_tilt_deg: float = 20.0) -> np.ndarray:

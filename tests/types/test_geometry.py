@@ -247,3 +247,17 @@ def test_real_frame_points_lie_on_the_drawn_boxes(ithor_scenes):
             assert inside.mean() > 0.97, (scene.objects[int(index)].type, inside.mean())
             checked += 1
     assert checked >= 10
+
+
+def test_backproject_image_is_backproject_of_every_pixel_kept_image_shaped() -> None:
+    from hsgon_local.types.geometry import backproject_image
+
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.2, 6.0, (40, 50)).astype(np.float32)
+    depth[:4, :6], depth[7, 7], depth[8, 8] = 0.0, np.nan, -1.0
+    pose, intrinsics = Pose(0.5, 0.9, -1.0, 211.0, 30.0), Intrinsics(50, 40, 70.0)
+    for max_depth in (None, 3.0):
+        points, valid = backproject_image(depth, pose, intrinsics, max_depth)
+        assert points.shape == (40, 50, 3) and np.isnan(points[~valid]).all()
+        assert np.abs(points[valid] - backproject(depth, pose, intrinsics, max_depth=max_depth)).max() < 1e-9
+    assert valid.sum() == int(((depth > 0) & (depth <= 3.0)).sum())
