@@ -1,32 +1,103 @@
-"""The committed benchmark results are what the code produces: the first scene's jobs, rerun from the file's
-own header (its configuration), give the committed lines byte for byte."""
+"""The committed benchmark results are what the code produces: for every results file under benchmarks/ (the room
+set, the LLM rankers, the houses), the first scene's jobs, rerun from the file's own header (its configuration),
+give the committed lines byte for byte (the first scene only, to keep the suite short).
+
+One exception, which is the model's and not ours: a llama.cpp ranker's log-likelihoods (the scores it ranks by)
+and its token counts differ in their last digits from one llama.cpp build to another (the portable build this
+machine installs gives co-occurrence scores up to ~0.3 apart from the build that wrote ``ithor_llm``). Its lines
+must match in everything else: every decision, path, success, graph and query count."""
 
 from __future__ import annotations
 
+import gzip
 import json
 from pathlib import Path
+from typing import Any
 
-from hsgon_local.bench.benchmark import header_line, plan_jobs, read_results_file, run_benchmark
-from hsgon_local.config.run_config import make_run_config
+import pytest
+from conftest import skip_or_fail
+
+from hsgon_local.bench.benchmark import header_line, plan_jobs, run_benchmark
+from hsgon_local.config.run_config import RunConfig
 from hsgon_local.evaluation.episodes import load_episodes
+from hsgon_local.evaluation.runner import EpisodeSpec
+from hsgon_local.types.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[2]
-RESULTS = ROOT / "benchmarks" / "reports" / "ithor_oracle" / "results.jsonl"
-EPISODES = ROOT / "benchmarks" / "episodes_ithor_v1.json"
+BENCHMARKS = ROOT / "benchmarks"
+COMMITTED = sorted(p for p in BENCHMARKS.rglob("results.jsonl*") if p.name in ("results.jsonl", "results.jsonl.gz"))
 
 
-def test_the_first_scene_of_the_committed_results_reproduces(tmp_path: Path) -> None:
-    header, records = read_results_file(RESULTS)
-    assert header is not None and header["format"] == "hsgon_results/v2"
+def _lines(path: Path) -> list[str]:
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rt", encoding="utf-8") as handle:
+        return handle.read().splitlines(keepends=True)
+
+
+def _merged(base: dict[str, Any], own: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in own.items():
+        merged[key] = _merged(merged[key], value) if isinstance(value, dict) and isinstance(merged.get(key), dict) else value
+    return merged
+
+
+def _config_of(header: dict[str, Any], record: dict[str, Any]) -> RunConfig:
+    """The run configuration of a job: the header's shared part with the record's own (its ranker and setting as
+    they were, model threads included); the scene file by name from benchmarks/ (the built-in set: none)."""
+    data = _merged(json.loads(json.dumps(header["config"])), record["config"]["config"])
+    scenes = data["environment"]["scenes"]
+    data["environment"]["scenes"] = None if scenes == "<built-in>" else str(BENCHMARKS / scenes)
+    return RunConfig.from_dict(data)
+
+
+def _episodes(ids: list[str]) -> list[EpisodeSpec]:
+    """The episodes of these ids, from the committed episode file that holds them all."""
+    for path in sorted(BENCHMARKS.glob("episodes_*.json")):
+        by_id = {e.episode_id: e for e in load_episodes(path)}
+        if all(i in by_id for i in ids):
+            return [by_id[i] for i in ids]
+    raise AssertionError(f"no committed episode file holds {ids[:3]}...")
+
+
+def test_every_committed_results_file_is_covered() -> None:
+    names = {str(p.relative_to(BENCHMARKS)) for p in COMMITTED}
+    assert {"reports/ithor_oracle/results.jsonl", "reports/ithor_llm/results.jsonl",
+            "reports/houses_oracle/results.jsonl.gz"} <= names
+
+
+@pytest.mark.parametrize("results", COMMITTED, ids=lambda p: str(p.parent.name))
+def test_the_first_scene_of_a_committed_results_file_reproduces(results: Path, tmp_path: Path) -> None:
+    lines = _lines(results)
+    header, records = json.loads(lines[0]), [json.loads(line) for line in lines[1:]]
+    assert header["format"] == "hsgon_results/v2"
     rankers = list(dict.fromkeys(r["ranker"] for r in records))
     settings = list(dict.fromkeys(r["setting"] for r in records))
+    episode_ids = list(dict.fromkeys(r["episode_id"] for r in records))
+    assert len(records) == len(episode_ids) * len(rankers) * len(settings)  # every job of the plan, once
     first_scene = records[0]["scene"]
-    episodes = [e for e in load_episodes(EPISODES) if e.scene == first_scene]
-    plan = plan_jobs(episodes, make_run_config("local"), rankers, settings)
-    assert header_line(plan) == RESULTS.read_text().splitlines(keepends=True)[0]  # the same configuration
+    episodes = _episodes(list(dict.fromkeys(r["episode_id"] for r in records if r["scene"] == first_scene)))
+    own = {(r["ranker"], r["setting"]): r for r in records}
+    try:
+        plan = plan_jobs(episodes, lambda ranker, setting: _config_of(header["header"], own[(ranker, setting)]),
+                         rankers, settings)
+    except UserError as exc:  # a model file of its rankers that is not installed here: skip (fail under CI)
+        skip_or_fail(f"{results.parent.name}: {exc}")
+    assert header_line(plan) == lines[0]  # the same configuration
+    committed = lines[: 1 + len(plan.jobs)]
+    assert {json.loads(line)["scene"] for line in committed[1:]} == {first_scene}
     out = tmp_path / "rerun.jsonl"
     assert run_benchmark(plan, out) == len(plan.jobs)
-    committed = RESULTS.read_text().splitlines(keepends=True)[: 1 + len(plan.jobs)]
-    assert out.read_text().splitlines(keepends=True) == committed
-    assert len(records) == len(load_episodes(EPISODES)) * len(rankers) * len(settings)
-    assert {json.loads(line)["scene"] for line in committed[1:]} == {first_scene}
+    rerun = out.read_text().splitlines(keepends=True)
+    assert len(rerun) == len(committed) and rerun[0] == committed[0]
+    for new, old in zip(rerun[1:], committed[1:], strict=True):
+        if "ranker" in json.loads(old)["config"].get("models", {}):  # a model ranker: all but the build's digits
+            assert _without_model_digits(json.loads(new)) == _without_model_digits(json.loads(old))
+        else:
+            assert new == old
+
+
+def _without_model_digits(record: dict[str, Any]) -> dict[str, Any]:
+    steps = [{**step, "goal": {**step["goal"], "score": None},
+              "runner_up": step["runner_up"] and {**step["runner_up"], "score": None}} for step in record["steps"]]
+    queries = {k: v for k, v in record["queries"].items() if not (k.startswith("llm_") and k.endswith("_tokens"))}
+    return {**record, "steps": steps, "queries": queries}
