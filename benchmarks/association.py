@@ -34,11 +34,12 @@ import numpy as np
 from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+from hsgon_local.agent.hsgon_agent import HSGONAgent
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation.episodes import load_episodes
 from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
 from hsgon_local.graph import scene_graph as current_graph
+from hsgon_local.perception.pipeline import Perception
 from hsgon_local.ranking.rankers import SemanticRanker
 from hsgon_local.types import Detection, GroundTruth, Observation
 from hsgon_local.world.scenes import default_scenes_path, load_scenes
@@ -81,7 +82,8 @@ class TracedGraph:
     def __init__(self, graph: Any, tap: TruthTap, convert: Callable[[Any], Any]) -> None:
         self.graph, self.tap, self.convert, self.tally = graph, tap, convert, Tally()
 
-    def merge(self, local: Any) -> Any:
+    def merge(self, local: Any, association: Any = None) -> Any:
+        assert association is None, "oracle perception: the merge associates (a baseline graph can't take one)"
         report = self.graph.merge(self.convert(local))
         for drop, keep in getattr(report, "fused_objects", {}).items():
             self.tally.node_truth[keep] |= self.tally.node_truth.pop(drop, set())

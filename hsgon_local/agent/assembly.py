@@ -2,7 +2,8 @@
 agent over them (``make_agent``): the same for ``hsgon episode``, a benchmark worker and a robot integrator.
 
 A backend profile is only data (``hsgon_local.config.profiles``); this module turns a resolved config into
-objects. Nothing heavy is imported until an adapter's ``build()`` runs, and a missing package surfaces as
+objects (the room layer's namer too: a ``TextRoomNamer`` over the run's text encoder, so no ranker is asked to name
+rooms). Nothing heavy is imported until an adapter's ``build()`` runs, and a missing package surfaces as
 that adapter's one-line error naming the extra to install. The capabilities that join two roles are wired
 here, once, through their Protocols: a model LVLM gets the per-object answer cache and a model ranker the
 semantic fallback (``ModelBacked``), and a segmenter that segments fitted surfaces takes the run's own
@@ -13,11 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, Perception, PerceptionCache
+from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, PerceptionCache
 from hsgon_local.config.adapter_registry import BuildContext
 from hsgon_local.config.run_config import RunConfig
 from hsgon_local.perception.lvlm_cache import InstanceCachedLVLM
-from hsgon_local.ranking.rankers import FallbackRanker, SemanticRanker
+from hsgon_local.perception.pipeline import Perception
+from hsgon_local.ranking.rankers import FallbackRanker, RoomNamer, SemanticRanker, TextRoomNamer
 from hsgon_local.types.interfaces import ModelBacked, Ranker, SurfaceConsumer, SurfaceSource, TextEncoder
 
 
@@ -27,6 +29,7 @@ class Backend:
     perception: Perception
     text_encoder: TextEncoder
     ranker: Ranker
+    room_namer: RoomNamer | None = None  # names the agent's rooms (the room layer's, not the ranker's job)
 
     def describe(self) -> dict[str, str]:
         return {
@@ -59,11 +62,11 @@ def make_backend(config: RunConfig, text_encoder: TextEncoder | None = None) -> 
     ranker = config.ranker.build(context)
     if isinstance(config.ranker, ModelBacked):
         ranker = FallbackRanker(ranker, SemanticRanker(encoder))
-    return Backend(config, perception, encoder, ranker)
+    return Backend(config, perception, encoder, ranker, TextRoomNamer(encoder))
 
 
 def make_agent(backend: Backend, cache: PerceptionCache | None = None) -> HSGONAgent:
     """The HSG-ON agent over a built backend, under the run's protocol (scan step, arrive tolerance)."""
     protocol = backend.config.protocol
     agent_config = AgentConfig(scan_step_deg=protocol.scan_step_deg, arrive_tolerance=protocol.arrive_tolerance)
-    return HSGONAgent(backend.perception, backend.ranker, agent_config, cache=cache)
+    return HSGONAgent(backend.perception, backend.ranker, agent_config, cache=cache, room_namer=backend.room_namer)

@@ -36,7 +36,8 @@ from scene labels. It plans on the full reachable grid, but its rooms come only 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -50,10 +51,10 @@ from hsgon_local.agent.perception_cache import (
     chain_start,
     frame_key,
 )
-from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph, build_local_graph, detection_clouds
+from hsgon_local.graph.local_graph import LocalSceneGraph, build_local_graph, detection_clouds, local_objects
 from hsgon_local.graph.nodes import RoomNode
 from hsgon_local.graph.points import PointCloud
-from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, MergeReport
+from hsgon_local.graph.scene_graph import Association, HierarchicalSceneGraph, MergeReport
 from hsgon_local.mapping.free_space import (  # noqa: F401 - FloorLookup, sight_mask, ray_mask: re-exported
     RAY_STRIDE,
     SIGHT_STEP,
@@ -65,31 +66,18 @@ from hsgon_local.mapping.free_space import (  # noqa: F401 - FloorLookup, sight_
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.mapping.occupancy import DEFAULT_CAMERA_HEIGHT, ObservedMap
 from hsgon_local.mapping.rooms import MIN_ROOM_AREA, segment_rooms
+from hsgon_local.perception.pipeline import Perception, PerceptionPipeline
 from hsgon_local.ranking.rankers import UNNAMED_ROOM, RoomNamer
-from hsgon_local.types import Action, AgentSummary, NavigateTo, Observation, Rotate
+from hsgon_local.types import Action, AgentSummary, Detection, NavigateTo, Observation, Rotate
 from hsgon_local.types.interfaces import (
-    Detector,
     ExplorationAware,
-    InstanceKeyed,
     PoseAware,
     Ranker,
     Resettable,
-    Segmenter,
-    UsesDetections,
-    WorkspaceLVLM,
     usage_of,
 )
 from hsgon_local.types.protocol import Setting
 from hsgon_local.types.timing import Timer, query_counts, totals_dict
-
-
-@dataclass
-class Perception:
-    """The three perception roles; any adapter satisfying the Protocols fits."""
-
-    detector: Detector
-    lvlm: WorkspaceLVLM
-    segmenter: Segmenter
 
 
 @dataclass(frozen=True)
@@ -127,12 +115,10 @@ class HSGONAgent:
                             if isinstance(a, Resettable)]
         self._pose_aware = ranker if isinstance(ranker, PoseAware) else None
         self._exploration_aware = ranker if isinstance(ranker, ExplorationAware) else None
-        self._keyed_lvlm = perception.lvlm if isinstance(perception.lvlm, InstanceKeyed) else None
-        self._detections_to_segmenter = perception.segmenter if isinstance(perception.segmenter, UsesDetections) else None
-        # Rooms are named by the namer given, else by a ranker that can name them (one with a text encoder).
-        self._room_namer = room_namer or (ranker if isinstance(ranker, RoomNamer) else None)
+        self.pipeline = PerceptionPipeline(perception, self.timer)  # detect -> name -> segment, as `hsgon perceive`
+        self._room_namer = room_namer  # the room layer's: the ranker is asked to rank, once per decision, nothing else
         # Whole scans are shared only where perception keeps no state of its own (a keyed LVLM remembers instances).
-        self._may_share_scans = cache is not None and cache.share_scans and self._keyed_lvlm is None
+        self._may_share_scans = cache is not None and cache.share_scans and self.pipeline.keyed is None
 
     def reset(self, target: str, grid: ReachableGrid | None, setting: Setting | None = None, seed: int = 0,
               grid_size: float = 0.25, camera_height: float = DEFAULT_CAMERA_HEIGHT) -> None:
@@ -264,20 +250,21 @@ class HSGONAgent:
         with self.timer.span("rooms", "segment"):
             self.map.look_from(pose.xz)
             self.map.mark_rays(observation)
+        association = None
         if self.cache is None:
-            local, counters = self._perceive(observation)
+            local, association, counters = self._perceive(observation)
         else:
             key = key or frame_key(observation, self.depth_range)
             cached = self.cache.frames.get(key)
             if cached is not None:
                 self.cache.hits += 1
-                self._replay_counters(cached.counters)
+                self.pipeline.replay(cached.counters)
                 local, counters = cached.local, cached.counters
             else:
-                local, counters = self._perceive(observation)
+                local, association, counters = self._perceive(observation)
                 self.cache.frames[key] = CachedFrame(local, counters)
         with self.timer.span("graph", "hsg"):
-            report = self._graph.merge(local)
+            report = self._graph.merge(local, association)
         self._remember_new_instances(local, report)
         return counters
 
@@ -324,7 +311,7 @@ class HSGONAgent:
         self.navigator.map = self.map
         self._segments = None  # the restored map's segmentation is computed for it
         for counters in state.counters[len(self._chain_counters):]:  # the frames put off, as they counted
-            self._replay_counters(counters)
+            self.pipeline.replay(counters)
         self._chain_counters = list(state.counters)
         self._deferred = []
         self.cache.scan_hits += 1
@@ -332,65 +319,31 @@ class HSGONAgent:
     def _remember_new_instances(self, local: LocalSceneGraph, report: MergeReport) -> None:
         """Tell a caching LVLM which graph object each freshly named detection became, so the next
         sighting of that instance (keyed by its id) costs no query."""
-        if self._keyed_lvlm is None:
+        keyed = self.pipeline.keyed
+        if keyed is None:
             return
         for obj, object_id in zip(local.objects, report.object_ids, strict=True):
             if obj.workspace_name:
-                self._keyed_lvlm.remember(object_id, obj.workspace_name)
+                keyed.remember(object_id, obj.workspace_name)
 
-    def _perceive(self, observation: Observation) -> tuple[LocalSceneGraph, dict[str, dict[str, float]]]:
-        counters: dict[str, dict[str, float]] = {}
-        observation = self._within_range(observation)
-        detector, lvlm, segmenter = self.perception.detector, self.perception.lvlm, self.perception.segmenter
-        with self.timer.span("detect", detector.name) as span:
-            detections = detector.detect(observation)
-            span.add(frames=1, detections=len(detections), **usage_of(detector))
-        counters["detect"] = dict(span.counters)
-        names: dict[int, str] = {}
-        clouds = detection_clouds(observation, detections, self.depth_range)
-        if detections:
-            with self.timer.span("lvlm", lvlm.name) as span:
-                if self._keyed_lvlm is not None:
-                    # An instance already in the graph is asked about once: its id is the cache key.
-                    keys = self._instance_keys(detections, clouds)
-                    names = lvlm.infer(observation, detections, instance_keys=keys)  # type: ignore[call-arg]
-                else:
-                    names = lvlm.infer(observation, detections)
-                span.add(objects=len(detections), **usage_of(lvlm))
-            counters["lvlm"] = dict(span.counters)
-        segments = []
-        if names:
-            if self._detections_to_segmenter is not None:
-                self._detections_to_segmenter.use_detections(detections)
-            with self.timer.span("segment", segmenter.name) as span:
-                segments = segmenter.segment(observation, sorted(set(names.values())))
-                span.add(queries=len(set(names.values())), segments=len(segments), **usage_of(segmenter))
-            counters["segment"] = dict(span.counters)
+    def _perceive(self, observation: Observation) -> tuple[LocalSceneGraph, Association | None, Counters]:
+        """The frame's local graph; for a keyed LVLM also its objects' association with the graph, made once,
+        before naming (its node ids are the LVLM's keys) and handed on to the merge."""
+        associated: list[tuple[list[PointCloud | None], Association]] = []
+
+        def instance_keys(frame: Observation, detections: Sequence[Detection]) -> list[str | None]:
+            clouds = detection_clouds(frame, detections, self.depth_range)
+            association = self._graph.associate(local_objects(detections, clouds))
+            associated.append((clouds, association))
+            ids = iter(association.report.object_ids)
+            return [next(ids) if cloud is not None else None for cloud in clouds]
+
+        frame = self.pipeline.perceive(observation, self.depth_range, instance_keys)
+        clouds, association = associated[0] if associated else (None, None)
         with self.timer.span("graph", "hsg"):
-            local = build_local_graph(observation, detections, names, segments, self.depth_range,
+            local = build_local_graph(frame.observation, frame.detections, frame.names, frame.segments, self.depth_range,
                                       object_clouds=clouds)
-        return local, counters
-
-    def _within_range(self, observation: Observation) -> Observation:
-        """The frame as the setting's sensor sees it: depth beyond the range reads 0 (no reading), for every
-        perception adapter alike (a depth-based namer must not see the far wall the graph may not use)."""
-        if self.depth_range is None or not (observation.depth > self.depth_range).any():
-            return observation
-        depth = np.where(observation.depth > self.depth_range, np.float32(0.0), observation.depth)
-        return replace(observation, depth=depth)
-
-    def _instance_keys(self, detections: list, clouds: list[PointCloud | None]) -> list[str | None]:
-        keys: list[str | None] = []
-        for detection, cloud in zip(detections, clouds, strict=True):
-            match = self.graph.match_object(LocalObject(detection.label, detection.box, cloud, None)) if cloud else None
-            keys.append(match.id if match is not None else None)
-        return keys
-
-    def _replay_counters(self, counters: dict[str, dict[str, float]]) -> None:
-        for stage, values in counters.items():
-            adapter = getattr(self.perception, {"detect": "detector", "lvlm": "lvlm", "segment": "segmenter"}[stage]).name
-            with self.timer.span(stage, adapter) as span:
-                span.add(cache_replays=1, **values)
+        return local, association, frame.counters
 
     # -------------------------------------------------------------- decisions
 

@@ -1,10 +1,10 @@
 """``hsgon perceive IMAGE``: the run's perception roles on one frame, printed and drawn for a person to check.
 
-It runs what the agent runs on each frame (detect, name the workspaces, segment them) and prints the
-detections (label, score, box, workspace name), the workspace segments (name, pixel count, box), the
-world position of each (``geometry.backproject``'s median point) when the frame has depth and a pose,
-and the wall time of each role. ``--out DIR`` writes ``DIR/<image>_perceive.png``: the frame with the
-segments tinted, the boxes and the names drawn.
+It runs what the agent runs on each frame (``perception.pipeline``: detect, name the workspaces, segment
+them) and prints the detections (label, score, box, workspace name), the workspace segments (name, pixel
+count, box), the world position of each (``geometry.backproject``'s median point) when the frame has
+depth and a pose, and the wall time of each role. ``--out DIR`` writes ``DIR/<image>_perceive.png``: the
+frame with the segments tinted, the boxes and the names drawn.
 
 Depth, in order of precedence: ``--depth FILE`` (an (H, W) ``.npy`` of metres, or a 16-bit PNG of
 millimetres, 0 = no reading), or ``--scene S`` with ``--pose``: the depth the offline renderer sees
@@ -26,8 +26,7 @@ the image's); an output folder that can't be written.
 from __future__ import annotations
 
 import argparse
-import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 @dataclass
 class Perceived:
+    observation: Observation  # the frame as perceived: depth within the setting's range
     detections: list[Detection]
     names: dict[int, str]
     segments: list[Segment]
@@ -84,16 +84,14 @@ def run(args: argparse.Namespace) -> int:
     provenance(config)  # every model file resolved and checked before the frame is read or rendered
     intrinsics = camera(width, height, config.environment.fov)
     observation, depth_from = frame_observation(args, config, rgb, intrinsics)
+    depth_range = None
     if args.setting is not None:
         from hsgon_local.types.protocol import SETTINGS
 
         depth_range = SETTINGS[config.protocol.setting].depth_range
-        if depth_range is not None:
-            observation = replace(observation, depth=np.where(observation.depth > depth_range, np.float32(0.0),
-                                                              observation.depth))
-    perceived = perceive(config, observation)
+    perceived = perceive(config, observation, depth_range)
     located = depth_from is not None and args.pose is not None
-    report = describe(args.image, observation, perceived, config, depth_from, located)
+    report = describe(args.image, perceived, config, depth_from, located)
     if out is not None:
         path = out / f"{args.image.stem}_perceive.png"
         with replacing(path) as temporary:  # the whole PNG or nothing
@@ -200,31 +198,15 @@ def scene_observation(name: str, config: RunConfig, rgb: np.ndarray, intrinsics:
 # ---------------------------------------------------------------- the roles
 
 
-def perceive(config: RunConfig, observation: Observation) -> Perceived:
-    """What the agent does with a frame (``HSGONAgent._perceive``), each role timed."""
+def perceive(config: RunConfig, observation: Observation, depth_range: float | None = None) -> Perceived:
+    """What the agent does with a frame: the agent's own pipeline (``perception.pipeline``), each role timed."""
     from hsgon_local.agent.assembly import make_backend
-    from hsgon_local.types.interfaces import UsesDetections
+    from hsgon_local.perception.pipeline import PerceptionPipeline
 
-    perception = make_backend(config).perception
-    if getattr(perception.segmenter, "surfaces", None) is not None and hasattr(perception.lvlm, "surfaces_in"):
-        perception.segmenter.surfaces = perception.lvlm  # the namer's own fit of this frame: nothing fitted twice
-    seconds: dict[str, float] = {}
-    start = time.perf_counter()
-    detections = perception.detector.detect(observation)
-    seconds["detect"] = time.perf_counter() - start
-    names: dict[int, str] = {}
-    segments: list[Segment] = []
-    if detections:
-        start = time.perf_counter()
-        names = perception.lvlm.infer(observation, detections)
-        seconds["lvlm"] = time.perf_counter() - start
-    if names:
-        if isinstance(perception.segmenter, UsesDetections):
-            perception.segmenter.use_detections(detections)
-        start = time.perf_counter()
-        segments = perception.segmenter.segment(observation, sorted(set(names.values())))
-        seconds["segment"] = time.perf_counter() - start
-    return Perceived(detections, names, segments, seconds)
+    pipeline = PerceptionPipeline(make_backend(config).perception)
+    frame = pipeline.perceive(observation, depth_range)
+    seconds = {stage: totals.seconds for stage, totals in pipeline.timer.totals().items()}
+    return Perceived(frame.observation, frame.detections, frame.names, frame.segments, seconds)
 
 
 def world_position(observation: Observation, mask: np.ndarray) -> list[float] | None:
@@ -232,8 +214,9 @@ def world_position(observation: Observation, mask: np.ndarray) -> list[float] | 
     return [round(float(v), 3) for v in np.median(points, axis=0)] if len(points) else None
 
 
-def describe(image: Path, observation: Observation, perceived: Perceived, config: RunConfig,
-             depth_from: str | None, located: bool) -> dict[str, Any]:
+def describe(image: Path, perceived: Perceived, config: RunConfig, depth_from: str | None,
+             located: bool) -> dict[str, Any]:
+    observation = perceived.observation
     shape = observation.depth.shape
     detections = []
     for i, d in enumerate(perceived.detections):

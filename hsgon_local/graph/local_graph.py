@@ -58,19 +58,28 @@ def build_local_graph(
 ) -> LocalSceneGraph:
     """Nodes and edges of one frame. Pixels without valid depth (or beyond ``max_depth``) are dropped,
     and so is any node left with no points: the robot did not really perceive it."""
-    objects: list[LocalObject] = []
     clouds = object_clouds if object_clouds is not None else detection_clouds(observation, detections, max_depth)
-    for index, (detection, cloud) in enumerate(zip(detections, clouds, strict=True)):
-        if cloud is None:
-            continue
-        embedding = embeddings.get(index) if embeddings else None
-        objects.append(LocalObject(detection.label, detection.box, cloud, workspace_names.get(index), embedding))
+    objects = local_objects(detections, clouds, workspace_names, embeddings)
     workspaces: list[LocalWorkspace] = []
     for segment in segments:
         points = backproject(observation.depth, observation.pose, observation.intrinsics, segment.mask, max_depth)
         if len(points):
             workspaces.append(LocalWorkspace(segment.name, segment.box, PointCloud.of(points)))
     return LocalSceneGraph(objects, workspaces, link_objects_to_workspaces(objects, workspaces))
+
+
+def local_objects(detections: Sequence[Detection], clouds: Sequence[PointCloud | None],
+                  workspace_names: Mapping[int, str] | None = None,
+                  embeddings: Mapping[int, np.ndarray] | None = None) -> list[LocalObject]:
+    """The frame's objects: one per detection with points (its cloud not None), in detection order, with the
+    workspace name the LVLM gave it (by detection index) if any."""
+    objects = []
+    for index, (detection, cloud) in enumerate(zip(detections, clouds, strict=True)):
+        if cloud is not None:
+            name = workspace_names.get(index) if workspace_names else None
+            embedding = embeddings.get(index) if embeddings else None
+            objects.append(LocalObject(detection.label, detection.box, cloud, name, embedding))
+    return objects
 
 
 def detection_clouds(

@@ -61,6 +61,20 @@ class MergeReport:
     fused_objects: dict[str, str] = field(default_factory=dict)  # a node found to duplicate another -> the survivor
 
 
+Fusion = tuple[ObjectNode, ObjectNode, ObjectNode]  # (the survivor, the node folded into it, the node that grew)
+
+
+@dataclass
+class Association:
+    """A frame's objects associated with the graph (``HierarchicalSceneGraph.associate``): per local object, in
+    order, its node and the fusions its growth set off; ``report`` the objects' part of the frame's MergeReport.
+    What is left for ``merge``: filing each object under the workspace the frame links it to."""
+
+    report: MergeReport
+    nodes: list[ObjectNode]
+    fusions: list[list[Fusion]]
+
+
 def _creation_rank(node_id: str) -> float:
     """``obj_k`` -> k; any other id (nodes a caller put in by hand) ranks last."""
     number = node_id.rpartition("_")[2]
@@ -123,13 +137,35 @@ class HierarchicalSceneGraph:
             return self.objects.near(local.extent, OBJECT_MATCH_DISTANCE, local.name)
         return [node for node in self.objects.values() if node.name == local.name]
 
-    def merge(self, local: LocalSceneGraph) -> MergeReport:
-        report = MergeReport()
+    def merge(self, local: LocalSceneGraph, association: Association | None = None) -> MergeReport:
+        """One frame's local graph into the global graph: its objects associated with the graph (unless
+        ``association``, made of these objects by ``associate``, already did), its workspaces merged, then each
+        object filed under its workspace as the frame links them."""
+        if association is None:
+            association = self.associate(local.objects)
+        elif len(association.nodes) != len(local.objects):
+            raise ValueError(f"an association of {len(association.nodes)} objects for a frame of {len(local.objects)}")
+        report = association.report
         workspace_ids = [self._merge_workspace(ws, report) for ws in local.workspaces]
-        for i, obj in enumerate(local.objects):
+        for i, (node, fusions) in enumerate(zip(association.nodes, association.fusions, strict=True)):
             workspace_id = workspace_ids[local.edges[i]] if i in local.edges else None
-            self._merge_object(obj, workspace_id, report)
+            if workspace_id is not None and workspace_id != node.workspace_id:
+                self._move_object(node, workspace_id)
+            for keep, drop, grown in fusions:
+                self._file_fusion(keep, drop, grown)
         return report
+
+    def associate(self, objects: Sequence[LocalObject]) -> Association:
+        """Each of a frame's objects into the graph, once: into the node it is another view of (else a new
+        node), a grown node fused with the nodes it now reaches. The workspaces they sit on wait for ``merge``,
+        so the frame's workspaces may be named after this, by the node ids found here (the keyed LVLM)."""
+        association = Association(MergeReport(), [], [])
+        for obj in objects:
+            node = self._associate_object(obj, association.report)
+            association.nodes.append(node)
+            # it grew: it may now reach a node an earlier, partial view started
+            association.fusions.append(self._fuse_duplicates(node, association.report) if node.views > 1 else [])
+        return association
 
     def _merge_workspace(self, local: LocalWorkspace, report: MergeReport) -> str:
         match = self._matching_workspace(local)
@@ -154,7 +190,7 @@ class HierarchicalSceneGraph:
                 best, best_distance = node, distance
         return best
 
-    def _merge_object(self, local: LocalObject, workspace_id: str | None, report: MergeReport) -> None:
+    def _associate_object(self, local: LocalObject, report: MergeReport) -> ObjectNode:
         match = self.match_object(local)
         if match is None:
             match = ObjectNode(f"obj_{self._next_obj}", local.name, local.box, local.cloud, local.embedding)
@@ -168,29 +204,33 @@ class HierarchicalSceneGraph:
                 match.embedding = local.embedding if match.embedding is None else (match.embedding + local.embedding) / 2
             report.matched_objects.append(match.id)
         report.object_ids.append(match.id)
-        if workspace_id is not None and workspace_id != match.workspace_id:
-            self._move_object(match, workspace_id)
-        if match.views > 1:  # it grew: it may now reach a node an earlier, partial view started
-            self._fuse_duplicates(match, report)
+        return match
 
-    def _fuse_duplicates(self, node: ObjectNode, report: MergeReport) -> None:
+    def _fuse_duplicates(self, node: ObjectNode, report: MergeReport) -> list[Fusion]:
         """Fold into one node every same-label node the grown ``node`` now associates with (the rules of
-        the module docstring, node against node): the older id survives, the newest sighting's box and
-        workspace win."""
+        ``graph.association``, node against node): the older id survives, the newest sighting's box wins. The
+        fusions, in order, for ``merge`` to file (the newest sighting's workspace wins there)."""
+        fusions: list[Fusion] = []
         while (other := self._duplicate_of(node)) is not None:
             keep, drop = (other, node) if _creation_rank(other.id) < _creation_rank(node.id) else (node, other)
             keep.cloud = keep.cloud.absorb(drop.cloud)
             keep.box, keep.views = node.box, keep.views + drop.views
             if drop.embedding is not None:
                 keep.embedding = drop.embedding if keep.embedding is None else (keep.embedding + drop.embedding) / 2
-            workspace_id = node.workspace_id or keep.workspace_id
-            if drop.workspace_id is not None:
-                self.workspaces[drop.workspace_id].object_ids.remove(drop.id)
             del self.objects[drop.id]
-            if workspace_id is not None and workspace_id != keep.workspace_id:
-                self._move_object(keep, workspace_id)
             _record_fusion(report, drop.id, keep.id)
+            fusions.append((keep, drop, node))
             node = keep
+        return fusions
+
+    def _file_fusion(self, keep: ObjectNode, drop: ObjectNode, grown: ObjectNode) -> None:
+        """A fusion in the workspaces' object lists: the dropped node leaves its workspace, the survivor goes to
+        the grown node's workspace (else stays in its own)."""
+        workspace_id = grown.workspace_id or keep.workspace_id
+        if drop.workspace_id is not None:
+            self.workspaces[drop.workspace_id].object_ids.remove(drop.id)
+        if workspace_id is not None and workspace_id != keep.workspace_id:
+            self._move_object(keep, workspace_id)
 
     def _duplicate_of(self, node: ObjectNode) -> ObjectNode | None:
         """The oldest other node that ``node`` associates with, if any."""

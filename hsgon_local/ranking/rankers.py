@@ -96,10 +96,6 @@ class SemanticRanker:
             raise ValueError(f"room_weight must be a finite number >= 0, got {room_weight}")
         self.similarity = SimilarityTable(encoder)
         self.workspace_weight, self.object_weight, self.room_weight = workspace_weight, object_weight, room_weight
-        self._namer = TextRoomNamer(encoder)
-
-    def name_room(self, names: Sequence[str]) -> str:
-        return self._namer.name_room(names)
 
     def workspace_score(self, workspace_similarity: float, object_similarities: Sequence[float]) -> float:
         score = self.workspace_weight * workspace_similarity
@@ -239,10 +235,3 @@ class FallbackRanker:
         for ranker in (self.primary, self.fallback):
             if isinstance(ranker, PoseAware):
                 ranker.set_pose(pose)
-
-    def name_room(self, names: Sequence[str]) -> str:
-        """Rooms are named by whichever of the two can (the semantic fallback's text encoder)."""
-        for ranker in (self.primary, self.fallback):
-            if isinstance(ranker, RoomNamer):
-                return ranker.name_room(names)
-        return UNNAMED_ROOM

@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, Perception, PerceptionCache
+from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, PerceptionCache
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
 from hsgon_local.graph.nodes import WorkspaceNode
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.perception.pipeline import Perception
 from hsgon_local.ranking.rankers import NearestRanker, RandomRanker, SemanticRanker
 from hsgon_local.types import Candidate, Detection, Intrinsics, NavigateTo, Observation, Pose, Ranking, Rotate, Segment
 from hsgon_local.types.geometry import project_points

@@ -288,12 +288,15 @@ def encoder():
         skip_or_fail(f"MiniLM text encoder not available: {exc}")
 
 
-def _oracle_agent(ranker):
+def _oracle_agent(ranker: SemanticRanker):
+    """A run's agent: oracle perception, rooms named by the room layer's namer over the ranker's encoder."""
     from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
+    from hsgon_local.perception.pipeline import Perception
 
-    return HSGONAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), ranker)
+    return HSGONAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), ranker,
+                      room_namer=TextRoomNamer(ranker.similarity.encoder))
 
 
 def test_a_house_episode_builds_rooms_from_what_the_agent_saw(encoder) -> None:
@@ -318,7 +321,7 @@ def test_a_house_episode_builds_rooms_from_what_the_agent_saw(encoder) -> None:
     env = OfflineEnvironment(load_scenes(ROOT / "benchmarks" / "houses_v1.json.gz"))
     spec = next(s for s in load_episodes(ROOT / "benchmarks" / "episodes_houses_v1.json") if s.scene == "House020")
     plain = _oracle_agent(SemanticRanker(encoder))
-    agent = Watching(plain.perception, SemanticRanker(encoder))
+    agent = Watching(plain.perception, SemanticRanker(encoder), room_namer=TextRoomNamer(encoder))
     run_episode(env, agent, spec, SETTINGS["unconstrained"], max_steps=10)
     assert builds[0][0] == 1 and max(count for count, _, _ in builds) >= 2  # the second room once seen through a door
     assert all(seen < total for _, seen, total in builds[:1])  # the first scan does not observe the whole house
@@ -338,17 +341,25 @@ def test_ithor_rooms_step_identically_with_and_without_the_room_term(ithor_scene
             assert results[0].steps == results[1].steps and results[0].graph == results[1].graph
 
 
-def test_a_model_ranker_behind_the_semantic_fallback_gets_rooms_named_by_the_fallbacks_encoder() -> None:
+def test_rooms_are_named_by_the_room_namer_never_by_the_ranker(encoder) -> None:
+    """The ranker ranks; the room layer's namer names the rooms. A run's backend brings one over its text encoder
+    (whichever ranker it has, a model ranker behind the semantic fallback too); an agent given none leaves them
+    unnamed."""
     from fakes import BuggyRanker
 
-    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.agent.assembly import make_agent, make_backend
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
+    from hsgon_local.config.run_config import make_run_config
+    from hsgon_local.perception.pipeline import Perception
     from hsgon_local.ranking.rankers import FallbackRanker, NearestRanker, RoomNamer
 
     fallback = FallbackRanker(BuggyRanker(), SemanticRanker(TableEncoder("bread", {})))
-    assert isinstance(fallback, RoomNamer) and fallback.name_room([]) == UNNAMED_ROOM
-    assert fallback.name_room(["countertop"]) in ("kitchen", "bedroom", "living room", "bathroom")
-    assert not isinstance(NearestRanker(), RoomNamer)  # no encoder: its agent's rooms stay "room"
+    assert not isinstance(fallback, RoomNamer) and not isinstance(SemanticRanker(encoder), RoomNamer)
+    for ranker in ("semantic", "nearest", "random"):
+        backend = make_backend(make_run_config("local", ranker), text_encoder=encoder)
+        assert isinstance(backend.room_namer, TextRoomNamer) and backend.room_namer.encoder is encoder
+        assert make_agent(backend)._room_namer is backend.room_namer
     perception = Perception(None, None, None)  # type: ignore[arg-type]
-    assert HSGONAgent(perception, fallback)._room_namer is fallback
+    assert HSGONAgent(perception, fallback)._room_namer is None  # no namer given: rooms stay "room"
     namer = FixedNamer({})
     assert HSGONAgent(perception, NearestRanker(), room_namer=namer)._room_namer is namer

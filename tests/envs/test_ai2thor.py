@@ -341,7 +341,8 @@ def encoder():
 def _agent(encoder):
     from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
+    from hsgon_local.perception.pipeline import Perception
     from hsgon_local.ranking.rankers import SemanticRanker
 
     return HSGONAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), SemanticRanker(encoder))

@@ -83,7 +83,8 @@ def test_an_agent_answering_something_else_than_an_action_is_refused(env) -> Non
 def test_the_hsgon_agent_is_an_agent_and_its_summary_is_the_episode_since_reset(env) -> None:
     from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
+    from hsgon_local.perception.pipeline import Perception
     from hsgon_local.ranking.rankers import RandomRanker
 
     agent = HSGONAgent(Perception(OracleDetector(), OracleWorkspaceLVLM(), OracleSegmenter()), RandomRanker())

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, Perception, PerceptionCache
+from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, PerceptionCache
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation.runner import (
     MAX_STEPS,
@@ -26,6 +26,7 @@ from hsgon_local.evaluation.runner import (
     target_positions,
 )
 from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.perception.pipeline import Perception
 from hsgon_local.ranking.rankers import NearestRanker, NonHierarchicalRanker, RandomRanker, SemanticRanker
 from hsgon_local.types import Pose, Ranking
 from hsgon_local.world.scenes import SceneError

@@ -509,9 +509,10 @@ def test_real_fridge_is_one_node_in_the_floorplan1_kettle_episode(ithor_scenes):
     """The issue's case: `hsgon episode --scene FloorPlan1 --target Kettle` made three refrigerator nodes."""
     from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
     from hsgon_local.envs.offline import OfflineEnvironment
     from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
+    from hsgon_local.perception.pipeline import Perception
     from hsgon_local.ranking.rankers import SemanticRanker
 
     try:
@@ -626,7 +627,8 @@ class _TwinGraph(HierarchicalSceneGraph):
         self.twin = HierarchicalSceneGraph(spatial_index=False)
         self.frames = 0
 
-    def merge(self, local_graph: LocalSceneGraph):
+    def merge(self, local_graph: LocalSceneGraph, association=None):
+        assert association is None  # oracle perception: no keyed LVLM, the merge associates
         report = super().merge(local_graph)
         assert self.twin.merge(local_graph) == report
         assert self.twin.to_paper_dict() == self.to_paper_dict() and self.twin.dumps() == self.dumps()
@@ -644,10 +646,11 @@ def test_index_gives_identical_merges_on_real_episodes(ithor_scenes):
 
     from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
-    from hsgon_local.agent.hsgon_agent import HSGONAgent, Perception
+    from hsgon_local.agent.hsgon_agent import HSGONAgent
     from hsgon_local.envs.offline import OfflineEnvironment
     from hsgon_local.evaluation.episodes import load_episodes
     from hsgon_local.evaluation.runner import SETTINGS, run_episode
+    from hsgon_local.perception.pipeline import Perception
     from hsgon_local.ranking.rankers import NearestRanker
 
     class TwinAgent(HSGONAgent):
@@ -665,3 +668,37 @@ def test_index_gives_identical_merges_on_real_episodes(ithor_scenes):
             frames += agent.graph.frames
             assert agent.graph.objects and list(agent.graph.objects) == list(agent.graph.twin.objects)
     assert len({spec.scene for spec in episodes}) == 6 and frames >= 12 * 12
+
+
+def _fusing_frames() -> list[LocalSceneGraph]:
+    """Frames whose merges move objects between workspaces and fuse a grown node with an older one."""
+    counter, table = ws("countertop", surface(0.4, -0.3, width=1.0)), ws("table", surface(3.0, 0.0, width=0.8))
+    door_low, door_high = face((0.0, 0.3), (0.0, 0.5), (0.0, 0.0)), face((0.5, 0.8), (1.4, 1.9), (0.0, 0.0))
+    door = face((0.0, 0.8), (0.0, 1.6), (0.0, 0.0))
+    return [local([obj("refrigerator", door_low, "countertop"), obj("cup", blob(3.0, 0.95, 0.0), "table")],
+                  [counter, table]),
+            local([obj("refrigerator", door_high, "table")], [table]),
+            local([obj("cup", blob(3.02, 0.95, 0.0), "countertop"), obj("refrigerator", door, "table"),
+                   obj("refrigerator", door_high)], [table, counter])]
+
+
+def test_associating_first_and_merging_after_is_the_one_step_merge():
+    """The keyed LVLM's path (each object associated once, before the frame's workspaces are named, then filed under
+    them) builds exactly the graph, and the report, of the one-step merge."""
+    one_step, two_steps = HierarchicalSceneGraph(), HierarchicalSceneGraph()
+    for frame in _fusing_frames():
+        expected = one_step.merge(frame)
+        association = two_steps.associate(frame.objects)
+        assert association.report.object_ids == expected.object_ids  # the keys the LVLM is asked with
+        assert two_steps.merge(frame, association) == expected
+        assert two_steps.dumps() == one_step.dumps()
+    assert one_step.to_paper_dict() == {"countertop(ws_0)": ["cup(obj_1)"], "table(ws_1)": ["refrigerator(obj_0)"]}
+    assert expected.fused_objects == {"obj_2": "obj_0"}
+
+
+def test_an_association_of_other_objects_is_refused():
+    graph = HierarchicalSceneGraph()
+    frame = _fusing_frames()[0]
+    association = graph.associate(frame.objects[:1])
+    with pytest.raises(ValueError, match="an association of 1 objects for a frame of 2"):
+        graph.merge(frame, association)

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from hsgon_local.agent.assembly import make_backend
-from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent, Perception
+from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent
 from hsgon_local.config.adapter_registry import BuildContext
 from hsgon_local.config.run_config import RANKER_CHOICES, ConfigError, make_run_config
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.mapping.grid import ReachableGrid
+from hsgon_local.perception.pipeline import Perception
 from hsgon_local.ranking.frontier import (
     FrontierNotReadyError,
     FrontierRanker,
