@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hsgon_local.adapters import onnx_session
+from hsgon_local.adapters.onnx import session as onnx_session
 from PIL import Image
 
 from hsgon_local.models.registry import ModelError, load_registry

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from hsgon_local.adapters.onnx_session import open_session
+from hsgon_local.adapters.onnx.session import open_session
 
 from hsgon_local.models.registry import ModelFileError, load_registry
 
