@@ -39,6 +39,24 @@ def _import_runtime():
     return tokenizers
 
 
+def configure_tokenizer(tokenizers, tokenizer, max_length: int = MAX_TOKENS):
+    """Truncate at ``max_length`` tokens and pad each batch to its longest with ``[PAD]`` (id 0, type 0), through
+    whichever API the installed ``tokenizers`` has; returns the object whose ``encode_batch`` to call.
+
+    tokenizers < 1.0: ``enable_truncation`` / ``enable_padding`` on the tokenizer itself (``no_padding`` first drops
+    tokenizer.json's fixed length of 128). tokenizers >= 1.0 removed those: ``padding`` and ``truncation`` are
+    properties of the editable ``Tokenizer`` and ``compile()`` gives the ``CompiledTokenizer`` that encodes.
+    """
+    if hasattr(tokenizer, "enable_padding"):
+        tokenizer.no_padding()
+        tokenizer.enable_truncation(max_length=max_length)
+        tokenizer.enable_padding(pad_id=0, pad_type_id=0, pad_token="[PAD]")  # to the batch's longest
+        return tokenizer
+    tokenizer.truncation = tokenizers.Truncation(max_length=max_length)
+    tokenizer.padding = tokenizers.Padding(pad_id=0, pad_type_id=0, pad_token="[PAD]")  # length None: the longest
+    return tokenizer.compile()
+
+
 class MiniLMTextEncoder:
     """TextEncoder: ``encode(texts)`` -> float32 [n, 384], L2-normalised rows.
 
@@ -67,10 +85,7 @@ class MiniLMTextEncoder:
         self.model_path = registry.get(MODEL_NAME).resolve(model_path, verify=model_path is None)
         self.tokenizer_path = registry.get(TOKENIZER_NAME).resolve(tokenizer_path, verify=tokenizer_path is None)
 
-        self._tokenizer = tokenizers.Tokenizer.from_file(str(self.tokenizer_path))
-        self._tokenizer.no_padding()
-        self._tokenizer.enable_truncation(max_length=MAX_TOKENS)
-        self._tokenizer.enable_padding(pad_id=0, pad_type_id=0, pad_token="[PAD]")  # to the batch's longest
+        self._tokenizer = configure_tokenizer(tokenizers, tokenizers.Tokenizer.from_file(str(self.tokenizer_path)))
 
         model = self.model_path
         self._session = open_session(model, threads, "MiniLM text encoder",
