@@ -28,7 +28,6 @@ TOLERANCE = 1e-5  # max abs difference per component (the vectors are L2-normali
 
 def embeddings() -> tuple[str, np.ndarray]:
     import tokenizers
-
     from hsgon_local.adapters.minilm import MiniLMTextEncoder
 
     encoder = MiniLMTextEncoder(cache_size=0)

@@ -38,10 +38,22 @@ __all__ = ["UserError", "main", "build_parser"]
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsgon", description="HSG-ON object navigation, offline first.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    parser.add_argument("--version", action=_VersionAction, help="show hsgon's, Python's and the key packages' versions")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(f"hsgon_local.cli.{name}").register(subparsers)
     return parser
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=kwargs.get("help"))
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: object) -> None:
+        from hsgon_local.versions import version_report
+
+        print(version_report())
+        parser.exit()
 
 
 def _terminate(signum: int, frame: object) -> None:
@@ -108,7 +120,7 @@ def _failed(exc: Exception, debug: bool) -> int:
         traceback.print_exc()
     summary = f"{type(exc).__name__}: {cut(str(exc))}" if str(exc) else type(exc).__name__
     print(f"hsgon: internal error ({summary}); this is a bug. Run with --debug (or HSGON_DEBUG=1) for the "
-          "traceback and report it", file=sys.stderr)
+          "traceback and report it with the versions `hsgon --version` prints", file=sys.stderr)
     return EXIT_FAILED
 
 

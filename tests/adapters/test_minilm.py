@@ -281,11 +281,10 @@ def _bert_mean_pooled(w, ids, mask, types, layers=6, heads=12):
 
 def test_agrees_with_the_fp32_original(encoder):
     weights_path = require_model("minilm-l6-v2-fp32")
-    from tokenizers import Tokenizer
+    import tokenizers
+    from hsgon_local.adapters.minilm import configure_tokenizer
 
-    tokenizer = Tokenizer.from_file(str(encoder.tokenizer_path))
-    tokenizer.no_padding()
-    tokenizer.enable_padding(pad_id=0, pad_token="[PAD]")
+    tokenizer = configure_tokenizer(tokenizers, tokenizers.Tokenizer.from_file(str(encoder.tokenizer_path)))
     texts = WORDS + ["a mug on the coffee table", "the apple is in the fridge"]
     enc = tokenizer.encode_batch(texts)
     ids = np.array([e.ids for e in enc])
