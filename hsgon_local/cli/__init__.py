@@ -50,7 +50,7 @@ class _VersionAction(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=kwargs.get("help"))
 
     def __call__(self, parser: argparse.ArgumentParser, *args: object) -> None:
-        from hsgon_local.versions import version_report
+        from hsgon_local.cli.versions import version_report
 
         print(version_report())
         parser.exit()

@@ -8,7 +8,8 @@ from importlib.metadata import version
 
 import pytest
 
-from hsgon_local import cli, versions
+from hsgon_local import cli
+from hsgon_local.cli import versions
 
 
 def run_version(capsys) -> dict[str, str]:

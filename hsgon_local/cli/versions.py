@@ -24,7 +24,7 @@ def installed_version(distribution: str) -> str | None:
 
 def versions() -> dict[str, str | None]:
     """hsgon-local, Python and each key package, in order; None for a package that is not installed."""
-    from hsgon_local.provenance import package_version
+    from hsgon_local.bench.provenance import package_version
 
     python = f"{platform.python_version()} ({platform.python_implementation()}, {sys.platform} {platform.machine()})"
     return {"hsgon-local": package_version(), "python": python} | {p: installed_version(p) for p in KEY_PACKAGES}
