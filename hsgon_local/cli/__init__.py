@@ -52,7 +52,10 @@ class _VersionAction(argparse.Action):
     def __call__(self, parser: argparse.ArgumentParser, *args: object) -> None:
         from hsgon_local.cli.versions import version_report
 
-        print(version_report())
+        try:
+            print(version_report(), flush=True)
+        except BrokenPipeError:  # hsgon --version | head -1
+            _quiet_stdout()
         parser.exit()
 
 
