@@ -1,5 +1,5 @@
 """MiniLM embeddings across tokenizers APIs: one venv writes them, another compares (.ci/run: the demo venv has
-tokenizers 1.x, the test venv 0.2x; adapters/minilm.py sets padding and truncation through either API).
+tokenizers 1.x, the test venv 0.2x; adapters/onnx/minilm.py sets padding and truncation through either API).
 
     python tools/minilm_embeddings.py write FILE       embeddings of fixed texts, with the tokenizers version
     python tools/minilm_embeddings.py compare FILE     the same texts here; exit 1 if any vector differs
@@ -28,7 +28,7 @@ TOLERANCE = 1e-5  # max abs difference per component (the vectors are L2-normali
 
 def embeddings() -> tuple[str, np.ndarray]:
     import tokenizers
-    from hsgon_local.adapters.minilm import MiniLMTextEncoder
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
     encoder = MiniLMTextEncoder(cache_size=0)
     batch = encoder.encode(TEXTS)

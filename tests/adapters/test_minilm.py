@@ -282,7 +282,7 @@ def _bert_mean_pooled(w, ids, mask, types, layers=6, heads=12):
 def test_agrees_with_the_fp32_original(encoder):
     weights_path = require_model("minilm-l6-v2-fp32")
     import tokenizers
-    from hsgon_local.adapters.minilm import configure_tokenizer
+    from hsgon_local.adapters.onnx.minilm import configure_tokenizer
 
     tokenizer = configure_tokenizer(tokenizers, tokenizers.Tokenizer.from_file(str(encoder.tokenizer_path)))
     texts = WORDS + ["a mug on the coffee table", "the apple is in the fridge"]

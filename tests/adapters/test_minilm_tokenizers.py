@@ -12,7 +12,7 @@ import pytest
 
 tokenizers = pytest.importorskip("tokenizers", reason="needs the onnx extra: pip install 'hsgon-local[onnx]'")
 
-from hsgon_local.adapters.minilm import MAX_TOKENS, configure_tokenizer  # noqa: E402
+from hsgon_local.adapters.onnx.minilm import MAX_TOKENS, configure_tokenizer  # noqa: E402
 
 VOCAB = {"[PAD]": 0, "[UNK]": 1, "kettle": 2, "on": 3, "the": 4, "countertop": 5}
 
