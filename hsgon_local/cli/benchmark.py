@@ -23,6 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     episodes.add_argument("--per-scene", type=int, default=3, help="targets drawn per scene (default 3)")
     episodes.add_argument("--kind", default="room", help="room (default): the rooms of the scene file; house: its "
                           "houses (from `hsgon scenes compose`), targets in one room, the start in another")
+    episodes.add_argument("--starts", default="room", help="house episodes' starts: room (default, v1): another "
+                          "room's own start; doorway: 0.75-1.75 m from a doorway of another room, facing it, no target "
+                          "in the start scan, another room's workspace seen through a door (docs/protocol.md)")
     add_common(episodes)
     episodes.set_defaults(handler=make_episodes)
 
@@ -55,10 +58,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def make_episodes(args: argparse.Namespace) -> int:
     from hsgon_local.cli import UserError
-    from hsgon_local.evaluation.episodes import KINDS, generate_episodes, write_episodes
+    from hsgon_local.evaluation.episodes import KINDS, START_RULES, generate_episodes, write_episodes
 
     if args.kind not in KINDS:
         raise UserError(f"--kind {args.kind!r}: expected one of {', '.join(KINDS)}")
+    if args.starts not in START_RULES:
+        raise UserError(f"--starts {args.starts!r}: expected one of {', '.join(START_RULES)}")
+    if args.starts != "room" and args.kind != "house":
+        raise UserError(f"--starts {args.starts}: only house episodes (--kind house) start at a doorway")
     if not 1 <= args.per_scene <= 100:
         raise UserError(f"--per-scene must be 1..100 targets per scene, got {args.per_scene}")
     args.out = check_output_file(args.out, "--out")
@@ -67,7 +74,8 @@ def make_episodes(args: argparse.Namespace) -> int:
     def progress(done: int, total: int) -> None:
         print(f"\rscenes {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    content = generate_episodes(scenes, seed=args.seed, per_scene=args.per_scene, progress=progress, kind=args.kind)
+    content = generate_episodes(scenes, seed=args.seed, per_scene=args.per_scene, progress=progress, kind=args.kind,
+                                starts=args.starts)
     write_episodes(content, args.out)
     if args.json:
         emit_json(content["summary"])

@@ -20,6 +20,22 @@ are more than two rooms), so rule 5 measures from that start, and each episode r
 ``target_room`` and ``start_room``. Room and house sets never mix: ``--kind room`` skips houses and
 ``--kind house`` everything else.
 
+Doorway starts (``--kind house --starts doorway``; the default ``--starts room`` is the v1 rule above, so
+``benchmarks/episodes_houses_v1.json`` regenerates byte for byte) make the first choice a real one. The target
+rules are the same up to rule 6, without rule 5 (there is no start yet); then the start is drawn among the
+reachable points of the other rooms, and these filters apply in order (docs/protocol.md, "Doorway starts"):
+7. no reachable point of another room lies ``DOOR_START_RANGE`` (0.75-1.75 m) from the centre of one of that
+   room's doorways -> dropped ("no doorway start"); the start faces that doorway's centre (its yaw);
+8. every such start is within 1.2 m of an instance -> dropped ("too close to start");
+9. from every remaining start a target pixel is in view in the start scan (4 yaws from the start's, the scan
+   horizon, 96x96, any depth) -> dropped ("target in view at start");
+10. from no remaining start does the start scan show a workspace (``world.receptacles.workspace_children``) of a
+   room other than the start's, at least ``MIN_WORKSPACE_PIXELS`` pixels, any depth (the unconstrained setting; only
+   a doorway lets it through the walls) -> dropped ("no other room in view").
+The start is the first that passes, in an order drawn with a seeded generator from at most
+``MAX_DOOR_STARTS`` candidates per target; the episode records ``start_room``, ``target_room`` and
+``start_doorway`` (the door's centre, x and z).
+
 The protocol of a set is written with it (``protocol``: ``kind``, ``max_steps``): 5 movement steps for
 rooms (the paper's), 10 for houses (issue 11, fixed before any ranker ran on the set); the success
 distance and the constrained/unconstrained settings are the rooms'. The agent's map follows the kind unless the
@@ -47,6 +63,7 @@ from hsgon_local.types.files import write_atomic
 from hsgon_local.types.protocol import MAP_MODES
 from hsgon_local.types.vocabulary import STRUCTURAL_TYPES, is_detectable
 from hsgon_local.world.houses import room_of_object
+from hsgon_local.world.receptacles import workspace_children
 from hsgon_local.world.render import Renderer
 from hsgon_local.world.scenes import Scene, SceneSet
 
@@ -57,6 +74,12 @@ VISIBILITY_INTRINSICS = Intrinsics(96, 96, 90.0)  # coarse but enough to tell se
 DROP_REASONS = ("structural", "detectable", "inside closed container", "unreachable", "too close to start", "invisible")
 HOUSE_DROP_REASONS = (*DROP_REASONS[:2], "in several rooms", *DROP_REASONS[2:])
 KINDS = ("room", "house")
+START_RULES = ("room", "doorway")  # how a house episode's start is chosen: v1 (another room's own start) or doorway
+DOOR_START_RANGE = (0.75, 1.75)  # metres from a doorway's centre
+MIN_WORKSPACE_PIXELS = 4  # of VISIBILITY_INTRINSICS' 96x96: a workspace seen through a door, not a sliver
+MAX_DOOR_STARTS = 12  # candidate starts tried per target, in seeded order
+DOORWAY_DROP_REASONS = (*DROP_REASONS[:2], "in several rooms", *DROP_REASONS[2:4], "invisible", "no doorway start",
+                        "too close to start", "target in view at start", "no other room in view")
 MAX_STEPS_BY_KIND = {"room": MAX_STEPS, "house": 10}  # the house protocol: 10 movements (issue 11, item 7)
 MAP_BY_KIND = {"room": "given", "house": "observed"}  # issue 21: a house's agent knows only the floor it has seen
 
@@ -139,7 +162,8 @@ def _kind_of_type(target: str) -> str | None:
     return None
 
 
-def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarray) -> str | None:
+def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarray | None) -> str | None:
+    """Rules 1-6 (rule 5 only with a start)."""
     reason = _kind_of_type(target)
     if reason:
         return reason
@@ -151,7 +175,7 @@ def _drop_reason(scene: Scene, renderer: Renderer, target: str, start: np.ndarra
     if gaps.min() > SUCCESS_DISTANCE:
         return "unreachable"
     every = np.array([o.aabb_center for o in scene.objects_of_type(target)])[:, [0, 2]]
-    if np.linalg.norm(every - start, axis=1).min() <= SUCCESS_DISTANCE:  # success counts hidden instances too
+    if start is not None and np.linalg.norm(every - start, axis=1).min() <= SUCCESS_DISTANCE:  # hidden ones count
         return "too close to start"
     if not _visible_somewhere(renderer, scene, indices):
         return "invisible"
@@ -168,31 +192,43 @@ def generate_episodes(
     per_scene: int = TARGETS_PER_SCENE,
     progress: Callable[[int, int], None] | None = None,
     kind: str = "room",
+    starts: str = "room",
 ) -> dict[str, Any]:
     """The versioned episode file's content: episodes plus a summary of what each rule removed.
 
-    ``kind`` "room" takes the scenes that are not houses; "house" the houses only.
+    ``kind`` "room" takes the scenes that are not houses; "house" the houses only. ``starts`` (houses only):
+    "room" another room's own start (v1), "doorway" a start facing a doorway (rules 7-10).
     """
     if kind not in KINDS:
         raise EpisodeKindError(f"--kind {kind!r}: expected one of {', '.join(KINDS)}")
+    if starts not in START_RULES:
+        raise EpisodeKindError(f"--starts {starts!r}: expected one of {', '.join(START_RULES)}")
+    if starts != "room" and kind != "house":
+        raise EpisodeKindError(f"--starts {starts}: only house episodes (--kind house) start at a doorway")
     chosen_scenes = [scene for scene in scenes.values() if (scene.house is not None) == (kind == "house")]
     if not chosen_scenes:
         hint = " (make houses with `hsgon scenes compose --out houses.json.gz`)" if kind == "house" else ""
         raise EpisodeKindError(f"--kind {kind}: {scenes.source} holds no {kind}s{hint}")
-    reasons = HOUSE_DROP_REASONS if kind == "house" else DROP_REASONS
+    reasons = (DOORWAY_DROP_REASONS if starts == "doorway" else HOUSE_DROP_REASONS) if kind == "house" else DROP_REASONS
     drops: Counter[str] = Counter()
     episodes: list[dict[str, Any]] = []
     considered = 0
     for n, scene in enumerate(chosen_scenes):
         considered += len(scene.types)
-        episodes.extend(_house_episodes(scene, drops, seed, per_scene) if kind == "house"
-                        else _room_episodes(scene, drops, seed, per_scene))
+        if kind == "room":
+            episodes.extend(_room_episodes(scene, drops, seed, per_scene))
+        else:
+            episodes.extend(_house_episodes(scene, drops, seed, per_scene, starts))
         if progress:
             progress(n + 1, len(chosen_scenes))
+    generator: dict[str, Any] = {"seed": seed, "targets_per_scene": per_scene, "rules": list(reasons),
+                                 "success_distance": SUCCESS_DISTANCE, "scan_horizon": SCAN_HORIZON}
+    if starts == "doorway":  # recorded only when not v1's, so v1 files regenerate byte for byte
+        generator.update(starts=starts, door_start_range=list(DOOR_START_RANGE),
+                         min_workspace_pixels=MIN_WORKSPACE_PIXELS, max_door_starts=MAX_DOOR_STARTS)
     return {
         "format": EPISODES_FORMAT,
-        "generator": {"seed": seed, "targets_per_scene": per_scene, "rules": list(reasons),
-                      "success_distance": SUCCESS_DISTANCE, "scan_horizon": SCAN_HORIZON},
+        "generator": generator,
         "protocol": {"kind": kind, "max_steps": MAX_STEPS_BY_KIND[kind]},
         "scenes_source": scenes.source_names,
         "summary": {
@@ -213,15 +249,121 @@ def _room_episodes(scene: Scene, drops: Counter[str], seed: int, per_scene: int)
     return [_episode(scene, target, scene.agent_start, seed) for target in chosen]
 
 
-def _house_episodes(scene: Scene, drops: Counter[str], seed: int, per_scene: int) -> list[dict[str, Any]]:
-    candidates = {c[0]: c for c in house_candidates(scene, drops, seed)}
+def _house_episodes(scene: Scene, drops: Counter[str], seed: int, per_scene: int,
+                    starts: str = "room") -> list[dict[str, Any]]:
+    if starts == "doorway":
+        found = doorway_candidates(scene, drops, seed)
+        candidates = {c[0]: c[:4] for c in found}
+        doors = {c[0]: c[4] for c in found}
+    else:
+        candidates = {c[0]: c for c in house_candidates(scene, drops, seed)}
+        doors = {}
     rng = random.Random(f"{seed}:{scene.name}")
     chosen = sorted(rng.sample(sorted(candidates), min(per_scene, len(candidates))))
     episodes = []
     for target in chosen:
         _, room, start_name, start = candidates[target]
-        episodes.append({**_episode(scene, target, start, seed), "target_room": room, "start_room": start_name})
+        episode = {**_episode(scene, target, start, seed), "target_room": room, "start_room": start_name}
+        if target in doors:
+            episode["start_doorway"] = list(doors[target])
+        episodes.append(episode)
     return episodes
+
+
+# ---------------------------------------------------------------- doorway starts (rules 7-10)
+
+
+def doorway_starts(scene: Scene, room_name: str) -> list[tuple[Pose, tuple[float, float]]]:
+    """Rule 7: (start pose facing the door, door centre) for every reachable point of a room 0.75-1.75 m from the
+    centre of one of its doorways, in grid order, doors in house order."""
+    assert scene.house is not None
+    y = scene.agent_start.y
+    inside = [(float(x), float(z)) for x, z in scene.reachable
+              if (room := scene.house.room_at(float(x), float(z))) is not None and room.name == room_name]
+    out = []
+    for door in scene.house.doorways:
+        if room_name not in door.rooms:
+            continue
+        cx, cz = door.center
+        for x, z in inside:
+            if DOOR_START_RANGE[0] - 1e-9 <= math.hypot(cx - x, cz - z) <= DOOR_START_RANGE[1] + 1e-9:
+                yaw = round(math.degrees(math.atan2(cx - x, cz - z)) % 360.0, 3)  # yaw 0 looks +z, 90 looks +x
+                out.append((Pose(x, y, z, yaw, 0.0), (float(cx), float(cz))))
+    return out
+
+
+class _StartScans:
+    """The start scan's visible pixels per pose (shared by every target of a house: renders are the cost)."""
+
+    def __init__(self, scene: Scene, renderer: Renderer) -> None:
+        self.scene, self.renderer = scene, renderer
+        self._seen: dict[tuple[float, float, float], dict[int, int]] = {}
+
+    def pixels(self, pose: Pose) -> dict[int, int]:
+        key = (pose.x, pose.z, pose.yaw)
+        if key not in self._seen:
+            total: Counter[int] = Counter()
+            for k in range(4):
+                total.update(self.renderer.visible_pixel_counts(
+                    Pose(pose.x, pose.y, pose.z, (pose.yaw + 90.0 * k) % 360.0, SCAN_HORIZON)))
+            self._seen[key] = dict(total)
+        return self._seen[key]
+
+
+def other_room_workspaces(scene: Scene, room_name: str) -> set[int]:
+    """Object indices of the workspaces that stand in a room other than ``room_name``."""
+    index = {obj.id: i for i, obj in enumerate(scene.objects)}
+    return {index[ws] for ws in workspace_children(scene)
+            if (room := room_of_object(scene, scene.objects[index[ws]])) is not None and room != room_name}
+
+
+def doorway_candidates(scene: Scene, drops: Counter[str],
+                       seed: int) -> list[tuple[str, str, str, Pose, tuple[float, float]]]:
+    """(target, target room, start room, start pose, door centre) for every target type passing rules 1-4, 6-10."""
+    assert scene.house is not None
+    renderer = Renderer(scene, VISIBILITY_INTRINSICS)
+    scans = _StartScans(scene, renderer)
+    others = {room.name: other_room_workspaces(scene, room.name) for room in scene.house.rooms}
+    starts = {room.name: doorway_starts(scene, room.name) for room in scene.house.rooms}
+    kept = []
+    for target in scene.types:
+        reason = _kind_of_type(target)
+        room = None
+        if reason is None:
+            room = target_room(scene, target)
+            reason = "in several rooms" if room is None else _drop_reason(scene, renderer, target, None)
+        found = None
+        if reason is None and room is not None:
+            found, reason = _doorway_start(scene, scans, target, room, starts, others, seed)
+        if reason:
+            drops[reason] += 1
+        else:
+            assert room is not None and found is not None
+            kept.append((target, room, found[0], found[1], found[2]))
+    return kept
+
+
+def _doorway_start(scene: Scene, scans: _StartScans, target: str, room: str,
+                   starts: dict[str, list[tuple[Pose, tuple[float, float]]]], others: dict[str, set[int]],
+                   seed: int) -> tuple[tuple[str, Pose, tuple[float, float]] | None, str | None]:
+    """Rules 7-10 for one target: the first seeded candidate start that passes them all, or the rule that left none."""
+    pool = [(name, pose, door) for name, options in starts.items() if name != room for pose, door in options]
+    if not pool:
+        return None, "no doorway start"
+    rng = random.Random(f"{seed}:{scene.name}:{target}:doorway")
+    pool = rng.sample(pool, min(MAX_DOOR_STARTS, len(pool)))
+    every = np.array([o.aabb_center for o in scene.objects_of_type(target)])[:, [0, 2]]
+    pool = [c for c in pool if np.linalg.norm(every - np.array(c[1].xz), axis=1).min() > SUCCESS_DISTANCE]
+    if not pool:
+        return None, "too close to start"
+    wanted = {i for i, o in enumerate(scene.objects) if o.type == target}
+    pool = [c for c in pool if not wanted & scans.pixels(c[1]).keys()]
+    if not pool:
+        return None, "target in view at start"
+    for name, pose, door in pool:
+        if any(scans.pixels(pose).get(i, 0) >= MIN_WORKSPACE_PIXELS for i in others[name]):
+            return (name, pose, door), None
+    return None, "no other room in view"
 
 
 def _episode(scene: Scene, target: str, start: Pose, seed: int) -> dict[str, Any]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import math
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -444,3 +445,96 @@ def test_cli_house_episodes(tmp_path: Path, houses: SceneSet, capsys: pytest.Cap
     assert json.loads(capsys.readouterr().out) == content["summary"]
     committed = json.loads(HOUSE_EPISODES.read_text())
     assert content["episodes"] == [e for e in committed["episodes"] if e["scene"] in ("House000", "House001")]
+
+
+# ---------------------------------------------------------------- doorway starts (--kind house --starts doorway)
+
+DOORWAY_HOUSES = 6  # 3-4 room apartments from the four real room types, composed here
+
+
+@pytest.fixture(scope="module")
+def apartments() -> SceneSet:
+    from hsgon_local.world.houses import compose_houses
+    from hsgon_local.world.scenes import ITHOR_LIVINGROOMS_BATHROOMS, ITHOR_SCENES
+
+    rooms = load_scenes(f"{ITHOR_SCENES},{ITHOR_LIVINGROOMS_BATHROOMS}")
+    return SceneSet(compose_houses(list(rooms.values()), count=DOORWAY_HOUSES, room_range=(3, 4), seed=7), "flats")
+
+
+@pytest.fixture(scope="module")
+def doorway_set(apartments: SceneSet) -> dict[str, Any]:
+    return generate_episodes(apartments, seed=1, kind="house", starts="doorway")
+
+
+def test_every_doorway_episode_passes_its_filters_rechecked(apartments: SceneSet, doorway_set: dict[str, Any]) -> None:
+    from hsgon_local.evaluation.episodes import DOOR_START_RANGE, MIN_WORKSPACE_PIXELS, other_room_workspaces
+
+    episodes = doorway_set["episodes"]
+    assert len(episodes) >= 2 * DOORWAY_HOUSES and len(episodes) == doorway_set["summary"]["episodes"]
+    for e in episodes:
+        house = apartments[e["scene"]]
+        layout = house.house
+        assert layout is not None
+        instances = house.objects_of_type(e["target"])
+        assert {room_of_object(house, o) for o in instances} == {e["target_room"]}, e["episode_id"]  # one room only
+        assert e["target"] not in STRUCTURAL_TYPES and not is_detectable(e["target"])
+        start = e["start"]
+        x, z, yaw = start["x"], start["z"], start["yaw"]
+        assert layout.room_at(x, z).name == e["start_room"] != e["target_room"]  # another room
+        assert np.hypot(house.reachable[:, 0] - x, house.reachable[:, 1] - z).min() < 1e-6  # on the grid
+        # 0.75-1.75 m from a doorway of the start room, facing its centre
+        door = next(d for d in layout.doorways if tuple(d.center) == tuple(e["start_doorway"]))
+        assert e["start_room"] in door.rooms
+        gap = math.hypot(door.center[0] - x, door.center[1] - z)
+        assert DOOR_START_RANGE[0] - 1e-9 <= gap <= DOOR_START_RANGE[1] + 1e-9
+        bearing = math.degrees(math.atan2(door.center[0] - x, door.center[1] - z)) % 360.0
+        assert abs((yaw - bearing + 180.0) % 360.0 - 180.0) < 0.01
+        xz = np.array([o.aabb_center for o in instances])[:, [0, 2]]
+        assert np.hypot(xz[:, 0] - x, xz[:, 1] - z).min() > SUCCESS_DISTANCE
+        # the start scan (a fresh renderer): no target pixel, a workspace of another room through the door
+        renderer = Renderer(house, VISIBILITY_INTRINSICS)
+        seen: Counter[int] = Counter()
+        for k in range(4):
+            seen.update(renderer.visible_pixel_counts(Pose(x, start["y"], z, (yaw + 90.0 * k) % 360.0, SCAN_HORIZON)))
+        wanted = {i for i, o in enumerate(house.objects) if o.type == e["target"]}
+        assert not wanted & seen.keys(), e["episode_id"]
+        assert any(seen.get(i, 0) >= MIN_WORKSPACE_PIXELS for i in other_room_workspaces(house, e["start_room"]))
+
+
+def test_a_start_faces_a_doorway_within_the_stated_distance(apartments: SceneSet) -> None:
+    from hsgon_local.evaluation.episodes import DOOR_START_RANGE, doorway_starts
+
+    house = next(iter(apartments.values()))
+    assert house.house is not None
+    for room in house.house.rooms:
+        starts = doorway_starts(house, room.name)
+        assert starts, room.name  # every room has a doorway, so starts before it
+        for pose, (cx, cz) in starts:
+            assert house.house.room_at(pose.x, pose.z).name == room.name
+            assert DOOR_START_RANGE[0] - 1e-9 <= math.hypot(cx - pose.x, cz - pose.z) <= DOOR_START_RANGE[1] + 1e-9
+            # facing it: half a metre along the yaw (yaw 0 looks +z, 90 +x) comes half a metre closer to the door
+            ahead = (pose.x + 0.5 * math.sin(math.radians(pose.yaw)), pose.z + 0.5 * math.cos(math.radians(pose.yaw)))
+            assert abs(math.hypot(cx - ahead[0], cz - ahead[1]) - (math.hypot(cx - pose.x, cz - pose.z) - 0.5)) < 1e-4
+
+
+def test_doorway_sets_record_their_rules_and_v1_stays(doorway_set: dict[str, Any], apartments: SceneSet) -> None:
+    from hsgon_local.evaluation.episodes import DOORWAY_DROP_REASONS
+
+    generator = doorway_set["generator"]
+    assert generator["starts"] == "doorway" and generator["rules"] == list(DOORWAY_DROP_REASONS)
+    assert list(doorway_set["summary"]["dropped"]) == list(DOORWAY_DROP_REASONS)
+    assert doorway_set["protocol"] == {"kind": "house", "max_steps": 10}
+    v1 = generate_episodes(SceneSet([next(iter(apartments.values()))], "one"), seed=1, kind="house")
+    assert "starts" not in v1["generator"] and all("start_doorway" not in e for e in v1["episodes"])
+    with pytest.raises(EpisodeKindError, match="--starts"):
+        generate_episodes(apartments, kind="room", starts="doorway")
+    with pytest.raises(EpisodeKindError, match="--starts"):
+        generate_episodes(apartments, kind="house", starts="hall")
+
+
+@pytest.mark.parametrize("argv, needle", [(["--starts", "doorway"], "--starts doorway: only house"),
+                                          (["--kind", "house", "--starts", "hall"], "--starts 'hall'")])
+def test_cli_starts_option_is_checked(argv: list[str], needle: str, tmp_path: Path, capsys) -> None:
+    assert main(["benchmark", "episodes", "--out", str(tmp_path / "e.json"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
