@@ -394,3 +394,144 @@ def test_scenes_compose_on_a_full_disk_leaves_the_old_file_intact(tmp_path: Path
     assert "size limit" in result.stderr and str(out) in result.stderr and "Traceback" not in result.stderr
     assert out.read_text() == '{"the": "old houses"}\n'
     assert [p.name for p in tmp_path.iterdir()] == ["houses.json"]  # no temporary left behind
+
+
+# ---------------------------------------------------------------- 11. the results lock is on the file, not its name
+
+
+@pytest.mark.parametrize("link", ["symlink", "hardlink"])
+def test_a_second_writer_through_another_name_is_refused(few_episodes: Path, tmp_path: Path, link: str) -> None:
+    out = tmp_path / "r.jsonl"
+    out.write_text("")  # the file must exist for a link to name it; an empty file holds nothing to protect
+    other_name = tmp_path / "elsewhere" / "same.jsonl"
+    other_name.parent.mkdir()
+    other_name.symlink_to(out) if link == "symlink" else os.link(out, other_name)
+    first = subprocess.Popen([sys.executable, "-m", "hsgon_local", *bench(few_episodes, out)], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(out, 2, first)
+        assert first.poll() is None, "the first run ended before the second could try"
+        other = hsgon(*bench(few_episodes, other_name, "--resume"))
+        assert other.returncode == EXIT_BAD_INPUT, other.stderr
+        assert f"PID {first.pid}" in other.stderr and str(other_name) in other.stderr and "Traceback" not in other.stderr
+        assert first.wait(timeout=300) == 0, first.stderr.read()
+    finally:
+        first.kill()
+        first.wait()
+    jobs = [json.loads(line)["job"] for line in out.read_text().splitlines()[1:]]
+    assert len(jobs) == len(set(jobs)) == 4 * 6 * 2  # exactly one run wrote it, each job once
+    assert other_name.read_bytes() == out.read_bytes()
+    assert not list(tmp_path.glob("*.lock")) and not list(other_name.parent.glob("*.lock"))
+
+
+def test_a_timing_path_that_is_a_folder_is_refused_and_leaves_nothing(few_episodes: Path, tmp_path: Path,
+                                                                      capsys) -> None:
+    out = tmp_path / "r.jsonl"
+    (tmp_path / "r.timing.jsonl").mkdir()
+    refused(bench(few_episodes, out, "--limit", "1"), capsys, "r.timing.jsonl", "is a directory", "wall times")
+    assert not out.exists()
+
+
+def test_a_run_that_fails_before_its_first_job_leaves_nothing(few_episodes: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r.jsonl"
+    config = tmp_path / "broken.toml"
+    config.write_text('backend = "local"\nranker_choice = "llm"\n\n[ranker]\ntype = "llamacpp-llm"\n'
+                      f'model = "{tmp_path / "missing.gguf"}"\n')
+    refused(bench(few_episodes, out, "--config", str(config), "--rankers", "llm", "--limit", "1"), capsys, "missing.gguf")
+    assert not out.exists() and not (tmp_path / "r.timing.jsonl").exists()
+
+
+def test_a_header_only_file_is_started_afresh(few_episodes: Path, tmp_path: Path) -> None:
+    """A file an older version left with a header and no result holds nothing to protect: no --resume needed."""
+    whole = tmp_path / "whole.jsonl"
+    assert main(bench(few_episodes, whole, "--limit", "1", "--rankers", "random")) == 0
+    out = tmp_path / "r.jsonl"
+    out.write_text(whole.read_text().splitlines(keepends=True)[0])
+    assert main(bench(few_episodes, out, "--limit", "1", "--rankers", "random")) == 0
+    assert out.read_bytes() == whole.read_bytes()
+
+
+# ---------------------------------------------------------------- 12. external services fail fast (--ray-address)
+
+
+@pytest.mark.parametrize(("address", "words"), [
+    ("127.0.0.1:1", "--ray-address 127.0.0.1:1: can't connect to 127.0.0.1:1"),
+    ("127.0.0.1:99999", "a port 1..65535"),
+    ("127.0.0.1:0", "a port 1..65535"),
+    ("auto", "--ray-address auto"),
+])
+def test_a_ray_address_without_a_cluster_is_refused_fast(address: str, words: str, few_episodes: Path,
+                                                         tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    out = tmp_path / "r.jsonl"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    result = hsgon(*bench(few_episodes, out, "--executor", "ray", "--ray-address", address, "--limit", "1"),
+                   timeout=90, env=env)  # Ray alone retries 127.0.0.1:1 until killed
+    assert result.returncode == EXIT_BAD_INPUT, result.stderr
+    assert words in result.stderr and "Traceback" not in result.stderr and len(result.stderr.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_ray_client_without_its_extra_names_the_extra(few_episodes: Path, tmp_path: Path, capsys) -> None:
+    pytest.importorskip("ray")
+    import importlib.util
+
+    if importlib.util.find_spec("grpc") is not None:
+        pytest.skip("ray[client] is installed here")
+    refused(bench(few_episodes, tmp_path / "r.jsonl", "--executor", "ray", "--ray-address", "ray://127.0.0.1:10001"),
+            capsys, "ray[client] is not installed", "hsgon-local[ray-client]", "--ray-address ray://127.0.0.1:10001")
+
+
+def test_a_ray_address_that_never_answers_is_bounded() -> None:
+    """A listener whose accept queue is full drops new connections unanswered, as a firewalled head does."""
+    import socket
+
+    from hsgon_local.bench.benchmark import RayAddressError, check_ray_address
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen(0)
+        port = server.getsockname()[1]
+        waiting = [socket.socket() for _ in range(4)]
+        for client in waiting:
+            client.setblocking(False)
+            client.connect_ex(("127.0.0.1", port))
+        try:
+            with pytest.raises(RayAddressError, match=rf"--ray-address 127.0.0.1:{port}: .* did not answer within 1 s"):
+                check_ray_address(f"127.0.0.1:{port}", connect=True, timeout_s=1.0)
+        finally:
+            for client in waiting:
+                client.close()
+
+
+def test_a_ray_address_where_something_else_listens_is_refused(few_episodes: Path, tmp_path: Path) -> None:
+    """An HTTP server is no Ray cluster: refused naming the address (Ray itself can wait on it for ever)."""
+    pytest.importorskip("ray")
+    import http.server
+    import threading
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    out = tmp_path / "r.jsonl"
+    try:
+        address = f"127.0.0.1:{server.server_address[1]}"
+        result = hsgon(*bench(few_episodes, out, "--executor", "ray", "--ray-address", address, "--limit", "1"),
+                       timeout=120)
+    finally:
+        server.shutdown()
+    assert result.returncode == EXIT_BAD_INPUT, result.stderr
+    assert f"--ray-address {address}: something listens" in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()
+
+
+def test_a_ray_start_that_fails_after_the_lock_leaves_nothing(few_episodes: Path, tmp_path: Path) -> None:
+    """The local Ray cluster can't start (its temp folder can't be made): exit 1 naming Ray, and no results file
+    (not even a header) is left, so the rerun needs no --resume."""
+    pytest.importorskip("ray")
+    out = tmp_path / "r.jsonl"
+    result = hsgon(*bench(few_episodes, out, "--executor", "ray", "--limit", "1"), timeout=120,
+                   env={**os.environ, "RAY_TMPDIR": "/proc/no-such-folder"})
+    assert result.returncode == EXIT_FAILED, result.stderr
+    assert "Ray could not start a local cluster" in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists() and not list(tmp_path.glob("r.*"))
+    assert hsgon(*bench(few_episodes, out, "--limit", "1", "--rankers", "random")).returncode == 0

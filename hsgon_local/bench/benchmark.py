@@ -13,6 +13,7 @@ import errno
 import json
 import math
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -25,6 +26,7 @@ from hsgon_local.bench.provenance import digest, first_difference, provenance, s
 from hsgon_local.config.run_config import EnvironmentConfig, RunConfig
 from hsgon_local.evaluation.runner import EpisodeSpec
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.files import write_atomic
 
 RESULTS_FORMAT = "hsgon_results/v2"
 
@@ -269,6 +271,90 @@ def _scene_groups(jobs: Sequence[Job]) -> list[list[Job]]:
 
 
 EXECUTORS = ("local", "ray")
+RAY_CONNECT_TIMEOUT_S = 15.0  # how long a --ray-address may take to accept a connection before the run is refused
+_RAY_ADDRESS = re.compile(r"(ray://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})")
+
+
+class RayAddressError(UserError):
+    """A --ray-address of the wrong form, or one where no Ray cluster answers."""
+
+
+class RayStartError(RuntimeError):
+    """Ray could not start its local cluster (not the user's input: the machine or the installation)."""
+
+
+def check_ray_address(address: str | None, connect: bool = False, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> str | None:
+    """``--ray-address``: None (a local cluster), ``auto`` (the cluster ``ray start`` left on this machine), HOST:PORT
+    or ray://HOST:PORT (Ray Client, the ``ray-client`` extra) with a port 1..65535. With ``connect``, the address must
+    answer as a gRPC server (Ray's GCS and its client server both are) within ``timeout_s``: Ray itself retries a
+    dead address, or one where something else listens, for minutes or for ever. Errors name the address."""
+    if address is None:
+        return None
+    match = _RAY_ADDRESS.fullmatch(address)
+    if address != "auto" and (match is None or not 1 <= int(match[3]) <= 65535):
+        raise RayAddressError(f"--ray-address must be auto, HOST:PORT or ray://HOST:PORT with a port 1..65535, got "
+                              f"{address[:80]!r}")
+    if match is not None and match[1]:
+        import importlib.util
+
+        if importlib.util.find_spec("grpc") is None:  # what ray[client] adds to Ray
+            from hsgon_local.types.errors import missing_extra
+
+            raise missing_extra("ray[client]", "ray-client", f"--ray-address {address[:80]}")
+    if not connect:
+        return address
+    host, port = _running_cluster() if match is None else (match[2].strip("[]"), int(match[3]))
+    try:
+        speaks_grpc = _answers_http2(host, port, timeout_s)
+    except TimeoutError:
+        raise RayAddressError(f"--ray-address {address}: {host}:{port} did not answer within {timeout_s:.0f} s; is the "
+                              "Ray head running and reachable from here?") from None
+    except OSError as exc:
+        raise RayAddressError(f"--ray-address {address}: can't connect to {host}:{port} ({exc.strerror or exc}); start "
+                              "the cluster (`ray start --head`), or leave out --ray-address for a local one") from None
+    if not speaks_grpc:
+        raise RayAddressError(f"--ray-address {address}: something listens at {host}:{port}, but it is not a Ray cluster "
+                              "(no gRPC answer); give the head's GCS port (6379 by default) or its ray:// client port")
+    return address
+
+
+def _answers_http2(host: str, port: int, timeout_s: float) -> bool:
+    """Whether the server at host:port answers an HTTP/2 connection preface with its SETTINGS frame, as every gRPC
+    server must (a TLS-only cluster, $RAY_USE_TLS, is only checked for a connection)."""
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    with socket.create_connection((host, port), timeout=timeout_s) as connection:
+        if os.environ.get("RAY_USE_TLS", "0") not in ("", "0"):
+            return True
+        connection.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0]))
+        head = b""
+        while len(head) < 9:
+            connection.settimeout(max(0.001, deadline - time.monotonic()))
+            chunk = connection.recv(9 - len(head))
+            if not chunk:
+                break
+            head += chunk
+    return len(head) == 9 and head[3] == 4  # frame type 4: SETTINGS
+
+
+def _running_cluster() -> tuple[str, int]:
+    """``auto``: the address in $RAY_ADDRESS or the one the last ``ray start`` on this machine recorded."""
+    try:
+        from ray._private.services import canonicalize_bootstrap_address  # Ray's own lookup for "auto"
+
+        found = canonicalize_bootstrap_address("auto")
+    except ImportError:
+        from hsgon_local.types.errors import missing_extra
+
+        raise missing_extra("ray", "ray", "--executor ray") from None
+    except Exception:  # noqa: BLE001 - Ray says "no running instance" in several ways
+        found = None
+    if not found:
+        raise RayAddressError("--ray-address auto: no Ray cluster is running on this machine ($RAY_ADDRESS is unset and "
+                              "`ray start` recorded none); start one with `ray start --head`, or leave out --ray-address")
+    host, _, port = found.rpartition(":")
+    return host.strip("[]"), int(port)
 
 
 _RAY_WORKER_ENVIRONMENT: list[tuple[EnvironmentConfig, bool]] = []  # what this Ray worker's world was built for
@@ -307,8 +393,14 @@ def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, worker
     started_here = not ray.is_initialized()
     if started_here:  # a cluster address, or a local one sized by --workers (every core when not given)
         options = {"address": address} if address else {"num_cpus": workers if workers > 1 else os.cpu_count()}
-        ray.init(**options, include_dashboard=False, log_to_driver=False, configure_logging=False,
-                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+        try:
+            ray.init(**options, include_dashboard=False, log_to_driver=False, configure_logging=False,
+                     runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+        except (OSError, ValueError, RuntimeError) as exc:  # ConnectionError and TimeoutError are OSErrors
+            reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:300]
+            if address:
+                raise RayAddressError(f"--ray-address {address}: Ray could not connect ({reason})") from None
+            raise RayStartError(f"Ray could not start a local cluster ({reason})") from None
     task = ray.remote(num_cpus=1, max_retries=0)(_ray_scene)
     refs = [task.remote(environment, group, share_work) for group in groups]
     done = 0
@@ -346,11 +438,16 @@ def header_line(plan: BenchmarkPlan) -> str:
 
 
 def pending_jobs(plan: BenchmarkPlan, out: Path, resume: bool) -> list[Job]:
-    """The jobs still to run; the output so far must be this run's header and exactly its first jobs."""
+    """The jobs still to run; the output so far must be this run's header and exactly its first jobs.
+
+    An empty file, or (without ``--resume``) one holding only a header line, holds no result to protect: every
+    job is pending and the run starts it afresh."""
     jobs = plan.jobs
     if not out.exists() or out.stat().st_size == 0:
         return list(jobs)
     if not resume:
+        if _header_only(out):
+            return list(jobs)
         raise ResultsFileError(f"{out} already holds results: pass --resume to continue it, or choose another --out")
     header, done = read_results_file(out)
     if header is None or header.get("format") != RESULTS_FORMAT:
@@ -374,6 +471,19 @@ def pending_jobs(plan: BenchmarkPlan, out: Path, resume: bool) -> list[Job]:
     return list(jobs[len(done):])
 
 
+def _header_only(path: Path) -> bool:
+    """Whether a results file is one whole header line and nothing else (a run that stopped before its first job)."""
+    with open(path, "rb") as handle:
+        head = handle.read(1_000_001)
+    if len(head) > 1_000_000 or head.count(b"\n") != 1 or not head.endswith(b"\n"):
+        return False
+    try:
+        record = json.loads(head)
+    except ValueError:
+        return False
+    return isinstance(record, dict) and str(record.get("format", "")).startswith("hsgon_results/") and "job" not in record
+
+
 def _changed(out: Path, field: str, old: Any, new: Any, where: str = "") -> str:
     if field.endswith("protocol.map"):  # recorded only when not the default: absent means given
         old, new = ("given" if v == "<absent>" else v for v in (old, new))
@@ -393,7 +503,7 @@ def _trim_timing(path: Path, keep: set[str]) -> None:
                 lines.append(raw)
         except (json.JSONDecodeError, AttributeError):
             continue
-    path.write_text("".join(lines))
+    write_atomic(path, "".join(lines))
 
 
 class ResultsLockedError(UserError):
@@ -401,38 +511,104 @@ class ResultsLockedError(UserError):
 
 
 class ResultsLock:
-    """An exclusive lock on a results file (a ``.lock`` file beside it holds the writer's PID).
+    """An exclusive ``flock`` on the results file itself, so every name of that file (the one given, a symlink, a
+    hard link) meets the same lock; the kernel releases it when the holder dies, so a killed run leaves none.
 
-    ``flock`` is released by the kernel when the holder dies, so a killed run never leaves a stale lock."""
+    The holder's PID is recorded beside the file (``FILE.lock``, FILE with symlinks resolved) for the refusal to
+    name; a second writer that reaches the file by another name finds the holder in ``/proc/locks`` instead.
+    ``fd`` is the file, open for appending. A file this lock created and that is still empty when it is released
+    (a run that failed before its first result) is removed."""
 
     def __init__(self, out: Path) -> None:
-        self.path = out.with_name(out.name + ".lock")
+        self.out = out
+        self.record = Path(os.path.realpath(out) + ".lock")
         self.fd: int | None = None
+        self.created = False
 
     def __enter__(self) -> ResultsLock:
         import fcntl
 
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
+        for _ in range(10):  # the file may be replaced between our open and our lock: lock the one that is there
+            fd, created = _open_results(self.out)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = _holder(fd, self.record)
+                os.close(fd)
+                raise ResultsLockedError(f"{self.out} is being written by another hsgon process (PID {holder}); wait "
+                                         "for it, or choose another --out") from None
+            if _names_this_file(self.out, fd):
+                break
             os.close(fd)
-            raise ResultsLockedError(f"{self.path.with_suffix('')} is being written by another hsgon process "
-                                     f"(PID {holder}); wait for it, or choose another --out") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, str(os.getpid()).encode())
-        self.fd = fd
+        else:
+            raise ResultsWriteError(f"{self.out} keeps being replaced by another process; choose another --out")
+        self.fd, self.created = fd, created
+        info = os.fstat(fd)
+        try:  # best effort: the record only helps the refusal name the holder
+            write_atomic(self.record, f"{os.getpid()} {info.st_dev}:{info.st_ino}\n")
+        except OSError:
+            pass
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
-            try:
-                self.path.unlink()
-            except OSError:
-                pass
+        if self.fd is None:
+            return
+        if self.created and os.fstat(self.fd).st_size == 0:
+            self.out.unlink(missing_ok=True)  # still locked: nobody else can have started writing it
+        if _recorded_pid(self.record, os.fstat(self.fd)) == str(os.getpid()):
+            self.record.unlink(missing_ok=True)
+        os.close(self.fd)
+        self.fd = None
+
+
+def _open_results(out: Path) -> tuple[int, bool]:
+    """The results file open for appending (created if absent), and whether this call created it."""
+    import stat
+
+    try:
+        return os.open(out, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_EXCL, 0o644), True
+    except FileExistsError:
+        pass
+    fd = os.open(out, os.O_RDWR | os.O_APPEND | os.O_NONBLOCK)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ResultsFileError(f"--out {out} is not a regular file; give a results file name")
+    return fd, False
+
+
+def _names_this_file(out: Path, fd: int) -> bool:
+    try:
+        named, held = os.stat(out), os.fstat(fd)
+    except FileNotFoundError:
+        return False
+    return (named.st_dev, named.st_ino) == (held.st_dev, held.st_ino)
+
+
+def _recorded_pid(record: Path, held: os.stat_result) -> str | None:
+    """The PID in a lock record, if the record is about this very file (device and inode)."""
+    try:
+        pid, _, key = record.read_text(encoding="utf-8")[:100].strip().partition(" ")
+    except (OSError, UnicodeDecodeError):
+        return None
+    return pid if pid.isdigit() and key == f"{held.st_dev}:{held.st_ino}" else None
+
+
+def _holder(fd: int, record: Path) -> str:
+    """Who holds the flock on the open file ``fd``: the record beside it, else the kernel's lock table."""
+    held = os.fstat(fd)
+    pid = _recorded_pid(record, held)
+    if pid is not None:
+        return pid
+    key = f"{os.major(held.st_dev):02x}:{os.minor(held.st_dev):02x}:{held.st_ino}"
+    try:
+        with open("/proc/locks", encoding="ascii", errors="replace") as table:
+            for line in table:
+                fields = line.split()
+                if "->" not in fields and len(fields) >= 6 and fields[1] == "FLOCK" and fields[5] == key:
+                    return fields[4]
+    except OSError:
+        pass
+    return "unknown"
 
 
 class ResultsWriteError(RuntimeError):
@@ -457,6 +633,17 @@ def append_whole_line(fd: int, data: bytes, path: Path) -> None:
                                 f"({start} bytes kept): free space, then run again with --resume") from None
 
 
+def check_results_paths(out: Path) -> None:
+    """Before any work: the results file and its wall-times file beside it must be files we can write."""
+    if out.is_dir():
+        raise ResultsFileError(f"--out {out} is a directory; give a results file name inside it")
+    timing = timing_path(out)
+    if timing.exists() and not timing.is_file():
+        kind = "a directory" if timing.is_dir() else "not a regular file"
+        raise ResultsFileError(f"{timing}, where --out {out} keeps its wall times, is {kind}: move it away or choose "
+                               "another --out")
+
+
 def run_benchmark(
     plan: BenchmarkPlan,
     out: Path,
@@ -472,34 +659,50 @@ def run_benchmark(
     ``share_work=False`` renders and perceives every job afresh: the same bytes, slower (a check of the caches)."""
     if executor not in EXECUTORS:
         raise UserError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if executor == "ray":
+        ray_address = check_ray_address(ray_address, connect=True)
+    elif ray_address is not None:
+        raise UserError("--ray-address needs --executor ray")
+    check_results_paths(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with ResultsLock(out):
+    with ResultsLock(out) as lock:
+        assert lock.fd is not None
         todo = pending_jobs(plan, out, resume)
         if not todo:
             return 0  # a finished run resumed: nothing to build workers for
-        environment = plan.jobs[0].config.environment
-        started = time.perf_counter()
-        results_fd = os.open(out, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        timing_fd = os.open(timing_path(out), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         finished = len(plan.jobs) - len(todo)
+        # A fresh file gets its header with its first result, in one write: a run that fails before its first
+        # job (a Ray cluster that won't start, a model that won't load) leaves no header-only file behind.
+        header = header_line(plan).encode() if finished == 0 else b""
+        if finished == 0:
+            os.ftruncate(lock.fd, 0)  # empty, or a header line and no result
+        started = time.perf_counter()
+        timing_fd: int | None = None
         try:
-            if finished == 0 and os.fstat(results_fd).st_size == 0:
-                append_whole_line(results_fd, header_line(plan).encode(), out)
-            lines = _results_in_order(todo, environment, min(workers, len(_scene_groups(todo))), executor, ray_address,
-                                      share_work)
+            lines = _results_in_order(todo, plan.jobs[0].config.environment, min(workers, len(_scene_groups(todo))),
+                                      executor, ray_address, share_work)
             for record, timing in lines:
-                append_whole_line(results_fd, record.encode(), out)  # a kill leaves whole lines only
-                try:
-                    append_whole_line(timing_fd, timing.encode(), timing_path(out))
-                except ResultsWriteError:
-                    pass  # wall times are best effort; results are what must be whole
+                append_whole_line(lock.fd, header + record.encode(), out)  # a kill leaves whole lines only
+                header = b""
+                timing_fd = _append_timing(timing_fd, timing, out)
                 finished += 1
                 if progress:
                     progress(finished, len(plan.jobs), time.perf_counter() - started)
         finally:
-            os.close(results_fd)
-            os.close(timing_fd)
+            if timing_fd is not None:
+                os.close(timing_fd)
         return len(todo)
+
+
+def _append_timing(fd: int | None, line: str, out: Path) -> int | None:
+    """Wall times are best effort (results are what must be whole): a timing line that can't be written is dropped."""
+    try:
+        if fd is None:
+            fd = os.open(timing_path(out), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        append_whole_line(fd, line.encode(), timing_path(out))
+    except (OSError, ResultsWriteError):
+        pass
+    return fd
 
 
 def progress_bar(stream: Any = None) -> Callable[[int, int, float], None]:

@@ -107,10 +107,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _failed(exc: Exception, debug: bool) -> int:
-    from hsgon_local.bench.benchmark import ResultsWriteError
+    from hsgon_local.bench.benchmark import RayStartError, ResultsWriteError
     from hsgon_local.evaluation.runs import ModelRankerFailure
 
-    if isinstance(exc, (ModelRankerFailure, ResultsWriteError)):
+    if isinstance(exc, (ModelRankerFailure, ResultsWriteError, RayStartError)):
         print(f"hsgon: failed: {cut(str(exc))}", file=sys.stderr)
         return EXIT_FAILED
     if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):

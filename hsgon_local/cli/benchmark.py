@@ -90,7 +90,7 @@ def make_episodes(args: argparse.Namespace) -> int:
 def run_benchmark(args: argparse.Namespace) -> int:
     import os
 
-    from hsgon_local.bench.benchmark import plan_jobs, progress_bar
+    from hsgon_local.bench.benchmark import check_results_paths, plan_jobs, progress_bar
     from hsgon_local.bench.benchmark import run_benchmark as run_jobs
     from hsgon_local.cli import UserError
     from hsgon_local.cli.run_options import base_config, configure, given_field_flags, refuse_unused
@@ -102,6 +102,7 @@ def run_benchmark(args: argparse.Namespace) -> int:
         raise UserError(f"--limit must be a positive number of episodes, got {args.limit}")
     check_executor(args)
     out = check_output_file(args.out, "--out")
+    check_results_paths(out)
     base = base_config(args)
     from dataclasses import replace
 
@@ -133,14 +134,12 @@ def run_benchmark(args: argparse.Namespace) -> int:
 
 def check_executor(args: argparse.Namespace) -> None:
     """--executor ray needs the ray package; --ray-address only means something with it."""
-    import re
-
+    from hsgon_local.bench.benchmark import check_ray_address
     from hsgon_local.cli import UserError
 
     if args.ray_address is not None and args.executor != "ray":
         raise UserError("--ray-address needs --executor ray")
-    if args.ray_address is not None and not re.fullmatch(r"auto|(ray://)?[A-Za-z0-9_.\-\[\]:]+:\d{1,5}", args.ray_address):
-        raise UserError(f"--ray-address must be auto, HOST:PORT or ray://HOST:PORT, got {args.ray_address[:80]!r}")
+    check_ray_address(args.ray_address)  # its form here; the connection is tried (bounded) before the first job
     if args.executor == "ray":
         try:
             import ray  # noqa: F401
