@@ -535,3 +535,79 @@ def test_a_ray_start_that_fails_after_the_lock_leaves_nothing(few_episodes: Path
     assert "Ray could not start a local cluster" in result.stderr and "Traceback" not in result.stderr
     assert not out.exists() and not list(tmp_path.glob("r.*"))
     assert hsgon(*bench(few_episodes, out, "--limit", "1", "--rankers", "random")).returncode == 0
+
+
+# ---------------------------------------------------------------- 13. files a report reads
+
+
+@pytest.fixture(scope="module")
+def one_run(few_episodes: Path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run") / "r.jsonl"
+    assert main(bench(few_episodes, out, "--limit", "1", "--rankers", "semantic,random")) == 0
+    return out
+
+
+def _edited(results: Path, tmp_path: Path, line: int, change) -> Path:
+    lines = results.read_text().splitlines()
+    record = json.loads(lines[line - 1])
+    change(record)
+    lines[line - 1] = json.dumps(record)
+    path = tmp_path / "edited.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(("line", "change", "words"), [
+    (2, lambda r: r.update(spl=float("nan")), "line 2: field 'spl' must be a finite number in [0, 1], got nan"),
+    (2, lambda r: r.update(spl=7.5), "line 2: field 'spl' must be a finite number in [0, 1], got 7.5"),
+    (3, lambda r: r.update(success="yes"), "line 3: field 'success' must be true or false, got 'yes'"),
+    (2, lambda r: r.update(path_length=-3.0), "line 2: field 'path_length' must be a finite number in [0, 1e+06]"),
+    (2, lambda r: r["steps"][0].update(walked=-1.0), "line 2: field 'steps' must be a list of steps whose 'walked'"),
+    (2, lambda r: r.pop("spl"), "line 2: not a result record (no 'spl')"),
+    (1, lambda r: r.update(format="hsgon_results/v9"), "line 1 is a header of results format 'hsgon_results/v9'"),
+])
+def test_a_report_refuses_records_it_cannot_count(one_run: Path, tmp_path: Path, capsys, line: int, change,
+                                                  words: str) -> None:
+    path = _edited(one_run, tmp_path, line, change)
+    refused(["benchmark", "report", str(path), "--out", str(tmp_path / "rep")], capsys, str(path), words)
+    assert not (tmp_path / "rep" / "report.md").exists()
+
+
+def test_a_report_refuses_a_file_without_its_header(one_run: Path, tmp_path: Path, capsys) -> None:
+    path = tmp_path / "headless.jsonl"
+    path.write_text("".join(one_run.read_text().splitlines(keepends=True)[1:]))
+    refused(["benchmark", "report", str(path), "--out", str(tmp_path / "rep")], capsys, str(path),
+            "line 1 is not a header line")
+
+
+@pytest.mark.parametrize("argv", [
+    ["benchmark", "report", "/dev/zero", "--out", "OUT"],
+    ["config", "show", "--config", "/dev/zero"],
+    ["episode", "--scene", "DemoKitchen", "--target", "Bread", "--config", "/dev/zero"],
+    ["benchmark", "run", "--episodes", "/dev/zero", "--out", "OUT/r.jsonl"],
+    ["scenes", "list", "--scenes", "/dev/zero"],
+])
+def test_devices_are_refused_before_a_byte_is_read(argv: list[str], tmp_path: Path, capsys) -> None:
+    """Read without a bound, /dev/zero would fill the memory (MemoryError); every user file is checked first."""
+    argv = [a.replace("OUT", str(tmp_path / "o")) for a in argv]
+    refused(argv, capsys, "/dev/zero", "is a character device, not a regular file")
+
+
+def test_a_report_of_two_runs_sharing_identical_jobs_counts_them_once(few_episodes: Path, tmp_path: Path,
+                                                                    capsys) -> None:
+    """Two runs that differ only in --room-weight: their random-ranker jobs have one configuration (the same key)
+    and the same record; the report counts each once instead of refusing (the rule is in report.read_many)."""
+    first, second = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    assert main(bench(few_episodes, first, "--limit", "1", "--rankers", "semantic,random")) == 0
+    assert main(bench(few_episodes, second, "--limit", "1", "--rankers", "semantic,random", "--room-weight", "0")) == 0
+    assert main(["benchmark", "report", str(first), str(second), "--out", str(tmp_path / "rep"), "--json"]) == 0
+    rows = json.loads((tmp_path / "rep" / "report.json").read_text())
+    random_rows = [r for r in rows if r["ranker"] == "random"]
+    assert [r["episodes"] for r in random_rows] == [1, 1]  # one random row per setting, each job once
+    assert len([r for r in rows if r["ranker"] == "semantic"]) == 4  # two configurations, kept apart
+    capsys.readouterr()
+    changed = _edited(second, tmp_path, 3, lambda r: r.update(success=not r["success"]))
+    job = json.loads(changed.read_text().splitlines()[2])["job"]
+    assert json.loads(first.read_text().splitlines()[2])["job"] == job  # the random job both runs hold
+    refused(["benchmark", "report", str(first), str(changed), "--out", str(tmp_path / "rep2")], capsys,
+            "with different results")

@@ -23,12 +23,13 @@ from pathlib import Path
 from typing import Any
 
 from hsgon_local.bench.provenance import digest, first_difference, provenance, split_shared
+from hsgon_local.bench.result_records import RESULTS_FORMAT, header_problem, record_problem
 from hsgon_local.config.run_config import EnvironmentConfig, RunConfig
 from hsgon_local.evaluation.runner import EpisodeSpec
 from hsgon_local.types.errors import UserError
-from hsgon_local.types.files import write_atomic
+from hsgon_local.types.files import read_user_file, write_atomic
 
-RESULTS_FORMAT = "hsgon_results/v2"
+RESULTS_LIMIT_BYTES = 512 * 1024 * 1024  # a results file read whole: ~100x the committed 1,900-job iTHOR run (4 MB)
 
 
 @dataclass(frozen=True)
@@ -106,19 +107,27 @@ def read_results(path: Path) -> list[dict[str, Any]]:
     return read_results_file(path)[1]
 
 
-def read_results_file(path: Path) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
-    """(header, records) of a results file; a truncated, corrupt or repeated line is an error naming it."""
+def read_results_file(path: Path, for_report: bool = False) -> tuple[dict[str, Any] | None, list[dict[str, Any]]]:
+    """(header, records) of a results file; a truncated, corrupt or repeated line, a header of another format or a
+    record field of the wrong type or range (``result_records``) is an error naming the file, the line and the field.
+    ``for_report``: the header line and every field a report computes from are required too."""
+    from hsgon_local.types.files import UserFileError, open_user_file
+
     if path.is_dir():
         raise ResultsFileError(f"{path} is a directory, not a results file (give the .jsonl file)")
     header = None
     records = []
     seen: dict[str, int] = {}
     try:
-        handle = open(path, "rb")
-    except OSError as exc:
-        raise ResultsFileError(f"{path}: can't read the results file ({exc.strerror or exc})") from None
+        handle = open_user_file(path, RESULTS_LIMIT_BYTES, "results file")
+    except UserFileError as exc:
+        raise ResultsFileError(str(exc)) from None
     with handle:
+        read = 0
         for number, raw in enumerate(handle, start=1):
+            read += len(raw)
+            if read > RESULTS_LIMIT_BYTES:  # it grew while we read
+                raise ResultsFileError(f"{path}: over the {RESULTS_LIMIT_BYTES >> 20} MiB a results file may hold")
             text = raw.decode("utf-8", errors="replace")
             if not text.endswith("\n"):
                 raise ResultsFileError(f"{path}: line {number} is truncated (no newline at the end): {text[:80]!r}")
@@ -127,10 +136,19 @@ def read_results_file(path: Path) -> tuple[dict[str, Any] | None, list[dict[str,
             except json.JSONDecodeError as exc:
                 raise ResultsFileError(f"{path}: line {number} is not valid JSON ({exc.msg}): {text[:80]!r}") from exc
             if number == 1 and isinstance(record, dict) and "format" in record and "job" not in record:
+                problem = header_problem(record)
+                if problem is not None:
+                    raise ResultsFileError(f"{path}: line 1 {problem}")
                 header = record
                 continue
+            if number == 1 and for_report:
+                raise ResultsFileError(f"{path}: line 1 is not a header line ({{\"format\": \"{RESULTS_FORMAT}\", ...}}): "
+                                       "not a results file of `hsgon benchmark run`, or its start was cut off")
             if not isinstance(record, dict) or "job" not in record or "success" not in record:
                 raise ResultsFileError(f"{path}: line {number} is not a result record: {text[:80]!r}")
+            problem = record_problem(record, for_report)
+            if problem is not None:
+                raise ResultsFileError(f"{path}: line {number}: {problem}")
             if record["job"] in seen:
                 raise ResultsFileError(f"{path}: line {number} repeats job {record['job']!r} of line {seen[record['job']]} "
                                        "(two runs wrote to one file?); remove the duplicates before reporting")
@@ -149,11 +167,17 @@ def read_timing_file(results: Path) -> dict[str, dict[str, Any]]:
     Wall times are best effort; the results are what must be whole. So an absent file gives nothing, and a line
     that is torn, not JSON or not a timing entry (a job key, finite seconds, each stage a table with finite
     seconds) is skipped, not refused."""
+    from hsgon_local.types.files import UserFileError, read_user_file
+
     path = timing_path(Path(results))
     if not path.is_file():
         return {}
+    try:
+        text = read_user_file(path, RESULTS_LIMIT_BYTES, "timing file").decode("utf-8", errors="replace")
+    except UserFileError:
+        return {}  # best effort: an odd timing file only loses the timing table
     entries: dict[str, dict[str, Any]] = {}
-    for raw in path.read_text(errors="replace").splitlines():
+    for raw in text.splitlines():
         try:
             entry = json.loads(raw)
         except json.JSONDecodeError:
@@ -497,7 +521,8 @@ def _trim_timing(path: Path, keep: set[str]) -> None:
     if not path.exists():
         return
     lines = []
-    for raw in path.read_text(errors="replace").splitlines(keepends=True):
+    text = read_user_file(path, RESULTS_LIMIT_BYTES, "timing file").decode("utf-8", errors="replace")
+    for raw in text.splitlines(keepends=True):
         try:
             if raw.endswith("\n") and json.loads(raw).get("job") in keep:
                 lines.append(raw)
@@ -587,8 +612,8 @@ def _names_this_file(out: Path, fd: int) -> bool:
 def _recorded_pid(record: Path, held: os.stat_result) -> str | None:
     """The PID in a lock record, if the record is about this very file (device and inode)."""
     try:
-        pid, _, key = record.read_text(encoding="utf-8")[:100].strip().partition(" ")
-    except (OSError, UnicodeDecodeError):
+        pid, _, key = read_user_file(record, 100, "lock record").decode("utf-8").strip().partition(" ")
+    except (UserError, UnicodeDecodeError):
         return None
     return pid if pid.isdigit() and key == f"{held.st_dev}:{held.st_ino}" else None
 

@@ -41,10 +41,13 @@ class CostModelError(UserError, ValueError):
 
 def load_latency(path: Path) -> dict[str, Any]:
     from hsgon_local.bench.latency import REPORT_FORMAT
+    from hsgon_local.types.files import UserFileError, read_user_file
 
     try:
-        report = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        report = json.loads(read_user_file(path, 64 * 1024 * 1024, "latency report").decode("utf-8"))
+    except UserFileError as exc:
+        raise CostModelError(str(exc)) from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CostModelError(f"{path}: not a readable latency report ({exc})") from None
     if not isinstance(report, dict) or report.get("format") != REPORT_FORMAT:
         raise CostModelError(f"{path}: not a latency report (format {REPORT_FORMAT}; make one with "

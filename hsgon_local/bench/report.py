@@ -502,24 +502,38 @@ def by_step_chart(rows: list[dict[str, Any]]) -> Image.Image:
 
 
 def read_many(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]]]:
-    """Records and timings of several results files; a job key in two files is refused (double counting).
+    """Records and timings of several results files (each needs its header line and every field a report reads).
+
+    A job key (episode, setting, ranker and the digest of the job's whole configuration) in two files is one
+    measurement: two runs that differ only where a job doesn't look (``--room-weight`` and the random ranker)
+    both hold its identical record, and the report counts it once. The same key with a different outcome is
+    refused: a deterministic job can't have two results, so one of the files was edited or mixed.
 
     Each record gains ``episode_set`` (its scene file) and ``max_steps`` (its movement budget) from its own
     configuration or its file's header, when either says."""
     records: list[dict[str, Any]] = []
     timings: dict[str, dict[str, Any]] = {}
-    first_file: dict[str, Path] = {}
+    first: dict[str, tuple[Path, dict[str, Any]]] = {}
     for path in paths:
-        header, found = read_results_file(path)
+        header, found = read_results_file(path, for_report=True)
         shared = (header or {}).get("header") or {}
         for record in found:
-            if record["job"] in first_file:
-                raise ResultsFileError(f"job {record['job']!r} is in both {first_file[record['job']]} and {path}: "
-                                       "a report would count it twice; give each result once")
-            first_file[record["job"]] = path
+            if record["job"] in first:
+                earlier, kept = first[record["job"]]
+                if _outcome(kept) != _outcome(record):
+                    raise ResultsFileError(f"job {record['job']!r} is in both {earlier} and {path} with different "
+                                           "results: a job with one configuration has one result; give each result once")
+                continue  # the same measurement in two files: counted once
+            first[record["job"]] = (path, record)
             records.append(_with_run_facts(record, shared))
         timings.update(read_timing_file(path))
     return records, timings
+
+
+def _outcome(record: dict[str, Any]) -> dict[str, Any]:
+    """A record less its ``config``: the part of its configuration its file's header doesn't hold, which differs
+    between two files that split the same configuration differently (the digest in the key is of the whole)."""
+    return {key: value for key, value in record.items() if key != "config"}
 
 
 def _with_run_facts(record: dict[str, Any], header: dict[str, Any]) -> dict[str, Any]:

@@ -35,14 +35,13 @@ from PIL import Image, ImageDraw
 
 from hsgon_local.cli.common import camera, check_output_dir, emit_json, parse_pose
 from hsgon_local.cli.run_options import add_run_options, episode_config
-from hsgon_local.config.run_config import MAX_FRAME_PIXELS, RunConfig
+from hsgon_local.config.run_config import MAX_FRAME_SIDE, MIN_FRAME_SIDE, RunConfig, ground_truth_roles
 from hsgon_local.types import CAMERA_HEIGHT, Detection, GroundTruth, Observation, Pose, Segment
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.files import replacing
-from hsgon_local.types.geometry import backproject, box_mask
+from hsgon_local.types.geometry import backproject, box_mask, depth_problem
 
 DEFAULT_AGENT_Y = 1.576 - CAMERA_HEIGHT  # AI2-THOR's default: the camera 1.576 m above a floor at y = 0
-MAX_DEPTH_METRES = 1000.0  # a reading beyond this is not metres (millimetres in a .npy?)
 PALETTE = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
            (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128))
 
@@ -79,6 +78,12 @@ def run(args: argparse.Namespace) -> int:
     height, width = rgb.shape[:2]
     out = check_output_dir(args.out, "--out") if args.out else None
     config = episode_config(args)
+    oracle = ground_truth_roles(config)
+    if oracle and args.scene is None:
+        how = "--perception oracle" if args.perception == "oracle" else f"the run's {', '.join(oracle)}"
+        raise UserError(f"{how} reads the simulator's ground truth (oracle {', '.join(oracle)}), which IMAGE {args.image} "
+                        "doesn't carry: give --scene S --pose x,z for the offline world's masks from that pose, or use "
+                        "model perception (--perception models, the default)")
     from hsgon_local.bench.provenance import provenance
 
     provenance(config)  # every model file resolved and checked before the frame is read or rendered
@@ -114,8 +119,10 @@ def read_image(path: Path) -> np.ndarray:
         raise UserError(f"IMAGE {path} is not a file; give an RGB image (PNG, JPEG)")
     try:
         with Image.open(path) as image:
-            if image.width * image.height > MAX_FRAME_PIXELS:
-                raise UserError(f"IMAGE {path} is {image.width}x{image.height}: at most 4096x4096 pixels; scale it down")
+            if not (MIN_FRAME_SIDE <= image.width <= MAX_FRAME_SIDE and MIN_FRAME_SIDE <= image.height <= MAX_FRAME_SIDE):
+                raise UserError(f"IMAGE {path} is {image.width}x{image.height} pixels: each side must be {MIN_FRAME_SIDE}.."
+                                f"{MAX_FRAME_SIDE} pixels (what the models and the agent take); "
+                                f"{'scale it down' if max(image.size) > MAX_FRAME_SIDE else 'give a camera frame'}")
             return np.asarray(image.convert("RGB"))
     except UserError:
         raise
@@ -155,10 +162,9 @@ def checked_depth(depth: np.ndarray, shape: tuple[int, int], path: Path) -> np.n
     if depth.shape != shape:
         raise UserError(f"--depth {path} is {depth.shape}, the image is {shape} (H, W): give the image's own depth map")
     depth = depth.astype(np.float32)
-    if not np.isfinite(depth).all() or (depth < 0).any():
-        raise UserError(f"--depth {path} holds non-finite or negative readings; use 0 for 'no reading'")
-    if depth.max() > MAX_DEPTH_METRES:
-        raise UserError(f"--depth {path} reads up to {depth.max():.0f}: not metres (millimetres? divide by 1000)")
+    problem = depth_problem(depth)  # the robot API's rule: 0 = no reading, else (0, 20] metres
+    if problem is not None:
+        raise UserError(f"--depth {path} {problem}")
     return depth
 
 

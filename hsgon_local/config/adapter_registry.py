@@ -49,6 +49,34 @@ def flag(name: str, help: str, **extra: Any) -> dict[str, Any]:  # noqa: A002 - 
     return {"flag": name, "help": help, **extra}
 
 
+def bounds(low: float, high: float, **extra: Any) -> dict[str, Any]:
+    """Field metadata: the closed range a number field takes (checked when the config is read, named by its field)."""
+    return {"bounds": (low, high), **extra}
+
+
+FLAGS_SOURCE = ("config", "command line")  # a RunConfig validated under these names was set by flags, not a file
+
+
+def field_name(where: str, section: str, name: str, flag_name: str | None = None) -> str:
+    """How a message names a field: the flag that sets it when the value came from the command line, else the
+    file (or table) and the field (``run.toml: protocol.max_steps``)."""
+    if where in FLAGS_SOURCE:
+        return flag_name or f"{section}.{name}"
+    return f"{where}: {section}.{name}"
+
+
+def check_bounds(instance: Any, where: str, section: str) -> None:
+    """Every number field of a config dataclass within its declared ``bounds``."""
+    for f in fields(instance):
+        if "bounds" not in f.metadata:
+            continue
+        low, high = f.metadata["bounds"]
+        value = getattr(instance, f.name)
+        if not low <= value <= high:
+            raise ConfigError(f"{field_name(where, section, f.name, f.metadata.get('flag'))} must be in "
+                              f"[{low:g}, {high:g}], got {value!r}")
+
+
 _REGISTRY: dict[str, type[AdapterConfig]] = {}
 
 

@@ -17,12 +17,15 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any, get_type_hints
 
 from hsgon_local.config.adapter_registry import (
+    FLAGS_SOURCE,
     ROLES,
     AdapterConfig,
     ConfigError,
     adapter_class,
     adapter_types,
+    check_bounds,
     check_value,
+    field_name,
     flag,
     load_all_adapter_configs,
     short_model_name,
@@ -137,19 +140,39 @@ class RunConfig:
         for role in ROLES:
             if role in data:
                 values[role] = adapter_from_dict(data[role], role, f"{where}.{role}")
+        backend = values.get("backend", base.backend)
+        if "ranker_choice" in values and "ranker" not in values:  # the choice names the ranker: fill in its table
+            values["ranker"] = ranker_for(backend, values["ranker_choice"], where=f"{where}: ranker_choice")
+        elif "ranker" in values and "ranker_choice" not in values:  # and the other way round
+            values["ranker_choice"] = _choice_served_by(backend, values["ranker"], where)
         return replace(base, **values).validated(where)
 
     def validated(self, where: str = "config") -> RunConfig:
+        """The whole run checked once, before anything is built; ``where`` is the file it came from (messages name
+        its fields) or one of ``FLAGS_SOURCE`` (messages name the flags)."""
+        top = "" if where in FLAGS_SOURCE else f"{where}: "
         if self.on_model_failure not in FAILURE_POLICIES:
-            raise ConfigError(f"{where}.on_model_failure must be one of {', '.join(FAILURE_POLICIES)}, "
-                              f"got {self.on_model_failure!r}")
+            raise ConfigError(f"{top or '--on-model-failure: '}on_model_failure must be one of "
+                              f"{', '.join(FAILURE_POLICIES)}, got {self.on_model_failure!r}")
         if self.ranker_choice not in RANKER_CHOICES:
-            raise ConfigError(f"{where}.ranker_choice must be one of {', '.join(RANKER_CHOICES)}")
+            raise ConfigError(f"{top}ranker_choice must be one of {', '.join(RANKER_CHOICES)}, got {self.ranker_choice!r}")
+        plugins = [role for role in ("detector", "lvlm", "segmenter")  # a plugin's perception names its own preset
+                   if not type(getattr(self, role)).__module__.startswith("hsgon_local.")]
+        if self.perception not in PERCEPTION_PRESETS and not (plugins and self.perception.strip()
+                                                              and len(self.perception) <= 64):
+            raise ConfigError(f"{top or '--perception: '}perception must be one of {', '.join(PERCEPTION_PRESETS)}, "
+                              f"got {self.perception[:80]!r}")
         validate_environment(self.environment, where)
         validate_protocol(self.protocol, where)
         for role, adapter in self.adapters().items():
             if adapter.role != role:
-                raise ConfigError(f"{where}.{role}: {adapter.type_name} is a {adapter.role}, not a {role}")
+                raise ConfigError(f"{top}{role}: {adapter.type_name} is a {adapter.role}, not a {role}")
+            check_bounds(adapter, where, role)  # every number field within its declared range, before any build
+        served = _served_type(self.backend, self.ranker_choice, f"{top}ranker_choice" if top else "--ranker")
+        if served != self.ranker.type_name:  # a report labels the run by its choice: they must agree
+            raise ConfigError(f"{top}ranker_choice {self.ranker_choice!r} is served by a [ranker] of type {served!r} on "
+                              f"the {self.backend} backend, but [ranker] type is {self.ranker.type_name!r}; make them "
+                              "agree (or drop one: each fills in the other)")
         return self
 
     def with_ranker(self, choice: str) -> RunConfig:
@@ -184,42 +207,56 @@ def adapter_from_dict(data: Any, role: str, where: str) -> AdapterConfig:
     return adapter_class(str(data["type"]), role, where).from_dict(data, where)
 
 
-MAX_FRAME_PIXELS = 4096 * 4096  # larger frames exceed what the renderer and any model here can take
+MIN_FRAME_SIDE, MAX_FRAME_SIDE = 16, 4096  # pixels: larger frames exceed what the renderer and the models take
+
+
+def _section_field(where: str, section: type, name: str) -> str:
+    flag_name = next(f.metadata.get("flag") for f in fields(section) if f.name == name)
+    return field_name(where, next(k for k, v in SECTIONS.items() if v is section), name, flag_name)
 
 
 def validate_environment(env: EnvironmentConfig, where: str = "config") -> None:
+    def name(field_: str) -> str:
+        return _section_field(where, EnvironmentConfig, field_)
+
     if env.type not in ENVIRONMENTS:
-        raise ConfigError(f"{where}.environment.type must be one of {', '.join(ENVIRONMENTS)}, got {env.type!r}")
-    if not (16 <= env.width <= 4096 and 16 <= env.height <= 4096):
-        raise ConfigError(f"--width/--height must be 16..4096 pixels, got {env.width}x{env.height}")
+        raise ConfigError(f"{name('type')} must be one of {', '.join(ENVIRONMENTS)}, got {env.type!r}")
+    for side in ("width", "height"):
+        if not MIN_FRAME_SIDE <= getattr(env, side) <= MAX_FRAME_SIDE:
+            what = "--width/--height" if where in FLAGS_SOURCE else name(side)
+            raise ConfigError(f"{what} must be {MIN_FRAME_SIDE}..{MAX_FRAME_SIDE} pixels, got {env.width}x{env.height}")
     if not 1.0 <= env.fov < 179.0:
-        raise ConfigError(f"--fov must be in [1, 179) degrees, got {env.fov}")
+        raise ConfigError(f"{name('fov')} must be in [1, 179) degrees, got {env.fov}")
     if not -90.0 <= env.horizon <= 90.0:
-        raise ConfigError(f"--horizon must be in [-90, 90] degrees, got {env.horizon}")
-    thor = [name for name in ("thor_platform", "thor_build", "thor_attach", "thor_port")
-            if getattr(env, name) not in (None, False)]
+        raise ConfigError(f"{name('horizon')} must be in [-90, 90] degrees, got {env.horizon}")
+    thor = [field_ for field_ in ("thor_platform", "thor_build", "thor_attach", "thor_port")
+            if getattr(env, field_) not in (None, False)]
     if env.type != "ai2thor" and (thor or env.thor_timeout != 300.0):
-        flags = ", ".join("--" + n.replace("_", "-") for n in thor) or "--thor-timeout"
-        raise ConfigError(f"{flags} only apply to --env ai2thor (this run's environment is {env.type})")
+        names = ", ".join(name(field_) for field_ in thor) or name("thor_timeout")
+        needs = "--env ai2thor" if where in FLAGS_SOURCE else "environment.type is ai2thor"
+        raise ConfigError(f"{names} only applies when {needs} (this run's environment is {env.type})")
     if not (env.thor_timeout > 0 and math.isfinite(env.thor_timeout)):
-        raise ConfigError(f"--thor-timeout must be positive seconds, got {env.thor_timeout}")
+        raise ConfigError(f"{name('thor_timeout')} must be positive seconds, got {env.thor_timeout}")
 
 
 def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:
     from hsgon_local.types.protocol import SETTINGS
 
+    def name(field_: str) -> str:
+        return _section_field(where, ProtocolConfig, field_)
+
     if protocol.setting not in SETTINGS:
-        raise ConfigError(f"--setting must be one of {', '.join(SETTINGS)}, got {protocol.setting!r}")
+        raise ConfigError(f"{name('setting')} must be one of {', '.join(SETTINGS)}, got {protocol.setting!r}")
     if not 1 <= protocol.max_steps <= 100:
-        raise ConfigError(f"--max-steps must be 1..100, got {protocol.max_steps}")
+        raise ConfigError(f"{name('max_steps')} must be 1..100, got {protocol.max_steps}")
     if not 0.0 < protocol.success_distance <= 10.0:
-        raise ConfigError(f"{where}.protocol.success_distance must be in (0, 10] m, got {protocol.success_distance}")
+        raise ConfigError(f"{name('success_distance')} must be in (0, 10] m, got {protocol.success_distance}")
     if protocol.scan_step_deg <= 0 or 360.0 % protocol.scan_step_deg > 1e-9:
-        raise ConfigError(f"{where}.protocol.scan_step_deg must divide 360, got {protocol.scan_step_deg}")
+        raise ConfigError(f"{name('scan_step_deg')} must divide 360, got {protocol.scan_step_deg}")
     if not 0.0 < protocol.arrive_tolerance <= 2.0:
-        raise ConfigError(f"{where}.protocol.arrive_tolerance must be in (0, 2] m")
+        raise ConfigError(f"{name('arrive_tolerance')} must be in (0, 2] m, got {protocol.arrive_tolerance}")
     if protocol.map not in MAP_MODES:
-        raise ConfigError(f"--map must be one of {', '.join(MAP_MODES)}, got {str(protocol.map)[:40]!r}")
+        raise ConfigError(f"{name('map')} must be one of {', '.join(MAP_MODES)}, got {str(protocol.map)[:40]!r}")
 
 
 # ---------------------------------------------------------------- flags built from the configs
@@ -317,24 +354,45 @@ def with_perception(config: RunConfig, preset: str) -> RunConfig:
     return replace(config, perception=preset, **_preset_roles(preset, config.backend))
 
 
-def ranker_for(backend: str, choice: str, current: AdapterConfig | None = None) -> AdapterConfig:
-    """The adapter that serves a ranker choice on a backend (``llm`` is SmolLM2 locally, GPT-4o on openai).
-
-    When the current ranker is of the same adapter type (its model set by a flag), it is kept."""
+def _served_type(backend: str, choice: str, where: str = "--ranker") -> str:
+    """The ranker type that serves a choice on a backend (``RANKERS``), or an error naming ``where``."""
     table = RANKERS.get(backend)
     if table is None:
         raise ConfigError(f"unknown backend {backend!r}")
     if choice not in table:
         served = [c for c in RANKER_CHOICES if c in table]
-        raise ConfigError(f"--ranker {choice!r} is not served by the {backend} backend; it serves: {', '.join(served)}")
-    if current is not None and current.type_name == table[choice]:
+        raise ConfigError(f"{where} {choice!r} is not served by the {backend} backend; it serves: {', '.join(served)}")
+    return table[choice]
+
+
+def ranker_for(backend: str, choice: str, current: AdapterConfig | None = None, where: str = "--ranker") -> AdapterConfig:
+    """The adapter that serves a ranker choice on a backend (``llm`` is SmolLM2 locally, GPT-4o on openai).
+
+    When the current ranker is of the same adapter type (its model set by a flag), it is kept."""
+    served = _served_type(backend, choice, where)
+    if current is not None and current.type_name == served:
         return current
-    return _default(table[choice], "ranker", "--ranker")
+    return _default(served, "ranker", where)
+
+
+def _choice_served_by(backend: str, ranker: AdapterConfig, where: str) -> str:
+    """The ranker choice a [ranker] table serves on a backend (a file that gives the table but no ranker_choice)."""
+    choices = [choice for choice, served in RANKERS.get(backend, {}).items() if served == ranker.type_name]
+    if len(choices) != 1:
+        raise ConfigError(f"{where}: ranker type {ranker.type_name!r} serves no single ranker choice on the {backend} "
+                          "backend; give ranker_choice too")
+    return choices[0]
 
 
 def with_adapter(config: RunConfig, role: str, name: str) -> RunConfig:
     cls = adapter_class(name, role, f"--{role.replace('_', '-')}")
     return replace(config, **{role: cls()})
+
+
+def ground_truth_roles(config: RunConfig) -> list[str]:
+    """The perception roles served by an oracle adapter: they read the simulator's ground-truth channel, which a
+    camera frame (``hsgon perceive IMAGE``, a robot) does not carry."""
+    return [role for role in ("detector", "lvlm", "segmenter") if getattr(config, role).type_name.startswith("oracle")]
 
 
 def iter_model_files(config: RunConfig) -> Iterable[tuple[str, str, str, str]]:

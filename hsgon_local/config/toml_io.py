@@ -72,19 +72,18 @@ def config_to_toml(config: RunConfig) -> str:
     return dumps(config.to_dict())
 
 
+CONFIG_LIMIT_BYTES = 1_000_000
+
+
 def load_config_file(path: str | Path) -> RunConfig:
     """A ``RunConfig`` from a TOML file; every error names the file and the field."""
+    from hsgon_local.types.files import UserFileError, read_user_text
+
     path = Path(path).expanduser()
     if path.is_dir():
         raise ConfigError(f"--config: {path} is a directory; give a .toml file (`hsgon config show --toml > run.toml`)")
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ConfigError(f"--config: can't read {path} ({exc.strerror or exc})") from None
-    if len(raw) > 1_000_000:
-        raise ConfigError(f"--config: {path} is {len(raw)} bytes; a run configuration is a few hundred")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ConfigError(f"--config: {path} is not a UTF-8 text file") from None
+    try:  # a run configuration is a few hundred bytes: /dev/zero or a huge file is refused before it is read
+        text = read_user_text(path, CONFIG_LIMIT_BYTES, "--config")
+    except UserFileError as exc:
+        raise ConfigError(str(exc)) from None
     return RunConfig.from_dict(loads(text, str(path)), where=str(path))

@@ -37,15 +37,20 @@ def check_output_path(path: Path) -> Path:
     return path
 
 
+HOUSE_LIMIT_BYTES = 256 * 1024 * 1024  # unpacked; a ProcTHOR house is about 1 MB
+
+
 def read_house(path: Path) -> dict[str, Any]:
     """A ProcTHOR house (the JSON dict ``controller.reset(house)`` takes), minimally checked."""
+    from hsgon_local.types.files import UserFileError, read_user_data
+
+    if not path.exists():
+        raise Ai2ThorError(f"--house {path}: no such file")
     try:
-        opener = gzip.open if path.suffix == ".gz" else open
-        with opener(path, "rt", encoding="utf-8") as handle:
-            house = json.load(handle)
-    except FileNotFoundError:
-        raise Ai2ThorError(f"--house {path}: no such file") from None
-    except (OSError, EOFError, UnicodeDecodeError) as exc:
+        house = json.loads(read_user_data(path, HOUSE_LIMIT_BYTES, "--house").decode("utf-8"))
+    except UserFileError as exc:
+        raise Ai2ThorError(str(exc)) from None
+    except UnicodeDecodeError as exc:
         raise Ai2ThorError(f"--house {path}: can't read it ({exc})") from None
     except json.JSONDecodeError as exc:
         raise Ai2ThorError(f"--house {path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None

@@ -391,8 +391,8 @@ def episode_set_map(path: Path) -> str:
 
 def episode_set_max_steps(path: Path) -> int:
     """The set's movement budget (``protocol.max_steps``); files written before the field existed are rooms: 5."""
-    content = json.loads(Path(path).read_text())
-    protocol = content.get("protocol") if isinstance(content, dict) else None
+    content = read_episode_file(path)
+    protocol = content.get("protocol")
     if protocol is None:
         return MAX_STEPS
     steps = protocol.get("max_steps") if isinstance(protocol, dict) else None
@@ -414,19 +414,30 @@ class EpisodeFileError(UserError, ValueError):
     """An episode file that can't be used; the message names the file and the entry."""
 
 
-def load_episodes(path: Path) -> list[EpisodeSpec]:
+EPISODE_FILE_LIMIT_BYTES = 64 * 1024 * 1024  # the shipped episode sets are 40-100 kB
+
+
+def read_episode_file(path: Path) -> dict[str, Any]:
+    """The JSON object of an episode file, read within its bound; its format is checked, its entries are not."""
+    from hsgon_local.types.files import UserFileError, read_user_file
+
+    if not Path(path).expanduser().exists():
+        raise EpisodeFileError(f"{path}: no such episode file (make one with `hsgon benchmark episodes --out FILE`)")
     try:
-        content = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise EpisodeFileError(
-            f"{path}: no such episode file (make one with `hsgon benchmark episodes --out FILE`)"
-        ) from None
+        content = json.loads(read_user_file(path, EPISODE_FILE_LIMIT_BYTES, "episode file").decode("utf-8"))
+    except UserFileError as exc:
+        raise EpisodeFileError(str(exc)) from None
     except json.JSONDecodeError as exc:
         raise EpisodeFileError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
     except (UnicodeDecodeError, OSError) as exc:
         raise EpisodeFileError(f"{path}: not a UTF-8 JSON episode file ({exc.__class__.__name__})") from exc
     if not isinstance(content, dict) or content.get("format") != EPISODES_FORMAT:
         raise EpisodeFileError(f"{path}: field 'format' must be {EPISODES_FORMAT!r}")
+    return content
+
+
+def load_episodes(path: Path) -> list[EpisodeSpec]:
+    content = read_episode_file(path)
     specs = []
     seen: dict[str, int] = {}
     for i, entry in enumerate(content.get("episodes") or []):

@@ -142,10 +142,13 @@ class Source:
         if unknown:
             raise RegistryError(f"{where}: unknown source field(s) {sorted(unknown)}")
         kind = data.get("kind")
-        if kind not in SOURCE_KINDS:
+        if not isinstance(kind, str) or kind not in SOURCE_KINDS:
             raise RegistryError(f"{where}: source kind {kind!r} is not one of {', '.join(SOURCE_KINDS)}")
+        for key, value in data.items():
+            if key != "extra_packages" and value is not None and not isinstance(value, str):
+                raise RegistryError(f"{where}: field {key!r} must be a string, got {_shown(value)}")
         values = dict(data)
-        values["extra_packages"] = tuple(values.get("extra_packages") or ())
+        values["extra_packages"] = _strings(values.get("extra_packages"), f"{where}: extra_packages")
         source = cls(**values)
         required = {"pypi": ("package", "module"), "shared": ("path",), "npm": ("package",), "hub": ("url",),
                     "user": ("path",)}
@@ -216,6 +219,8 @@ class ModelEntry:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ModelEntry:
+        if not isinstance(data, Mapping):
+            raise RegistryError(f"a model entry must be an object with name, role, format, file, ..., got {_shown(data)}")
         name = data.get("name")
         if not isinstance(name, str) or not name:
             raise RegistryError(f"a model entry has no name: {dict(data)!r:.120}")
@@ -236,7 +241,13 @@ class ModelEntry:
         size = data.get("size_bytes")
         if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size < 0):
             raise RegistryError(f"{where}: size_bytes must be a non-negative integer or null")
+        for key, kind in (("description", str), ("is_dir", bool), ("sha256_from", str)):
+            if data.get(key) is not None and not isinstance(data[key], kind):
+                raise RegistryError(f"{where}: field {key!r} must be {'true or false' if kind is bool else 'a string'}, "
+                                    f"got {_shown(data[key])}")
         sources = data.get("sources") or []
+        if not isinstance(sources, list) or not all(isinstance(item, Mapping) for item in sources):
+            raise RegistryError(f"{where}: 'sources' must be a list of objects, got {_shown(sources)}")
         if not sources:
             raise RegistryError(f"{where}: no sources (say where a user gets it)")
         return cls(
@@ -249,7 +260,7 @@ class ModelEntry:
             license=data["license"],
             description=data.get("description", ""),
             sources=tuple(Source.from_dict(s, f"{where} source {i}") for i, s in enumerate(sources)),
-            requires=tuple(data.get("requires") or ()),
+            requires=_strings(data.get("requires"), f"{where}: requires"),
             is_dir=bool(data.get("is_dir", False)),
             sha256_from=data.get("sha256_from"),
         )
@@ -424,11 +435,26 @@ class Registry:
         return [verify(entry) for entry in entries]
 
 
+def _shown(value: Any) -> str:
+    return f"{type(value).__name__} {value!r:.60}"
+
+
+def _strings(value: Any, where: str) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if not isinstance(value, list) or not all(isinstance(item, str) for item in value):
+        raise RegistryError(f"{where} must be a list of strings, got {_shown(value)}")
+    return tuple(value)
+
+
 def parse_registry(data: Mapping[str, Any], origin: str = "<memory>") -> Registry:
     if not isinstance(data, Mapping) or data.get("schema") != SCHEMA:
         raise RegistryError(f'{origin}: not a model registry (expected "schema": "{SCHEMA}")')
+    models = data.get("models")
+    if not isinstance(models, list) or not models:
+        raise RegistryError(f'{origin}: "models" must be a non-empty list of model entries, got {_shown(models)}')
     entries: dict[str, ModelEntry] = {}
-    for raw in data.get("models") or []:
+    for raw in models:
         try:
             entry = ModelEntry.from_dict(raw)
         except RegistryError as exc:
@@ -446,11 +472,16 @@ def parse_registry(data: Mapping[str, Any], origin: str = "<memory>") -> Registr
     return Registry(entries=entries, origin=origin)
 
 
+REGISTRY_LIMIT_BYTES = 16 * 1024 * 1024  # a manifest of a few hundred models is well under 1 MiB
+
+
 def _read(path: Path) -> dict[str, Any]:
+    from hsgon_local.types.files import UserFileError, read_user_text
+
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise RegistryError(f"cannot read model registry {path}: {exc.strerror or exc}") from None
+        return json.loads(read_user_text(path, REGISTRY_LIMIT_BYTES, "model registry"))
+    except UserFileError as exc:
+        raise RegistryError(str(exc)) from None
     except json.JSONDecodeError as exc:
         raise RegistryError(f"model registry {path} is not valid JSON: {exc}") from None
 

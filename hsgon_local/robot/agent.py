@@ -37,11 +37,12 @@ from typing import Any
 import numpy as np
 
 from hsgon_local.agent.hsgon_agent import HSGONAgent
-from hsgon_local.config.run_config import RunConfig
+from hsgon_local.config.run_config import RunConfig, ground_truth_roles
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.mapping.occupancy import DEFAULT_CAMERA_HEIGHT
 from hsgon_local.types import Action, Intrinsics, NavigateTo, Observation, Pose, Rotate
 from hsgon_local.types.errors import UserError
+from hsgon_local.types.geometry import depth_problem
 from hsgon_local.types.protocol import SETTINGS
 
 MAX_SIDE = 4096  # pixels; the largest frame side the run configuration accepts
@@ -103,6 +104,16 @@ def _finite(value: Any, field: str) -> float:
     return float(value)
 
 
+def as_whole(value: Any, field: str, low: int, high: int, unit: str = "") -> int:
+    """A whole number in [low, high]: a Python or numpy integer (``np.int64(3)``), never a bool or a float."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+        raise RobotInputError(f"{field} must be a whole number{unit} in {low}..{high}, got {str(value)[:40]!r}")
+    return int(value)
+
+
+VFOV_AGREEMENT_DEG = 0.5  # vfov_deg and fy given together must describe the same camera to this much
+
+
 def as_pose(pose: Pose | Mapping[str, Any], field: str = "pose") -> Pose:
     """A ``Pose`` or a mapping with x, y, z (metres) and optional yaw, horizon (degrees)."""
     if isinstance(pose, Pose):
@@ -133,19 +144,19 @@ def as_intrinsics(intrinsics: Intrinsics | Mapping[str, Any], field: str = "intr
         return intrinsics
     if not isinstance(intrinsics, Mapping):
         raise RobotInputError(f"{field} must be an object with width, height and vfov_deg (or fy)")
-    for key in ("width", "height"):
-        value = intrinsics.get(key)
-        if isinstance(value, bool) or not isinstance(value, int) or not 16 <= value <= MAX_SIDE:
-            raise RobotInputError(f"{field}.{key} must be a whole number of pixels in 16..{MAX_SIDE}, got {value!r}")
-    width, height = int(intrinsics["width"]), int(intrinsics["height"])
-    if "vfov_deg" in intrinsics:
-        vfov = _finite(intrinsics["vfov_deg"], f"{field}.vfov_deg")
-    elif "fy" in intrinsics:
+    width, height = (as_whole(intrinsics.get(key), f"{field}.{key}", 16, MAX_SIDE, " of pixels")
+                     for key in ("width", "height"))
+    vfov = _finite(intrinsics["vfov_deg"], f"{field}.vfov_deg") if "vfov_deg" in intrinsics else None
+    if "fy" in intrinsics:
         fy = _finite(intrinsics["fy"], f"{field}.fy")
         if fy <= 0:
             raise RobotInputError(f"{field}.fy must be positive pixels, got {fy}")
-        vfov = math.degrees(2.0 * math.atan(height / 2.0 / fy))
-    else:
+        from_fy = math.degrees(2.0 * math.atan(height / 2.0 / fy))
+        if vfov is not None and abs(vfov - from_fy) > VFOV_AGREEMENT_DEG:
+            raise RobotInputError(f"{field}.vfov_deg {vfov:g} and {field}.fy {fy:g} disagree: fy {fy:g} px over a height of "
+                                  f"{height} px is a {from_fy:.1f} degree field of view; give one of them")
+        vfov = from_fy if vfov is None else vfov
+    if vfov is None:
         raise RobotInputError(f"{field}.vfov_deg missing: {field} needs vfov_deg (or fy, the focal length in pixels)")
     if not 1.0 <= vfov < 179.0:
         raise RobotInputError(f"{field}.vfov_deg must be in [1, 179) degrees, got {vfov}")
@@ -171,8 +182,9 @@ def as_depth(depth: Any, intrinsics: Intrinsics, field: str = "depth") -> np.nda
     if array.dtype.kind != "f":
         raise RobotInputError(f"{field} must be uint16 millimetres or float metres, got {array.dtype}")
     metres = array.astype(np.float32)
-    if not np.isfinite(metres).all():
-        raise RobotInputError(f"{field} holds non-finite values; use 0 for pixels without a reading")
+    problem = depth_problem(metres)
+    if problem is not None:
+        raise RobotInputError(f"{field} {problem}")
     return metres
 
 
@@ -187,10 +199,13 @@ def as_grid(free_space: Any, grid_size: float = 0.25, field: str = "free_space")
     size = _finite(grid_size, "grid_size")
     if not GRID_SIZE_RANGE_M[0] <= size <= GRID_SIZE_RANGE_M[1]:
         raise RobotInputError(f"grid_size must be {GRID_SIZE_RANGE_M[0]:g}..{GRID_SIZE_RANGE_M[1]:g} metres, got {size}")
-    try:
-        points = np.asarray(free_space, dtype=float)
+    try:  # no dtype: numbers stay numbers, and strings ("1.5") or mixed lists show as a non-numeric dtype
+        points = np.asarray(free_space)
     except (TypeError, ValueError):
         raise RobotInputError(f"{field} must be a list of [x, z] points in metres") from None
+    if points.size and points.dtype.kind not in "iuf":
+        raise RobotInputError(f"{field} must hold numbers (metres), not {_kind_words(points)}; e.g. [[0.0, 0.25], ...]")
+    points = points.astype(float)
     if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
         raise RobotInputError(f"{field} must be a non-empty list of [x, z] points, got shape {points.shape}")
     if len(points) > MAX_FREE_SPACE_POINTS:
@@ -199,6 +214,15 @@ def as_grid(free_space: Any, grid_size: float = 0.25, field: str = "free_space")
     if not np.isfinite(points).all() or np.abs(points).max() > MAX_COORDINATE_M:
         raise RobotInputError(f"{field} holds non-finite or far-off (> 10 km) points")
     return ReachableGrid(points, size)
+
+
+def _kind_words(points: np.ndarray) -> str:
+    return {"U": "strings", "S": "bytes", "b": "booleans", "O": "mixed or nested values"}.get(points.dtype.kind,
+                                                                                              str(points.dtype))
+
+
+def as_seed(seed: Any, field: str = "seed") -> int:
+    return as_whole(seed, field, 0, 2**32 - 1)
 
 
 def as_target(target: Any, field: str = "target") -> str:
@@ -262,8 +286,7 @@ class RobotAgent:
         if not 0.05 <= height <= 5.0:
             raise RobotInputError(f"camera_height must be 0.05..5 metres above the floor, got {height}")
         name = as_setting(setting or self.config.protocol.setting)
-        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
-            raise RobotInputError(f"seed must be a whole number in 0..2**32-1, got {seed!r}")
+        seed = as_seed(seed)
         with self._lock:
             self.agent.reset(target, grid, setting=SETTINGS[name], seed=seed, grid_size=size, camera_height=height)
             self.setting, self.steps, self._started = name, 0, True
@@ -290,6 +313,13 @@ class RobotAgent:
     def act(self, rgb: Any, depth: Any, pose: Pose | Mapping[str, Any],
             intrinsics: Intrinsics | Mapping[str, Any]) -> RobotAction:
         """One frame in (colour, depth, the agent's pose, the camera), the next action out."""
+        oracle = ground_truth_roles(self.config)
+        if oracle:  # checked before the frame: a robot's frames have no ground-truth channel
+            raise RobotInputError(
+                f"this RobotAgent's {', '.join(oracle)} read{'s' if len(oracle) == 1 else ''} the simulator's ground truth "
+                "(oracle perception), which a robot's frames don't carry: build it with model perception, "
+                "RobotAgent.from_profile(perception=\"models\") or a config file from `hsgon config show --perception "
+                "models --toml` (act_on takes simulated observations that carry ground truth)")
         camera = as_intrinsics(intrinsics)
         observation = Observation(as_rgb(rgb, camera), as_depth(depth, camera), as_pose(pose), camera)
         return self.act_on(observation)

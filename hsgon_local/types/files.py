@@ -19,6 +19,7 @@ import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import BinaryIO
 
 from hsgon_local.types.errors import HsgonInputError
 
@@ -89,9 +90,9 @@ def describe_size(n: int) -> str:
     return f"{n / MIB:.0f} MiB" if n >= MIB else f"{n / 1024:.0f} kB" if n >= 1024 else f"{n} bytes"
 
 
-def read_user_file(path: str | os.PathLike[str], limit_bytes: int, what: str) -> bytes:
-    """The bytes of a regular file of at most ``limit_bytes``; ``what`` names it in errors (``--config``,
-    ``the results file``). Devices, FIFOs, sockets and folders are refused before a byte is read."""
+def open_user_file(path: str | os.PathLike[str], limit_bytes: int, what: str) -> BinaryIO:
+    """A regular file of at most ``limit_bytes``, open for reading in binary; ``what`` names it in errors
+    (``--config``, ``results file``). Devices, FIFOs, sockets and folders are refused before a byte is read."""
     path = Path(path).expanduser()
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
@@ -107,13 +108,41 @@ def read_user_file(path: str | os.PathLike[str], limit_bytes: int, what: str) ->
     except UserFileError:
         os.close(fd)
         raise
-    with os.fdopen(fd, "rb") as handle:
+    return os.fdopen(fd, "rb")
+
+
+def read_user_file(path: str | os.PathLike[str], limit_bytes: int, what: str) -> bytes:
+    """The bytes of a regular file of at most ``limit_bytes`` (see ``open_user_file``)."""
+    path = Path(path).expanduser()
+    with open_user_file(path, limit_bytes, what) as handle:
         try:
             data = handle.read(limit_bytes + 1)
         except OSError as exc:
             raise UserFileError(f"{what} {path}: can't read it ({exc.strerror or exc})") from None
     if len(data) > limit_bytes:  # it grew while we read
         raise too_large(path, what, len(data), limit_bytes)
+    return data
+
+
+def read_user_data(path: str | os.PathLike[str], limit_bytes: int, what: str) -> bytes:
+    """``read_user_file``, gunzipped when the name ends in ``.gz``; the bound holds for the unpacked bytes too (a
+    small archive of zeros can unpack to any size)."""
+    path = Path(path).expanduser()
+    if not path.name.endswith(".gz"):
+        return read_user_file(path, limit_bytes, what)
+    import gzip
+    import io
+    import zlib
+
+    packed = read_user_file(path, limit_bytes, what)
+    try:
+        with gzip.GzipFile(fileobj=io.BytesIO(packed)) as unpacking:
+            data = unpacking.read(limit_bytes + 1)
+    except (OSError, EOFError, zlib.error) as exc:
+        raise UserFileError(f"{what} {path} is not a readable gzip file ({exc})") from None
+    if len(data) > limit_bytes:
+        raise UserFileError(f"{what} {path} unpacks to more than the {describe_size(limit_bytes)} this reads; is it the "
+                            "right file?")
     return data
 
 

@@ -158,3 +158,25 @@ def box_intersection(a: tuple[int, int, int, int], b: tuple[int, int, int, int])
 
 def _area(box: tuple[int, int, int, int]) -> float:
     return float(max(0, box[2] - box[0]) * max(0, box[3] - box[1]))
+
+
+MAX_DEPTH_M = 20.0  # metres: farther than any indoor depth camera reads; a median beyond it means millimetres
+
+
+def depth_problem(metres: np.ndarray) -> str | None:
+    """What is wrong with a float depth image in metres (0 = no reading, else (0, ``MAX_DEPTH_M``]), or None.
+
+    The words complete a sentence that begins with the image's name (``depth holds ...``)."""
+    if not np.isfinite(metres).all():
+        return "holds non-finite values; use 0 for pixels without a reading"
+    if (metres < 0).any():
+        return f"holds negative readings (down to {float(metres.min()):.3g}); use 0 for pixels without a reading"
+    valid = metres[metres > 0]
+    if valid.size and float(np.median(valid)) > MAX_DEPTH_M:
+        return (f"has a median reading of {float(np.median(valid)):.4g}: that is millimetres, not metres (give uint16 "
+                "millimetres, or float metres: divide by 1000)")
+    if valid.size and float(valid.max()) > MAX_DEPTH_M:
+        return (f"reads up to {float(valid.max()):.3g} m, beyond the {MAX_DEPTH_M:.0f} m a depth camera indoors "
+                "measures; use 0 for pixels without a reading")
+    return None
+

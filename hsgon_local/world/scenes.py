@@ -8,7 +8,6 @@ and the field.
 
 from __future__ import annotations
 
-import gzip
 import json
 import os
 from collections.abc import Iterator, Mapping
@@ -259,15 +258,18 @@ def load_scenes(path: str | os.PathLike[str] | None = None) -> SceneSet:
     return SceneSet(list(merged.values()), source=",".join(str(file) for file in files))
 
 
+SCENE_FILE_LIMIT_BYTES = 512 * 1024 * 1024  # unpacked; the shipped iTHOR rooms are 4 MB, 100 houses about 10 MB
+
+
 def _read_json(path: Path) -> Any:
+    from hsgon_local.types.files import UserFileError, read_user_data
+
     if not path.exists():
         raise SceneError(f"{path}: no such scene file (set --scenes or {SCENES_ENV_VAR} to a scene file)")
     try:
-        opener = gzip.open if path.suffix == ".gz" else open
-        with opener(path, "rt", encoding="utf-8") as handle:
-            return json.load(handle)
-    except (OSError, EOFError) as exc:
-        raise SceneError(f"{path}: can't read the file ({exc})") from exc
+        return json.loads(read_user_data(path, SCENE_FILE_LIMIT_BYTES, "scene file").decode("utf-8"))
+    except UserFileError as exc:
+        raise SceneError(str(exc)) from None
     except UnicodeDecodeError as exc:
         raise SceneError(f"{path}: not a UTF-8 JSON file (gzip it and name it .json.gz, or save as UTF-8 JSON)") from exc
     except json.JSONDecodeError as exc:

@@ -64,15 +64,18 @@ def _one(rng: random.Random, episode: str, ranker: str, setting: str, category: 
     }
 
 
+HEADER = json.dumps({"format": "hsgon_results/v2", "header": {}}) + "\n"  # a report reads files with their header
+
+
 def write_jsonl(path: Path, records: list[dict[str, Any]]) -> Path:
-    path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    path.write_text(HEADER + "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
     return path
 
 
 def test_sr_and_spl_equal_a_direct_computation(tmp_path: Path) -> None:
     records = make_records()
     path = write_jsonl(tmp_path / "results.jsonl", records)
-    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    lines = [json.loads(line) for line in path.read_text().splitlines()[1:]]  # after the header
     rows = summarise(lines)
     assert [(r["ranker"], r["setting"]) for r in rows] == list(GROUPS)  # first-seen order
     for row in rows:
@@ -205,13 +208,13 @@ def test_write_report_on_a_damaged_file_names_the_line(tmp_path: Path, tail: str
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     records = make_records()[:2]
     results = tmp_path / "results.jsonl"
-    results.write_text("".join(json.dumps(r) + "\n" for r in records) + tail)
+    results.write_text(HEADER + "".join(json.dumps(r) + "\n" for r in records) + tail)
     with pytest.raises(ResultsFileError) as info:
         write_report(results, tmp_path / "out")
-    assert str(results) in str(info.value) and "line 3 " in str(info.value) and words in str(info.value)
+    assert str(results) in str(info.value) and "line 4 " in str(info.value) and words in str(info.value)
     assert not (tmp_path / "out" / "report.md").exists()
     assert main(["benchmark", "report", str(results), "--out", str(tmp_path / "out")]) == EXIT_BAD_INPUT
-    assert "line 3 " in capsys.readouterr().err
+    assert "line 4 " in capsys.readouterr().err
 
 
 def test_write_report_on_an_empty_results_file(tmp_path: Path) -> None:

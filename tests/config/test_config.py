@@ -65,8 +65,15 @@ def test_every_flag_has_one_meaning() -> None:
     ('[ranker]\ntype = "semantic"\ntemperature = 2', "semantic has no field 'temperature'"),
     ('[ranker]\ntype = "semantic"\nworkspace_weight = "heavy"', "workspace_weight must be a number"),
     ('[ranker]\ntype = "semantic"\nworkspace_weight = nan', "must be a finite number"),
-    ('[environment]\nwidth = 100000', "--width/--height must be 16..4096"),
-    ('[protocol]\nsetting = "far"', "--setting must be one of"),
+    ('[environment]\nwidth = 100000', "bad.toml: environment.width must be 16..4096"),
+    ('[protocol]\nsetting = "far"', "bad.toml: protocol.setting must be one of"),
+    ('[protocol]\nmax_steps = 0', "bad.toml: protocol.max_steps must be 1..100"),
+    ('perception = "bogus"', "bad.toml: perception must be one of oracle, oracle-boxes, models, got 'bogus'"),
+    ('ranker_choice = "semantic"\n[ranker]\ntype = "random"', "bad.toml: ranker_choice 'semantic' is served by a .* "
+     "type is 'random'"),
+    ('ranker_choice = "lgx"\nbackend = "openai"', "bad.toml: ranker_choice 'lgx' is not served by the openai backend"),
+    ('[environment]\nthor_port = 8200', "bad.toml: environment.thor_port only applies when environment.type is "
+     "ai2thor"),
     ('[protocol]\nscan_step_deg = 7.0', "must divide 360"),
     ('[detector]\ntype = "minilm"', "unknown detector 'minilm'"),
     ('colour = "red"', "unknown key"),
@@ -77,7 +84,16 @@ def test_bad_config_files_name_the_field(toml: str, words: str, tmp_path: Path) 
     path.write_text(toml)
     with pytest.raises(ConfigError, match=words) as info:
         load_config_file(path)
-    assert str(path) in str(info.value) or "--" in str(info.value)
+    assert str(path) in str(info.value) and "--" not in str(info.value)  # the file's field, never the flag
+
+
+def test_a_ranker_choice_or_a_ranker_table_alone_fills_in_the_other(tmp_path: Path) -> None:
+    path = tmp_path / "run.toml"
+    path.write_text('ranker_choice = "random"\n')
+    assert load_config_file(path).ranker.type_name == "random"
+    path.write_text('[ranker]\ntype = "nonhier"\nradius = 1.5\n')
+    config = load_config_file(path)
+    assert config.ranker_choice == "nonhier" and config.ranker.radius == 1.5
 
 
 def test_a_config_file_and_the_same_flags_give_the_same_bytes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -43,4 +43,4 @@ def test_an_episode_through_the_cli_in_attach_mode(rooms, tmp_path, capsys) -> N
 
 def test_thor_options_without_the_ai2thor_environment_are_refused(capsys) -> None:
     assert main(["episode", "--scene", "FloorPlan301", "--target", "Laptop", "--thor-port", "9000"]) == EXIT_BAD_INPUT
-    assert "--thor-port only apply to --env ai2thor" in capsys.readouterr().err
+    assert "--thor-port only applies when --env ai2thor" in capsys.readouterr().err

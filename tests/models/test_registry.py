@@ -165,6 +165,17 @@ def test_a_foreign_json_at_the_checkout_path_is_ignored(clean_env, monkeypatch):
         (lambda m: m["models"][0]["sources"].append({"kind": "ftp"}), "source kind 'ftp'"),
         (lambda m: m["models"][0]["sources"].append({"kind": "pypi", "package": "x"}), "lacks module"),
         (lambda m: m.update(profiles={"local": {}}), "'profiles' moved to the run configuration"),
+        (lambda m: m.update(models={"x": 1}), '"models" must be a non-empty list of model entries, got dict'),
+        (lambda m: m.update(models={}), '"models" must be a non-empty list'),
+        (lambda m: m.update(models=[]), '"models" must be a non-empty list'),
+        (lambda m: m.update(models=[1]), "a model entry must be an object"),
+        (lambda m: m["models"][0].update(sources={"kind": "pypi"}), "'sources' must be a list of objects"),
+        (lambda m: m["models"][0].update(sources=["pypi"]), "'sources' must be a list of objects"),
+        (lambda m: m["models"][0].update(requires="ghost"), "requires must be a list of strings"),
+        (lambda m: m["models"][0].update(is_dir="yes"), "'is_dir' must be true or false"),
+        (lambda m: m["models"][0].update(description=5), "'description' must be a string"),
+        (lambda m: m["models"][0]["sources"][0].update(path=["a"]), "field 'path' must be a string"),
+        (lambda m: m["models"][0]["sources"].append({"kind": ["pypi"]}), "source kind"),
     ],
 )
 def test_malformed_manifests_are_refused(change, message):
@@ -175,8 +186,10 @@ def test_malformed_manifests_are_refused(change, message):
 
 
 def test_unreadable_registry_is_one_clear_error(tmp_path):
-    with pytest.raises(RegistryError, match="cannot read model registry"):
+    with pytest.raises(RegistryError, match=r"model registry .*absent.json: can't read it"):
         load_registry(tmp_path / "absent.json")
+    with pytest.raises(RegistryError, match="model registry /dev/zero is a character device, not a regular file"):
+        load_registry("/dev/zero")  # refused before a byte is read
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     with pytest.raises(RegistryError, match="not valid JSON"):
