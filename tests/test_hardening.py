@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hsgon_local.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, main
@@ -611,3 +613,178 @@ def test_a_report_of_two_runs_sharing_identical_jobs_counts_them_once(few_episod
     assert json.loads(first.read_text().splitlines()[2])["job"] == job  # the random job both runs hold
     refused(["benchmark", "report", str(first), str(changed), "--out", str(tmp_path / "rep2")], capsys,
             "with different results")
+
+
+# ---------------------------------------------------------------- 14. bad input that was an "internal error"
+
+
+@pytest.mark.parametrize(("size", "words"), [
+    ((1, 1), "IMAGE"),
+    ((10000, 10), "each side must be 16..4096 pixels"),
+])
+def test_perceive_names_the_image_not_width_flags(size: tuple[int, int], words: str, tmp_path: Path, capsys) -> None:
+    from PIL import Image
+
+    path = tmp_path / "frame.png"
+    Image.new("RGB", size).save(path)
+    err = refused(["perceive", str(path)], capsys, words, str(path), f"{size[0]}x{size[1]}")
+    assert "--width" not in err and "--height" not in err
+
+
+def test_perceive_with_oracle_perception_and_no_scene_names_the_fix(tmp_path: Path, capsys) -> None:
+    from PIL import Image
+
+    path = tmp_path / "frame.png"
+    Image.new("RGB", (64, 48)).save(path)
+    refused(["perceive", str(path), "--perception", "oracle"], capsys, "--perception oracle", "ground truth",
+            "--scene S --pose", "--perception models")
+
+
+def test_compose_of_one_room_type_does_not_advise_a_refused_range(tmp_path: Path, capsys) -> None:
+    import gzip
+
+    from hsgon_local.world.scenes import builtin_scene_files
+
+    content = json.loads(gzip.decompress(builtin_scene_files()[0].read_bytes()))
+    kitchens = [s for s in content["scenes"] if s.get("room_type") == "Kitchen"]
+    assert kitchens, "the built-in file has kitchens"
+    path = tmp_path / "kitchens.json"
+    path.write_text(json.dumps({**content, "scenes": kitchens}))
+    err = refused(["scenes", "compose", "--scenes", str(path), "--out", str(tmp_path / "h.json")], capsys,
+                  "one room type", "Kitchen", "more room types")
+    assert "--rooms 1" not in err and not (tmp_path / "h.json").exists()
+
+
+def _quantize(*extra: str) -> list[str]:
+    return ["models", "quantize", "smollm2-135m-instruct-q4_1", "--type", "q4_0", *extra]
+
+
+def test_quantize_into_a_file_or_a_system_folder_is_refused(tmp_path: Path, capsys) -> None:
+    (tmp_path / "a_file").write_text("keep me")
+    refused(_quantize("--folder", str(tmp_path / "a_file")), capsys, "--folder", "is a file, so the folder can't be made")
+    refused(_quantize("--folder", str(tmp_path / "a_file" / "sub")), capsys, "--folder", "is a file")
+    refused(_quantize("--folder", "/sys/hsgon-models"), capsys, "--folder /sys/hsgon-models", "can't write in /sys")
+    assert (tmp_path / "a_file").read_text() == "keep me"
+
+
+def test_quantize_into_a_read_only_folder_is_refused(tmp_path: Path, monkeypatch, capsys) -> None:
+    """A read-only folder (simulated: the tests may run as root, who can write through a chmod)."""
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if Path(p) == folder else real_access(p, mode, **kw))
+    refused(_quantize("--folder", str(folder / "models")), capsys, f"--folder {folder / 'models'}",
+            f"can't write in {folder}")
+    monkeypatch.setenv("HSGON_MODELS_DIR", str(folder))
+    refused(_quantize(), capsys, f"$HSGON_MODELS_DIR {folder}", "read-only")
+    assert list(folder.iterdir()) == []
+
+
+def test_a_plugin_that_does_not_import_is_refused_naming_its_line(tmp_path: Path, capsys) -> None:
+    plugin = tmp_path / "my_adapters.py"
+    plugin.write_text("import os\n\nraise RuntimeError('needs a GPU')\n")
+    refused(["serve", "--plugin", str(plugin), "--port", "0"], capsys, f"--plugin {plugin}", "at line 3",
+            "RuntimeError: needs a GPU")
+    plugin.write_text("def broken(:\n")
+    refused(["serve", "--plugin", str(plugin), "--port", "0"], capsys, f"--plugin {plugin}", "SyntaxError")
+    assert "my_adapters" not in sys.modules
+
+
+def test_a_permission_error_on_a_user_path_is_bad_input_not_a_bug(capsys) -> None:
+    from hsgon_local.cli import _failed
+
+    code = _failed(PermissionError(13, "Permission denied", "/data/out/r.jsonl"), debug=False)
+    err = capsys.readouterr().err
+    assert code == EXIT_BAD_INPUT and "/data/out/r.jsonl: Permission denied" in err and "bug" not in err
+
+
+# ---------------------------------------------------------------- 15. the robot library's inputs
+
+
+@pytest.fixture(scope="module")
+def robot_and_frame():
+    from hsgon_local.config.run_config import make_run_config
+    from hsgon_local.evaluation.runs import make_environment
+    from hsgon_local.robot import RobotAgent
+
+    config = make_run_config()
+    env = make_environment(config.environment)
+    observation = env.reset("FloorPlan1", env.start_pose("FloorPlan1"))
+    robot = RobotAgent(config)
+    robot.reset("Bread", [[0.0, 0.0], [0.25, 0.0], [0.5, 0.0]], "constrained", 0, 0.25)
+    return robot, observation
+
+
+def _depth_with(depth, value: float, where: str):
+    changed = np.array(depth, dtype=np.float32)
+    if where == "all":
+        changed[changed > 0] = value
+    else:
+        changed[0, 0] = value
+    return changed
+
+
+@pytest.mark.parametrize(("value", "where", "words"), [
+    (-1.5, "one", "depth holds negative readings"),
+    (1e30, "one", "reads up to 1e+30 m, beyond the 20 m"),
+    (1500.0, "all", "median reading of 1500: that is millimetres, not metres"),
+    (float("nan"), "one", "non-finite"),
+])
+def test_robot_float_depth_is_metres_within_range(robot_and_frame, value: float, where: str, words: str) -> None:
+    from hsgon_local.robot import RobotInputError
+    from hsgon_local.robot.agent import as_depth
+
+    _, o = robot_and_frame
+    assert as_depth(o.depth, o.intrinsics).max() <= 20.0  # a real frame passes
+    with pytest.raises(RobotInputError, match=re.escape(words)):
+        as_depth(_depth_with(o.depth, value, where), o.intrinsics)
+
+
+@pytest.mark.parametrize(("intrinsics", "words"), [
+    ({"width": 224, "height": 224, "vfov_deg": 90, "fy": 10}, "intrinsics.vfov_deg 90 and intrinsics.fy 10 disagree"),
+    ({"width": 224.0, "height": 224, "vfov_deg": 90}, "intrinsics.width must be a whole number"),
+    ({"width": True, "height": 224, "vfov_deg": 90}, "intrinsics.width must be a whole number"),
+])
+def test_robot_intrinsics_must_agree(intrinsics: dict, words: str) -> None:
+    from hsgon_local.robot import RobotInputError
+    from hsgon_local.robot.agent import as_intrinsics
+
+    with pytest.raises(RobotInputError, match=re.escape(words)):
+        as_intrinsics(intrinsics)
+
+
+def test_robot_numpy_integers_are_whole_numbers(robot_and_frame) -> None:
+    from hsgon_local.robot.agent import as_intrinsics
+
+    robot, _ = robot_and_frame
+    camera = as_intrinsics({"width": np.int64(224), "height": np.int32(224), "vfov_deg": np.float32(90),
+                            "fy": 112.0})  # fy 112 px over 224 px is 90 degrees: they agree
+    assert (camera.width, camera.height, round(camera.vfov_deg)) == (224, 224, 90)
+    robot.reset("Bread", [[0.0, 0.0], [0.25, 0.0]], "constrained", np.int64(7), np.float64(0.25))
+
+
+@pytest.mark.parametrize(("call", "words"), [
+    (lambda r: r.reset("Bread", [["0", "0"], ["0.25", "0"]]), "free_space must hold numbers (metres), not strings"),
+    (lambda r: r.reset("Bread", [[0.0, "0"]]), "free_space must hold numbers"),
+    (lambda r: r.reset("Bread", [[True, False]]), "not booleans"),
+    (lambda r: r.reset("Bread", [[0.0, 0.0]], seed=np.int64(-1)), "seed must be a whole number in 0..4294967295"),
+    (lambda r: r.reset("Bread", [[0.0, 0.0]], seed=1.0), "seed must be a whole number"),
+    (lambda r: r.update_free_space([[0.0, 0.0]], grid_size=0), "grid_size must be 0.01..5 metres, got 0"),
+    (lambda r: r.update_free_space([["1", "2"]]), "free_space must hold numbers"),
+])
+def test_robot_free_space_and_seed_are_checked(robot_and_frame, call, words: str) -> None:
+    from hsgon_local.robot import RobotInputError
+
+    robot, _ = robot_and_frame
+    robot.reset("Bread", [[0.0, 0.0], [0.25, 0.0]], "constrained", 0, 0.25)
+    with pytest.raises(RobotInputError, match=re.escape(words)):
+        call(robot)
+
+
+def test_robot_with_oracle_perception_names_the_fix(robot_and_frame) -> None:
+    from hsgon_local.robot import RobotInputError
+
+    robot, o = robot_and_frame  # RobotAgent.from_profile()'s default: oracle perception
+    with pytest.raises(RobotInputError, match=r"ground truth.*perception=\"models\""):
+        robot.act(o.rgb, o.depth, o.pose, o.intrinsics)
+    assert robot.timings()["frames"] == 0

@@ -119,6 +119,11 @@ def _failed(exc: Exception, debug: bool) -> int:
         print(f"hsgon: failed: {why} ({exc.filename or 'output'}); files it was replacing are unchanged: free space "
               "and run again", file=sys.stderr)
         return EXIT_FAILED
+    if isinstance(exc, OSError) and exc.filename and exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        # the machine refused a path the user gave or set (a read-only folder, a file's permissions): theirs to fix
+        print(f"hsgon: error: {cut(str(exc.filename))}: {exc.strerror or exc}; check the path, its permissions and "
+              "whether its file system is read-only", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if debug:
         traceback.print_exc()
     summary = f"{type(exc).__name__}: {cut(str(exc))}" if str(exc) else type(exc).__name__

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -93,13 +92,10 @@ def check_output_dir(path: Path, option: str) -> Path:
 
 
 def _check_writable_folder(folder: Path, option: str, target: Path) -> None:
-    from hsgon_local.cli import UserError
+    from hsgon_local.types.files import UserFileError, check_writable_folder
 
-    existing = folder
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        raise UserError(f"{option} {target}: {existing} is a file, so the folder can't be made")
-    if str(existing.resolve()).startswith(("/proc", "/sys")) or not os.access(existing, os.W_OK | os.X_OK):
-        raise UserError(f"{option} {target}: can't write in {existing} (permission denied or a system folder)")
+    try:
+        check_writable_folder(folder, option)
+    except UserFileError as exc:  # named by the file the option gives, not only its folder
+        raise UserFileError(str(exc).replace(f"{option} {folder}:", f"{option} {target}:", 1)) from None
 

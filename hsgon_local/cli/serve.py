@@ -59,9 +59,21 @@ def load_plugins(paths: list[Path]) -> None:
         sys.modules[path.stem] = module
         try:
             spec.loader.exec_module(module)
-        except Exception as exc:  # noqa: BLE001 - the user's file: whatever it raises is theirs to fix
+        except Exception as exc:  # noqa: BLE001 - the user's code: whatever it raises is theirs to fix
             sys.modules.pop(path.stem, None)
-            raise UserError(f"--plugin {path}: importing it failed ({type(exc).__name__}: {str(exc)[:200]})") from None
+            raise UserError(f"--plugin {path}: importing it failed{_where_in(exc, path)}: {type(exc).__name__}: "
+                            f"{str(exc)[:200]}") from None
+
+
+def _where_in(exc: BaseException, path: Path) -> str:
+    """`` at line N``: the plugin's own line that raised (a SyntaxError says its line itself)."""
+    import traceback
+
+    if isinstance(exc, SyntaxError) and exc.lineno:
+        return f" at line {exc.lineno}"
+    own = path.resolve()
+    lines = [frame.lineno for frame in traceback.extract_tb(exc.__traceback__) if Path(frame.filename).resolve() == own]
+    return f" at line {lines[-1]}" if lines else ""
 
 
 def run(args: argparse.Namespace) -> int:

@@ -86,6 +86,21 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
+def check_writable_folder(folder: str | os.PathLike[str], what: str) -> Path:
+    """A folder files can be made in (created later if absent): its nearest existing ancestor must be a folder this
+    process may write, not a file, a read-only mount or a system folder. ``what`` names it (``--folder``)."""
+    folder = Path(folder).expanduser()
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserFileError(f"{what} {folder}: {existing} is a file, so the folder can't be made")
+    if str(existing.resolve()).startswith(("/proc", "/sys")) or not os.access(existing, os.W_OK | os.X_OK):
+        raise UserFileError(f"{what} {folder}: can't write in {existing} (permission denied, a read-only file system or "
+                            "a system folder)")
+    return folder
+
+
 def describe_size(n: int) -> str:
     return f"{n / MIB:.0f} MiB" if n >= MIB else f"{n / 1024:.0f} kB" if n >= 1024 else f"{n} bytes"
 

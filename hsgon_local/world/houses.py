@@ -331,10 +331,15 @@ def compose_houses(rooms: list[Scene], count: int = DEFAULT_COUNT, room_range: t
         by_type.setdefault(room.room_type, []).append(room)
     types = sorted(by_type)
     low, high = room_range
+    if len(types) < 2:  # --rooms takes 2..4: no --rooms value can help, only another scene file
+        raise ComposeError(f"--scenes: the scene file holds {'one room type' if types else 'no room type'} "
+                           f"({', '.join(types) or 'none'}); a house joins rooms of 2 to 4 different types, so give a "
+                           "scene file with more room types (without --scenes: the built-in iTHOR rooms)")
     if len(types) < low:
-        raise ComposeError(f"--rooms {low}-{high}: the scene file holds {len(types)} room type(s) "
-                           f"({', '.join(types) or 'none'}); a house takes each type at most once, so ask for "
-                           f"--rooms {min(len(types), 2)} or give a scene file with more room types")
+        raise ComposeError(f"--rooms {low}-{high}: the scene file holds {len(types)} room types "
+                           f"({', '.join(types)}); a house takes each type at most once, so ask for "
+                           f"--rooms {'2' if len(types) == 2 else f'2-{len(types)}'} or give a scene file with more "
+                           "room types")
     high = min(high, len(types))
     rng = random.Random(f"houses:{seed}")
     houses: list[Scene] = []

@@ -16,6 +16,7 @@ import ctypes
 from dataclasses import dataclass
 from pathlib import Path
 
+from hsgon_local.models.locations import ENV_MODELS_DIR, models_dir
 from hsgon_local.models.registry import (
     ModelEntry,
     Registry,
@@ -27,7 +28,7 @@ from hsgon_local.models.registry import (
     user_models_dir,
 )
 from hsgon_local.types.errors import UserError
-from hsgon_local.types.files import replacing
+from hsgon_local.types.files import check_writable_folder, replacing
 
 QUANT_TYPES = {"q4_0": "LLAMA_FTYPE_MOSTLY_Q4_0", "q8_0": "LLAMA_FTYPE_MOSTLY_Q8_0"}
 
@@ -96,6 +97,8 @@ def quantize(
             f"model {name!r} is a {source.format} {source.role}: only GGUF language models can be requantised"
         )
     base = Path(folder).expanduser() if folder is not None else user_models_dir()
+    check_writable_folder(base, "--folder" if folder is not None else
+                          f"${ENV_MODELS_DIR}" if models_dir() is not None else "the user model folder")
     new_name = copy_name(name, qtype)
     if not replace and any(e.get("name") == new_name for e in read_user_entries(base)):
         raise QuantizeError(f"{new_name} is already recorded in {base}: use it by that name, or pass replace")
