@@ -514,7 +514,17 @@ def read_many(paths: list[Path]) -> tuple[list[dict[str, Any]], dict[str, dict[s
     records: list[dict[str, Any]] = []
     timings: dict[str, dict[str, Any]] = {}
     first: dict[str, tuple[Path, dict[str, Any]]] = {}
+    given: dict[tuple[int, int], Path] = {}
     for path in paths:
+        try:
+            info = path.stat()
+        except OSError:
+            info = None  # read_results_file names what is wrong with it
+        if info is not None and (info.st_dev, info.st_ino) in given:
+            raise ResultsFileError(f"{path} is given twice (also as {given[(info.st_dev, info.st_ino)]}): a report would "
+                                   "count it twice; give each results file once")
+        if info is not None:
+            given[(info.st_dev, info.st_ino)] = path
         header, found = read_results_file(path, for_report=True)
         shared = (header or {}).get("header") or {}
         for record in found:

@@ -8,17 +8,18 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from hsgon_local.config.adapter_registry import AdapterConfig, BuildContext, ConfigError, flag, register_adapter
+from hsgon_local.config.adapter_registry import AdapterConfig, BuildContext, ConfigError, bounds, flag, register_adapter
 
 
 @register_adapter("semantic", "ranker")
 @dataclass(frozen=True)
 class SemanticConfig(AdapterConfig):
-    workspace_weight: float = 1.0
-    object_weight: float = 1.0
+    workspace_weight: float = field(default=1.0, metadata=bounds(0.0, 1000.0))
+    object_weight: float = field(default=1.0, metadata=bounds(0.0, 1000.0))
     # 1.0 weighs the room level as the other two (fixed a priori, not tuned on any episode set): rankers.py
     room_weight: float = field(default=1.0, metadata=flag(
-        "--room-weight", "weight of the room term in the semantic score (default 1.0; 0 = no room layer in the score)"))
+        "--room-weight", "weight of the room term in the semantic score (default 1.0; 0 = no room layer in the score)",
+        **bounds(0.0, 1000.0)))
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.ranking.rankers import SemanticRanker
@@ -32,7 +33,8 @@ class SemanticConfig(AdapterConfig):
 @register_adapter("nonhier", "ranker")
 @dataclass(frozen=True)
 class NonHierarchicalConfig(AdapterConfig):
-    radius: float = 0.7  # the paper's ablation: objects within this many metres of object j
+    radius: float = field(default=0.7, metadata=bounds(0.01, 100.0))  # the paper's ablation: objects within this many
+    # metres of object j
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.ranking.rankers import NonHierarchicalRanker

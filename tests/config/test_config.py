@@ -72,6 +72,9 @@ def test_every_flag_has_one_meaning() -> None:
     ('ranker_choice = "semantic"\n[ranker]\ntype = "random"', "bad.toml: ranker_choice 'semantic' is served by a .* "
      "type is 'random'"),
     ('ranker_choice = "lgx"\nbackend = "openai"', "bad.toml: ranker_choice 'lgx' is not served by the openai backend"),
+    ('[ranker]\ntype = "semantic"\nworkspace_weight = -1e300', "bad.toml: ranker.workspace_weight must be in \\[0, "
+     "1000\\], got -1e"),
+    ('[ranker]\ntype = "nonhier"\nradius = -1', "bad.toml: ranker.radius must be in"),
     ('[environment]\nthor_port = 8200', "bad.toml: environment.thor_port only applies when environment.type is "
      "ai2thor"),
     ('[protocol]\nscan_step_deg = 7.0', "must divide 360"),
