@@ -328,7 +328,7 @@ def load_config_file_text(text: str) -> RunConfig:
 def test_a_bad_map_mode_is_refused_naming_the_field(capsys) -> None:
     with pytest.raises(ConfigError, match="--map"):
         make_run_config("local", map="seen")
-    with pytest.raises(ConfigError, match="--map"):
+    with pytest.raises(ConfigError, match="protocol.map must be one of"):  # a file's field, not the flag (#23)
         load_config_file_text('backend = "local"\n[protocol]\nmap = "partial"\n')
     with pytest.raises(SystemExit) as exit_info:
         main(["episode", "--scene", "FloorPlan1", "--target", "Kettle", "--map", "seen"])
