@@ -8,12 +8,15 @@ share of holders among the candidates. Every variant sees the same decisions, in
 
 Variants (``--variants``, per model):
 
-- ``llm-paper`` / ``llm-compact``: HSG-ON-LLM (grammar-constrained generation, at most 3 entries);
+- ``llm-paper`` / ``llm-compact``: HSG-ON-LLM as the ranker runs it (top-1: the grammar allows one key,
+  generation stops when it is complete); ``llm3-paper`` / ``llm3-compact``: the ranking under the grammar
+  (at most 3 entries), as before top-1; its first entry is what hit@1 scores;
 - ``lik-paper`` / ``lik-compact``: the likelihood ranker (log-probability of naming each key first);
 - ``pmi-compact`` (and ``pmi-paper``): the likelihood calibrated by the same question with a
   content-free target (pointwise mutual information);
 - ``cooc``: the co-occurrence ranker (log-probability of the target's name after a plain list of
-  each workspace's objects);
+  each workspace's objects; every workspace in one batched decode); ``cooc-seq``: the same scored one
+  workspace at a time (the way it ran before the batch);
 - ``top3-X``: the semantic score's top 3, re-ranked by variant X (``pmi``, ``lik``, ``cooc``; no
   extra model call);
 - ``fusion-X``: the semantic score plus variant X, each standardised over the candidates (fixed
@@ -50,7 +53,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENES = ROOT.parent / "shared" / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz"
 SIZES = (4, 6, 8, 10, 12, 14, 16, 18, 20, 24)
 SHORT_NAMES = {"smollm2": "smollm2-135m-instruct-q4_1", "gemma": "gemma3-270m-q4_k_m"}
-MODEL_VARIANTS = ("llm-paper", "llm-compact", "lik-paper", "lik-compact", "pmi-paper", "pmi-compact", "cooc")
+MODEL_VARIANTS = ("llm-paper", "llm-compact", "llm3-paper", "llm3-compact", "lik-paper", "lik-compact", "pmi-paper",
+                  "pmi-compact", "cooc", "cooc-seq")
 DERIVED = {"top3-pmi": "pmi-compact", "fusion-pmi": "pmi-compact", "top3-cooc": "cooc", "fusion-cooc": "cooc",
            "top3-lik": "lik-compact", "fusion-lik": "lik-compact"}
 
@@ -112,10 +116,12 @@ def make_model_ranker(variant: str, model_path: str, threads: int):
     from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
 
     config = LlamaCppConfig(model_path, n_threads=threads, timeout_s=None, max_tokens=64)
-    if variant == "cooc":
-        return LlamaCppCooccurrenceRanker(config)
+    if variant in ("cooc", "cooc-seq"):
+        return LlamaCppCooccurrenceRanker(config, batched=variant == "cooc")
     kind, style = variant.split("-")
     if kind == "llm":
+        return LlamaCppRanker(config, prompt_style=style)
+    if kind == "llm3":
         return LlamaCppRanker(config, max_ranked=3, prompt_style=style)
     return LlamaCppLikelihoodRanker(config, prompt_style=style, calibration="pmi" if kind == "pmi" else "none")
 

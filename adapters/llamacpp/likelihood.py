@@ -12,10 +12,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from hsgon_local.adapters.llamacpp import runtime
+from hsgon_local.adapters.llamacpp.batch import SequenceContext, logprobs_of
 from hsgon_local.adapters.llamacpp.ranker import PromptedRanker
 from hsgon_local.adapters.llamacpp.runtime import (
     PROMPT_MODES,
@@ -40,14 +42,6 @@ if TYPE_CHECKING:
 ANSWER_PREFIX = '{"ranking": ["'
 CALIBRATIONS = ("none", "pmi")
 NO_TARGET = "anything"  # the target word of the calibration question (a content-free target)
-
-
-def logprobs_of(row: np.ndarray, tokens: Sequence[int]) -> dict[int, float]:
-    """log softmax(row)[t] for the given tokens only (no vocabulary-sized log table)."""
-    row = np.asarray(row, dtype=np.float64)
-    top = float(row.max())
-    log_total = top + math.log(float(np.exp(row - top).sum()))
-    return {int(t): float(row[t]) - log_total for t in tokens}
 
 
 def distinguishing_lengths(continuations: Sequence[Sequence[int]]) -> list[int]:
@@ -326,12 +320,33 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
     bowl x2, toaster,`` and the score is the log-probability of the target's name coming next
     (`` bread``). A language model's co-occurrence knowledge is what a small model has most of; it
     needs no instruction following, no JSON and no ids, so there is no first-key or format bias to
-    calibrate away (the target is the same continuation for every workspace). One short evaluation per
-    workspace, each reusing the KV entries of the words it shares with the one before, in graph order:
-    the same decision always runs the same evaluations, so its scores do not depend on what came before.
+    calibrate away (the target is the same continuation for every workspace).
+
+    ``batched=True`` (default): every workspace's sentence and target go through llama.cpp in one decode,
+    as branches of a token trie sharing their common openings in the KV cache (``batch.SequenceContext``),
+    logits only where a target token is predicted. ``batched=False``: one short evaluation per workspace,
+    each reusing the KV entries of the words it shares with the one before (the reference the batched
+    scores are tested against: the same best workspace, scores within llama.cpp's batch-shape noise, see
+    ``batch``). Either way the same decision
+    always runs the same evaluations, so its scores do not depend on what came before.
     """
 
     name = "cooccurrence"
+
+    def __init__(self, config: LlamaCppConfig, batched: bool = True) -> None:
+        super().__init__(config)
+        self.batched = batched
+        self._sequences: SequenceContext | None = None
+
+    def _load(self) -> Any:
+        # batched: the Llama only tokenises and holds the weights; decoding runs in the SequenceContext
+        return runtime.load_llama(replace(self.config, n_ctx=64, n_batch=64) if self.batched else self.config)
+
+    def sequences(self) -> SequenceContext:
+        if self._sequences is None:
+            self._sequences = SequenceContext(self.runtime.llama, self.config.n_ctx, self.config.n_batch,
+                                              self.config.n_threads)
+        return self._sequences
 
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         unvisited = unvisited_ids(graph, visited)
@@ -345,15 +360,49 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
 
         start = time.perf_counter()
         model = self.runtime
-        scores, prompt_tokens, evaluated = self._scores(model, target, graph, unvisited, check)
+        score = self._batched_scores if self.batched else self._scores
+        scores, prompt_tokens, evaluated = score(model, target, graph, unvisited, check)
         seconds = time.perf_counter() - start
         candidates = sort_candidates([
             Candidate(ws_id, graph.workspaces[ws_id].name, score, graph.workspaces[ws_id].position)
             for ws_id, score in zip(unvisited, scores, strict=True)
         ])
         info = {"raw": "", "prompt_tokens": prompt_tokens, "evaluated_tokens": evaluated, "completion_tokens": 0,
-                "cached_prompt_tokens": prompt_tokens - evaluated, "seconds": seconds, "model": self.model_name}
+                "cached_prompt_tokens": prompt_tokens - evaluated, "seconds": seconds, "model": self.model_name,
+                "batched": self.batched}
         return Ranking(candidates, self.name, info=info)
+
+    def _sentences(self, model: LlamaRuntime, target: str, graph: HierarchicalSceneGraph,
+                   unvisited: list[str]) -> tuple[list[int], dict[str, list[int]]]:
+        tokenize = model.llama.tokenize
+        continuation = tokenize(f" {target}".encode(), add_bos=False, special=False)
+        sentences = {ws_id: tokenize(workspace_sentence(graph, ws_id).encode(), add_bos=True, special=False)
+                     for ws_id in unvisited}
+        return continuation, sentences
+
+    def _batched_scores(
+        self,
+        model: LlamaRuntime,
+        target: str,
+        graph: HierarchicalSceneGraph,
+        unvisited: list[str],
+        check: Callable[[], None],
+    ) -> tuple[list[float], int, int]:
+        try:
+            with model.lock:
+                continuation, sentences = self._sentences(model, target, graph, unvisited)
+                longest = max(len(s) for s in sentences.values()) + len(continuation)
+                if longest > min(self.config.n_ctx, self.config.n_batch):
+                    raise RankerError(f"co-occurrence ranker: a workspace needs {longest} tokens, more than n_batch")
+                self._usage.count("requests")
+                scores, evaluated = self.sequences().tail_logprobs(
+                    [sentences[ws_id] + continuation for ws_id in unvisited], len(continuation), check)
+        except RankerError:
+            raise
+        except Exception as exc:
+            raise RankerError(f"co-occurrence ranker: {type(exc).__name__}: {exc}") from exc
+        self._usage.count("prompt_tokens", evaluated)
+        return scores, sum(len(s) for s in sentences.values()), evaluated
 
     def _scores(
         self,
@@ -369,10 +418,7 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
         try:
             with model.lock:
                 model.reset()
-                tokenize = model.llama.tokenize
-                continuation = tokenize(f" {target}".encode(), add_bos=False, special=False)
-                sentences = {ws_id: tokenize(workspace_sentence(graph, ws_id).encode(), add_bos=True, special=False)
-                             for ws_id in unvisited}
+                continuation, sentences = self._sentences(model, target, graph, unvisited)
                 # sorted by tokens: workspaces with the same name share their KV entries ("... the cabinet:")
                 for ws_id in sorted(unvisited, key=lambda w: (sentences[w], id_order(w))):
                     check()

@@ -1,7 +1,12 @@
 """HSG-ON-LLM on a local GGUF model: the paper's ranking question, answered under a JSON grammar.
 
-The grammar (from ``prompts.ranking_schema`` over the *unvisited* keys) allows only a non-empty
-list of known, unvisited workspace keys, so every answer parses. Chat models get their GGUF chat
+By default the ranker asks for the top-1 workspace only, as the paper acts on it (its Section 4: "we
+deliberately focus on selecting the single most probable workspace"): the answer's opening
+``{"ranking": ["`` is part of the prompt, the grammar (``top1_gbnf``) allows exactly one unvisited key and
+its closing ``"]}``, and generation stops as soon as the key is complete, so a decision generates the key's
+few tokens and nothing else. With ``max_ranked`` > 1 or None the grammar (from ``prompts.ranking_schema``
+over the *unvisited* keys) allows a non-empty list of known, unvisited workspace keys. Either way every
+answer parses. Chat models get their GGUF chat
 template, base models (no template, e.g. gemma-3-270m) a plain completion prompt with the same
 grammar. This module asks and parses; it does not pick models or fall back (a failure raises
 ``RankerError`` and the agent falls back to the semantic ranker).
@@ -15,7 +20,14 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from hsgon_local.adapters.llamacpp import runtime
-from hsgon_local.adapters.llamacpp.runtime import PROMPT_MODES, Deadline, LlamaCppConfig, ModelAdapter, unvisited_ids
+from hsgon_local.adapters.llamacpp.runtime import (
+    PROMPT_MODES,
+    Deadline,
+    LlamaCppConfig,
+    ModelAdapter,
+    gbnf_literal,
+    unvisited_ids,
+)
 
 from hsgon_local.ranking import prompts
 from hsgon_local.types import Candidate, Ranking
@@ -50,6 +62,31 @@ class RankingStop(Deadline):
         return self.repeated
 
 
+class FirstKeyStop(Deadline):
+    """The deadline, and stop as soon as the generated text closes the key it opened (the prompt ends with ``["``)."""
+
+    def __init__(self, timeout_s: float | None, llama: Any, n_prompt: int) -> None:
+        super().__init__(timeout_s)
+        self.llama, self.n_prompt = llama, n_prompt
+
+    def __call__(self, input_ids: Any, logits: Any) -> bool:
+        if self.expired():
+            return True
+        completion = [int(t) for t in input_ids[self.n_prompt :]]
+        return b'"' in self.llama.detokenize(completion) if completion else False
+
+
+TOP1_PREFIX = '{"ranking": ["'  # the answer's opening, given in the prompt: the model writes only the key
+TOP1_SUFFIX = '"]}'
+
+
+def top1_gbnf(keys: Sequence[str]) -> str:
+    """Exactly one of ``keys`` then ``"]}`` (what follows ``TOP1_PREFIX``): the top-1 answer, nothing else."""
+    if not keys:
+        raise ValueError("no key to choose from")
+    return f"root ::= key {gbnf_literal(TOP1_SUFFIX)}\nkey ::= " + " | ".join(gbnf_literal(k) for k in keys) + "\n"
+
+
 class PromptedRanker(ModelAdapter):
     """What both llama.cpp workspace rankers share: the question they put to the model."""
 
@@ -68,7 +105,9 @@ class PromptedRanker(ModelAdapter):
 class LlamaCppRanker(PromptedRanker):
     """Ranker: the paper's HSG-ON-LLM query on a local GGUF model.
 
-    Greedy at temperature 0, hence deterministic. Duplicates in the answer are kept once;
+    ``max_ranked=1`` (default): the top-1 question of the module docstring; the answer record (``raw``)
+    is the whole JSON, ``{"ranking": ["desk(ws_3)"]}``. Greedy at temperature 0, hence deterministic.
+    Duplicates in the answer are kept once;
     workspaces the model does not name are not appended. Scores are 1 / (rank + 1), as the
     OpenAI ranker's. A llama.cpp failure, a timeout, or an answer with nothing usable raises
     RankerError. With no unvisited workspace it returns an empty Ranking without asking.
@@ -77,7 +116,7 @@ class LlamaCppRanker(PromptedRanker):
     name = "llm"
 
     def __init__(
-        self, config: LlamaCppConfig, max_ranked: int | None = None, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE
+        self, config: LlamaCppConfig, max_ranked: int | None = 1, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE
     ) -> None:
         if max_ranked is not None and max_ranked < 1:
             raise ValueError(f"max_ranked must be >= 1 or None, got {max_ranked}")
@@ -123,13 +162,17 @@ class LlamaCppRanker(PromptedRanker):
         config = self.config
         model = self.runtime  # a missing model file or llama-cpp-python is fatal, not a fallback
         mode = model.prompt_mode(config.chat_format)
-        stop: RankingStop | None = None
+        top1 = self.max_ranked == 1 and mode in PROMPT_MODES
+        stop: RankingStop | FirstKeyStop | None = None
         cached = 0
         try:
-            grammar = runtime.make_grammar(self.schema(question.keys))
+            if top1:
+                grammar = runtime.make_gbnf_grammar(top1_gbnf(question.keys))
+            else:
+                grammar = runtime.make_grammar(self.schema(question.keys))
             with model.lock:
                 if mode in PROMPT_MODES:
-                    tokens, text = model.render(mode, question.system, question.user)
+                    tokens, text = model.render(mode, question.system, question.user, TOP1_PREFIX if top1 else "")
                     if len(tokens) + config.max_tokens > config.n_ctx:
                         raise RankerError(
                             f"llama.cpp ranker: the prompt ({len(tokens)} tokens) plus max_tokens ({config.max_tokens}) "
@@ -137,7 +180,7 @@ class LlamaCppRanker(PromptedRanker):
                         )
                     static = model.static_length(tokens, text, mode, question.static_end)
                     _, cached = model.prepare(tokens, static, config.prefix_cache)
-                    stop = RankingStop(config.timeout_s, model.llama, len(tokens))
+                    stop = (FirstKeyStop if top1 else RankingStop)(config.timeout_s, model.llama, len(tokens))
                     self._usage.count("requests")
                     out = model.llama.create_completion(
                         tokens,
@@ -149,6 +192,11 @@ class LlamaCppRanker(PromptedRanker):
                         stopping_criteria=stop,
                     )
                     text = out["choices"][0]["text"]
+                    if top1:  # the record is the whole answer, its opening and closing included
+                        key, closed, _ = text.partition('"')
+                        text = TOP1_PREFIX + key + (TOP1_SUFFIX if closed else "")
+                        if not closed and not stop.hit:
+                            raise RankerError(f"llama.cpp ranker: the answer stopped before its key was complete: {text!r}")
                 else:
                     text, out = self._chat_format_answer(mode, question, grammar)
         except RankerError:
@@ -164,7 +212,7 @@ class LlamaCppRanker(PromptedRanker):
             "prompt_tokens": prompt_tokens,
             "completion_tokens": completion_tokens,
             "cached_prompt_tokens": cached,
-            "stopped_on_repeat": bool(stop and stop.repeated),
+            "stopped_on_repeat": bool(isinstance(stop, RankingStop) and stop.repeated),
             "timed_out": bool(stop and stop.hit),
         }
 

@@ -36,7 +36,8 @@ COMPLETION_SUFFIX = "\n\nAnswer: "  # base models: system line, user prompt, the
 PROMPT_MODES = ("template", "completion")  # besides None (auto) and llama-cpp-python format names
 PREFIX_CACHE_POLICIES = ("static", "longest", "off")
 
-__all__ = ["LlamaCppConfig", "LlamaRuntime", "MissingDependencyError", "create_llama", "import_llama_cpp", "make_grammar"]
+__all__ = ["LlamaCppConfig", "LlamaRuntime", "MissingDependencyError", "create_llama", "gbnf_literal", "import_llama_cpp",
+           "make_gbnf_grammar", "make_grammar"]
 
 
 def import_llama_cpp() -> Any:
@@ -99,6 +100,17 @@ def make_grammar(schema: dict[str, Any]) -> Any:
     """A llama.cpp grammar accepting exactly the JSON the schema describes (tests replace this)."""
     llama_cpp = import_llama_cpp()
     return llama_cpp.LlamaGrammar.from_json_schema(json.dumps(schema), verbose=False)
+
+
+def make_gbnf_grammar(text: str) -> Any:
+    """A llama.cpp grammar from GBNF text (tests replace this)."""
+    llama_cpp = import_llama_cpp()
+    return llama_cpp.LlamaGrammar.from_string(text, verbose=False)
+
+
+def gbnf_literal(text: str) -> str:
+    """A GBNF string literal matching exactly ``text`` (JSON's escapes are GBNF's)."""
+    return json.dumps(text)
 
 
 def load_llama(config: LlamaCppConfig, **extra: Any) -> Any:

@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from hsgon_local.adapters.llamacpp import runtime
-from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig, ModelAdapter
+from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig, ModelAdapter, make_gbnf_grammar
+from hsgon_local.adapters.llamacpp.runtime import gbnf_literal as _literal
 
 from hsgon_local.models.files import check_file
 from hsgon_local.ranking import prompts
@@ -197,10 +198,6 @@ def attach_projector(handler: Any, llama: Any, model_path: str, mmproj_path: str
 # fills until max_tokens cuts the JSON off; these accept exactly one JSON text and nothing else.
 
 
-def _literal(text: str) -> str:
-    return json.dumps(text)  # a GBNF string literal: JSON's escapes are GBNF's
-
-
 def workspace_choice_gbnf(names: Sequence[str]) -> str:
     """Exactly one JSON string out of ``names``: ``"countertop"``."""
     return "root ::= name\nname ::= " + " | ".join(_literal(json.dumps(n)) for n in names) + "\n"
@@ -210,12 +207,6 @@ def batched_choice_gbnf(count: int, names: Sequence[str]) -> str:
     """Exactly ``{"1": "<name>", ..., "<count>": "<name>"}``: every box named, in order."""
     pairs = ' ", " '.join(f"{_literal(json.dumps(str(i + 1)) + ': ')} name" for i in range(count))
     return f'root ::= "{{" {pairs} "}}"\n' + workspace_choice_gbnf(names).split("\n", 1)[1]
-
-
-def make_gbnf_grammar(text: str) -> Any:
-    """A llama.cpp grammar from GBNF text (tests replace this)."""
-    llama_cpp = runtime.import_llama_cpp()
-    return llama_cpp.LlamaGrammar.from_string(text, verbose=False)
 
 
 def choices_sentence(names: Sequence[str]) -> str:

@@ -7,6 +7,7 @@ SmolLM2 tests skip when llama-cpp-python or the model package is absent, and fai
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 
@@ -89,8 +90,8 @@ def test_llm_ranker_real_model_answers_known_ids_deterministically(smol_llm):
     assert known_unvisited(first, graph, set()) and between.candidates
     ids = [c.node_id for c in first.candidates]
     assert len(ids) == len(set(ids))
-    assert ids == [c.node_id for c in second.candidates]
-    assert first.info["raw"] == second.info["raw"]
+    assert ids == [c.node_id for c in second.candidates] and len(ids) == 1  # top-1, as the paper acts
+    assert first.info["raw"] == second.info["raw"] == f'{{"ranking": ["{graph.workspace_key(ids[0])}"]}}'
     assert prompts.parse_ranking(first.info["raw"], list(graph.to_paper_dict())) == ids
     assert [c.score for c in first.candidates] == sorted((c.score for c in first.candidates), reverse=True)
     assert first.info["prompt_tokens"] > 100 and first.info["completion_tokens"] > 0
@@ -100,6 +101,24 @@ def test_llm_ranker_real_model_answers_known_ids_deterministically(smol_llm):
     usage = usage_of(smol_llm)
     assert usage["requests"] == 3 and usage["prompt_tokens"] > 300 and usage["completion_tokens"] > 0
     assert usage_of(smol_llm) == {"requests": 0, "prompt_tokens": 0, "completion_tokens": 0}
+
+
+def test_top1_grammar_can_only_produce_one_key_present_in_the_graph(smol_config):
+    """Sampled hot (temperature 2, several seeds) so the model would wander anywhere the grammar let it: every
+    answer is exactly one unvisited key of the graph, and generation stopped once the key was complete."""
+    graph = build_graph(KITCHEN)
+    visited = {"ws_1"}
+    allowed = {graph.workspace_key(w) for w in graph.workspaces if w not in visited}
+    seen = set()
+    for seed in range(6):
+        config = LlamaCppConfig(smol_config.model_path, temperature=2.0, seed=seed, max_tokens=64)
+        ranking = LlamaCppRanker(config).rank("pillow", graph, visited)
+        answer = json.loads(ranking.info["raw"])
+        assert list(answer) == ["ranking"] and len(answer["ranking"]) == 1 and answer["ranking"][0] in allowed
+        assert [c.node_id for c in ranking.candidates] == [prompts.key_id(answer["ranking"][0])]
+        assert ranking.info["completion_tokens"] <= len(answer["ranking"][0])  # the key's tokens, nothing after
+        seen.add(answer["ranking"][0])
+    assert len(seen) >= 2  # the sampling did explore
 
 
 def test_llm_ranker_real_model_skips_visited(smol_llm):
@@ -112,7 +131,8 @@ def test_llm_ranker_real_model_skips_visited(smol_llm):
 
 def test_llm_ranker_prompt_is_the_models_own_chat_template(smol_config):
     """Our rendered prompt + create_completion answers exactly as llama-cpp-python's create_chat_completion."""
-    ranker = LlamaCppRanker(LlamaCppConfig(smol_config.model_path, max_tokens=64, prefix_cache="off"), prompt_style=PAPER)
+    ranker = LlamaCppRanker(LlamaCppConfig(smol_config.model_path, max_tokens=64, prefix_cache="off"), max_ranked=None,
+                            prompt_style=PAPER)
     graph = build_graph(KITCHEN)
     ours = ranker.rank("apple", graph, set())
     llama = ranker.runtime.llama
@@ -300,6 +320,7 @@ def fake(monkeypatch):
 
     monkeypatch.setattr(runtime, "create_llama", lambda path, **kwargs: holder["llama"])
     monkeypatch.setattr(runtime, "make_grammar", lambda schema: schemas.append(schema) or "grammar")
+    monkeypatch.setattr(runtime, "make_gbnf_grammar", lambda text: schemas.append(text) or "gbnf")
     install.schemas = schemas
     return install
 
@@ -309,7 +330,7 @@ FAKE_CONFIG = LlamaCppConfig("/nonexistent/fake.gguf", timeout_s=30.0)
 
 def test_fake_answer_is_parsed_and_grammar_allows_only_unvisited_keys(fake):
     fake('{"ranking": ["desk(ws_3)", "desk(ws_3)", "sink(ws_2)"]}')
-    ranking = LlamaCppRanker(FAKE_CONFIG).rank("laptop", build_graph(KITCHEN), {"ws_0"})
+    ranking = LlamaCppRanker(FAKE_CONFIG, max_ranked=None).rank("laptop", build_graph(KITCHEN), {"ws_0"})
     assert [c.node_id for c in ranking.candidates] == ["ws_3", "ws_2"]
     assert [c.score for c in ranking.candidates] == [1.0, 0.5]
     items = fake.schemas[-1]["properties"]["ranking"]
@@ -339,25 +360,40 @@ def test_fake_empty_or_unknown_answer_becomes_ranker_error(fake, answer):
 
 
 def test_fake_answer_naming_only_visited_workspaces_is_an_error(fake):
-    fake('{"ranking": ["countertop(ws_0)"]}')  # a grammar would not allow it; the check does not rely on that
-    with pytest.raises(RankerError):
+    fake('countertop(ws_0)"]}')  # a grammar would not allow it; the check does not rely on that
+    with pytest.raises(RankerError, match="no known workspace"):
         LlamaCppRanker(FAKE_CONFIG).rank("apple", build_graph(KITCHEN), {"ws_0"})
+    fake('{"ranking": ["countertop(ws_0)"]}')
+    with pytest.raises(RankerError):
+        LlamaCppRanker(FAKE_CONFIG, max_ranked=None).rank("apple", build_graph(KITCHEN), {"ws_0"})
+
+
+def test_fake_top1_answer_is_one_key_and_the_whole_json_is_recorded(fake):
+    llama = fake('desk(ws_3)"]}')
+    ranking = LlamaCppRanker(FAKE_CONFIG).rank("laptop", build_graph(KITCHEN), {"ws_0"})
+    assert [c.node_id for c in ranking.candidates] == ["ws_3"] and ranking.info["raw"] == '{"ranking": ["desk(ws_3)"]}'
+    grammar = fake.schemas[-1]
+    assert grammar == ('root ::= key "\\"]}"\nkey ::= "bed(ws_1)" | "sink(ws_2)" | "desk(ws_3)" | "fridge(ws_4)"\n')
+    assert bytes(t for t in llama.prompts[-1] if t > 1).decode().endswith('Answer: {"ranking": ["')
+    fake('desk(ws_')  # max_tokens ran out inside the key: never read as ws_ anything
+    with pytest.raises(RankerError, match="before its key was complete"):
+        LlamaCppRanker(FAKE_CONFIG).rank("laptop", build_graph(KITCHEN), set())
 
 
 def test_timeout_becomes_ranker_error(fake):
-    fake('{"ranking": ["desk(ws_3)"]}')
+    fake('desk(ws_3)"]}')
     with pytest.raises(RankerError, match="no answer within"):
         LlamaCppRanker(LlamaCppConfig("/nonexistent/fake.gguf", timeout_s=0.0)).rank("apple", build_graph(KITCHEN), set())
 
 
 def test_prompt_longer_than_the_context_is_an_error(fake):
-    fake('{"ranking": ["desk(ws_3)"]}')
+    fake('desk(ws_3)"]}')
     with pytest.raises(RankerError, match="exceeds n_ctx"):
         LlamaCppRanker(LlamaCppConfig("/nonexistent/fake.gguf", n_ctx=256)).rank("apple", build_graph(KITCHEN), set())
 
 
 def test_nothing_to_rank_asks_nothing(fake):
-    llama = fake('{"ranking": ["desk(ws_3)"]}')
+    llama = fake('desk(ws_3)"]}')
     graph = build_graph(KITCHEN)
     for ranker in (LlamaCppRanker(FAKE_CONFIG), LlamaCppLikelihoodRanker(FAKE_CONFIG)):
         assert ranker.rank("apple", graph, set(graph.workspaces)).candidates == []
@@ -365,16 +401,17 @@ def test_nothing_to_rank_asks_nothing(fake):
 
 
 def test_plain_completion_prompt_for_base_models(fake):
-    llama = fake('{"ranking": ["desk(ws_3)"]}')
+    llama = fake('desk(ws_3)"]}')
     graph = build_graph(KITCHEN)
     LlamaCppRanker(FAKE_CONFIG, prompt_style=PAPER).rank("laptop", graph, set())
     text = bytes(t for t in llama.prompts[-1] if t > 1).decode()
     assert llama.prompts[-1][0] == 1  # BOS
-    assert text == f"{prompts.RANKING_SYSTEM}\n\n{prompts.ranking_prompt('laptop', graph.to_paper_dict())}\n\nAnswer: "
+    assert text == (f"{prompts.RANKING_SYSTEM}\n\n{prompts.ranking_prompt('laptop', graph.to_paper_dict())}\n\nAnswer: "
+                    '{"ranking": ["')
 
 
 def test_static_prefix_is_reused_and_evaluated_alone(fake):
-    llama = fake('{"ranking": ["countertop(ws_0)"]}')
+    llama = fake('countertop(ws_0)"]}')
     ranker = LlamaCppRanker(FAKE_CONFIG, prompt_style=PAPER)
     first = ranker.rank("laptop", build_graph(KITCHEN), set())
     second = ranker.rank("cup", build_graph(TWO_COUNTERS), set())
@@ -386,7 +423,7 @@ def test_static_prefix_is_reused_and_evaluated_alone(fake):
 
 
 def test_reset_forgets_the_kv_cache(fake):
-    llama = fake('{"ranking": ["countertop(ws_0)"]}')
+    llama = fake('countertop(ws_0)"]}')
     ranker = LlamaCppRanker(LlamaCppConfig("/nonexistent/fake.gguf", prefix_cache="longest"))
     ranker.reset()  # before any use: nothing to forget, nothing loaded
     ranker.rank("laptop", build_graph(KITCHEN), set())
@@ -398,7 +435,7 @@ def test_reset_forgets_the_kv_cache(fake):
 def test_each_ranker_owns_its_kv_cache(monkeypatch):
     """One ranker's reset() leaves another's KV cache alone: each instance loads its own Llama."""
     made: list[FakeLlama] = []
-    monkeypatch.setattr(runtime, "create_llama", lambda path, **kwargs: made.append(FakeLlama('{"ranking": ["bed(ws_1)"]}'))
+    monkeypatch.setattr(runtime, "create_llama", lambda path, **kwargs: made.append(FakeLlama('bed(ws_1)"]}'))
                         or made[-1])
     monkeypatch.setattr(runtime, "make_grammar", lambda schema: "grammar")
     config = LlamaCppConfig("/nonexistent/fake.gguf", prefix_cache="longest")
@@ -504,7 +541,60 @@ def test_cooccurrence_ranker_scores_the_target_after_each_workspace(smol_config)
     again = ranker.rank("egg", graph, {"ws_1"})
     assert [(c.node_id, c.score) for c in again.candidates] == [(c.node_id, c.score) for c in first.candidates]
     assert likelihood.workspace_sentence(graph, "ws_0") == "Items on or in the countertop: bread, knife,"
-    assert ranker.pop_usage()["requests"] == 4 + 3 + 4
+    assert ranker.pop_usage()["requests"] == 3  # one batched decode a decision
+    one_by_one = LlamaCppCooccurrenceRanker(smol_config, batched=False)
+    one_by_one.rank("egg", graph, {"ws_1"})
+    assert one_by_one.pop_usage()["requests"] == 4  # one evaluation a workspace
+
+
+def built_decisions(scenes, count: int) -> list[tuple[str, HierarchicalSceneGraph]]:
+    """Real iTHOR receptacle graphs (4 to 22 workspaces) and a target left out of each."""
+    decisions = []
+    for index, name in enumerate(sorted(scenes)[:count]):
+        scene = scenes[name]
+        target = sorted({o.type for o in scene.objects if o.pickupable})[index % 3]
+        graph = receptacle_graph(scene, max_workspaces=4 + 2 * (index % 10), exclude_types=[target])
+        decisions.append((target.lower(), graph))
+    return decisions
+
+
+def test_batched_cooccurrence_agrees_with_one_by_one_on_built_decisions(smol_config, ithor_scenes):
+    """One batched decode against one evaluation per workspace, on 12 real graphs: the same best workspace and
+    the same ranking wherever one-by-one scores are apart by more than llama.cpp's batch-shape noise, every score
+    within that noise (most are bit-identical; see adapters/llamacpp/batch.py for why some move by ~0.1)."""
+    from hsgon_local.adapters.llamacpp import LlamaCppCooccurrenceRanker
+
+    noise = 0.35
+    batched, one_by_one = LlamaCppCooccurrenceRanker(smol_config), LlamaCppCooccurrenceRanker(smol_config, batched=False)
+    identical = total = 0
+    for target, graph in built_decisions(ithor_scenes, 12):
+        fast, slow = batched.rank(target, graph, set()), one_by_one.rank(target, graph, set())
+        assert fast.info["batched"] and not slow.info["batched"]
+        assert fast.info["evaluated_tokens"] <= slow.info["evaluated_tokens"]  # the trie shares at least as much
+        reference = {c.node_id: c.score for c in slow.candidates}
+        assert {c.node_id for c in fast.candidates} == set(reference) == set(graph.workspaces)
+        assert fast.best.node_id == slow.best.node_id or reference[fast.best.node_id] > slow.best.score - noise
+        for better, worse in zip(fast.candidates, fast.candidates[1:], strict=False):
+            assert reference[better.node_id] > reference[worse.node_id] - noise, (target, better, worse)
+        for candidate in fast.candidates:
+            assert abs(candidate.score - reference[candidate.node_id]) < noise
+            identical += candidate.score == reference[candidate.node_id]
+            total += 1
+        again = batched.rank(target, graph, set())  # the same batch again: the same scores, bit for bit
+        assert [(c.node_id, c.score) for c in again.candidates] == [(c.node_id, c.score) for c in fast.candidates]
+    assert identical >= total // 2
+
+
+def test_sequence_trie_shares_prefixes_and_splits_groups():
+    from hsgon_local.adapters.llamacpp.batch import _Group
+
+    group = _Group()
+    assert group.add([1, 2, 3], scored_from=2) == 0 and group.add([1, 2, 4, 5], scored_from=3) == 1
+    assert group.add([1, 2, 3], scored_from=2) == 2  # a duplicate branch: a sequence of its own, no new node
+    assert [n.token for n in group.nodes] == [1, 2, 3, 4, 5]
+    assert [n.sequences for n in group.nodes] == [[0, 1, 2], [0, 1, 2], [0, 2], [1], [1]]
+    assert [n.wanted for n in group.nodes] == [False, False, True, False, True]
+    assert group.paths == [[0, 1, 2], [0, 1, 3, 4], [0, 1, 2]] and group.cost([1, 2, 9, 9]) == 2
 
 
 def test_lgx_baseline_approaches_the_object_the_model_names(fake):
