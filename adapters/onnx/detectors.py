@@ -253,7 +253,7 @@ class CenterNetDetector(_OnnxDetector):
         super().__init__(score_threshold, nms_iou, max_detections)
         self.model_path = resolve_model_path(model_path, CENTERNET_MODEL if model_path is None else None, self.what)
         self._session = open_session(self.model_path, threads, self.what)
-        self._input_name, shape = _input(self._session, self.model_path, self.what, 4)
+        self.input_name, shape = _input(self._session, self.model_path, self.what, 4)
         outputs = {o.name: o.shape for o in self._session.get_outputs()}
         if self.output not in outputs or shape[3] != 3 or not all(isinstance(s, int) for s in shape[1:3]):
             raise DetectorModelError(
@@ -263,9 +263,12 @@ class CenterNetDetector(_OnnxDetector):
         self.input_height, self.input_width = int(shape[1]), int(shape[2])
         self.labels = read_labels(labels, len(COCO80_CLASSES), self.what)
 
+    def tensor(self, rgb: np.ndarray) -> np.ndarray:
+        """The model's input for a frame: resized, float32 0-255, NHWC with a batch axis (no copy beyond the cast)."""
+        return resized(rgb, self.input_width, self.input_height).astype(np.float32)[None]
+
     def _raw(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        image = resized(rgb, self.input_width, self.input_height).astype(np.float32)[None]
-        rows = self._session.run([self.output], {self._input_name: image})[0][0]
+        rows = self._session.run([self.output], {self.input_name: self.tensor(rgb)})[0][0]
         scale = np.array([rgb.shape[1] / self.input_width, rgb.shape[0] / self.input_height] * 2)
         return rows[:, :4] * scale, rows[:, 4].astype(float), np.rint(rows[:, 5]).astype(int)
 

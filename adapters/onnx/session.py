@@ -31,6 +31,10 @@ def open_session(path: Path, threads: int, what: str, load_error: Callable[[str]
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Worker threads that spin while waiting take the other core from the rest of the robot (and from each
+    # other on a 2-core machine): they sleep instead, as llama.cpp's OMP_WAIT_POLICY=PASSIVE does.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.log_severity_level = 3
     try:
         return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])

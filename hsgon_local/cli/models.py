@@ -55,10 +55,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     path.set_defaults(handler=cmd_path)
 
     quantize = sub.add_parser(
-        "quantize", parents=[common], help="write a q4_0/q8_0 copy of a GGUF LLM into the user's model folder"
+        "quantize", parents=[common], help="write a q4_0/q8_0 copy of a GGUF LLM, or an int8 copy of the CenterNet "
+        "detector (calibrated on offline-world frames), into the user's model folder"
     )
     quantize.add_argument("name", metavar="NAME")
-    quantize.add_argument("--type", dest="qtype", required=True, choices=("q4_0", "q8_0"))
+    quantize.add_argument("--type", dest="qtype", required=True, choices=("q4_0", "q8_0", "int8"),
+                          help="q4_0 / q8_0: GGUF language models; int8: the ONNX CenterNet detector")
     quantize.add_argument("--folder", metavar="DIR", help="user model folder (default: $HSGON_MODELS_DIR, else "
                           "~/.cache/hsgon/models)")
     quantize.add_argument("--threads", type=int, default=2)
@@ -213,6 +215,8 @@ def cmd_quantize(args: argparse.Namespace) -> int:
 
     if args.threads < 1:
         raise UserError(f"--threads must be >= 1, got {args.threads}")
+    if args.qtype == "int8":
+        return _quantize_detector(args)
     copy = quantize(args.name, args.qtype, registry=_registry(args), folder=args.folder, threads=args.threads,
                     replace=args.replace)
     if args.json:
@@ -222,6 +226,20 @@ def cmd_quantize(args: argparse.Namespace) -> int:
         print(f"{copy.entry.name}: {copy.path} ({_size(copy.entry.size_bytes)}, sha256 {copy.entry.sha256[:12]}..., "
               f"requantised from {copy.source_type}); recorded in {copy.registry_path}")
         print(f"use it with --llm-model {copy.entry.name}")
+    return EXIT_OK
+
+
+def _quantize_detector(args: argparse.Namespace) -> int:
+    from hsgon_local.models.tools.quantize_onnx import quantize_detector
+
+    copy = quantize_detector(args.name, registry=_registry(args), folder=args.folder, replace=args.replace)
+    if args.json:
+        _print_json({**copy.entry.to_dict(), "path": str(copy.path), "user_registry": str(copy.registry_path),
+                     "calibration_frames": copy.calibration_frames})
+    else:
+        print(f"{copy.entry.name}: {copy.path} ({_size(copy.entry.size_bytes)}, sha256 {copy.entry.sha256[:12]}..., "
+              f"calibrated on {copy.calibration_frames} offline-world views); recorded in {copy.registry_path}")
+        print(f"use it with --detector-model {copy.entry.name}")
     return EXIT_OK
 
 

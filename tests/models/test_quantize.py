@@ -104,3 +104,51 @@ def test_cli_quantize_and_its_bad_input(user_dir, capsys):
     assert out["name"] == copy_name(SMOLLM2, "q8_0") and out["source_type"] == "Q4_1"
     assert main(["models", "path", copy_name(SMOLLM2, "q8_0"), "--verify"]) == 0
     assert capsys.readouterr().out.strip() == out["path"]
+
+
+# ---------------------------------------------------------------- the int8 CenterNet (onnxruntime static quantisation)
+
+
+def real_frame(shared_dir, size: int = 224):
+    import numpy as np
+    from PIL import Image
+
+    from hsgon_local.types import Intrinsics, Observation, Pose
+
+    rgb = Image.open(shared_dir / "ithor" / "frames" / "FloorPlan1_first_person.png").convert("RGB").resize((size, size))
+    return Observation(np.asarray(rgb), np.zeros((size, size), np.float32), Pose(0, 0, 0), Intrinsics(size, size, 90.0))
+
+
+def test_int8_centernet_round_trip_and_a_replaced_file_is_refused(user_dir, shared_dir):
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from hsgon_local.config.adapter_configs import CenterNetConfig
+    from hsgon_local.config.run_config import BuildContext
+    from hsgon_local.models.files import ModelFileProblem
+    from hsgon_local.models.tools.quantize_onnx import calibration_frames, head_nodes, quantize_detector
+
+    try:
+        load_registry().get("centernet-coco80").resolve(verify=True)
+    except ModelNotFoundError as exc:
+        skip_or_fail(str(exc))
+    frames = calibration_frames()
+    assert len(frames) >= 20 and all(f.shape == (224, 224, 3) for f in frames)
+    copy = quantize_detector("centernet-coco80", frames=frames[:4])  # a few views: the round trip, not the quality
+    assert copy.entry.name == "centernet-coco80-int8" and copy.entry.sha256 == sha256_file(copy.path)
+    assert load_registry().get("centernet-coco80-int8").resolve() == copy.path
+    import onnx
+
+    model = onnx.load(str(copy.path))
+    ops = {n.op_type for n in model.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops and "TopK" in ops  # quantised body, float decoding
+    assert all(not n.name.startswith("tower_0/MobilenetV3") for n in model.graph.node if n.name in head_nodes(model))
+    detector = CenterNetConfig(model="centernet-coco80-int8").build(BuildContext())
+    detections = detector.detect(real_frame(shared_dir))
+    assert all(d.label and 0.0 < d.score <= 1.0 for d in detections)
+    with pytest.raises(UserError, match="already recorded"):
+        quantize_detector("centernet-coco80", frames=frames[:1])
+    with pytest.raises(UserError, match="only centernet-coco80"):
+        quantize_detector("nanodet-coco80", frames=frames[:1])
+    copy.path.write_bytes(copy.path.read_bytes()[:-16] + b"\0" * 16)  # same size, other bytes
+    with pytest.raises(ModelFileProblem, match="--detector-model.*not the registry's centernet-coco80-int8"):
+        CenterNetConfig(model="centernet-coco80-int8").build(BuildContext())
