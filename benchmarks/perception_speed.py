@@ -105,12 +105,14 @@ def yolo_export(folder: Path) -> Path | None:
         os.chdir(cwd)
 
 
-def detector_rows(runs: int, yolo: Path | None) -> list[str]:
+def detector_rows(runs: int, yolo: Path | None, int8: Path | None = None) -> list[str]:
     models = SHARED / "models" / "detectors"
     builders: list[tuple[str, Callable[[int], object]]] = [
         ("CenterNet (512x512 input)", lambda t: CenterNetDetector(models / "centernet_coco80.onnx", threads=t)),
         ("NanoDet (416x416 input)", lambda t: NanoDetDetector(models / "nanodet_coco80.onnx", threads=t)),
     ]
+    if int8 is not None:
+        builders.insert(1, ("CenterNet int8 (512x512 input)", lambda t: CenterNetDetector(int8, threads=t)))
     if yolo is not None:
         builders.append(("YOLOv8n ONNX (640x640 input, random weights)", lambda t: YoloOnnxDetector(yolo, threads=t)))
     frames = {size: real_frames(size) for size in SIZES}
@@ -124,6 +126,40 @@ def detector_rows(runs: int, yolo: Path | None) -> list[str]:
             rows.append(f"| {label} | real iTHOR frames | {threads} | " + " | ".join(cell(c) for c in cells) + " |")
             print(rows[-1], flush=True)
     return rows
+
+
+def box_iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float:
+    width = max(0, min(a[2], b[2]) - max(a[0], b[0]))
+    height = max(0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = width * height
+    return inter / max((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter, 1)
+
+
+def agreement_lines(int8: Path) -> list[str]:
+    """The int8 CenterNet against the float one on the real frames: the float detections it finds again (same
+    label, IoU >= 0.5, each matched once, best IoU first) and its detections the float model has."""
+    floating = CenterNetDetector(SHARED / "models" / "detectors" / "centernet_coco80.onnx")
+    quantised = CenterNetDetector(int8)
+    lines = ["## int8 CenterNet against the float model (real iTHOR frames)", "",
+             "| frames | float detections | int8 detections | matched (label, IoU >= 0.5) | recall of float | precision |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for size in SIZES:
+        found = made = matched = 0
+        for frame in real_frames(size):
+            reference, ours = floating.detect(frame), quantised.detect(frame)
+            found, made = found + len(reference), made + len(ours)
+            pairs = sorted(((box_iou(r.box, o.box), i, j) for i, r in enumerate(reference) for j, o in enumerate(ours)
+                            if r.label == o.label), reverse=True)
+            used_r: set[int] = set()
+            used_o: set[int] = set()
+            for iou, i, j in pairs:
+                if iou >= 0.5 and i not in used_r and j not in used_o:
+                    used_r.add(i)
+                    used_o.add(j)
+            matched += len(used_r)
+        lines.append(f"| 3 real frames at {size}² | {found} | {made} | {matched} | {matched / max(found, 1):.2f} | "
+                     f"{matched / max(made, 1):.2f} |")
+    return lines + [""]
 
 
 WORKSPACES = ["dining table", "bed", "sink", "refrigerator", "chair"]
@@ -179,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--yolo", type=Path, default=None, help="a YOLOv8/YOLO11 ONNX export (default: build one)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reports" / "perception_speed.md")
+    parser.add_argument("--int8", default=None, help="the int8 CenterNet (a path or registry name: `hsgon models "
+                        "quantize centernet-coco80 --type int8` makes centernet-coco80-int8)")
     args = parser.parse_args(argv)
     header = [
         "| adapter | frames | threads | 224² ms (wall / CPU) | 600² ms (wall / CPU) |",
@@ -188,12 +226,19 @@ def main(argv: list[str] | None = None) -> int:
         yolo = args.yolo or yolo_export(Path(scratch))
         print(*header, sep="\n")
         load_before = os.getloadavg()[0]
-        rows = detector_rows(args.runs, yolo) + depth_rows(args.runs)
+        int8 = None
+        if args.int8:
+            from hsgon_local.models.files import resolve_model
+
+            int8 = resolve_model(args.int8, "detector", "--int8", "onnx")
+        rows = detector_rows(args.runs, yolo, int8) + depth_rows(args.runs)
+        agreement = agreement_lines(int8) if int8 is not None else []
         load = (load_before + os.getloadavg()[0]) / 2
     report = [
         "# Perception speed on CPU (ms per frame, median)",
         "",
-        f"Command: `python benchmarks/perception_speed.py --runs {args.runs}` on {platform.machine()}, "
+        f"Command: `python benchmarks/perception_speed.py --runs {args.runs}"
+        f"{' --int8 ' + args.int8 if args.int8 else ''}` on {platform.machine()}, "
         f"{os.cpu_count()} cores shared with other work, Python {platform.python_version()}, "
         f"{time.strftime('%Y-%m-%d', time.gmtime())}, 1-minute load average {load:.1f} during the run (other "
         f"engineers' jobs: with a load above the core count, 2 threads can be slower than 1). "
@@ -208,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *scan_budget(),
         "",
+        *agreement,
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(report), encoding="utf-8")

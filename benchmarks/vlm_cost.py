@@ -37,8 +37,15 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 REPORT = ROOT / "benchmarks" / "reports" / "vlm_cost.md"
 FRAME = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared")) / "ithor" / "frames" / "FloorPlan1_first_person.png"
-# model -> (family, text quantisation as the real GGUF releases ship it)
-MODELS = {"smolvlm-256m": ("smolvlm", "q8_0"), "smolvlm-500m": ("smolvlm", "q8_0"), "qwen2vl-2b": ("qwen2vl", "q4_k_m")}
+# model -> (family, text quantisation as the real GGUF releases ship it, builder size, image token cap or None)
+MODELS = {"smolvlm-256m": ("smolvlm", "q8_0", "smolvlm-256m", None),
+          "smolvlm-500m": ("smolvlm", "q8_0", "smolvlm-500m", None),
+          # one 512 px tile: the projector built with a 512 px longest edge (its own registry name and hash)
+          "smolvlm-256m-512": ("smolvlm", "q8_0", "smolvlm-256m-512", None),
+          "smolvlm-500m-512": ("smolvlm", "q8_0", "smolvlm-500m-512", None),
+          "qwen2vl-2b": ("qwen2vl", "q4_k_m", "qwen2vl-2b", None),
+          # at its minimum pixel budget: mtmd's smallest image-token count for Qwen2-VL (8 merged 28 px patches)
+          "qwen2vl-2b-min": ("qwen2vl", "q4_k_m", "qwen2vl-2b", 8)}
 SIZES = ((224, 224), (640, 480))
 BOXES = ((40, 120, 110, 200), (120, 60, 200, 150), (150, 150, 215, 215))  # in 224x224 pixels, scaled to the frame
 PAPER_GPT4O_S = 3.584  # the paper's seconds per GPT-4o LVLM query
@@ -141,13 +148,13 @@ def _query(adapter: Any, timings: MtmdTimings, width: int, height: int) -> dict[
             "answer_tokens": usage["completion_tokens"]}
 
 
-def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any]:
+def measure(model: str, mmproj: str, family: str, threads: int, image_max_tokens: int | None = None) -> dict[str, Any]:
     from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
     from hsgon_local.adapters.llamacpp.vlm import LlamaCppWorkspaceLVLM
 
     config = LlamaCppConfig(model, n_threads=threads, n_ctx=8192, n_batch=512, timeout_s=None)
     start = time.perf_counter()
-    adapter = LlamaCppWorkspaceLVLM(config, mmproj, family=family)
+    adapter = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="per_object", image_max_tokens=image_max_tokens)
     adapter.runtime  # noqa: B018 - loads the model and attaches (warms up) the projector
     load_s = time.perf_counter() - start
     rss_load = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -161,7 +168,7 @@ def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any
     # Per object, 3 boxes = 3 queries like the warm one above: the chat handler clears the KV cache and
     # encodes the image again for every query, so nothing is shared (checked on the tiny models).
     obs, boxes = _observation(224, 224), _detections(224, 224, 3)
-    batched = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="batched")
+    batched = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="batched", image_max_tokens=image_max_tokens)
     batched._runtime = adapter.runtime  # the same loaded model: only the prompting differs
     start, cpu = time.perf_counter(), time.process_time()
     named = batched.infer(obs, boxes)
@@ -176,20 +183,29 @@ def measure(model: str, mmproj: str, family: str, threads: int) -> dict[str, Any
 # ---------------------------------------------------------------- the parent: build, measure, report
 
 
+_built: dict[str, Any] = {}  # builder size -> its files, while a later model of the run still needs them
+_pending: list[str] = []  # the models of this run not measured yet
+
+
 def build_and_measure(name: str, source: str, threads: int, work: Path) -> dict[str, Any]:
     from hsgon_local.models.tools import vlm_builder
-    family, quant = MODELS[name]
-    folder = work / name
+    family, quant, size, image_max_tokens = MODELS[name]
+    folder = work / size
     start = time.perf_counter()
-    built = vlm_builder.build_random_vlm(family, name, folder, seed=0, quant=quant, converter=source, record=False,
-                                         threads=threads)
+    built = _built.get(size)
+    if built is None:  # qwen2vl-2b and qwen2vl-2b-min share one build
+        built = _built[size] = vlm_builder.build_random_vlm(family, size, folder, seed=0, quant=quant, converter=source,
+                                                            record=False, threads=threads)
     build_s = time.perf_counter() - start
     sizes = {"model_mib": built.model.stat().st_size / 2**20, "mmproj_mib": built.mmproj.stat().st_size / 2**20}
     # the child inherits this process's niceness (10): niced further it got a fifth of a core here
     command = [sys.executable, __file__, "--measure", str(built.model), str(built.mmproj), built.vlm_family,
                "--threads", str(threads)]
+    if image_max_tokens is not None:
+        command += ["--image-max-tokens", str(image_max_tokens)]
     done = subprocess.run(command, capture_output=True, text=True, check=False)
-    shutil.rmtree(folder, ignore_errors=True)
+    if not any(other != name and MODELS[other][2] == size for other in _pending):
+        shutil.rmtree(folder, ignore_errors=True)
     if done.returncode != 0:
         return {"name": name, "error": " | ".join(done.stderr.strip().splitlines()[-3:]), "build_s": build_s, **sizes}
     result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -288,9 +304,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", default=str(REPORT))
     parser.add_argument("--measure", nargs=3, metavar=("MODEL", "MMPROJ", "FAMILY"), help=argparse.SUPPRESS)
+    parser.add_argument("--image-max-tokens", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.measure:
-        print(json.dumps(measure(*args.measure, threads=args.threads)))
+        print(json.dumps(measure(*args.measure, threads=args.threads, image_max_tokens=args.image_max_tokens)))
         return 0
     os.nice(10)
     names = [n for n in args.models.split(",") if n]
@@ -299,7 +316,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown model(s) {unknown}; choose from {', '.join(MODELS)}")
     results = []
     with tempfile.TemporaryDirectory(prefix="vlm-cost-", dir=os.environ.get("HSGON_BUILD_TMP")) as work:
+        _pending.extend(names)
         for name in names:  # one at a time: the files of a 2B model are several GB
+            _pending.remove(name)
             results.append(build_and_measure(name, args.llama_cpp_source, args.threads, Path(work)))
             print(json.dumps(results[-1]), flush=True)
     command = "nice python benchmarks/vlm_cost.py " + " ".join(a for a in (argv or sys.argv[1:]))

@@ -101,8 +101,12 @@ class LlamaCppVLMConfig(AdapterConfig):
     mmproj: str | None = field(default=None, metadata=flag("--mmproj", "the VLM's multimodal projector", metavar="GGUF"))
     family: str = field(default="llava", metadata=flag("--vlm-family", "chat handler family: llava, qwen2vl, smolvlm "
                                                                             "(tested); qwen25vl, llava16, moondream, ..."))
-    mode: str = field(default="per_object", metadata=LVLM_MODE_FLAG)
+    # one query per frame naming all its boxes: a third to a half of the per-object queries (vlm_cost.md)
+    mode: str = field(default="batched", metadata=LVLM_MODE_FLAG)
     threads: int = field(default=2, metadata=_THREADS)
+    image_max_tokens: int | None = field(default=None, metadata=flag(
+        "--vlm-image-tokens", "cap on a frame's image tokens for VLMs of dynamic resolution (Qwen2-VL: the frame is "
+        "scaled down to fit; its smallest is 8); default: the model's own"))
 
     def model_name(self) -> str:
         return short_model_name(self.model or "")
@@ -127,5 +131,8 @@ class LlamaCppVLMConfig(AdapterConfig):
         model = resolve_model(self.model, "lvlm", "--vlm-model", "gguf")
         mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
         check_vlm_files(str(model), str(mmproj), self.family)  # a wrong pair fails now, not at the first query
+        if self.image_max_tokens is not None and not 1 <= self.image_max_tokens <= 16384:
+            raise ConfigError(f"--vlm-image-tokens must be 1..16384, got {self.image_max_tokens}")
         config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
-        return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode)
+        return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode,
+                                     image_max_tokens=self.image_max_tokens)

@@ -164,8 +164,27 @@ def _silence_mtmd(llama_cpp: Any) -> None:
     mtmd_cpp.mtmd_helper_log_set(_logger.llama_log_callback, None)
 
 
-def make_chat_handler(family: str, mmproj_path: str) -> Any:
-    """The multimodal chat handler for a model family (tests replace this with a fake)."""
+class _ImageTokenCap:
+    """llama-cpp-python's ``mtmd_cpp`` module as a chat handler sees it, with mtmd's ``image_max_tokens`` set in the
+    context parameters the handler asks for (0.3.36's handlers expose no option for it; they read the parameters
+    through ``self._mtmd_cpp.mtmd_context_params_default()`` when they attach the projector)."""
+
+    def __init__(self, mtmd_cpp: Any, max_tokens: int) -> None:
+        self._inner, self._max_tokens = mtmd_cpp, max_tokens
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def mtmd_context_params_default(self) -> Any:
+        params = self._inner.mtmd_context_params_default()
+        params.image_max_tokens = self._max_tokens
+        return params
+
+
+def make_chat_handler(family: str, mmproj_path: str, image_max_tokens: int | None = None) -> Any:
+    """The multimodal chat handler for a model family (tests replace this with a fake); ``image_max_tokens`` caps the
+    image tokens of models with a dynamic resolution (Qwen2-VL: the image is scaled down to fit; None: the model's
+    own limit)."""
     if family not in VLM_FAMILIES:
         raise ValueError(f"unknown VLM family {family!r}; known: {', '.join(sorted(VLM_FAMILIES))}")
     llama_cpp = runtime.import_llama_cpp()
@@ -178,7 +197,10 @@ def make_chat_handler(family: str, mmproj_path: str) -> Any:
         raise VLMFileProblem(f"--mmproj: vision projector {mmproj_path} does not exist; give the mmproj GGUF that "
                              "was released with --vlm-model")
     _silence_mtmd(llama_cpp)
-    return handler_class(clip_model_path=str(mmproj_path), verbose=False)
+    handler = handler_class(clip_model_path=str(mmproj_path), verbose=False)
+    if image_max_tokens is not None:
+        handler._mtmd_cpp = _ImageTokenCap(handler._mtmd_cpp, image_max_tokens)
+    return handler
 
 
 def attach_projector(handler: Any, llama: Any, model_path: str, mmproj_path: str) -> None:
@@ -216,6 +238,10 @@ def choices_sentence(names: Sequence[str]) -> str:
 class LlamaCppWorkspaceLVLM(ModelAdapter):
     """WorkspaceLVLM: ``infer(observation, detections) -> {detection index: workspace name}``.
 
+    ``mode="batched"`` (default): one query per frame names all its boxes (numbered in the image, answered as
+    one JSON object under the grammar); ``"per_object"``: the paper's one query per box, each encoding the
+    image again (N boxes cost N queries: benchmarks/reports/vlm_cost.md).
+
     Answers that are empty after normalisation are left out. Images need room in the context
     (LLaVA-1.5: 576 tokens per image; Qwen-VL: by size; SmolVLM: 64 per 512 px tile plus a global
     view): give the config an ``n_ctx`` of 4096 or more.
@@ -228,10 +254,13 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         config: LlamaCppConfig,
         mmproj_path: str,
         family: str = "llava",
-        mode: str = "per_object",
+        mode: str = "batched",
         max_answer_tokens: int = 16,
         workspace_names: Sequence[str] | None = DEFAULT_WORKSPACE_NAMES,
+        image_max_tokens: int | None = None,
     ) -> None:
+        if image_max_tokens is not None and image_max_tokens < 1:
+            raise ValueError(f"image_max_tokens must be >= 1 or None, got {image_max_tokens}")
         if mode not in LVLM_MODES:
             raise ValueError(f"mode must be 'per_object' or 'batched', got {mode!r}")
         if family not in VLM_FAMILIES:
@@ -246,10 +275,14 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         self.mode = mode
         self.max_answer_tokens = max_answer_tokens
         self.workspace_names = tuple(names) if names is not None else None
+        self.image_max_tokens = image_max_tokens
 
     def _load(self) -> Any:
         check_vlm_files(self.config.model_path, self.mmproj_path, self.family)
-        handler = make_chat_handler(self.family, self.mmproj_path)
+        if self.image_max_tokens is None:  # tests' fake handlers take the two arguments the real ones need
+            handler = make_chat_handler(self.family, self.mmproj_path)
+        else:
+            handler = make_chat_handler(self.family, self.mmproj_path, self.image_max_tokens)
         llama = runtime.load_llama(self.config, chat_handler=handler)
         attach_projector(handler, llama, self.config.model_path, self.mmproj_path)
         return llama

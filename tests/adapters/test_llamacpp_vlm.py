@@ -72,6 +72,7 @@ def vlm(monkeypatch):
 
     def build(answer, **kwargs) -> LlamaCppWorkspaceLVLM:
         made["fake"] = FakeVLM(answer)
+        kwargs.setdefault("mode", "per_object")  # the tests name batched mode where they mean it
         adapter = LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, **kwargs)
         adapter.made, adapter.fake = made, made["fake"]
         return adapter

@@ -94,6 +94,7 @@ def frame() -> Observation:
 
 def adapter_for(built: vlm_builder.BuiltVLM, **kwargs) -> LlamaCppWorkspaceLVLM:
     config = LlamaCppConfig(str(built.model), n_ctx=4096, n_threads=1, timeout_s=None)
+    kwargs.setdefault("mode", "per_object")  # the tests name batched mode where they mean it
     return opened(LlamaCppWorkspaceLVLM(config, str(built.mmproj), family=built.vlm_family, workspace_names=NAMES,
                                         **kwargs))
 

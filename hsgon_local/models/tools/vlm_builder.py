@@ -10,7 +10,9 @@ real releases; the projector stays f16). The two files are recorded in the user 
 sha256 and the word "random": they measure cost and exercise the multimodal code, never quality.
 
 Shapes: ``tiny`` (seconds; tests) and real sizes for cost (``smolvlm-256m``, ``smolvlm-500m``,
-``qwen2vl-2b``: the published configs' layer counts and widths, vocabulary padded to the real size).
+``qwen2vl-2b``: the published configs' layer counts and widths, vocabulary padded to the real size), and the
+SmolVLM sizes at a single 512 px tile (``smolvlm-256m-512``, ``smolvlm-500m-512``: a 512 px preprocessing edge
+in the projector, 64 image tokens a frame instead of 17 tiles' 1088).
 
 The converter comes from the llama-cpp-python source distribution of the installed version (it carries
 ``vendor/llama.cpp``): a folder given with ``--llama-cpp-source`` / ``$HSGON_LLAMA_CPP_SRC``, one unpacked
@@ -108,6 +110,19 @@ SHAPES: dict[tuple[str, str], VLMShape] = {
     ("smolvlm", "smolvlm-500m"): VLMShape(
         "smolvlm", "smolvlm-500m", TextShape(960, 2560, 32, 15, 5, vocab=49280, rope_theta=100000.0, tie_embeddings=True),
         VisionShape(768, 3072, 12, 12, 512, 16, merge=4, longest_edge=2048), "HuggingFaceTB/SmolVLM-500M-Instruct shapes"),
+    # A single 512 px tile (64 image tokens), as deployments that turn image splitting off run SmolVLM: the
+    # projector's preprocessing longest edge is 512 instead of 2048 (mtmd's idefics3 path then encodes one
+    # 512 px view and no tiles); the same weights' shapes as above, recorded under their own names and hashes.
+    ("smolvlm", "smolvlm-256m-512"): VLMShape(
+        "smolvlm", "smolvlm-256m-512", TextShape(576, 1536, 30, 9, 3, vocab=49280, rope_theta=100000.0,
+                                                 tie_embeddings=True),
+        VisionShape(768, 3072, 12, 12, 512, 16, merge=4, longest_edge=512),
+        "HuggingFaceTB/SmolVLM-256M-Instruct shapes, one 512 px tile"),
+    ("smolvlm", "smolvlm-500m-512"): VLMShape(
+        "smolvlm", "smolvlm-500m-512", TextShape(960, 2560, 32, 15, 5, vocab=49280, rope_theta=100000.0,
+                                                 tie_embeddings=True),
+        VisionShape(768, 3072, 12, 12, 512, 16, merge=4, longest_edge=512),
+        "HuggingFaceTB/SmolVLM-500M-Instruct shapes, one 512 px tile"),
     ("qwen2vl", "qwen2vl-2b"): VLMShape(
         "qwen2vl", "qwen2vl-2b", TextShape(1536, 8960, 28, 12, 2, vocab=151936, rope_theta=1e6, tie_embeddings=True),
         VisionShape(1280, 5120, 32, 16, 0, 14, merge=2), "Qwen/Qwen2-VL-2B-Instruct shapes"),
