@@ -1,4 +1,5 @@
-"""Configs of the OpenCLIP adapters: the ``openclip-text`` encoder (and the image encoder, not a run role yet)."""
+"""Configs of the OpenCLIP adapters: the ``openclip-text`` encoder and the ``openclip-image``
+image encoder (the optional image_encoder role)."""
 
 from __future__ import annotations
 
@@ -43,12 +44,15 @@ class OpenClipTextConfig(AdapterConfig):
         return OpenClipTextEncoder(path, architecture=self.architecture, threads=self.threads)
 
 
-# not registered: image encoders are not a run role yet (see transformers/config.py)
+@register_adapter("openclip-image", "image_encoder")
 @dataclass(frozen=True)
 class OpenClipImageConfig(AdapterConfig):
-    model: str = "openclip-vit-b-32"
-    architecture: str | None = None
-    threads: int = 1
+    model: str = field(default="openclip-vit-b-32", metadata=_CLIP_MODEL)
+    architecture: str | None = field(default=None, metadata=_CLIP_ARCH)
+    threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
+
+    def model_name(self) -> str:
+        return short_model_name(self.model)
 
     def model_files(self) -> dict[str, tuple[str, str]]:
         return {"model": (self.model, "text_encoder")}
@@ -56,6 +60,6 @@ class OpenClipImageConfig(AdapterConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.openclip.encoders import OpenClipImageEncoder
 
-        check_threads(self.threads, "image_encoder.threads")
-        path = resolve_model(self.model, "text_encoder", "image_encoder.model", "hf")
+        check_threads(self.threads, "--torch-threads")
+        path = resolve_model(self.model, "text_encoder", "--clip-model", "hf")
         return OpenClipImageEncoder(path, architecture=self.architecture, threads=self.threads)

@@ -1,5 +1,5 @@
-"""Configs of the transformers adapters: the ``langsam`` segmenter and the ``blip-text`` encoder (and the BLIP
-image encoder, not a run role yet). A model is a registry name (its folder found by the registry) or a folder
+"""Configs of the transformers adapters: the ``langsam`` segmenter and the ``blip-text`` encoder and the ``blip-image``
+image encoder (the optional image_encoder role). A model is a registry name (its folder found by the registry) or a folder
 path; the folder format "hf" lets ``resolve_model`` accept a directory."""
 
 from __future__ import annotations
@@ -77,14 +77,18 @@ class BlipTextConfig(AdapterConfig):
         return BlipTextEncoder(resolve_model(self.model, "text_encoder", "--blip-model", "hf"), threads=self.threads)
 
 
-# Image encoders are not a run role yet (adapter_registry.ROLES has no "image_encoder"): this builds the adapter
-# for code and benchmarks (``BlipImageConfig().build(BuildContext())``) and is not registered.
+# Image encoders: the optional ``image_encoder`` role (``--image-encoder``, off by default): an embedding of each
+# detection's box, which object association compares (graph.OBJECT_MATCH_COSINE, docs/protocol.md).
 
 
+@register_adapter("blip-image", "image_encoder")
 @dataclass(frozen=True)
 class BlipImageConfig(AdapterConfig):
-    model: str = "blip-itm-base-coco"
-    threads: int = 1
+    model: str = field(default="blip-itm-base-coco", metadata=_BLIP_MODEL)
+    threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
+
+    def model_name(self) -> str:
+        return short_model_name(self.model)
 
     def model_files(self) -> dict[str, tuple[str, str]]:
         return {"model": (self.model, "text_encoder")}
@@ -92,5 +96,5 @@ class BlipImageConfig(AdapterConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.transformers.models import BlipImageEncoder
 
-        check_threads(self.threads, "image_encoder.threads")
-        return BlipImageEncoder(resolve_model(self.model, "text_encoder", "image_encoder.model", "hf"), threads=self.threads)
+        check_threads(self.threads, "--torch-threads")
+        return BlipImageEncoder(resolve_model(self.model, "text_encoder", "--blip-model", "hf"), threads=self.threads)

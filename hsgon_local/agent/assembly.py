@@ -40,6 +40,7 @@ class Backend:
             "segmenter": self.config.segmenter.label(),
             "text_encoder": self.config.text_encoder.label(),
             "ranker": self.config.ranker_label(),
+            **({"image_encoder": self.config.image_encoder.label()} if self.config.image_encoder is not None else {}),
         }
 
 
@@ -57,7 +58,8 @@ def make_backend(config: RunConfig, text_encoder: TextEncoder | None = None) -> 
     lvlm = config.lvlm.build(context)
     if config.lvlm_cache and isinstance(config.lvlm, ModelBacked):
         lvlm = InstanceCachedLVLM(lvlm)  # one model query per object instance, whichever model serves it
-    perception = Perception(config.detector.build(context), lvlm, config.segmenter.build(context))
+    image_encoder = config.image_encoder.build(context) if config.image_encoder is not None else None
+    perception = Perception(config.detector.build(context), lvlm, config.segmenter.build(context), image_encoder)
     share_fitted_surfaces(perception)
     ranker = config.ranker.build(context)
     if isinstance(config.ranker, ModelBacked):

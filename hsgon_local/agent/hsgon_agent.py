@@ -342,7 +342,7 @@ class HSGONAgent:
         clouds, association = associated[0] if associated else (None, None)
         with self.timer.span("graph", "hsg"):
             local = build_local_graph(frame.observation, frame.detections, frame.names, frame.segments, self.depth_range,
-                                      object_clouds=clouds)
+                                      object_clouds=clouds, embeddings=frame.embeddings)
         return local, association, frame.counters
 
     # -------------------------------------------------------------- decisions

@@ -13,7 +13,9 @@ from collections.abc import Sequence
 from typing import Any
 
 from hsgon_local.config.run_config import (
+    ALL_ROLES,
     FAILURE_POLICIES,
+    NO_ADAPTER,
     RANKER_CHOICES,
     ROLES,
     FieldFlag,
@@ -56,6 +58,9 @@ def add_run_options(parser: argparse.ArgumentParser, benchmark: bool = False) ->
     for role in ROLES:
         if role != "ranker":
             group.add_argument(f"--{role.replace('_', '-')}", choices=adapter_types(role), help=f"the {role} adapter")
+    group.add_argument("--image-encoder", choices=[*adapter_types("image_encoder"), NO_ADAPTER],
+                       help="visual embeddings of each detection for object association (default none: names and "
+                            "geometry only)")
     group.add_argument("--on-model-failure", choices=FAILURE_POLICIES,
                        help="fail (default): stop when a model ranker served none of an episode's decisions; "
                             "fallback: use the semantic score and label it")
@@ -89,7 +94,7 @@ def base_config(args: argparse.Namespace) -> RunConfig:
         config = with_perception(config, args.perception)
     if args.perception_noise:
         config = with_perception_noise(config, args.perception_noise)
-    for role in ROLES:
+    for role in ALL_ROLES:
         name = getattr(args, role, None) if role != "ranker" else None
         if name:
             config = with_adapter(config, role, name)

@@ -21,6 +21,10 @@ from typing import Any, ClassVar, get_type_hints
 from hsgon_local.types.errors import UserError
 
 ROLES = ("detector", "lvlm", "segmenter", "text_encoder", "ranker")
+# Roles a run may leave out (None: not used). At None they are absent from the config's data, so a run that
+# does not use one keeps the digest it had before the role existed.
+OPTIONAL_ROLES = ("image_encoder",)
+ALL_ROLES = ROLES + OPTIONAL_ROLES
 
 # Which module registers which built-in adapter (the ``type`` key of its TOML table); a test checks that each
 # module registers exactly these names. An adapter of your own registers itself when its module is imported.
@@ -31,8 +35,8 @@ BUILTIN_CONFIG_MODULES: dict[str, tuple[str, ...]] = {
     "hsgon_local.adapters.llamacpp.config": ("llamacpp-llm", "llamacpp-cooccurrence", "llamacpp-lgx",
                                              "llamacpp-likelihood", "llamacpp-vlm"),
     "hsgon_local.adapters.openai.config": ("openai-llm", "openai-lvlm"),
-    "hsgon_local.adapters.transformers.config": ("langsam", "blip-text"),
-    "hsgon_local.adapters.openclip.config": ("openclip-text",),
+    "hsgon_local.adapters.transformers.config": ("langsam", "blip-text", "blip-image"),
+    "hsgon_local.adapters.openclip.config": ("openclip-text", "openclip-image"),
     "hsgon_local.adapters.ultralytics.config": ("ultralytics",),
     "hsgon_local.ranking.config": ("semantic", "nonhier", "random", "nearest", "vlfm"),
     "hsgon_local.evaluation.oracle": ("oracle",),  # the upper bound: only the episode runner fills it
@@ -82,7 +86,7 @@ _REGISTRY: dict[str, type[AdapterConfig]] = {}
 
 def register_adapter(name: str, role: str) -> Callable[[type[AdapterConfig]], type[AdapterConfig]]:
     """Register a config class under its adapter name (the ``type`` key of its TOML table)."""
-    if role not in ROLES:
+    if role not in ALL_ROLES:
         raise ValueError(f"unknown role {role!r}")
 
     def decorate(cls: type[AdapterConfig]) -> type[AdapterConfig]:

@@ -17,8 +17,10 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any, get_type_hints
 
 from hsgon_local.config.adapter_registry import (
+    ALL_ROLES,
     FLAGS_SOURCE,
-    ROLES,
+    OPTIONAL_ROLES,
+    ROLES,  # noqa: F401 - re-exported: callers import the roles from here
     AdapterConfig,
     ConfigError,
     adapter_class,
@@ -111,9 +113,12 @@ class RunConfig:
     on_model_failure: str = "fail"
     lvlm_cache: bool = True  # ask a model LVLM once per object instance (keyed by graph object)
     seed: int = 0
+    # visual embeddings for object association (docs/protocol.md's cosine rule); None: names and geometry only
+    image_encoder: AdapterConfig | None = None
 
     def adapters(self) -> dict[str, AdapterConfig]:
-        return {role: getattr(self, role) for role in ROLES}
+        """The run's adapters by role; an optional role left out (None) is not listed."""
+        return {role: getattr(self, role) for role in ALL_ROLES if getattr(self, role) is not None}
 
     def to_dict(self) -> dict[str, Any]:
         top = {"backend": self.backend, "perception": self.perception, "ranker_choice": self.ranker_choice,
@@ -125,7 +130,7 @@ class RunConfig:
     def from_dict(cls, data: Mapping[str, Any], where: str = "config") -> RunConfig:
         data = dict(data)
         unknown = sorted(set(data) - {"backend", "perception", "ranker_choice", "on_model_failure", "lvlm_cache", "seed",
-                                      *SECTIONS, *ROLES})
+                                      *SECTIONS, *ALL_ROLES})
         if unknown:
             raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}")
         base = profile(str(data.get("backend", "local")), where)
@@ -137,7 +142,7 @@ class RunConfig:
         for name, section in SECTIONS.items():
             if name in data:
                 values[name] = _section_from_dict(section, data[name], f"{where}.{name}", getattr(base, name))
-        for role in ROLES:
+        for role in ALL_ROLES:
             if role in data:
                 values[role] = adapter_from_dict(data[role], role, f"{where}.{role}")
         backend = values.get("backend", base.backend)
@@ -384,7 +389,12 @@ def _choice_served_by(backend: str, ranker: AdapterConfig, where: str) -> str:
     return choices[0]
 
 
+NO_ADAPTER = "none"  # an optional role's choice that leaves it out
+
+
 def with_adapter(config: RunConfig, role: str, name: str) -> RunConfig:
+    if role in OPTIONAL_ROLES and name == NO_ADAPTER:
+        return replace(config, **{role: None})
     cls = adapter_class(name, role, f"--{role.replace('_', '-')}")
     return replace(config, **{role: cls()})
 

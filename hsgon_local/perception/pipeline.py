@@ -19,7 +19,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from hsgon_local.types import Detection, Observation, Segment
-from hsgon_local.types.interfaces import Detector, InstanceKeyed, Segmenter, UsesDetections, WorkspaceLVLM, usage_of
+from hsgon_local.types.interfaces import (
+    Detector,
+    ImageEncoder,
+    InstanceKeyed,
+    Segmenter,
+    UsesDetections,
+    WorkspaceLVLM,
+    usage_of,
+)
 from hsgon_local.types.timing import Timer
 
 InstanceKeys = Callable[[Observation, Sequence[Detection]], Sequence[str | None]]  # the graph object of each
@@ -27,11 +35,16 @@ InstanceKeys = Callable[[Observation, Sequence[Detection]], Sequence[str | None]
 
 @dataclass
 class Perception:
-    """The three perception roles; any adapter satisfying the Protocols fits."""
+    """The three perception roles, and optionally an image encoder; any adapter satisfying the Protocols fits.
+
+    With an ``image_encoder`` every detection's box is embedded and the merge's association also asks the
+    embeddings to agree (``graph.OBJECT_MATCH_COSINE``, docs/protocol.md); without one (the default) it goes by
+    names and geometry alone."""
 
     detector: Detector
     lvlm: WorkspaceLVLM
     segmenter: Segmenter
+    image_encoder: ImageEncoder | None = None
 
 
 @dataclass
@@ -45,6 +58,7 @@ class PerceivedFrame:
     names: dict[int, str] = field(default_factory=dict)
     segments: list[Segment] = field(default_factory=list)
     counters: dict[str, dict[str, float]] = field(default_factory=dict)
+    embeddings: dict[int, np.ndarray] | None = None  # by detection index, when the run has an image encoder
 
 
 class PerceptionPipeline:
@@ -70,6 +84,13 @@ class PerceptionPipeline:
             detections = detector.detect(observation)
             span.add(frames=1, detections=len(detections), **usage_of(detector))
         frame = PerceivedFrame(observation, detections, counters={"detect": dict(span.counters)})
+        encoder = self.perception.image_encoder
+        if encoder is not None and detections:
+            with self.timer.span("embed", encoder.name) as span:
+                rows = encoder.encode_images(observation, [d.box for d in detections])
+                span.add(boxes=len(detections), **usage_of(encoder))
+            frame.counters["embed"] = dict(span.counters)
+            frame.embeddings = dict(enumerate(np.asarray(rows, dtype=np.float32)))
         if detections:
             with self.timer.span("lvlm", lvlm.name) as span:
                 if self._keyed is not None and instance_keys is not None:
@@ -92,7 +113,8 @@ class PerceptionPipeline:
 
     def replay(self, counters: dict[str, dict[str, float]]) -> None:
         """Count a frame perceived earlier (a cache hit) as perceived again: the same counters, flagged as replays."""
-        roles = {"detect": self.perception.detector, "lvlm": self.perception.lvlm, "segment": self.perception.segmenter}
+        roles = {"detect": self.perception.detector, "lvlm": self.perception.lvlm, "segment": self.perception.segmenter,
+                 "embed": self.perception.image_encoder}
         for stage, values in counters.items():
             with self.timer.span(stage, roles[stage].name) as span:
                 span.add(cache_replays=1, **values)
