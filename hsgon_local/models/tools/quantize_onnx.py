@@ -17,7 +17,6 @@ recorded copy unless asked. onnx and onnxruntime's quantisation tools are import
 
 from __future__ import annotations
 
-import os
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ from hsgon_local.models.registry import (
     user_models_dir,
 )
 from hsgon_local.types.errors import UserError, missing_extra
+from hsgon_local.types.files import replacing
 
 # registry detector -> how its adapter turns a frame into the input tensor (the adapter's own preprocessing)
 QUANTISABLE = ("centernet-coco80",)
@@ -165,10 +165,8 @@ def quantize_detector(
     input_name, tensor = _preprocessor(source_path)
     views = list(frames) if frames is not None else calibration_frames()
     target = base / new_name / f"{Path(source.file).stem}.int8.onnx"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    partial = target.with_suffix(".partial")
-    quantize_model(source_path, partial, input_name, [tensor(frame) for frame in views])
-    os.replace(partial, target)
+    with replacing(target) as partial:  # an earlier copy stays whole until the new one is complete
+        quantize_model(source_path, partial, input_name, [tensor(frame) for frame in views])
     how = f"hsgon models quantize {name} --type int8"
     entry = ModelEntry(
         name=new_name, role=source.role, format="onnx", file=target.name, sha256=sha256_file(target),
