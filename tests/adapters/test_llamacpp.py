@@ -111,7 +111,7 @@ def test_top1_grammar_can_only_produce_one_key_present_in_the_graph(smol_config)
     allowed = {graph.workspace_key(w) for w in graph.workspaces if w not in visited}
     seen = set()
     for seed in range(6):
-        config = LlamaCppConfig(smol_config.model_path, temperature=2.0, seed=seed, max_tokens=64)
+        config = LlamaCppConfig(smol_config.model_path, temperature=2.0, seed=seed, max_tokens=64, timeout_s=300.0)
         ranking = LlamaCppRanker(config).rank("pillow", graph, visited)
         answer = json.loads(ranking.info["raw"])
         assert list(answer) == ["ranking"] and len(answer["ranking"]) == 1 and answer["ranking"][0] in allowed
