@@ -562,7 +562,7 @@ def test_batched_cooccurrence_agrees_with_one_by_one_on_built_decisions(smol_con
     """One batched decode against one evaluation per workspace, on 12 real graphs: the same best workspace and
     the same ranking wherever one-by-one scores are apart by more than llama.cpp's batch-shape noise, every score
     within that noise (most are bit-identical; see adapters/llamacpp/batch.py for why some move by ~0.1)."""
-    from hsgon_local.adapters.llamacpp import LlamaCppCooccurrenceRanker
+    from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker
 
     noise = 0.35
     batched, one_by_one = LlamaCppCooccurrenceRanker(smol_config), LlamaCppCooccurrenceRanker(smol_config, batched=False)

@@ -122,8 +122,9 @@ def real_frame(shared_dir, size: int = 224):
 def test_int8_centernet_round_trip_and_a_replaced_file_is_refused(user_dir, shared_dir):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
-    from hsgon_local.config.adapter_configs import CenterNetConfig
-    from hsgon_local.config.run_config import BuildContext
+    from hsgon_local.adapters.onnx.config import CenterNetConfig
+
+    from hsgon_local.config.adapter_registry import BuildContext
     from hsgon_local.models.files import ModelFileProblem
     from hsgon_local.models.tools.quantize_onnx import calibration_frames, head_nodes, quantize_detector
 

@@ -138,7 +138,7 @@ def quantize_model(source: Path, target: Path, input_name: str, tensors: Sequenc
 
 
 def _preprocessor(path: Path) -> tuple[str, Callable[[np.ndarray], np.ndarray]]:
-    from hsgon_local.adapters.onnx_detectors import CenterNetDetector
+    from hsgon_local.adapters.onnx.detectors import CenterNetDetector
 
     detector = CenterNetDetector(path)
     return detector.input_name, detector.tensor
