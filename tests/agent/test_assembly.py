@@ -108,8 +108,8 @@ def test_model_backed_configs_are_exactly_the_model_adapters() -> None:
     from hsgon_local.types.interfaces import ModelBacked
 
     backed = sorted(name for name, cls in load_all_adapter_configs().items() if isinstance(cls(), ModelBacked))
-    assert backed == ["blip-text", "langsam", "llamacpp-cooccurrence", "llamacpp-lgx", "llamacpp-likelihood",
-                      "llamacpp-llm", "llamacpp-vlm", "openai-llm", "openai-lvlm", "openclip-text"]
+    assert backed == ["blip-image", "blip-text", "langsam", "llamacpp-cooccurrence", "llamacpp-lgx", "llamacpp-likelihood",
+                      "llamacpp-llm", "llamacpp-vlm", "openai-llm", "openai-lvlm", "openclip-image", "openclip-text"]
     assert make_run_config("openai", "llm").ranker.model_name() == "gpt-4o"
     assert make_run_config("local", "llm").ranker.model_name() == "smollm2-135m-instruct-q4_1"
 
