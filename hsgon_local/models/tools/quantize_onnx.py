@@ -12,7 +12,7 @@ not the user registry's. benchmarks/reports/perception_speed.md measures its spe
 the float model on the real frames.
 
 This module writes one file and one registry entry; it never downloads, and it refuses to overwrite a
-recorded copy unless asked. onnx and onnxruntime's quantisation tools are imported lazily (extra ``onnx``).
+recorded copy unless asked. onnx and onnxruntime's quantisation tools are imported lazily (extra ``quantize``).
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def _import_quantization() -> Any:
         import onnx  # noqa: F401 - the quantiser needs it
         from onnxruntime import quantization
     except ImportError:
-        raise missing_extra("onnx onnxruntime", "onnx", "quantising an ONNX detector") from None
+        raise missing_extra("onnx onnxruntime", "quantize", "quantising an ONNX detector") from None
     return quantization
 
 
