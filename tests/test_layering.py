@@ -58,11 +58,7 @@ CORE_PACKAGES = {"numpy", "PIL", "tomli"}  # module-level imports beyond the sta
 # modules that may import more at module level, because nothing imports them before their extra is checked
 HEAVY_MODULES = {"hsgon_local.robot.serve_http": "the HTTP side, imported only by robot.serve.http_stack"}
 # Cycles tolerated for now, each with its reason; an entry that no longer is a cycle fails, so the list only shrinks.
-KNOWN_CYCLES: dict[frozenset[str], str] = {
-    frozenset({"hsgon_local.robot.serve", "hsgon_local.robot.serve_http"}):
-        "serve.http_stack imports serve_http lazily (the serve extra), serve_http imports serve's episode store: "
-        "moving the store, options and checks into a module of their own breaks it (issue 23's service)",
-}
+KNOWN_CYCLES: dict[frozenset[str], str] = {}
 
 
 # ---------------------------------------------------------------- the import graph

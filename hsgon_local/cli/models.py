@@ -230,9 +230,11 @@ def cmd_quantize(args: argparse.Namespace) -> int:
 
 
 def _quantize_detector(args: argparse.Namespace) -> int:
+    from hsgon_local.envs.calibration import calibration_frames
     from hsgon_local.models.tools.quantize_onnx import quantize_detector
 
-    copy = quantize_detector(args.name, registry=_registry(args), folder=args.folder, replace=args.replace)
+    copy = quantize_detector(args.name, registry=_registry(args), folder=args.folder, replace=args.replace,
+                             frames=calibration_frames())
     if args.json:
         _print_json({**copy.entry.to_dict(), "path": str(copy.path), "user_registry": str(copy.registry_path),
                      "calibration_frames": copy.calibration_frames})

@@ -54,7 +54,7 @@ from hsgon_local.robot.agent import (
     as_target,
     decode_png,
 )
-from hsgon_local.robot.serve import EpisodeStore, RequestError, ServeOptions, field_of, finite_json
+from hsgon_local.robot.service import EpisodeStore, RequestError, ServeOptions, field_of, finite_json
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.protocol import SETTINGS
 

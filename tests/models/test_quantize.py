@@ -125,8 +125,9 @@ def test_int8_centernet_round_trip_and_a_replaced_file_is_refused(user_dir, shar
     from hsgon_local.adapters.onnx.config import CenterNetConfig
 
     from hsgon_local.config.adapter_registry import BuildContext
+    from hsgon_local.envs.calibration import calibration_frames
     from hsgon_local.models.files import ModelFileProblem
-    from hsgon_local.models.tools.quantize_onnx import calibration_frames, head_nodes, quantize_detector
+    from hsgon_local.models.tools.quantize_onnx import head_nodes, quantize_detector
 
     try:
         load_registry().get("centernet-coco80").resolve(verify=True)

@@ -1,7 +1,7 @@
 """An int8 copy of a registry ONNX detector (CenterNet): onnxruntime's static quantisation, calibrated on
 frames of the offline world, written into the user's model folder and recorded in the user registry.
 
-Calibration: ``CALIBRATION_VIEWS`` views (three yaws from the start of every sixth packaged iTHOR scene,
+Calibration: the views of ``hsgon_local.envs.calibration`` (three yaws from the start of every sixth packaged iTHOR scene,
 224 x 224, the offline renderer), preprocessed exactly as the detector preprocesses a frame, min/max ranges.
 Weights per channel int8, activations uint8, QDQ format (onnxruntime fuses it into QLinearConv etc.). The
 detection head's last convolutions and the in-graph decoding after them (sigmoid, peak max-pool, top-k,
@@ -40,9 +40,6 @@ from hsgon_local.types.files import replacing
 
 # registry detector -> how its adapter turns a frame into the input tensor (the adapter's own preprocessing)
 QUANTISABLE = ("centernet-coco80",)
-CALIBRATION_SCENE_STEP = 6  # every sixth packaged scene
-CALIBRATION_YAWS = (0.0, 120.0, 240.0)
-CALIBRATION_SIZE = 224
 
 
 class OnnxQuantizeError(UserError):
@@ -60,22 +57,6 @@ class QuantizedDetector:
 def copy_name(source: str) -> str:
     """``centernet-coco80`` -> ``centernet-coco80-int8``."""
     return f"{source}-int8"
-
-
-def calibration_frames() -> list[np.ndarray]:
-    """The offline world's views the quantiser calibrates on (see the module docstring): RGB uint8 frames."""
-    from hsgon_local.envs.offline import OfflineEnvironment
-    from hsgon_local.types import Intrinsics, Pose
-    from hsgon_local.world.scenes import load_scenes
-
-    scenes = load_scenes()
-    env = OfflineEnvironment(scenes, Intrinsics(CALIBRATION_SIZE, CALIBRATION_SIZE, 90.0))
-    frames = []
-    for name in sorted(scenes)[::CALIBRATION_SCENE_STEP]:
-        start = scenes[name].agent_start
-        for yaw in CALIBRATION_YAWS:
-            frames.append(env.reset(name, Pose(start.x, start.y, start.z, (start.yaw + yaw) % 360, 30.0)).rgb)
-    return frames
 
 
 def head_nodes(model: Any) -> set[str]:
@@ -149,10 +130,11 @@ def quantize_detector(
     registry: Registry | None = None,
     folder: str | Path | None = None,
     replace: bool = False,
-    frames: Sequence[np.ndarray] | None = None,
+    frames: Sequence[np.ndarray] = (),
 ) -> QuantizedDetector:
     """Write an int8 copy of registry detector ``name`` into ``folder`` (default: the user's model folder) and
-    record it in that folder's user registry; ``frames`` replaces the offline calibration views (tests)."""
+    record it in that folder's user registry, calibrated on ``frames`` (RGB uint8; the CLI passes
+    ``envs.calibration.calibration_frames()``: the tools don't reach into the world themselves)."""
     if name not in QUANTISABLE:
         raise OnnxQuantizeError(f"{name!r}: only {', '.join(QUANTISABLE)} can be quantised to int8 here")
     registry = registry or load_registry()
@@ -163,7 +145,9 @@ def quantize_detector(
         raise OnnxQuantizeError(f"{new_name} is already recorded in {base}: use it by that name, or pass replace")
     source_path = source.resolve(verify=True)
     input_name, tensor = _preprocessor(source_path)
-    views = list(frames) if frames is not None else calibration_frames()
+    views = list(frames)
+    if not views:
+        raise OnnxQuantizeError("no calibration frames given: pass envs.calibration.calibration_frames()")
     target = base / new_name / f"{Path(source.file).stem}.int8.onnx"
     with replacing(target) as partial:  # an earlier copy stays whole until the new one is complete
         quantize_model(source_path, partial, input_name, [tensor(frame) for frame in views])
