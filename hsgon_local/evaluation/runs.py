@@ -18,7 +18,7 @@ from hsgon_local.evaluation.runner import EpisodeResult, EpisodeSpec, run_episod
 from hsgon_local.ranking.rankers import FallbackRanker
 from hsgon_local.types import Intrinsics
 from hsgon_local.types.errors import UserError
-from hsgon_local.types.interfaces import Environment
+from hsgon_local.types.interfaces import Closable, Environment
 from hsgon_local.types.protocol import SETTINGS
 
 
@@ -48,9 +48,8 @@ def make_environment(config: EnvironmentConfig, share_frames: bool = True) -> En
 
 def close_environment(env: Environment) -> None:
     """Let a live simulator go (AI2-THOR's controller and its socket); the offline world holds nothing."""
-    close = getattr(env, "close", None)
-    if callable(close):
-        close()
+    if isinstance(env, Closable):
+        env.close()
 
 
 def perception_is_deterministic(config: RunConfig) -> bool:

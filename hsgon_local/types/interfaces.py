@@ -153,6 +153,13 @@ class GroundTruthSource(Protocol):
 
 
 @runtime_checkable
+class Closable(Protocol):
+    """Holds an outside resource (a live simulator's controller and socket): closed when the run is done."""
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
 class Resettable(Protocol):
     """Holds per-episode state (a seeded RNG, a KV cache): reset at every episode start."""
 

@@ -411,3 +411,23 @@ def test_timing_is_per_episode(ithor_scenes, encoder):
     assert first.queries == second.queries
     assert second.timing["detect"]["frames"] == 12 * len(second.steps)
     assert second.seconds > 0 and "seconds" in second.to_json() and "seconds" not in second.to_json(with_timing=False)
+
+
+def test_close_environment_closes_only_what_declares_close() -> None:
+    from hsgon_local.evaluation.runs import close_environment
+    from hsgon_local.types.interfaces import Closable
+
+    class LiveWorld:
+        closed = 0
+
+        def close(self) -> None:
+            self.closed += 1
+
+    class BoxWorld:  # holds nothing: no close, nothing to call
+        pass
+
+    live, box = LiveWorld(), BoxWorld()
+    assert isinstance(live, Closable) and not isinstance(box, Closable)
+    close_environment(live)  # type: ignore[arg-type]
+    close_environment(box)  # type: ignore[arg-type]
+    assert live.closed == 1
