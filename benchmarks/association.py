@@ -154,9 +154,10 @@ def load_baseline(rev: str) -> ModuleType:
 
 
 def run(env: OfflineEnvironment, ranker: SemanticRanker, module: ModuleType, episodes: list[EpisodeSpec],
-        settings: list[str]) -> list[dict[str, Any]]:
+        settings: list[str], image_encoder: Any = None) -> list[dict[str, Any]]:
     tap = TruthTap(OracleDetector())
-    agent = TracingAgent(Perception(tap, OracleWorkspaceLVLM(), OracleSegmenter()), ranker, tap, module)
+    perception = Perception(tap, OracleWorkspaceLVLM(), OracleSegmenter(), image_encoder)
+    agent = TracingAgent(perception, ranker, tap, module)
     rows = []
     for spec in episodes:
         for setting in settings:
@@ -236,15 +237,28 @@ def main() -> None:
     parser.add_argument("--settings", default="constrained,unconstrained")
     parser.add_argument("--baseline-rev", default=BASELINE_REV)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/reports/association.md"))
+    parser.add_argument("--image-encoder", type=Path, default=None, metavar="OPENCLIP_FOLDER",
+                        help="compare today's association with and without this OpenCLIP image encoder (the run role "
+                             "--image-encoder openclip-image) instead of against the baseline revision")
     args = parser.parse_args()
     episodes = load_episodes(args.episode_file)[:: args.every]
     settings = [s.strip() for s in args.settings.split(",") if s.strip()]
     env = OfflineEnvironment(load_scenes(args.scenes))
     ranker = SemanticRanker(MiniLMTextEncoder())
     results, seconds = {}, {}
-    for name, module in ((f"before ({args.baseline_rev})", load_baseline(args.baseline_rev)), ("after", current_graph)):
+    if args.image_encoder is not None:
+        from hsgon_local.adapters.openclip.encoders import OpenClipImageEncoder
+
+        encoder = OpenClipImageEncoder(args.image_encoder, threads=1)
+        variants: list[tuple[str, ModuleType, Any]] = [
+            ("names and geometry", current_graph, None),
+            (f"with image embeddings ({args.image_encoder.name})", current_graph, encoder)]
+    else:
+        variants = [(f"before ({args.baseline_rev})", load_baseline(args.baseline_rev), None),
+                    ("after", current_graph, None)]
+    for name, module, image_encoder in variants:
         started = time.perf_counter()
-        results[name] = summary(run(env, ranker, module, episodes, settings))
+        results[name] = summary(run(env, ranker, module, episodes, settings, image_encoder))
         seconds[name] = time.perf_counter() - started
         print(name, {k: v for k, v in results[name].items() if not k.endswith("labels")}, file=sys.stderr)
     command = " ".join(["benchmarks/association.py", *sys.argv[1:]])
