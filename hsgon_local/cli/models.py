@@ -219,14 +219,8 @@ def cmd_quantize(args: argparse.Namespace) -> int:
         return _quantize_detector(args)
     copy = quantize(args.name, args.qtype, registry=_registry(args), folder=args.folder, threads=args.threads,
                     replace=args.replace)
-    if args.json:
-        _print_json({**copy.entry.to_dict(), "path": str(copy.path), "user_registry": str(copy.registry_path),
-                     "source_type": copy.source_type})
-    else:
-        print(f"{copy.entry.name}: {copy.path} ({_size(copy.entry.size_bytes)}, sha256 {copy.entry.sha256[:12]}..., "
-              f"requantised from {copy.source_type}); recorded in {copy.registry_path}")
-        print(f"use it with --llm-model {copy.entry.name}")
-    return EXIT_OK
+    return _print_copy(args, copy, {"source_type": copy.source_type}, f"requantised from {copy.source_type}",
+                       "--llm-model")
 
 
 def _quantize_detector(args: argparse.Namespace) -> int:
@@ -235,13 +229,18 @@ def _quantize_detector(args: argparse.Namespace) -> int:
 
     copy = quantize_detector(args.name, registry=_registry(args), folder=args.folder, replace=args.replace,
                              frames=calibration_frames())
+    return _print_copy(args, copy, {"calibration_frames": copy.calibration_frames},
+                       f"calibrated on {copy.calibration_frames} offline-world views", "--detector-model")
+
+
+def _print_copy(args: argparse.Namespace, copy: Any, facts: dict[str, Any], how: str, flag: str) -> int:
+    """What a quantised copy is and where it went (JSON or a sentence), and the flag that uses it."""
     if args.json:
-        _print_json({**copy.entry.to_dict(), "path": str(copy.path), "user_registry": str(copy.registry_path),
-                     "calibration_frames": copy.calibration_frames})
+        _print_json({**copy.entry.to_dict(), "path": str(copy.path), "user_registry": str(copy.registry_path), **facts})
     else:
         print(f"{copy.entry.name}: {copy.path} ({_size(copy.entry.size_bytes)}, sha256 {copy.entry.sha256[:12]}..., "
-              f"calibrated on {copy.calibration_frames} offline-world views); recorded in {copy.registry_path}")
-        print(f"use it with --detector-model {copy.entry.name}")
+              f"{how}); recorded in {copy.registry_path}")
+        print(f"use it with {flag} {copy.entry.name}")
     return EXIT_OK
 
 
