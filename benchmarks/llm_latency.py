@@ -16,7 +16,7 @@ NAME=DIR,...``: DIR is put first on PYTHONPATH, empty for the virtualenv's own b
 alternating per variant so they share the machine's load.
 
     .venv/bin/python benchmarks/llm_latency.py [--graphs 30] [--threads 2] [--models smollm2]
-        [--rankers llm-paper,llm-compact,cooc] [--builds portable=,avx512=/tmp/llama512] [--out REPORT.md --append]
+        [--rankers llm-paper,llm-compact,cooc] [--builds portable=,avx512=DIR] [--out REPORT.md --append]
 """
 
 from __future__ import annotations
@@ -37,6 +37,16 @@ from llm_quality import DEFAULT_SCENES, SHORT_NAMES, Decision, build_decisions  
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _portable(path: str) -> str:
+    """A package location as a report names it: inside this interpreter's prefix (the venv) relative to it, else
+    only from its ``llama_cpp`` folder on (a build's location is the machine's, not the report's)."""
+    where = Path(path)
+    if where.is_relative_to(sys.prefix):
+        return f"venv: {where.relative_to(sys.prefix)}"
+    parts = where.parts
+    return "DIR/" + "/".join(parts[parts.index("llama_cpp"):] if "llama_cpp" in parts else parts[-1:])
 PAPER_GPT4O_SECONDS = 6.683  # the paper's GPT-4o, per ranking query
 RANKERS = ("llm-paper", "llm-compact", "lik-compact", "pmi-compact", "cooc", "lgx")
 
@@ -213,7 +223,7 @@ def report(results: dict, builds: dict, args: argparse.Namespace, meta: dict) ->
             continue
         speed = next((r["prompt_tokens_per_s"] for (b, _, _), r in results.items()
                       if b == name and r["prompt_tokens_per_s"]), None)
-        lines.append(f"- build `{name}` ({first['llama_cpp']}): CPU features {', '.join(first['features'])}"
+        lines.append(f"- build `{name}` ({_portable(first['llama_cpp'])}): CPU features {', '.join(first['features'])}"
                      + (f"; prompt evaluation {speed:.0f} tokens/s" if speed else ""))
     lines += ["", "| build | model | ranker | setting | median s | p90 s | median CPU s | prompt tokens | cached | "
               "hit@1 | n | failures |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]

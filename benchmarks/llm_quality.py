@@ -25,6 +25,21 @@ Variants (``--variants``, per model):
     .venv/bin/python benchmarks/llm_quality.py [--decisions 100] [--models smollm2,gemma]
         [--variants llm-compact,lik-compact,pmi-compact] [--json out.json] [--out benchmarks/reports/llm_quality.md]
 
+**Held out** (``--held-out``): the variants above were compared and the winner (``cooc``) chosen on the kitchens
+and bedrooms' decisions, so those decisions can't also say how good the winner is. ``--held-out`` keeps them as
+the *choosing* set (reported again for reference) and scores the already-chosen winner and the semantic score on
+decisions never used for choosing, in the living rooms and bathrooms of the packaged second room file:
+
+- *truth graphs*: the same construction as above (simulator-truth receptacle graphs) over those 30 rooms;
+- *agent graphs*: the graphs the agent itself builds in the living-room/bathroom episodes
+  (``benchmarks/episodes_livingrooms_bathrooms_v1.json``, oracle perception, unconstrained, semantic steering),
+  captured at each of its decisions with what it had visited. A hit there: the chosen workspace's position lies
+  within the protocol's success distance (1.2 m, horizontal) of a target instance; decisions where no candidate or
+  every candidate is that close are left out (nothing to rank), as the truth graphs leave out such targets.
+
+Each held-out set gets the paired difference cooc - semantic (bootstrap interval over decisions, seed 0) and
+McNemar's exact p on the decisions where exactly one of the two hits.
+
 Models are registry names (``smollm2`` and ``gemma`` are short for the packaged two; a requantised
 copy is used by its user-registry name). Seconds are wall-clock per decision on ``--threads``.
 """
@@ -32,6 +47,7 @@ copy is used by its user-registry name). Seconds are wall-clock per decision on 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -51,6 +67,9 @@ from hsgon_local.world.scenes import load_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENES = ROOT.parent / "shared" / "ithor" / "ithor_kitchens_bedrooms_v1.json.gz"
+HELD_OUT_SCENES = "ithor_livingrooms_bathrooms_v1.json.gz"  # packaged: found by its bare name
+HELD_OUT_EPISODES = ROOT / "benchmarks" / "episodes_livingrooms_bathrooms_v1.json"
+SUCCESS_DISTANCE = 1.2
 SIZES = (4, 6, 8, 10, 12, 14, 16, 18, 20, 24)
 SHORT_NAMES = {"smollm2": "smollm2-135m-instruct-q4_1", "gemma": "gemma3-270m-q4_k_m"}
 MODEL_VARIANTS = ("llm-paper", "llm-compact", "llm3-paper", "llm3-compact", "lik-paper", "lik-compact", "pmi-paper",
@@ -65,10 +84,15 @@ class Decision:
     target: str
     graph: HierarchicalSceneGraph
     holders: set[str]
+    visited: frozenset[str] = frozenset()
+
+    @property
+    def candidates(self) -> list[str]:
+        return [w for w in self.graph.workspaces if w not in self.visited]
 
     @property
     def chance(self) -> float:
-        return len(self.holders) / len(self.graph.workspaces)
+        return len(self.holders) / len(self.candidates)
 
 
 def build_decisions(scenes_path: Path, count: int, seed: int = 0) -> list[Decision]:
@@ -102,6 +126,109 @@ def build_decisions(scenes_path: Path, count: int, seed: int = 0) -> list[Decisi
     return decisions
 
 
+class _Capturing:
+    """A ranker that records every decision it is asked (target, a copy of the graph, what was visited) and
+    answers with the ranker it wraps, which steers the episode."""
+
+    def __init__(self, ranker) -> None:
+        self.ranker, self.name, self.asked = ranker, ranker.name, []
+
+    def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]):
+        self.asked.append((target, copy.deepcopy(graph), frozenset(visited)))
+        return self.ranker.rank(target, graph, visited)
+
+
+def agent_decisions(episodes_path: Path, scenes: str) -> list[Decision]:
+    """The decisions of the agent's own graphs in these episodes (module docstring: *agent graphs*)."""
+    from hsgon_local.agent.assembly import make_agent, make_backend
+    from hsgon_local.config.run_config import make_run_config
+    from hsgon_local.evaluation.episodes import load_episodes
+    from hsgon_local.evaluation.runner import run_episode
+    from hsgon_local.evaluation.runs import make_environment
+    from hsgon_local.types.protocol import SETTINGS
+
+    config = make_run_config("local", "semantic", setting="unconstrained", scenes=scenes)
+    env = make_environment(config.environment)
+    backend = make_backend(config)
+    decisions: list[Decision] = []
+    for spec in load_episodes(episodes_path):
+        agent = make_agent(backend)
+        capture = _Capturing(agent.ranker)
+        agent.ranker = capture
+        run_episode(env, agent, spec, SETTINGS["unconstrained"])
+        targets = env.truth().target_positions(spec.target)  # the evaluator's, after the episode: never the agent's
+        for target, graph, visited in capture.asked:
+            near = {w.id for w in graph.workspaces.values() if w.id not in visited and float(np.min(np.hypot(
+                targets[:, 0] - w.position[0], targets[:, 1] - w.position[2]))) <= SUCCESS_DISTANCE}
+            open_ = [w for w in graph.workspaces if w not in visited]
+            if near and len(near) < len(open_):
+                decisions.append(Decision(spec.scene, target, graph, near, visited))
+    return decisions
+
+
+def paired(a: list[dict], b: list[dict]) -> dict[str, float]:
+    """a - b on hit@1 over the same decisions: the difference, its 95 % bootstrap interval, McNemar's exact p."""
+    from hsgon_local.bench.stats import mcnemar_exact, paired_bootstrap
+
+    hits_a, hits_b = [r["hit"] for r in a], [r["hit"] for r in b]
+    delta, low, high = paired_bootstrap([float(h) for h in hits_a], [float(h) for h in hits_b])
+    return {"delta": delta, "low": low, "high": high, "p": mcnemar_exact(hits_a, hits_b),
+            "wins": sum(x and not y for x, y in zip(hits_a, hits_b, strict=True)),
+            "losses": sum(y and not x for x, y in zip(hits_a, hits_b, strict=True))}
+
+
+def held_out(args: argparse.Namespace) -> int:
+    """The choosing set and the two held-out sets, the chosen winner (cooc) and semantic on each."""
+    from hsgon_local.models.registry import load_registry
+
+    started = time.perf_counter()
+    sets = {"choosing: kitchens and bedrooms, truth graphs": build_decisions(args.scenes, args.decisions),
+            "held out: living rooms and bathrooms, truth graphs": build_decisions(Path(HELD_OUT_SCENES),
+                                                                                  args.decisions),
+            "held out: living rooms and bathrooms, agent graphs": agent_decisions(HELD_OUT_EPISODES, HELD_OUT_SCENES)}
+    semantic = make_semantic()
+    registry = load_registry()
+    model = SHORT_NAMES.get(args.models.split(",")[0], args.models.split(",")[0])
+    cooc = make_model_ranker("cooc", str(registry.get(model).resolve()), args.threads)
+    report: dict = {"model": model, "sets": {}}
+    for name, decisions in sets.items():
+        rows = {"semantic": run_ranker(semantic, decisions), "cooc": run_ranker(cooc, decisions)}
+        report["sets"][name] = {
+            "decisions": [{"scene": d.scene, "target": d.target, "candidates": len(d.candidates),
+                           "holders": sorted(d.holders), "visited": sorted(d.visited)} for d in decisions],
+            "chance": statistics.mean(d.chance for d in decisions),
+            "summary": {k: summary(v) for k, v in rows.items()},
+            "cooc_minus_semantic": paired(rows["cooc"], rows["semantic"]),
+            "rows": rows}
+        print(name, len(decisions), {k: round(v["hit1"], 3) for k, v in report["sets"][name]["summary"].items()},
+              report["sets"][name]["cooc_minus_semantic"], flush=True)
+    report["seconds"] = time.perf_counter() - started
+    report["load"] = os.getloadavg()
+    if args.json:
+        text = json.dumps(report, indent=1, sort_keys=True) + "\n"
+        if args.json.suffix == ".gz":
+            import gzip
+
+            with open(args.json, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as handle:
+                handle.write(text.encode())
+        else:
+            args.json.write_text(text)
+    if args.out:
+        args.out.write_text(held_out_page(report, args))
+    return 0
+
+
+def held_out_page(report: dict, args: argparse.Namespace) -> str:
+    lines = ["| decisions | n | chance hit@1 | semantic hit@1 | cooc hit@1 | cooc - semantic [95 % CI] | wins / losses | "
+             "McNemar p |", "|---|---:|---:|---:|---:|---|---:|---:|"]
+    for name, part in report["sets"].items():
+        s, c, d = part["summary"]["semantic"], part["summary"]["cooc"], part["cooc_minus_semantic"]
+        lines.append(f"| {name} | {s['n']} | {part['chance']:.3f} | {s['hit1']:.3f} | {c['hit1']:.3f} | "
+                     f"{d['delta']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}] | {d['wins']} / {d['losses']} | "
+                     f"{d['p']:.4f} |")
+    return "\n".join(lines) + "\n"
+
+
 def make_semantic():
     from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
@@ -128,11 +255,11 @@ def make_model_ranker(variant: str, model_path: str, threads: int):
 
 def run_ranker(ranker, decisions: list[Decision]) -> list[dict]:
     rows = []
-    ranker.rank(decisions[0].target, decisions[0].graph, set())  # load, touch pages, first static head
+    ranker.rank(decisions[0].target, decisions[0].graph, set(decisions[0].visited))  # load, touch pages
     for d in decisions:
         start, cpu = time.perf_counter(), time.process_time()
         try:
-            ranking = ranker.rank(d.target, d.graph, set())
+            ranking = ranker.rank(d.target, d.graph, set(d.visited))
             error = None
         except Exception as exc:  # noqa: BLE001 - a benchmark reports failures instead of stopping
             ranking, error = None, f"{type(exc).__name__}: {exc}"
@@ -194,7 +321,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", default="llm-compact,lik-compact,pmi-compact,top3-pmi,fusion-pmi")
     parser.add_argument("--json", type=Path, default=None, help="write every decision's outcome here")
     parser.add_argument("--out", type=Path, default=None, help="write a Markdown table here")
+    parser.add_argument("--held-out", action="store_true", help="the chosen winner (cooc) and semantic on held-out "
+                        "decisions (module docstring); --models names the model (its first)")
     args = parser.parse_args(argv)
+    if args.held_out:
+        return held_out(args)
     from hsgon_local.models.registry import load_registry
 
     decisions = build_decisions(args.scenes, args.decisions)

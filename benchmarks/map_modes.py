@@ -2,11 +2,14 @@
 the cost of one map growth on a 10,000-point map, and of a decision with the observed map vs the given one.
 
     .venv/bin/python benchmarks/map_modes.py compare GIVEN.jsonl OBSERVED.jsonl     # markdown table
+    .venv/bin/python benchmarks/map_modes.py given RESULTS.jsonl --limit 60 --rankers A,B  # GIVEN.jsonl on stdout
     .venv/bin/python benchmarks/map_modes.py costs                                # growth and decision ms
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import statistics
 import sys
 import time
@@ -38,6 +41,20 @@ def compare_files(given: Path, observed: Path) -> str:
                 f"{full.delta_spl:+.3f} [{full.spl_ci[0]:+.3f}, {full.spl_ci[1]:+.3f}] | {full.mcnemar_p:.4f} | "
                 f"{refused}/{len(steps)} |")
     return "\n".join(lines)
+
+
+def given_lines(results: Path, limit: int, rankers: list[str]) -> str:
+    """The given-map side: a results file's header and its lines of the first ``limit`` episodes and these rankers,
+    unchanged (the given map is the room benchmark's default, so its committed results are that run)."""
+    lines = results.read_text().splitlines(keepends=True)
+    episodes: dict[str, None] = {}
+    kept = [lines[0]]
+    for line in lines[1:]:
+        record = json.loads(line)
+        episodes.setdefault(record["episode_id"])
+        if list(episodes).index(record["episode_id"]) < limit and record["ranker"] in rankers:
+            kept.append(line)
+    return "".join(kept)
 
 
 def growth_cost(repeats: int = 21) -> dict[str, float]:
@@ -93,5 +110,12 @@ def decision_cost(repeats: int = 15) -> dict[str, float]:
 if __name__ == "__main__":
     if sys.argv[1] == "compare":
         print(compare_files(Path(sys.argv[2]), Path(sys.argv[3])))
+    elif sys.argv[1] == "given":
+        parser = argparse.ArgumentParser(prog="map_modes.py given")
+        parser.add_argument("results", type=Path)
+        parser.add_argument("--limit", type=int, required=True)
+        parser.add_argument("--rankers", required=True)
+        args = parser.parse_args(sys.argv[2:])
+        sys.stdout.write(given_lines(args.results, args.limit, args.rankers.split(",")))
     else:
         print({**growth_cost(), **decision_cost()})

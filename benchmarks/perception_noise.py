@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -77,7 +78,7 @@ def main() -> None:
     parser.add_argument("--settings", default="constrained")
     parser.add_argument("--limit", type=int, default=None)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--work", type=Path, default=Path("/tmp/hsgon_perception_noise"))
+    parser.add_argument("--work", type=Path, default=ROOT / "build" / "perception_noise")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reports" / "perception_noise")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -91,7 +92,9 @@ def main() -> None:
     lines = ["# Perception robustness: SR/SPL against seeded oracle noise", "",
              f"Command: `python benchmarks/perception_noise.py --rankers {args.rankers} --settings {args.settings}"
              f"{f' --limit {args.limit}' if args.limit else ''} --workers {args.workers}` ({seconds:.0f} s on this "
-             "2-core machine). Oracle perception in the offline iTHOR world; one noise kind at a time.",
+             f"{os.cpu_count()}-core machine, load average {os.getloadavg()[0]:.1f} at the end; results files under "
+             "--work, resumable). Regenerate: `benchmarks/regenerate.sh perception_noise`. Oracle perception in the "
+             "offline iTHOR world (a different experiment from the paper's); one noise kind at a time.",
              "With this many episodes a rate's 95 % interval is about +-0.12 wide: read the rows as trends, and the",
              "paired comparisons (`hsgon benchmark report` on the results files under --work) for claims.", ""]
     for kind, levels in table.items():

@@ -11,7 +11,7 @@ robot API for one episode; every frame it saw is written to a folder:
 The depth the agent is fed is the millimetre image itself, so replaying the folder (``robot_loop.py``)
 gives the same actions. A 224 x 224 frame takes ~15-25 kB; the default 2 scans (24 frames) stay under 1 MB.
 
-    .venv/bin/python examples/record_sequence.py --out /tmp/hsgon-sequence [--scene FloorPlan1 --target Bread]
+    .venv/bin/python examples/record_sequence.py --out out/sequence [--scene FloorPlan1 --target Bread]
 """
 
 from __future__ import annotations

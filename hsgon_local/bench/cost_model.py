@@ -175,8 +175,12 @@ def _measured(timings: Sequence[dict[str, Any]], episodes: int) -> dict[str, Any
 
 def _backend_name(report: dict[str, Any]) -> str:
     config = report["provenance"]["config"]
+    from hsgon_local.bench.latency import served_by
+
     threads = report.get("cpus", {}).get("threads")
-    return f"{config['backend']} ({config['lvlm']['type']}, {config['ranker']['type']}; {threads} CPU)"
+    notes = sorted({note for note in (served_by(config["lvlm"]), served_by(config["ranker"])) if note})
+    return (f"{config['backend']} ({config['lvlm']['type']}, {config['ranker']['type']}; {threads} CPU"
+            f"{''.join(f'; {n}' for n in notes)})")
 
 
 def markdown(report: dict[str, Any]) -> str:

@@ -460,6 +460,28 @@ def child_main() -> int:
 # ---------------------------------------------------------------- the report
 
 
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
+
+
+def served_by(role: dict[str, Any]) -> str:
+    """What served a role, where its configuration says it was not the provider its model name suggests: an
+    OpenAI-backend role whose ``base_url`` is this machine was answered by a loopback server (our benchmarks' is
+    the fake of tests/adapters), not by OpenAI's model; empty otherwise."""
+    from urllib.parse import urlsplit
+
+    url = role.get("base_url") if str(role.get("type", "")).startswith("openai") else None
+    if not url or urlsplit(str(url)).hostname not in {h.strip("[]") for h in LOOPBACK_HOSTS}:
+        return ""
+    return f"loopback server, not {role.get('model', 'the named model')}"
+
+
+def _roles_served(config: dict[str, Any]) -> dict[str, str]:
+    return {role: served_by(config.get(role) or {}) for role in ("detector", "lvlm", "segmenter", "ranker")}
+
+
+COMPONENT_ROLES = {"detect": "detector", "lvlm": "lvlm", "segment": "segmenter", "rank": "ranker"}
+
+
 def markdown(report: dict[str, Any], command: str) -> str:
     machine, cpus = report["machine"], report["cpus"]
     config = report["provenance"]["config"]
@@ -481,8 +503,11 @@ def markdown(report: dict[str, Any], command: str) -> str:
         "(own) | model MB |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
+    served = _roles_served(config)
     for name, entry in report["components"].items():
-        lines.extend(_rows(name, entry))
+        note = served.get(COMPONENT_ROLES.get(name, ""), "")
+        lines.extend(_rows(name, {**entry, "adapter": f"{entry['adapter']} ({note})"} if note and "adapter" in entry
+                           else entry))
     lines += ["", "The machine may be shared: the load average above says how busy it was. Figures are medians of "
               "warm calls, so they move less than means; rerun the command to refresh them.", ""]
     return "\n".join(lines)

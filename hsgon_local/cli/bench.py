@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -36,7 +37,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _command(argv_tail: list[str]) -> str:
-    return "hsgon " + " ".join(shlex.quote(a) for a in argv_tail)
+    """The command line as a report records it: a path under the working directory relative to it, any other
+    absolute path as DIR/its name, so a committed report names no folder of the machine it ran on."""
+    return "hsgon " + " ".join(shlex.quote(_portable(a)) for a in argv_tail)
+
+
+def _portable(argument: str) -> str:
+    flag, equals, value = argument.rpartition("=") if argument.startswith("--") else ("", "", argument)
+    if not value.startswith("/"):
+        return argument
+    path, here = Path(os.path.normpath(value)), Path.cwd()
+    portable = str(path.relative_to(here)) if path.is_relative_to(here) else f"DIR/{path.name}"
+    return f"{flag}{equals}{portable}"
 
 
 def run_latency(args: argparse.Namespace) -> int:

@@ -9,65 +9,35 @@ must match in everything else: every decision, path, success, graph and query co
 
 from __future__ import annotations
 
-import gzip
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 from conftest import skip_or_fail
 
-from hsgon_local.bench.benchmark import header_line, plan_jobs, run_benchmark
-from hsgon_local.config.run_config import RunConfig
-from hsgon_local.evaluation.episodes import load_episodes
-from hsgon_local.evaluation.runner import EpisodeSpec
+from hsgon_local.bench.benchmark import header_line, run_benchmark
 from hsgon_local.types.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[2]
 BENCHMARKS = ROOT / "benchmarks"
-COMMITTED = sorted(p for p in BENCHMARKS.rglob("results.jsonl*") if p.name in ("results.jsonl", "results.jsonl.gz"))
+sys.path.insert(0, str(BENCHMARKS))
+from committed_results import committed_files, plan_of, read_lines  # noqa: E402 - benchmarks/ is not a package
 
-
-def _lines(path: Path) -> list[str]:
-    opener = gzip.open if path.suffix == ".gz" else open
-    with opener(path, "rt", encoding="utf-8") as handle:
-        return handle.read().splitlines(keepends=True)
-
-
-def _merged(base: dict[str, Any], own: dict[str, Any]) -> dict[str, Any]:
-    merged = dict(base)
-    for key, value in own.items():
-        merged[key] = _merged(merged[key], value) if isinstance(value, dict) and isinstance(merged.get(key), dict) else value
-    return merged
-
-
-def _config_of(header: dict[str, Any], record: dict[str, Any]) -> RunConfig:
-    """The run configuration of a job: the header's shared part with the record's own (its ranker and setting as
-    they were, model threads included); the scene file by name from benchmarks/ (the built-in set: none)."""
-    data = _merged(json.loads(json.dumps(header["config"])), record["config"]["config"])
-    scenes = data["environment"]["scenes"]
-    data["environment"]["scenes"] = None if scenes == "<built-in>" else str(BENCHMARKS / scenes)
-    return RunConfig.from_dict(data)
-
-
-def _episodes(ids: list[str]) -> list[EpisodeSpec]:
-    """The episodes of these ids, from the committed episode file that holds them all."""
-    for path in sorted(BENCHMARKS.glob("episodes_*.json")):
-        by_id = {e.episode_id: e for e in load_episodes(path)}
-        if all(i in by_id for i in ids):
-            return [by_id[i] for i in ids]
-    raise AssertionError(f"no committed episode file holds {ids[:3]}...")
+COMMITTED = committed_files()
 
 
 def test_every_committed_results_file_is_covered() -> None:
     names = {str(p.relative_to(BENCHMARKS)) for p in COMMITTED}
     assert {"reports/ithor_oracle/results.jsonl", "reports/ithor_llm/results.jsonl",
-            "reports/houses_oracle/results.jsonl.gz"} <= names
+            "reports/houses_oracle/results.jsonl.gz", "reports/local_ranker/kitchens_bedrooms/results.jsonl",
+            "reports/local_ranker/livingrooms_bathrooms/results.jsonl"} <= names
 
 
-@pytest.mark.parametrize("results", COMMITTED, ids=lambda p: str(p.parent.name))
+@pytest.mark.parametrize("results", COMMITTED, ids=lambda p: str(p.parent.relative_to(BENCHMARKS / "reports")))
 def test_the_first_scene_of_a_committed_results_file_reproduces(results: Path, tmp_path: Path) -> None:
-    lines = _lines(results)
+    lines = read_lines(results)
     header, records = json.loads(lines[0]), [json.loads(line) for line in lines[1:]]
     assert header["format"] == "hsgon_results/v2"
     rankers = list(dict.fromkeys(r["ranker"] for r in records))
@@ -75,11 +45,8 @@ def test_the_first_scene_of_a_committed_results_file_reproduces(results: Path, t
     episode_ids = list(dict.fromkeys(r["episode_id"] for r in records))
     assert len(records) == len(episode_ids) * len(rankers) * len(settings)  # every job of the plan, once
     first_scene = records[0]["scene"]
-    episodes = _episodes(list(dict.fromkeys(r["episode_id"] for r in records if r["scene"] == first_scene)))
-    own = {(r["ranker"], r["setting"]): r for r in records}
     try:
-        plan = plan_jobs(episodes, lambda ranker, setting: _config_of(header["header"], own[(ranker, setting)]),
-                         rankers, settings)
+        plan = plan_of(header["header"], [r for r in records if r["scene"] == first_scene])
     except UserError as exc:  # a model file of its rankers that is not installed here: skip (fail under CI)
         skip_or_fail(f"{results.parent.name}: {exc}")
     assert header_line(plan) == lines[0]  # the same configuration

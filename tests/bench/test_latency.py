@@ -138,6 +138,34 @@ def test_cli_writes_the_three_files(tmp_path: Path) -> None:
     report = json.loads(result.stdout)
     assert report["components"]["plan"]["warm"]["n"] == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latency.json", "latency.md", "latency.png"]
+    assert str(tmp_path) not in report.get("command", "") + (tmp_path / "latency.md").read_text()  # no machine path
+    assert "--out DIR/" in json.loads((tmp_path / "latency.json").read_text())["command"]
+
+
+def test_a_recorded_command_names_no_folder_of_the_machine(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from hsgon_local.cli.bench import _command
+
+    monkeypatch.chdir(tmp_path)
+    command = _command(["bench", "latency", "--out", "/somewhere/else/lat", f"--config={tmp_path}/run.toml",
+                        str(tmp_path / "sub" / "x"), "--base-url", "http://127.0.0.1:8000/v1"])
+    assert command == ("hsgon bench latency --out DIR/lat --config=run.toml sub/x "
+                       "--base-url http://127.0.0.1:8000/v1")
+
+
+@pytest.mark.parametrize(("role", "note"), [
+    ({"type": "openai-llm", "model": "gpt-4o", "base_url": "http://127.0.0.1:36231/v1"}, "loopback server, not gpt-4o"),
+    ({"type": "openai-lvlm", "model": "gpt-4o", "base_url": "http://localhost:1/v1"}, "loopback server, not gpt-4o"),
+    ({"type": "openai-llm", "model": "gpt-4o", "base_url": "https://api.openai.com/v1"}, ""),
+    ({"type": "openai-llm", "model": "gpt-4o", "base_url": None}, ""),
+    ({"type": "llamacpp-llm", "model": "x", "base_url": "http://127.0.0.1:1"}, ""),
+])
+def test_rows_served_by_a_loopback_server_say_so(role: dict, note: str) -> None:
+    from hsgon_local.bench.latency import markdown, served_by
+
+    assert served_by(role) == note
+    committed = json.loads((ROOT / "benchmarks/reports/latency/openai.json").read_text())
+    table = markdown(committed, committed["command"])
+    assert all("loopback server, not gpt-4o" in line for line in table.splitlines() if "(gpt-4o)" in line)
 
 
 def _children(pid: int) -> list[int]:
