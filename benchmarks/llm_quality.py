@@ -219,14 +219,36 @@ def held_out(args: argparse.Namespace) -> int:
 
 
 def held_out_page(report: dict, args: argparse.Namespace) -> str:
-    lines = ["| decisions | n | chance hit@1 | semantic hit@1 | cooc hit@1 | cooc - semantic [95 % CI] | wins / losses | "
+    load = ", ".join(f"{x:.1f}" for x in report["load"])
+    lines = ["# The chosen local ranker on held-out decisions (issue 25, item 4)", "",
+             f"Command: `python benchmarks/llm_quality.py --held-out --models {args.models} --decisions {args.decisions} "
+             f"--threads {args.threads} --json {_shown(args.json)} --out {_shown(args.out)}` "
+             f"({report['seconds']:.0f} s on {os.cpu_count()} cores, load average {load} at the end). "
+             "Regenerate: `benchmarks/regenerate.sh llm_quality_held_out`.", "",
+             f"Model: {report['model']} (llama.cpp, `cooc`: the co-occurrence ranker as it runs in episodes). The "
+             "winner `cooc` was chosen from the variants of `llm_quality.md` on the kitchens and bedrooms' truth "
+             "graphs (the *choosing* set, repeated here for reference); the two held-out sets were never used for "
+             "choosing. How the decisions are built and what a hit is: `benchmarks/llm_quality.py`'s docstring. "
+             "A decision of the agent graphs is taken from the graph the agent had built at that decision in a "
+             "living-room/bathroom episode (oracle perception in the offline box world, unconstrained, the semantic "
+             "ranker steering), so both rankers answer the same states.", "",
+             "| decisions | n | chance hit@1 | semantic hit@1 | cooc hit@1 | cooc - semantic [95 % CI] | wins / losses | "
              "McNemar p |", "|---|---:|---:|---:|---:|---|---:|---:|"]
     for name, part in report["sets"].items():
         s, c, d = part["summary"]["semantic"], part["summary"]["cooc"], part["cooc_minus_semantic"]
         lines.append(f"| {name} | {s['n']} | {part['chance']:.3f} | {s['hit1']:.3f} | {c['hit1']:.3f} | "
                      f"{d['delta']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}] | {d['wins']} / {d['losses']} | "
                      f"{d['p']:.4f} |")
+    lines += ["", "Intervals: 95 % percentile bootstrap of the paired difference over decisions (1000 resamples, seed "
+              "0); McNemar's p is exact and two-sided, over the decisions where exactly one of the two hits. "
+              "`llm_quality_held_out.json.gz` holds every decision's outcome."]
     return "\n".join(lines) + "\n"
+
+
+def _shown(path: Path | None) -> str:
+    if path is None:
+        return "-"
+    return str(path.resolve().relative_to(ROOT)) if path.resolve().is_relative_to(ROOT) else path.name
 
 
 def make_semantic():

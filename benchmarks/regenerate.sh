@@ -85,8 +85,19 @@ rerun = "python benchmarks/perception_noise.py --rankers semantic,random --setti
 [llm_quality]
 kind = "measured"
 path = "benchmarks/reports/llm_quality.md"
-results = ["benchmarks/reports/llm_quality.json.gz"]
-rerun = "python benchmarks/llm_quality.py --held-out --models smollm2 --json benchmarks/reports/llm_quality.json.gz --out benchmarks/reports/llm_quality.md"
+rerun = """# HSGON_MODELS_DIR: your model folder, where the requantised copy goes (hsgon models quantize ... --type q4_0)
+python benchmarks/llm_quality.py --decisions 100 --models smollm2 \
+  --variants cooc,top3-cooc,fusion-cooc,lik-compact,top3-lik,fusion-lik,pmi-compact,top3-pmi,fusion-pmi,llm-compact
+python benchmarks/llm_quality.py --decisions 100 --models gemma --variants cooc
+python benchmarks/llm_quality.py --decisions 100 --models smollm2-135m-instruct-q4_1-requant-q4_0 --variants cooc
+python benchmarks/llm_quality.py --decisions 100 --models smollm2 --variants llm-compact,cooc,cooc-seq"""
+
+[llm_quality_held_out]
+kind = "measured"
+path = "benchmarks/reports/llm_quality_held_out.md"
+results = ["benchmarks/reports/llm_quality_held_out.json.gz"]
+rerun = """python benchmarks/llm_quality.py --held-out --models smollm2 --decisions 100 --threads 2 \
+  --json benchmarks/reports/llm_quality_held_out.json.gz --out benchmarks/reports/llm_quality_held_out.md"""
 
 [association]
 kind = "measured"

@@ -41,8 +41,9 @@ __all__ = ["LlamaCppConfig", "LlamaRuntime", "MissingDependencyError", "create_l
 
 
 def import_llama_cpp() -> Any:
-    # llama.cpp's OpenMP threads spin while waiting; on a 2-core robot sharing its CPU that made
-    # single decisions 10-50x slower here. PASSIVE waits sleep; a user's own setting wins.
+    # llama.cpp's OpenMP threads spin while waiting; on a 2-core robot sharing its CPU that made a handful of
+    # single decisions many times slower here (observed and stopped, not benchmarked). PASSIVE waits sleep; a
+    # user's own setting wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         import llama_cpp
