@@ -31,7 +31,7 @@ COMMITTED = committed_files()
 def test_every_committed_results_file_is_covered() -> None:
     names = {str(p.relative_to(BENCHMARKS)) for p in COMMITTED}
     assert {"reports/ithor_oracle/results.jsonl", "reports/ithor_llm/results.jsonl",
-            "reports/houses_oracle/results.jsonl.gz", "reports/local_ranker/kitchens_bedrooms/results.jsonl",
+            "reports/houses_oracle/results.jsonl.gz", "reports/local_ranker/kitchens_bedrooms/results.jsonl.gz",
             "reports/local_ranker/livingrooms_bathrooms/results.jsonl"} <= names
 
 
