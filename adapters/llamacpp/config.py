@@ -8,10 +8,12 @@ from typing import Any
 
 from hsgon_local.config.adapter_registry import (
     LVLM_MODE_FLAG,
+    ROOM_LAYER_FLAG,
     AdapterConfig,
     BuildContext,
     ConfigError,
     check_lvlm_mode,
+    check_room_layer,
     check_threads,
     flag,
     register_adapter,
@@ -53,10 +55,12 @@ class _LlamaCppRankerConfig(AdapterConfig):
 @register_adapter("llamacpp-llm", "ranker")
 @dataclass(frozen=True)
 class LlamaCppLLMConfig(_LlamaCppRankerConfig):
+    room_layer: str = field(default="on", metadata=ROOM_LAYER_FLAG)  # off: the flat dictionary, whatever the rooms
+
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
 
-        return LlamaCppRanker(self.llama_config(context))
+        return LlamaCppRanker(self.llama_config(context), room_level=check_room_layer(self.room_layer))
 
 
 @register_adapter("llamacpp-cooccurrence", "ranker")
@@ -66,11 +70,12 @@ class LlamaCppCooccurrenceConfig(_LlamaCppRankerConfig):
     (hit@1 0.37 vs semantic 0.23 on 100 real graphs, benchmarks/reports/llm_quality.md)."""
 
     prefix_cache: str = "static"  # each decision runs the same evaluations whatever came before
+    room_layer: str = field(default="on", metadata=ROOM_LAYER_FLAG)  # off: no room prior in the sentences
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker
 
-        return LlamaCppCooccurrenceRanker(self.llama_config(context))
+        return LlamaCppCooccurrenceRanker(self.llama_config(context), room_prior=check_room_layer(self.room_layer))
 
 
 @register_adapter("llamacpp-lgx", "ranker")
@@ -87,10 +92,12 @@ class LlamaCppLGXConfig(_LlamaCppRankerConfig):
 @register_adapter("llamacpp-likelihood", "ranker")
 @dataclass(frozen=True)
 class LlamaCppLikelihoodConfig(_LlamaCppRankerConfig):
+    room_layer: str = field(default="on", metadata=ROOM_LAYER_FLAG)  # off: the flat dictionary, whatever the rooms
+
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.llamacpp.likelihood import LlamaCppLikelihoodRanker
 
-        return LlamaCppLikelihoodRanker(self.llama_config(context))
+        return LlamaCppLikelihoodRanker(self.llama_config(context), room_level=check_room_layer(self.room_layer))
 
 
 @register_adapter("llamacpp-vlm", "lvlm")

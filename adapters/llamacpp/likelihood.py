@@ -30,7 +30,7 @@ from hsgon_local.adapters.llamacpp.runtime import (
 )
 
 from hsgon_local.ranking import prompts
-from hsgon_local.ranking.rankers import id_order, sort_candidates
+from hsgon_local.ranking.rankers import id_order, open_room_names, sort_candidates
 from hsgon_local.types import Candidate, Ranking
 from hsgon_local.types.interfaces import RankerError
 
@@ -175,6 +175,7 @@ class LlamaCppLikelihoodRanker(PromptedRanker):
         until_distinct: bool = True,
         calibration: str = "none",
         prompt_style: str = prompts.DEFAULT_PROMPT_STYLE,
+        room_level: bool = True,
     ) -> None:
         if reduction not in ("sum", "mean"):
             raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
@@ -185,7 +186,7 @@ class LlamaCppLikelihoodRanker(PromptedRanker):
                 f"the likelihood ranker renders its own prompt: chat_format must be None, 'template' or 'completion', "
                 f"got {config.chat_format!r}"
             )
-        super().__init__(config, prompt_style)
+        super().__init__(config, prompt_style, room_level)
         self.reduction = reduction
         self.per_name = per_name and reduction == "sum"
         self.until_distinct = until_distinct
@@ -329,13 +330,19 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
     scores are tested against: the same best workspace, scores within llama.cpp's batch-shape noise, see
     ``batch``). Either way the same decision
     always runs the same evaluations, so its scores do not depend on what came before.
+
+    The room prior (``room_prior=True``, the default; the room layer, docs/protocol.md): when the open
+    workspaces lie in two rooms or more, each sentence names its workspace's room first, ``Items in the
+    kitchen, on or in the countertop: ...``, so the room's name conditions the continuation (room ->
+    workspace -> objects, in one sentence). With one room, or ``room_prior=False``, the sentences are the
+    room-less ones above, token for token.
     """
 
     name = "cooccurrence"
 
-    def __init__(self, config: LlamaCppConfig, batched: bool = True) -> None:
+    def __init__(self, config: LlamaCppConfig, batched: bool = True, room_prior: bool = True) -> None:
         super().__init__(config)
-        self.batched = batched
+        self.batched, self.room_prior = batched, room_prior
         self._sequences: SequenceContext | None = None
 
     def _load(self) -> Any:
@@ -376,7 +383,9 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
                    unvisited: list[str]) -> tuple[list[int], dict[str, list[int]]]:
         tokenize = model.llama.tokenize
         continuation = tokenize(f" {target}".encode(), add_bos=False, special=False)
-        sentences = {ws_id: tokenize(workspace_sentence(graph, ws_id).encode(), add_bos=True, special=False)
+        rooms = open_room_names(graph, unvisited) if self.room_prior else {}
+        sentences = {ws_id: tokenize(workspace_sentence(graph, ws_id, rooms.get(ws_id)).encode(), add_bos=True,
+                                     special=False)
                      for ws_id in unvisited}
         return continuation, sentences
 
@@ -457,8 +466,10 @@ def score_tail(llama: Any, tokens: Sequence[int], n_tail: int, keep: int) -> flo
     return total
 
 
-def workspace_sentence(graph: HierarchicalSceneGraph, ws_id: str) -> str:
-    """``Items on or in the countertop: bowl x2, toaster,`` (the target's name is scored after it)."""
+def workspace_sentence(graph: HierarchicalSceneGraph, ws_id: str, room: str | None = None) -> str:
+    """``Items on or in the countertop: bowl x2, toaster,`` (the target's name is scored after it); with the room
+    prior, the room's name first: ``Items in the kitchen, on or in the countertop: bowl x2, toaster,``."""
     objects = prompts.grouped_objects(o.name for o in graph.objects_in(ws_id))
     listed = "".join(f" {name}," for name in objects)
-    return f"Items on or in the {graph.workspaces[ws_id].name}:{listed}"
+    where = f"in the {room}, on or in the" if room is not None else "on or in the"
+    return f"Items {where} {graph.workspaces[ws_id].name}:{listed}"

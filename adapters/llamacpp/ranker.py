@@ -92,14 +92,16 @@ class PromptedRanker(ModelAdapter):
 
     name = "llamacpp-ranker"
 
-    def __init__(self, config: LlamaCppConfig, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE) -> None:
+    def __init__(self, config: LlamaCppConfig, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE,
+                 room_level: bool = True) -> None:
         if prompt_style not in prompts.PROMPT_STYLES:
             raise ValueError(f"prompt_style must be one of {prompts.PROMPT_STYLES}, got {prompt_style!r}")
         super().__init__(config)
         self.prompt_style = prompt_style
+        self.room_level = room_level  # the room layer: the dictionary's room level with two rooms or more
 
     def _question(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> prompts.RankingQuestion:
-        return prompts.ranking_question(target, graph, visited, style=self.prompt_style)
+        return prompts.ranking_question(target, graph, visited, style=self.prompt_style, room_level=self.room_level)
 
 
 class LlamaCppRanker(PromptedRanker):
@@ -116,11 +118,12 @@ class LlamaCppRanker(PromptedRanker):
     name = "llm"
 
     def __init__(
-        self, config: LlamaCppConfig, max_ranked: int | None = 1, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE
+        self, config: LlamaCppConfig, max_ranked: int | None = 1, prompt_style: str = prompts.DEFAULT_PROMPT_STYLE,
+        room_level: bool = True,
     ) -> None:
         if max_ranked is not None and max_ranked < 1:
             raise ValueError(f"max_ranked must be >= 1 or None, got {max_ranked}")
-        super().__init__(config, prompt_style)
+        super().__init__(config, prompt_style, room_level)
         self.max_ranked = max_ranked
 
     def schema(self, keys: Sequence[str]) -> dict[str, Any]:

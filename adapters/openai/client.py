@@ -505,11 +505,13 @@ class OpenAIRanker:
     name = "llm"
 
     def __init__(
-        self, config: OpenAIClientConfig | None = None, use_json_schema: bool = True, *, client: ChatClient | None = None
+        self, config: OpenAIClientConfig | None = None, use_json_schema: bool = True, *, client: ChatClient | None = None,
+        room_level: bool = True,
     ) -> None:
         self.config = config or OpenAIClientConfig()
         self.use_json_schema = use_json_schema
         self.client = client or ChatClient(self.config)
+        self.room_level = room_level  # the room layer: the dictionary's room level with two rooms or more
 
     def pop_usage(self) -> dict[str, float]:
         return self.client.pop_usage()
@@ -521,7 +523,7 @@ class OpenAIRanker:
         if not unvisited:
             return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
         # the paper's prompt (whole graph, visited workspaces as context) from the shared builder
-        question = prompts.ranking_question(target, graph, style="paper")
+        question = prompts.ranking_question(target, graph, style="paper", room_level=self.room_level)
         messages = [{"role": "system", "content": question.system}, {"role": "user", "content": question.user}]
         response_format = json_schema_format("ranking", prompts.ranking_schema(keys)) if self.use_json_schema else None
         try:

@@ -9,9 +9,11 @@ from hsgon_local.adapters.openai.urls import check_url
 
 from hsgon_local.config.adapter_registry import (
     LVLM_MODE_FLAG,
+    ROOM_LAYER_FLAG,
     AdapterConfig,
     BuildContext,
     check_lvlm_mode,
+    check_room_layer,
     flag,
     register_adapter,
 )
@@ -45,10 +47,12 @@ class _OpenAIConfig(AdapterConfig):
 @register_adapter("openai-llm", "ranker")
 @dataclass(frozen=True)
 class OpenAILLMConfig(_OpenAIConfig):
+    room_layer: str = field(default="on", metadata=ROOM_LAYER_FLAG)  # off: the flat dictionary, whatever the rooms
+
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.openai.client import OpenAIRanker
 
-        return OpenAIRanker(self.client_config())
+        return OpenAIRanker(self.client_config(), room_level=check_room_layer(self.room_layer))
 
 
 @register_adapter("openai-lvlm", "lvlm")

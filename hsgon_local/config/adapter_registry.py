@@ -70,12 +70,16 @@ def field_name(where: str, section: str, name: str, flag_name: str | None = None
 
 
 def check_bounds(instance: Any, where: str, section: str) -> None:
-    """Every number field of a config dataclass within its declared ``bounds``."""
+    """Every number field of a config dataclass within its declared ``bounds``, every field with declared
+    ``choices`` one of them."""
     for f in fields(instance):
+        value = getattr(instance, f.name)
+        if "choices" in f.metadata and value not in f.metadata["choices"]:
+            raise ConfigError(f"{field_name(where, section, f.name, f.metadata.get('flag'))} must be one of "
+                              f"{', '.join(f.metadata['choices'])}, got {str(value)[:40]!r}")
         if "bounds" not in f.metadata:
             continue
         low, high = f.metadata["bounds"]
-        value = getattr(instance, f.name)
         if not low <= value <= high:
             raise ConfigError(f"{field_name(where, section, f.name, f.metadata.get('flag'))} must be in "
                               f"[{low:g}, {high:g}], got {value!r}")
@@ -141,7 +145,10 @@ class AdapterConfig:
         return f"{self.type_name} ({short_model_name(model)})" if model else self.type_name
 
     def to_dict(self) -> dict[str, Any]:
-        return {"type": self.type_name, **{f.name: getattr(self, f.name) for f in fields(self)}}
+        """As data; a field declared ``omit_at_default`` only when it is not at its default, so a field added later
+        leaves every existing configuration's digest (and the committed results) as they were."""
+        kept = [f for f in fields(self) if not (f.metadata.get("omit_at_default") and getattr(self, f.name) == f.default)]
+        return {"type": self.type_name, **{f.name: getattr(self, f.name) for f in kept}}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str) -> AdapterConfig:
@@ -214,6 +221,20 @@ def check_fraction(value: float, where: str) -> None:
 def check_threads(value: int, where: str) -> None:
     if not 1 <= value <= 256:
         raise ConfigError(f"{where} must be 1..256, got {value}")
+
+
+# The room layer of a room-aware model ranker (docs/protocol.md, "The room layer"): "on" (its behaviour before the
+# switch existed, so omitted from the digest) or "off" (the ranker never sees the rooms). Semantic's is --room-weight.
+ROOM_LAYER_CHOICES = ("on", "off")
+ROOM_LAYER_FLAG = flag("--room-layer", "the model ranker's room layer (co-occurrence: the room prior in each sentence; "
+                       "HSG-ON-LLM: the room level of its dictionary): on (default) or off", choices=ROOM_LAYER_CHOICES,
+                       omit_at_default=True)
+
+def check_room_layer(value: str) -> bool:
+    """Whether the room layer is on; anything but a declared choice is refused, naming the flag."""
+    if value not in ROOM_LAYER_CHOICES:
+        raise ConfigError(f"--room-layer must be one of {', '.join(ROOM_LAYER_CHOICES)}, got {str(value)[:40]!r}")
+    return value == "on"
 
 
 LVLM_MODES = ("per_object", "batched")

@@ -120,12 +120,17 @@ class SemanticRanker:
     def open_rooms(self, graph: HierarchicalSceneGraph, workspace_ids: Sequence[str]) -> dict[str, str]:
         """Workspace id -> its room's name when the room term applies (w_room > 0, the open workspaces in two
         rooms or more); else empty, and the score is the room-less S_i."""
-        if self.room_weight == 0:
-            return {}
-        rooms = {ws_id: graph.room_of(ws_id) for ws_id in workspace_ids}
-        if None in rooms.values() or len({room.id for room in rooms.values() if room is not None}) < 2:
-            return {}
-        return {ws_id: room.name for ws_id, room in rooms.items() if room is not None}
+        return open_room_names(graph, workspace_ids) if self.room_weight != 0 else {}
+
+
+def open_room_names(graph: HierarchicalSceneGraph, workspace_ids: Sequence[str]) -> dict[str, str]:
+    """Workspace id -> its room's name when the given (open) workspaces lie in two rooms or more and each is in a
+    room; else empty: with one room the room level cannot tell the candidates apart, so every room-aware ranker
+    skips it there and ranks exactly as without the layer (the room set's results stay as they were)."""
+    rooms = {ws_id: graph.room_of(ws_id) for ws_id in workspace_ids}
+    if None in rooms.values() or len({room.id for room in rooms.values() if room is not None}) < 2:
+        return {}
+    return {ws_id: room.name for ws_id, room in rooms.items() if room is not None}
 
 
 class NonHierarchicalRanker:

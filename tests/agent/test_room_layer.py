@@ -19,7 +19,7 @@ from hsgon_local.graph.nodes import RoomNode
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.ranking.prompts import ROOM_LEVEL_EXPLANATION, compact_graph_dict, ranking_prompt, ranking_question
-from hsgon_local.ranking.rankers import UNNAMED_ROOM, SemanticRanker, TextRoomNamer
+from hsgon_local.ranking.rankers import UNNAMED_ROOM, RoomNamer, SemanticRanker, TextRoomNamer
 from hsgon_local.types import Intrinsics, Observation, Pose
 
 GRID = 0.25
@@ -363,3 +363,161 @@ def test_rooms_are_named_by_the_room_namer_never_by_the_ranker(encoder) -> None:
     assert HSGONAgent(perception, fallback)._room_namer is None  # no namer given: rooms stay "room"
     namer = FixedNamer({})
     assert HSGONAgent(perception, NearestRanker(), room_namer=namer)._room_namer is namer
+
+
+# ---------------------------------------------------------------- two doors, rooms of different types (issue 24, item 5)
+
+# A hub with two doors, 2 m x 2 m rooms: the left room's doorway in row 3, the right room's in row 5 (one point wide,
+# 2 cells of wall deep), so segmentation finds three rooms joined by two doorways.
+_WALLS = "########  ########  ########"
+TWO_DOORS = _rows([_WALLS] * 3 + ["##################  ########", _WALLS, "########  ##################"] + [_WALLS] * 2)
+
+
+def two_doors_graph(namer: RoomNamer) -> tuple[HierarchicalSceneGraph, set[str]]:
+    """What the agent holds after a scan in the hub: through each door a cabinet (the same name, nothing seen in
+    either), and beside each the workspace that names its room (a fridge: kitchen; a toilet: bathroom), both already
+    searched, as is the hub's sofa. The rooms come from the observed floor, named by ``namer``."""
+    graph = HierarchicalSceneGraph()
+    add_workspace(graph, "ws_0", "sofa", (3.0, 0.5, 1.0))
+    add_workspace(graph, "ws_1", "cabinet", (0.75, 0.5, 1.0))  # left room
+    add_workspace(graph, "ws_2", "cabinet", (5.75, 0.5, 1.0))  # right room
+    add_workspace(graph, "ws_3", "fridge", (0.25, 0.9, 0.25), [("obj_0", "egg", (0.25, 1.0, 0.25))])
+    add_workspace(graph, "ws_4", "toilet", (6.5, 0.4, 1.5), [("obj_1", "toilet paper", (6.5, 0.5, 1.5))])
+    rooms = build_rooms(graph, TWO_DOORS, np.ones(len(TWO_DOORS.points), dtype=bool), namer)
+    graph.set_rooms(rooms)
+    return graph, {"ws_0", "ws_3", "ws_4"}
+
+
+def test_the_two_doors_case_segments_into_three_rooms_of_different_types(encoder) -> None:
+    graph, _ = two_doors_graph(TextRoomNamer(encoder))
+    names = {ws: graph.room_of(ws).name for ws in ("ws_1", "ws_2", "ws_0")}
+    assert len(graph.rooms) == 3 and names["ws_1"] == "kitchen" and names["ws_2"] == "bathroom"
+
+
+def test_the_room_term_chooses_the_door_to_the_room_that_matches_the_target(encoder) -> None:
+    """Two doors, two cabinets alike: without rooms the tie goes to the first id (the kitchen's); the room term
+    sends the agent through the bathroom's door for a soap bar, and the room layer off ranks as no rooms at all."""
+    graph, visited = two_doors_graph(TextRoomNamer(encoder))
+    roomless, _ = two_doors_graph(TextRoomNamer(encoder))
+    roomless.set_rooms([])
+    without = SemanticRanker(encoder, room_weight=0.0).rank("soap bar", graph, visited)
+    assert [c.node_id for c in without.candidates] == ["ws_1", "ws_2"]
+    assert without.candidates == SemanticRanker(encoder).rank("soap bar", roomless, visited).candidates
+    with_rooms = SemanticRanker(encoder).rank("soap bar", graph, visited)
+    assert with_rooms.candidates[0].node_id == "ws_2"  # the decision changed: the bathroom's cabinet
+    assert SemanticRanker(encoder).rank("egg", graph, visited).candidates[0].node_id == "ws_1"  # and back for an egg
+
+
+# ---------------------------------------------------------------- the model rankers' switch (contract 6)
+
+
+def test_the_room_layer_switch_reaches_every_room_aware_model_ranker_and_keeps_the_digest() -> None:
+    from hsgon_local.config.run_config import apply_field_flag, field_flags, make_run_config
+
+    spec = {f.flag: f for f in field_flags()}["--room-layer"]
+    assert {owner for owner, _ in spec.targets} == {"llamacpp-llm", "llamacpp-likelihood", "llamacpp-cooccurrence",
+                                                    "openai-llm"}
+    assert spec.choices == ("on", "off")
+    for choice in ("cooccurrence", "llm", "likelihood"):
+        config = make_run_config("local", choice)
+        assert "room_layer" not in config.ranker.to_dict()  # at the default: the digest of every existing run
+        off, applied = apply_field_flag(config, spec, "off")
+        assert applied and off.ranker.to_dict()["room_layer"] == "off"
+        assert off.validated().ranker.room_layer == "off"
+    _, applied = apply_field_flag(make_run_config("local", "semantic"), spec, "off")
+    assert not applied  # semantic's room layer is --room-weight 0
+
+
+@pytest.mark.parametrize("value", ['"maybe"', '"ON"', '""', "1", "true"])
+def test_a_room_layer_that_is_not_on_or_off_is_refused_naming_the_field(value: str, tmp_path: Path) -> None:
+    from hsgon_local.config.toml_io import load_config_file
+
+    path = tmp_path / "bad.toml"
+    path.write_text(f'[ranker]\ntype = "llamacpp-cooccurrence"\nroom_layer = {value}\n')
+    with pytest.raises(ConfigError, match="room_layer must be") as info:
+        load_config_file(path)
+    assert str(path) in str(info.value) and "--" not in str(info.value)
+
+
+def test_a_room_layer_file_round_trips_and_off_is_recorded(tmp_path: Path) -> None:
+    from hsgon_local.config.toml_io import config_to_toml, load_config_file
+
+    path = tmp_path / "run.toml"
+    path.write_text('[ranker]\ntype = "llamacpp-cooccurrence"\nroom_layer = "off"\n')
+    config = load_config_file(path)
+    assert config.ranker.room_layer == "off" and 'room_layer = "off"' in config_to_toml(config)
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["--ranker", "cooccurrence", "--room-layer", "maybe"], "--room-layer: invalid choice: 'maybe'"),
+    (["--ranker", "semantic", "--room-layer", "off"], "--room-layer"),
+])
+def test_a_bad_room_layer_flag_is_exit_2_with_one_line(argv: list[str], needle: str, capsys) -> None:
+    from hsgon_local.cli import main
+
+    try:
+        code = main(["config", "show", *argv])
+    except SystemExit as exc:  # argparse's own refusal
+        code = exc.code
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and needle in err.splitlines()[-1] and "Traceback" not in err
+
+
+# ---------------------------------------------------------------- the co-occurrence ranker's room prior (real SmolLM2)
+
+ROOMS_BY_CONTENT = {"fridge": "kitchen", "toilet": "bathroom", "sofa": "living room"}
+
+
+@pytest.fixture(scope="module")
+def cooccurrence():
+    """The co-occurrence ranker on the real SmolLM2 weights of the installed model package (skip when absent, fail
+    under CI)."""
+    from hsgon_local.adapters.llamacpp import runtime
+    from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker
+    from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
+
+    from hsgon_local.models.registry import ModelNotFoundError, load_registry
+    from hsgon_local.types.errors import MissingDependencyError
+
+    try:
+        runtime.import_llama_cpp()
+        path = str(load_registry().get("smollm2-135m-instruct-q4_1").resolve())
+    except (MissingDependencyError, ModelNotFoundError) as exc:
+        skip_or_fail(str(exc))
+    config = LlamaCppConfig(path, timeout_s=300.0)
+    return LlamaCppCooccurrenceRanker(config), LlamaCppCooccurrenceRanker(config, room_prior=False)
+
+
+def _order_and_scores(ranking) -> list[tuple[str, float]]:
+    return [(c.node_id, c.score) for c in ranking.candidates]
+
+
+def test_the_room_prior_chooses_the_door_to_the_room_that_matches_the_target(cooccurrence) -> None:
+    from hsgon_local.adapters.llamacpp.likelihood import workspace_sentence
+
+    prior, no_prior = cooccurrence
+    graph, visited = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
+    assert [graph.room_of(ws).name for ws in ("ws_1", "ws_2")] == ["kitchen", "bathroom"]
+    assert workspace_sentence(graph, "ws_2", "bathroom") == "Items in the bathroom, on or in the cabinet:"
+    roomless, _ = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
+    roomless.set_rooms([])
+    off = no_prior.rank("soap bar", graph, visited)
+    assert _order_and_scores(off) == _order_and_scores(prior.rank("soap bar", roomless, visited))  # off = no rooms
+    assert off.candidates[0].score == off.candidates[1].score and off.candidates[0].node_id == "ws_1"  # a tie: by id
+    on = prior.rank("soap bar", graph, visited)
+    assert on.candidates[0].node_id == "ws_2"  # the decision changed: through the bathroom's door
+    assert prior.rank("egg", graph, visited).candidates[0].node_id == "ws_1"  # and the kitchen's for an egg
+
+
+def test_with_one_room_the_room_prior_changes_nothing(cooccurrence) -> None:
+    prior, no_prior = cooccurrence
+    graph, visited = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
+    roomless, _ = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
+    roomless.set_rooms([])
+    expected = _order_and_scores(no_prior.rank("soap bar", roomless, visited))
+    graph.set_rooms([RoomNode("room_0", "kitchen", list(graph.workspaces), 12.0)])
+    assert _order_and_scores(prior.rank("soap bar", graph, visited)) == expected
+    # two rooms seen, but the open workspaces in one: nothing to choose between rooms, the same sentences
+    graph, _ = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
+    assert (_order_and_scores(prior.rank("soap bar", graph, visited | {"ws_2"}))
+            == _order_and_scores(no_prior.rank("soap bar", roomless, visited | {"ws_2"})))
