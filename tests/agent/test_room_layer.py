@@ -521,3 +521,23 @@ def test_with_one_room_the_room_prior_changes_nothing(cooccurrence) -> None:
     graph, _ = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
     assert (_order_and_scores(prior.rank("soap bar", graph, visited | {"ws_2"}))
             == _order_and_scores(no_prior.rank("soap bar", roomless, visited | {"ws_2"})))
+
+
+def test_the_llm_rankers_ask_with_the_room_level_unless_it_is_off() -> None:
+    """HSG-ON-LLM (and the likelihood ranker, which asks the same question): two rooms put the room level in the
+    dictionary; room layer off asks the flat question, the one a graph without rooms gets."""
+    from hsgon_local.adapters.llamacpp.likelihood import LlamaCppLikelihoodRanker
+    from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
+    from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
+
+    config = LlamaCppConfig("never-loaded.gguf")  # the question is built without the model
+    graph, visited = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
+    roomless, _ = two_doors_graph(FixedNamer(ROOMS_BY_CONTENT))
+    roomless.set_rooms([])
+    for cls in (LlamaCppRanker, LlamaCppLikelihoodRanker):
+        for style in ("paper", "compact"):
+            on, off = cls(config, prompt_style=style), cls(config, prompt_style=style, room_level=False)
+            flat = on._question("soap bar", roomless, visited)
+            assert off._question("soap bar", graph, visited) == flat
+            question = on._question("soap bar", graph, visited)
+            assert "bathroom(room_" in question.user and question != flat and question.keys == flat.keys
