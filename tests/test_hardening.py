@@ -603,7 +603,7 @@ def test_a_report_of_two_runs_sharing_identical_jobs_counts_them_once(few_episod
     assert main(bench(few_episodes, first, "--limit", "1", "--rankers", "semantic,random")) == 0
     assert main(bench(few_episodes, second, "--limit", "1", "--rankers", "semantic,random", "--room-weight", "0")) == 0
     assert main(["benchmark", "report", str(first), str(second), "--out", str(tmp_path / "rep"), "--json"]) == 0
-    rows = json.loads((tmp_path / "rep" / "report.json").read_text())
+    rows = json.loads((tmp_path / "rep" / "report.json").read_text())["rows"]
     random_rows = [r for r in rows if r["ranker"] == "random"]
     assert [r["episodes"] for r in random_rows] == [1, 1]  # one random row per setting, each job once
     assert len([r for r in rows if r["ranker"] == "semantic"]) == 4  # two configurations, kept apart

@@ -136,7 +136,8 @@ class HSGONAgent:
         self.map: AgentMap = (FreeSpaceMap(grid, self.depth_range) if grid is not None
                               else ObservedMap(grid_size, self.depth_range, camera_height))
         step = setting.max_step_metres if setting is not None else None
-        self.navigator = Navigator(self.map, self.config.arrive_tolerance, step)
+        rule = setting.constrained_rule if setting is not None else "path"
+        self.navigator = Navigator(self.map, self.config.arrive_tolerance, step, rule)
         self._report_blocked = False
         self.graph = HierarchicalSceneGraph()
         # Scan sharing (perception_cache) on a given map, whose state then follows from the frames alone.

@@ -29,7 +29,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hsgon_local.mapping.free_space import FreeSpaceMap
-from hsgon_local.mapping.grid import ReachableGrid, UnreachableGoalError, cut_path
+from hsgon_local.mapping.grid import ReachableGrid, UnreachableGoalError, cut_movement
 from hsgon_local.mapping.occupancy import NEIGHBOURS, ObservedMap
 
 MIN_FRONTIER_CELLS = 2  # an 8-connected frontier this many cells long is a way onwards; one cell is a speck
@@ -42,9 +42,11 @@ AgentMap = FreeSpaceMap | ObservedMap
 class Navigator:
     """The agent's planner on its own map (module docstring)."""
 
-    def __init__(self, space: AgentMap, arrive_tolerance: float, max_step_metres: float | None) -> None:
+    def __init__(self, space: AgentMap, arrive_tolerance: float, max_step_metres: float | None,
+                 constrained_rule: str = "path") -> None:
         self.map = space
         self.arrive_tolerance, self.max_step_metres = arrive_tolerance, max_step_metres
+        self.constrained_rule = constrained_rule
         self.blocked_goals: set[Point] = set()
         self._reach: tuple[int, Point, np.ndarray] | None = None  # (map version, from, path length per grid point)
 
@@ -116,9 +118,8 @@ class Navigator:
     # -------------------------------------------------------------- blocked moves
 
     def expected_stop(self, path: Sequence[Point]) -> Point:
-        """Where a walk along ``path`` ends when nothing refuses a step (cut at the setting's step limit)."""
-        walk = cut_path(path, self.max_step_metres) if self.max_step_metres is not None else list(path)
-        return walk[-1]
+        """Where a walk along ``path`` ends when nothing refuses a step (cut by the setting's movement rule)."""
+        return cut_movement(path, self.max_step_metres, self.constrained_rule)[-1]
 
     def note_blocked(self, goal: Point, path: Sequence[Point] | None, here: Point) -> None:
         """The move to ``goal`` stopped at ``here``: the first cell of its path not entered is occupied from now

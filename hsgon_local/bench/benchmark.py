@@ -512,6 +512,9 @@ def _changed(out: Path, field: str, old: Any, new: Any, where: str = "") -> str:
     if field.endswith("protocol.map"):  # recorded only when not the default: absent means given
         old, new = ("given" if v == "<absent>" else v for v in (old, new))
         field += " (--map)"
+    if field.endswith("protocol.constrained_rule"):  # recorded only when radius: absent means path
+        old, new = ("path" if v == "<absent>" else v for v in (old, new))
+        field += " (--constrained-rule)"
     return (f"--resume: {out}{where} was made with a different configuration: {field} was {old!r}, this run has "
             f"{new!r}; resume with the same options, or choose another --out")
 

@@ -59,13 +59,15 @@ def provenance(config: RunConfig) -> dict[str, Any]:
         models[where] = {"name": value if "/" not in value else path.name, "file": path.name,
                          "sha256": cached_sha256(path) if path.is_file() else folder_sha256(path)}
     setting = SETTINGS[config.protocol.setting]
+    # the movement rule, where it acts and is not the path rule (absent keeps older digests)
+    rule = {"constrained_rule": "radius"} if "constrained_rule" in data["protocol"] else {}
     return {
         "config": data,
         "models": models,
         "scenes": {"files": [{"file": f.name, "sha256": cached_sha256(f)} for f in scenes]},
         # what the setting's name stands for, so a reader needs no code to know it
         "derived": {"setting": {"name": setting.name, "max_step_metres": setting.max_step_metres,
-                                "depth_range": setting.depth_range}},
+                                "depth_range": setting.depth_range, **rule}},
         "version": package_version(),
     }
 

@@ -2,12 +2,14 @@
 
 Per episode set (the scene file the runs used), setting and method (rows are never pooled across
 configurations): SR and SPL with the episode count and a 95 % bootstrap interval (seeded, so the report
-is reproducible); the bounds, labelled as such in every table (``oracle``: the true-distance ranker, the
-upper bound; ``random``: the lower bound) and the headroom between them; for every method the paired
-comparison with random and with semantic over the same episodes (differences in SR and SPL with paired
-95 % intervals, McNemar's exact p: ``hsgon_local.bench.stats``); SR@k and SPL@k tables and curves (success
-counting only the first k movements; SR@1 is the first-choice, ranking-quality figure); sentences saying
-what the numbers show (a method "beats" another only when the paired interval excludes 0); the
+is reproducible); the references, named as such in every table (``oracle``: the oracle reference, which ranks
+the agent's own candidates by the true distance and is not an optimum: a ranker can beat it; ``random``: the
+chance reference) and the headroom between them; first, the report's one primary comparison (``--primary
+A:B:METRIC:SETTING``, else a default its header states), the only place it says "A beats B", and only when the
+paired interval excludes 0; for every method the exploratory paired comparison with random and with semantic
+over the same episodes (differences in SR and SPL with paired 95 % intervals, McNemar's exact p, Holm-adjusted
+per family: ``hsgon_local.bench.stats``); SR@k and SPL@k tables and curves (success counting only the first k
+movements; SR@1 is the first-choice, ranking-quality figure); sentences saying what the numbers show; the
 small/movable vs large/stationary split (Tables 4-5); wall time per episode and per stage (from the timing
 file, when present). The paper's numbers sit beside ours as a different experiment, and only beside the
 same method: a local model's LLM row is named after its model and never carries the paper's GPT-4o row.
@@ -20,6 +22,7 @@ import csv
 import io
 import json
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,18 +36,28 @@ from hsgon_local.bench.stats import (
     bootstrap_interval,
     by_step,
     compare,
+    holm,
+    mcnemar_exact,
+    pair_by_episode,
+    paired_bootstrap,
     success_at,
     verdict,
 )
+from hsgon_local.types.errors import UserError
 from hsgon_local.types.files import replacing, write_atomic
 
 RANKER_LABELS = {
     "semantic": "HSG-ON-semantic", "llm": "HSG-ON-LLM", "likelihood": "HSG-ON-likelihood",
-    "nonhier": "Non-hierarchical", "random": "Random workspace (lower bound)", "nearest": "Nearest workspace",
-    "oracle": "Oracle workspace (upper bound)", "vlfm": "VLFM-style frontier",
+    "nonhier": "Non-hierarchical", "random": "Random workspace (chance reference)", "nearest": "Nearest workspace",
+    "oracle": "Oracle workspace (oracle reference)", "vlfm": "VLFM-style frontier",
     "cooccurrence": "LLM co-occurrence", "lgx": "LGX-style (LLM picks an object)",
 }
-BOUNDS = {"oracle": "upper", "random": "lower"}
+# The references every benchmark runs: neither bounds anything (random beats the oracle on some sets).
+REFERENCE_KINDS = {
+    "oracle": "oracle reference (ranks the agent's candidates by the true distance; not an optimum)",
+    "random": "chance reference",
+}
+REFERENCE_NAMES = {"oracle": "oracle reference", "random": "chance reference"}  # a row's ``reference``
 REFERENCES = ("random", "semantic")  # every method is compared, paired, with these
 PAPER_MODEL = "gpt-4o"  # the paper's LLM rows are GPT-4o's: only a GPT-4o row of ours sits beside them
 # The paper's Table 3: full perception (YOLOv8, GPT-4o, LangSAM, BLIP) in AI2-THOR. Not our experiment.
@@ -82,9 +95,26 @@ def episode_set(record: dict[str, Any]) -> str:
     return str(record.get("episode_set") or "episodes")
 
 
+@dataclass(frozen=True)
+class Analysis:
+    """What a report prints: its rows, its one primary comparison (None: nothing to compare) and the families its
+    exploratory p-values are Holm-adjusted in."""
+
+    rows: list[dict[str, Any]]
+    primary: dict[str, Any] | None
+    families: list[dict[str, Any]]
+
+
 def summarise(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """The rows of ``analyse`` (with the default primary comparison left out of the Holm families)."""
+    return analyse(records, timings).rows
+
+
+def analyse(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] | None = None,
+            primary: PrimarySpec | None = None) -> Analysis:
     """One row per (episode set, method, setting, configuration), in first-seen order: two configurations are
-    never pooled. Each row carries SR@k / SPL@k and its paired comparisons with random and semantic."""
+    never pooled. Each row carries SR@k / SPL@k and its paired comparisons with random and semantic; then the
+    primary comparison (``primary``, else the default) and the Holm families of every other one."""
     groups: dict[tuple[str, str, str, str], list[dict[str, Any]]] = defaultdict(list)
     for record in records:
         key = (episode_set(record), method_label(record), record["setting"], str(record.get("config_digest", "")))
@@ -102,7 +132,7 @@ def summarise(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] 
         first = [1.0 if success_at(r, 1) else 0.0 for r in group]
         row: dict[str, Any] = {
             "method": label, "ranker": ranker, "setting": setting, "episodes": len(group), "set": set_name,
-            "config_digest": config_digest, "bound": BOUNDS.get(ranker), "model": model_of(group[0]),
+            "config_digest": config_digest, "reference": REFERENCE_NAMES.get(ranker), "model": model_of(group[0]),
             "sr": _mean(success), "sr_ci": bootstrap_interval(success), "spl": _mean(spl), "spl_ci": bootstrap_interval(spl),
             "budget": budget, "sr_at_k": sr_at_k, "spl_at_k": spl_at_k, "sr_at_1_ci": bootstrap_interval(first),
             "mean_steps": _mean([r["num_steps"] for r in group]),
@@ -121,9 +151,11 @@ def summarise(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] 
         row["paper_sr"], row["paper_spl"] = paper if paper else (None, None)
         rows.append(row)
     _add_comparisons(rows)
+    chosen = primary_comparison(rows, primary)
+    families = add_holm_families(rows, chosen)
     for row in rows:
         del row["_records"]
-    return rows
+    return Analysis(rows, chosen, families)
 
 
 def budget_of(group: list[dict[str, Any]]) -> int:
@@ -159,6 +191,170 @@ def _add_comparisons(rows: list[dict[str, Any]]) -> None:
             row["comparisons"][name] = {"method": reference["method"], "full": full.to_dict(), "at_1": first.to_dict()}
 
 
+# ---------------------------------------------------------------- the primary comparison and the Holm families
+
+PRIMARY_SYNTAX = ("A:B:METRIC:SETTING (A, B: a ranker name or a full row label; METRIC: SR, SPL or SR@K; "
+                  "SETTING: constrained or unconstrained)")
+# Without --primary: the comparison the benchmark exists for (does the semantic ranker beat chance?), at the paper's
+# metric, unconstrained first (the paper's main setting for the local rankers' ranking), else constrained.
+DEFAULT_PRIMARY = (("semantic", "random", "SR", "unconstrained"), ("semantic", "random", "SR", "constrained"))
+SETTING_NAMES = ("constrained", "unconstrained")
+FAMILY_RULE = ("for one episode set, setting and metric (SR, SR@1): every comparison of the exploratory table (each "
+               "method against random and against semantic), the primary comparison excepted")
+
+
+class PrimaryError(UserError, ValueError):
+    """A ``--primary`` that is malformed, names nothing in the results or more than one comparison; names the part."""
+
+
+@dataclass(frozen=True)
+class PrimarySpec:
+    """``--primary A:B:METRIC:SETTING``: the comparison a report exists for."""
+
+    a: str
+    b: str
+    metric: str  # SR, SPL or SR@K
+    setting: str
+
+    @property
+    def k(self) -> int | None:
+        """The movements counted (SR@K), None for the full budget (SR, SPL)."""
+        return int(self.metric[3:]) if self.metric.startswith("SR@") else None
+
+    def text(self) -> str:
+        return f"{self.a}:{self.b}:{self.metric}:{self.setting}"
+
+
+def parse_primary(text: str) -> PrimarySpec:
+    """The parts of ``--primary``; a malformed one is refused naming the part (the results are not read yet)."""
+    parts = [part.strip() for part in str(text).split(":")]
+    if len(parts) != 4:
+        raise PrimaryError(f"--primary wants {PRIMARY_SYNTAX}, got {str(text)[:80]!r}")
+    a, b, metric, setting = parts
+    for part, value in (("A", a), ("B", b)):
+        if not value:
+            raise PrimaryError(f"--primary: {part} is empty; it wants {PRIMARY_SYNTAX}")
+    metric = metric.upper()
+    k = metric[3:]
+    if metric not in ("SR", "SPL") and not (metric.startswith("SR@") and k.isdigit() and k.isascii()
+                                              and 1 <= int(k) <= 100 and not k.startswith("0")):
+        raise PrimaryError(f"--primary: METRIC must be SR, SPL or SR@K (K = 1 .. the movement budget), "
+                           f"got {parts[2][:40]!r}")
+    if setting not in SETTING_NAMES:
+        raise PrimaryError(f"--primary: SETTING must be constrained or unconstrained, got {setting[:40]!r}")
+    if a == b:
+        raise PrimaryError(f"--primary: A and B are both {a[:60]!r}; a comparison needs two rows")
+    return PrimarySpec(a, b, metric, setting)
+
+
+def _named(rows: list[dict[str, Any]], name: str, setting: str) -> list[dict[str, Any]]:
+    return [r for r in rows if r["setting"] == setting and name in (r["ranker"], r["method"])]
+
+
+def resolve_primary(spec: PrimarySpec, rows: list[dict[str, Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The two rows ``spec`` names: each part must name rows of the setting, and together exactly one pair in one
+    episode set; else refused naming the part."""
+    if not any(r["setting"] == spec.setting for r in rows):
+        settings = ", ".join(dict.fromkeys(r["setting"] for r in rows))
+        raise PrimaryError(f"--primary: SETTING {spec.setting!r} has no rows in the results (they hold: {settings})")
+    found = {}
+    for part, name in (("A", spec.a), ("B", spec.b)):
+        found[part] = _named(rows, name, spec.setting)
+        if not found[part]:
+            here = [r for r in rows if r["setting"] == spec.setting]
+            rankers = ", ".join(dict.fromkeys(r["ranker"] for r in here))
+            raise PrimaryError(f"--primary: {part} {name[:60]!r} names no row of the {spec.setting} setting (rankers: "
+                               f"{rankers}; or a full row label from the report's table)")
+    pairs = _pairs(found["A"], found["B"])
+    if not pairs:
+        raise PrimaryError(f"--primary: A {spec.a[:60]!r} and B {spec.b[:60]!r} share no episode set in the "
+                           f"{spec.setting} setting: nothing to pair")
+    if len(pairs) > 1:
+        part = "A" if len({id(x) for x, _ in pairs}) > 1 else "B"
+        name = spec.a if part == "A" else spec.b
+        many = "; ".join(f"{r['method']} ({r['set']})" for r in dict((id(r), r) for r in found[part]).values())
+        raise PrimaryError(f"--primary: {part} {name[:60]!r} is ambiguous: it names {len(found[part])} rows of the "
+                           f"{spec.setting} setting ({many[:300]}); give a full row label, or report one episode set")
+    a_row, b_row = pairs[0]
+    budget = min(a_row["budget"], b_row["budget"])
+    if spec.k is not None and spec.k > budget:
+        raise PrimaryError(f"--primary: METRIC {spec.metric} counts more movements than the budget ({budget})")
+    return a_row, b_row
+
+
+def _pairs(a_rows: list[dict[str, Any]], b_rows: list[dict[str, Any]]) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    return [(x, y) for x in a_rows for y in b_rows if x["set"] == y["set"] and x is not y]
+
+
+def default_primary(rows: list[dict[str, Any]]) -> PrimarySpec | None:
+    """The first of ``DEFAULT_PRIMARY`` whose rows share an episode set in the results."""
+    for a, b, metric, setting in DEFAULT_PRIMARY:
+        if _pairs(_named(rows, a, setting), _named(rows, b, setting)):
+            return PrimarySpec(a, b, metric, setting)
+    return None
+
+
+def primary_comparison(rows: list[dict[str, Any]], spec: PrimarySpec | None) -> dict[str, Any] | None:
+    """The primary comparison over the episodes both rows ran: each side's value, A − B with its paired interval,
+    McNemar's exact p (SR, SR@K; unadjusted: the one confirmatory test) and the sentence the report says."""
+    declared = spec is not None
+    spec = spec or default_primary(rows)
+    if spec is None:
+        return None
+    if declared:
+        a_row, b_row = resolve_primary(spec, rows)
+    else:  # the default takes the first pair of rows (first-seen order) in a set holding both
+        a_row, b_row = _pairs(_named(rows, spec.a, spec.setting), _named(rows, spec.b, spec.setting))[0]
+    pairs = pair_by_episode(a_row["_records"], b_row["_records"])
+
+    def value(record: dict[str, Any]) -> float:
+        if spec.metric == "SPL":
+            return float(record["spl"])
+        return 1.0 if (record["success"] if spec.k is None else success_at(record, spec.k)) else 0.0
+
+    a_values, b_values = [value(x) for x, _ in pairs], [value(y) for _, y in pairs]
+    delta, low, high = paired_bootstrap(a_values, b_values)
+    p = None if spec.metric == "SPL" else mcnemar_exact([v > 0 for v in a_values], [v > 0 for v in b_values])
+    return {
+        "spec": spec.text(), "declared": declared, "a": a_row["method"], "b": b_row["method"],
+        "metric": spec.metric, "setting": spec.setting, "set": a_row["set"], "episodes": len(pairs),
+        "a_value": _mean(a_values), "b_value": _mean(b_values), "delta": delta, "ci": [low, high],
+        "mcnemar_p": p, "excludes_zero": low > 0 or high < 0,
+        "only_a": sum(1 for x, y in zip(a_values, b_values, strict=True) if x > 0 and not y > 0),
+        "only_b": sum(1 for x, y in zip(a_values, b_values, strict=True) if y > 0 and not x > 0),
+        "sentence": verdict(a_row["method"], b_row["method"], delta, (low, high), f"{spec.metric}, {spec.setting}"),
+    }
+
+
+def _is_primary(primary: dict[str, Any] | None, row: dict[str, Any], other: str, metric: str) -> bool:
+    return primary is not None and primary["metric"] == metric and (row["set"], row["setting"]) == (
+        primary["set"], primary["setting"]) and {row["method"], other} == {primary["a"], primary["b"]}
+
+
+def add_holm_families(rows: list[dict[str, Any]], primary: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """Holm-adjust the exploratory McNemar p-values per family (``FAMILY_RULE``): each comparison gains
+    ``holm_p`` (None for the primary comparison, which is not exploratory) and ``family``; the families, listed."""
+    families = []
+    for set_name, setting in _sets(rows):
+        for metric, kind in (("SR", "full"), ("SR@1", "at_1")):
+            members = []
+            for row in (r for r in rows if (r["set"], r["setting"]) == (set_name, setting)):
+                for comparison in row["comparisons"].values():
+                    entry = comparison[kind]
+                    if _is_primary(primary, row, comparison["method"], metric):
+                        entry["holm_p"], entry["family"] = None, None
+                    else:
+                        members.append((f"{row['method']} − {comparison['method']}", entry))
+            if not members:
+                continue
+            name = f"{set_name} | {setting} | {metric}"
+            for (_, entry), adjusted in zip(members, holm([e["mcnemar_p"] for _, e in members]), strict=True):
+                entry["holm_p"], entry["family"] = adjusted, name
+            families.append({"family": name, "set": set_name, "setting": setting, "metric": metric,
+                             "size": len(members), "comparisons": [label for label, _ in members], "rule": FAMILY_RULE})
+    return families
+
+
 def _add_timing(row: dict[str, Any], timings: list[dict[str, Any]]) -> None:
     if not timings:
         return
@@ -190,21 +386,26 @@ def _bound(rows: list[dict[str, Any]], set_name: str, setting: str, ranker: str)
     return next((r for r in rows if (r["set"], r["setting"], r["ranker"]) == (set_name, setting, ranker)), None)
 
 
-def markdown(rows: list[dict[str, Any]], source: str) -> str:
+def markdown(rows: list[dict[str, Any]], source: str, primary: dict[str, Any] | None = None,
+             families: list[dict[str, Any]] | None = None) -> str:
     lines = [
         "# HSG-ON benchmark report",
         "",
         f"Results: `{source}`. Oracle perception (simulator masks, parent receptacles as workspace names) in the",
         "offline iTHOR world; the paper's numbers (full perception: YOLOv8, GPT-4o, LangSAM, BLIP, in AI2-THOR)",
         "are a **different experiment**, printed beside ours for orientation only, never as a reproduction.",
-        "Bounds: *Oracle workspace (upper bound)* ranks the agent's own workspaces by their true distance to the",
-        "target (the evaluator's ground truth, which no method has); *Random workspace (lower bound)* is a seeded",
-        "random order. The rules behind every number are in docs/protocol.md.",
+        f"References: `oracle`, *{RANKER_LABELS['oracle']}*, is the {REFERENCE_KINDS['oracle']}: the true",
+        "distance is the evaluator's ground truth, which no method has, and a ranker can beat it. `random`,",
+        f"*{RANKER_LABELS['random']}*, is the {REFERENCE_KINDS['random']}: a seeded random order.",
+        "The rules behind every number are in docs/protocol.md.",
+        "",
+        _primary_header(primary),
         "",
     ]
+    lines += _primary_section(primary)
     lines += _headroom_section(rows)
     lines += _main_table(rows)
-    lines += _comparison_section(rows)
+    lines += _comparison_section(rows, families or [])
     lines += _by_step_section(rows)
     lines += _findings_section(rows)
     lines += _paper_section()
@@ -212,18 +413,46 @@ def markdown(rows: list[dict[str, Any]], source: str) -> str:
     lines += _timing_section(rows)
     lines += ["", f"SR/SPL intervals: 95 % percentile bootstrap of the mean, {BOOTSTRAP_SAMPLES} resamples, seed "
               f"{BOOTSTRAP_SEED}. Paired intervals resample episodes with both methods' outcomes together (same "
-              "count and seed); McNemar's p is exact (binomial) and two-sided.", ""]
+              "count and seed); McNemar's p is exact (binomial) and two-sided; exploratory p-values are Holm-adjusted "
+              "per family.", ""]
     return "\n".join(lines)
 
 
+def _primary_header(primary: dict[str, Any] | None) -> str:
+    if primary is None:
+        return ("**Primary comparison: none.** No `--primary` was given and the results hold no semantic and random "
+                "rows of one episode set to compare by default; every comparison below is exploratory.")
+    how = ("declared with `--primary " + primary["spec"] + "`" if primary["declared"] else
+           f"the default, `{primary['spec']}` (no `--primary A:B:METRIC:SETTING` was given: semantic against "
+           "chance at SR, unconstrained where it ran, else constrained)")
+    return (f"**Primary comparison**: {primary['a']} − {primary['b']} at {primary['metric']}, {primary['setting']}, "
+            f"on {primary['set']}; {how}. It is the only comparison this report draws a conclusion from; every other "
+            "interval and p-value is exploratory.")
+
+
+def _primary_section(primary: dict[str, Any] | None) -> list[str]:
+    if primary is None:
+        return []
+    p = "— (SPL: no McNemar test)" if primary["mcnemar_p"] is None else _p(primary["mcnemar_p"])
+    return ["## Primary comparison", "",
+            "| A | B | metric | setting | paired episodes | A | B | A − B [paired 95% CI] | only A | only B "
+            "| McNemar p (exact, unadjusted) |",
+            "|---|---|---|---|---:|---:|---:|---|---:|---:|---:|",
+            f"| {primary['a']} | {primary['b']} | {primary['metric']} | {primary['setting']} | {primary['episodes']} | "
+            f"{primary['a_value']:.4f} | {primary['b_value']:.4f} | {_delta(primary['delta'], primary['ci'])} | "
+            f"{primary['only_a']} | {primary['only_b']} | {p} |", "", primary["sentence"], ""]
+
+
 def _headroom_section(rows: list[dict[str, Any]]) -> list[str]:
-    lines = ["## Bounds and headroom (oracle − random, paired over the same episodes)", "",
+    lines = ["## References and headroom (oracle reference − chance reference, paired over the same episodes)", "",
+             "Exploratory. A negative headroom means random beat the oracle reference on those episodes: the oracle "
+             "ranks only the agent's candidates by distance and is no optimum.", "",
              "| set | setting | episodes | oracle SR | random SR | headroom SR | headroom SPL | headroom SR@1 |",
              "|---|---|---:|---:|---:|---|---|---|"]
     for set_name, setting in _sets(rows):
         oracle, random_row = (_bound(rows, set_name, setting, r) for r in ("oracle", "random"))
         if oracle is None or random_row is None or "random" not in oracle["comparisons"]:
-            lines.append(f"| {set_name} | {setting} | — | — | — | not measured: run the oracle and random rankers "
+            lines.append(f"| {set_name} | {setting} | — | — | — | not measured: run the oracle and random references "
                          "(the default `--rankers`) | | |")
             continue
         full, first = oracle["comparisons"]["random"]["full"], oracle["comparisons"]["random"]["at_1"]
@@ -253,19 +482,29 @@ def _main_table(rows: list[dict[str, Any]]) -> list[str]:
                     f"model's row shows —). Paper's other constrained-setting baselines (SR): {baselines}.", ""]
 
 
-def _comparison_section(rows: list[dict[str, Any]]) -> list[str]:
-    lines = ["## Paired comparisons (method − reference, same episodes)", "",
-             "| method | setting | vs | paired episodes | ΔSR [95% CI] | McNemar p | ΔSPL [95% CI] | ΔSR@1 [95% CI] "
-             "| McNemar p (SR@1) |",
-             "|---|---|---|---:|---|---:|---|---|---:|"]
+def _comparison_section(rows: list[dict[str, Any]], families: list[dict[str, Any]]) -> list[str]:
+    lines = ["## Exploratory paired comparisons (method − reference, same episodes)", "",
+             "Exploratory: no conclusion is drawn from these. McNemar p raw and Holm-adjusted within its family "
+             f"({FAMILY_RULE}); the primary comparison's own cell says *primary*.", "",
+             "| method | setting | vs | paired episodes | ΔSR [95% CI] | McNemar p | Holm p | ΔSPL [95% CI] "
+             "| ΔSR@1 [95% CI] | McNemar p (SR@1) | Holm p (SR@1) |",
+             "|---|---|---|---:|---|---:|---:|---|---|---:|---:|"]
     for r in rows:
         for comparison in r["comparisons"].values():
             full, first = comparison["full"], comparison["at_1"]
             lines.append(f"| {r['method']} | {r['setting']} | {comparison['method']} | {full['episodes']} | "
-                         f"{_delta(full['delta_sr'], full['sr_ci'])} | {_p(full['mcnemar_p'])} | "
+                         f"{_delta(full['delta_sr'], full['sr_ci'])} | {_p(full['mcnemar_p'])} | {_holm(full)} | "
                          f"{_delta(full['delta_spl'], full['spl_ci'])} | {_delta(first['delta_sr'], first['sr_ci'])} | "
-                         f"{_p(first['mcnemar_p'])} |")
+                         f"{_p(first['mcnemar_p'])} | {_holm(first)} |")
+    if families:
+        lines += ["", "Holm families: " + "; ".join(f"{f['family']} ({f['size']} comparisons)" for f in families) + "."]
     return lines + [""]
+
+
+def _holm(entry: dict[str, Any]) -> str:
+    if "holm_p" not in entry:
+        return "—"
+    return "primary" if entry["holm_p"] is None else _p(entry["holm_p"])
 
 
 def _by_step_section(rows: list[dict[str, Any]]) -> list[str]:
@@ -288,7 +527,8 @@ def _by_step_section(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def findings(rows: list[dict[str, Any]]) -> list[str]:
-    """What the numbers show, in sentences: headroom, each method against random and semantic."""
+    """What the numbers show, in sentences: headroom, each method against random and semantic (exploratory: no
+    sentence here says one method beats another; only the primary comparison does)."""
     sentences = []
     for set_name, setting in _sets(rows):
         where = f"On {set_name}, {setting}:"
@@ -296,15 +536,17 @@ def findings(rows: list[dict[str, Any]]) -> list[str]:
         if oracle is not None and "random" in oracle["comparisons"]:
             full, first = oracle["comparisons"]["random"]["full"], oracle["comparisons"]["random"]["at_1"]
             sentences.append(
-                f"{where} a ranker can move SR by at most {full['delta_sr']:+.3f} (oracle − random, paired 95 % interval "
-                f"[{full['sr_ci'][0]:+.3f}, {full['sr_ci'][1]:+.3f}]) and first-choice success SR@1 by "
-                f"{first['delta_sr']:+.3f} [{first['sr_ci'][0]:+.3f}, {first['sr_ci'][1]:+.3f}]."
-                + (" At the full budget the set cannot tell a perfect choice from a random one."
-                   if full["sr_ci"][0] <= 0 else ""))
+                f"{where} headroom (oracle reference − chance reference) {full['delta_sr']:+.3f} SR (paired 95 % "
+                f"interval [{full['sr_ci'][0]:+.3f}, {full['sr_ci'][1]:+.3f}]) and {first['delta_sr']:+.3f} at "
+                f"first-choice success SR@1 [{first['sr_ci'][0]:+.3f}, {first['sr_ci'][1]:+.3f}]."
+                + (" At the full budget these episodes do not tell the oracle reference from chance."
+                   if full["sr_ci"][0] <= 0 <= full["sr_ci"][1] else "")
+                + (" Random scored above the oracle reference here: the oracle is a reference, not an optimum."
+                   if full["delta_sr"] < 0 or first["delta_sr"] < 0 else ""))
         else:
-            sentences.append(f"{where} no headroom is measured (the oracle or random bound did not run).")
+            sentences.append(f"{where} no headroom is measured (the oracle or random reference did not run).")
         for r in rows:
-            if (r["set"], r["setting"]) != (set_name, setting) or r["bound"]:
+            if (r["set"], r["setting"]) != (set_name, setting) or r["reference"]:
                 continue
             sentences += _method_sentences(r, random_row, oracle)
     return sentences
@@ -312,7 +554,8 @@ def findings(rows: list[dict[str, Any]]) -> list[str]:
 
 def _method_sentences(row: dict[str, Any], random_row: dict[str, Any] | None,
                       oracle: dict[str, Any] | None) -> list[str]:
-    """One finding per method: where its SR lies against random's interval, its paired verdicts, its headroom share."""
+    """One finding per method: where its SR lies against random's interval and its exploratory paired differences
+    (no verdict: a report concludes only from its primary comparison)."""
     name = row["method"]
     out: list[str] = []
     if random_row is not None:
@@ -322,15 +565,8 @@ def _method_sentences(row: dict[str, Any], random_row: dict[str, Any] | None,
                    f"[{low:.3f}, {high:.3f}].")
     for comparison in row["comparisons"].values():
         full, first = comparison["full"], comparison["at_1"]
-        other = comparison["method"]
-        out.append(verdict(name, other, full["delta_sr"], tuple(full["sr_ci"]), "SR"))  # type: ignore[arg-type]
-        out.append(verdict(name, other, first["delta_sr"], tuple(first["sr_ci"]), "SR@1"))  # type: ignore[arg-type]
-    if random_row is not None and oracle is not None:
-        headroom = oracle["sr_at_k"][0] - random_row["sr_at_k"][0]
-        if headroom > 0:
-            share = (row["sr_at_k"][0] - random_row["sr_at_k"][0]) / headroom
-            out.append(f"{name} closes {share:.0%} of the SR@1 headroom between random and the oracle." if share >= 0 else
-                       f"{name} falls below random at SR@1, by {-share:.0%} of the headroom between random and the oracle.")
+        out.append(f"Exploratory, {name} − {comparison['method']}: SR {_delta(full['delta_sr'], full['sr_ci'])} "
+                   f"(Holm p {_holm(full)}), SR@1 {_delta(first['delta_sr'], first['sr_ci'])} (Holm p {_holm(first)}).")
     return [" ".join(out)] if out else []
 
 
@@ -377,7 +613,7 @@ def _timing_section(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-CSV_FIELDS = ("method", "ranker", "setting", "set", "bound", "episodes", "sr", "sr_lo", "sr_hi", "spl", "spl_lo",
+CSV_FIELDS = ("method", "ranker", "setting", "set", "reference", "episodes", "sr", "sr_lo", "sr_hi", "spl", "spl_lo",
               "spl_hi", "sr_at_1", "sr_at_1_lo", "sr_at_1_hi", "delta_sr_vs_random", "delta_sr_vs_random_lo",
               "delta_sr_vs_random_hi", "mcnemar_p_vs_random", "mean_steps", "mean_path_m", "fallbacks", "paper_sr",
               "paper_spl", "seconds_per_episode")
@@ -390,7 +626,7 @@ def to_csv(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         flat = {**r, "sr_lo": r["sr_ci"][0], "sr_hi": r["sr_ci"][1], "spl_lo": r["spl_ci"][0], "spl_hi": r["spl_ci"][1],
                 "sr_at_1": r["sr_at_k"][0], "sr_at_1_lo": r["sr_at_1_ci"][0], "sr_at_1_hi": r["sr_at_1_ci"][1],
-                "bound": r["bound"] or ""}
+                "reference": r["reference"] or ""}
         versus = r["comparisons"].get("random", {}).get("full")
         if versus:
             flat.update(delta_sr_vs_random=versus["delta_sr"], delta_sr_vs_random_lo=versus["sr_ci"][0],
@@ -400,8 +636,7 @@ def to_csv(rows: list[dict[str, Any]]) -> str:
 
 
 def _short_name(row: dict[str, Any]) -> str:
-    bound = {"upper": " (UB)", "lower": " (LB)"}.get(row["bound"] or "", "")
-    return f"{row['ranker']}{bound}"
+    return f"{row['ranker']} (ref)" if row["reference"] else row["ranker"]
 
 
 def bar_chart(rows: list[dict[str, Any]]) -> Image.Image:
@@ -410,8 +645,8 @@ def bar_chart(rows: list[dict[str, Any]]) -> Image.Image:
     width, panel_h, bar_w = 120 + 90 * max(len(_panel(rows, p)) for p in panels), 260, 28
     image = Image.new("RGB", (width, 40 + panel_h * len(panels)), "white")
     draw = ImageDraw.Draw(image)
-    draw.text((10, 8), "SR (blue) and SPL (orange); black tick = paper (different experiment); UB/LB = bounds",
-              fill="black")
+    draw.text((10, 8), "SR (blue) and SPL (orange); black tick = paper (different experiment); "
+              "(ref) = oracle or chance reference", fill="black")
     for p, panel in enumerate(panels):
         top, base = 40 + p * panel_h, 40 + p * panel_h + panel_h - 50
         scale = panel_h - 80
@@ -444,7 +679,7 @@ def _y_axis(draw: ImageDraw.ImageDraw, x: float, base: float, scale: float, righ
         draw.text((x - 30, y - 6), f"{tick:.2f}", fill="black")
 
 
-# distinct colours for curves; the bounds are always black (oracle) and grey (random)
+# distinct colours for curves; the references are always black (oracle) and grey (random)
 CURVE_COLOURS = ((60, 110, 200), (235, 140, 40), (40, 160, 80), (200, 50, 60), (140, 80, 190), (0, 170, 190),
                  (190, 150, 0), (230, 90, 170))
 BOUND_COLOURS = {"oracle": (0, 0, 0), "random": (150, 150, 150)}
@@ -473,7 +708,7 @@ def by_step_chart(rows: list[dict[str, Any]]) -> Image.Image:
     image = Image.new("RGB", (2 * (plot_w + 90) + 20, 40 + legend_h + len(panels) * (plot_h + 70)), "white")
     draw = ImageDraw.Draw(image)
     draw.text((10, 8), "Success by step: SR@k and SPL@k (only the first k movements count); "
-              "black = oracle (upper bound), grey = random (lower bound)", fill="black")
+              "black = oracle reference, grey = random (chance reference)", fill="black")
     for i, (method, colour) in enumerate(colours.items()):
         y = 30 + 18 * i
         draw.line([14, y + 6, 44, y + 6], fill=colour, width=3)
@@ -567,19 +802,23 @@ def _with_run_facts(record: dict[str, Any], header: dict[str, Any]) -> dict[str,
     return {**record, **{k: v for k, v in extra.items() if v is not None}}
 
 
-def write_report(results: Path | list[Path], out_dir: Path) -> dict[str, Path]:
+def write_report(results: Path | list[Path], out_dir: Path, primary: PrimarySpec | str | None = None) -> dict[str, Path]:
+    """The report files; ``primary`` (``--primary``) is checked against the results before anything is written."""
     paths_in = [results] if isinstance(results, Path) else list(results)
+    spec = parse_primary(primary) if isinstance(primary, str) else primary
     records, timings = read_many(paths_in)
     if not records:
         raise ResultsFileError(f"{', '.join(map(str, paths_in))}: holds no results yet (run `hsgon benchmark run` first)")
-    rows = summarise(records, timings)
+    analysis = analyse(records, timings, spec)
+    rows = analysis.rows
     results = paths_in[0] if len(paths_in) == 1 else Path(", ".join(p.name for p in paths_in))
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": out_dir / "report.md", "csv": out_dir / "report.csv", "json": out_dir / "report.json",
              "chart": out_dir / "report.png", "by_step": out_dir / "report_by_step.png"}
-    write_atomic(paths["markdown"], markdown(rows, results.name))
+    write_atomic(paths["markdown"], markdown(rows, results.name, analysis.primary, analysis.families))
     write_atomic(paths["csv"], to_csv(rows))
-    write_atomic(paths["json"], json.dumps(rows, indent=2, sort_keys=True) + "\n")
+    report = {"primary": analysis.primary, "holm_families": analysis.families, "rows": rows}
+    write_atomic(paths["json"], json.dumps(report, indent=2, sort_keys=True) + "\n")
     for name, chart in (("chart", bar_chart(rows)), ("by_step", by_step_chart(rows))):
         with replacing(paths[name]) as temporary:
             chart.save(temporary, format="PNG")

@@ -3,7 +3,8 @@
 Two methods run on the same episodes are compared episode by episode: the difference in SR and SPL with
 a 95 % paired-bootstrap interval (episodes resampled with replacement, both methods' outcomes kept
 together, seeded so a report is reproducible) and McNemar's exact two-sided p for the success pairs. One
-method "beats" another only when the paired interval excludes 0 (``verdict``).
+method "beats" another only when the paired interval excludes 0 (``verdict``), and a report says so only for its
+one declared primary comparison; the others are exploratory, their p-values Holm-adjusted per family (``holm``).
 
 SR@k and SPL@k count only the first k movements of an episode, read from its step records: success is
 the first step whose ``success`` is true, if it is among the first k; SPL@k uses the metres ``walked`` up
@@ -120,6 +121,20 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> float:
     return min(1.0, 2.0 * tail)
 
 
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjustment of a family's p-values, in the given order: the i-th smallest (from 0) is
+    multiplied by (m - i), kept at least as large as every smaller one's adjusted value, capped at 1. Rejecting
+    where the adjusted p is below a level controls the family-wise error rate at that level."""
+    m = len(p_values)
+    order = sorted(range(m), key=lambda i: p_values[i])
+    adjusted = [0.0] * m
+    running = 0.0
+    for rank, index in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * float(p_values[index])))
+        adjusted[index] = running
+    return adjusted
+
+
 @dataclass(frozen=True)
 class PairedComparison:
     """Method A minus method B over the episodes both ran."""
@@ -181,5 +196,5 @@ def verdict(a: str, b: str, delta: float, interval: tuple[float, float], what: s
         a, b, delta, low, high = b, a, -delta, -high, -low
     if low > 0:
         return f"{a} beats {b} on {what} ({delta:+.3f}, paired 95 % interval [{low:+.3f}, {high:+.3f}] excludes 0)."
-    return (f"{a} and {b} are not told apart on {what} ({delta:+.3f}, paired 95 % interval "
+    return (f"The results do not show a difference between {a} and {b} on {what} ({delta:+.3f}, paired 95 % interval "
             f"[{low:+.3f}, {high:+.3f}] includes 0).")

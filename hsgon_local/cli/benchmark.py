@@ -9,7 +9,7 @@ from pathlib import Path
 from hsgon_local.cli.common import add_common, check_output_dir, check_output_file, emit_json, scenes_from
 from hsgon_local.cli.run_options import add_run_options
 
-# oracle (upper bound) and random (lower bound) run with every benchmark: a report prints the headroom between them
+# the oracle and chance references (oracle, random) run with every benchmark: a report prints the headroom between them
 BENCHMARK_RANKERS = ("oracle", "semantic", "nonhier", "vlfm", "random", "nearest")
 
 
@@ -53,6 +53,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "configuration, never pooled)")
     report.add_argument("--out", type=Path, required=True, help="output folder")
     report.add_argument("--json", action="store_true")
+    report.add_argument("--primary", metavar="A:B:METRIC:SETTING", help="the report's one primary comparison: A, B a "
+                        "ranker name (semantic, random, oracle, ...) or a full row label; METRIC SR, SPL or SR@K; SETTING "
+                        "constrained or unconstrained. Default: semantic:random:SR:unconstrained (else constrained), "
+                        "stated in the report")
     report.set_defaults(handler=make_report)
 
 
@@ -150,10 +154,11 @@ def check_executor(args: argparse.Namespace) -> None:
 
 
 def make_report(args: argparse.Namespace) -> int:
-    from hsgon_local.bench.report import write_report
+    from hsgon_local.bench.report import parse_primary, write_report
 
+    primary = parse_primary(args.primary) if args.primary is not None else None  # before any file is read
     out = check_output_dir(args.out, "--out")
-    paths = write_report(args.results, out)
+    paths = write_report(args.results, out, primary)
     if args.json:
         emit_json({k: str(v) for k, v in paths.items()})
     else:

@@ -39,7 +39,7 @@ BUILTIN_CONFIG_MODULES: dict[str, tuple[str, ...]] = {
     "hsgon_local.adapters.openclip.config": ("openclip-text", "openclip-image"),
     "hsgon_local.adapters.ultralytics.config": ("ultralytics",),
     "hsgon_local.ranking.config": ("semantic", "nonhier", "random", "nearest", "vlfm"),
-    "hsgon_local.evaluation.oracle": ("oracle",),  # the upper bound: only the episode runner fills it
+    "hsgon_local.evaluation.oracle": ("oracle",),  # the oracle reference: only the episode runner fills it
 }
 _MODULE_OF = {name: module for module, names in BUILTIN_CONFIG_MODULES.items() for name in names}
 

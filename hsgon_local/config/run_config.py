@@ -33,9 +33,10 @@ from hsgon_local.config.adapter_registry import (
     short_model_name,
 )
 from hsgon_local.config.profiles import PERCEPTION_PRESETS, PROFILE_LVLM, PROFILES, RANKERS
-from hsgon_local.types.protocol import MAP_MODES
+from hsgon_local.types.protocol import CONSTRAINED_RULES, MAP_MODES
 
-# oracle and random are the upper and lower bounds of every benchmark; vlfm is the VLFM-style frontier baseline
+# oracle and random are the references of every benchmark (oracle: the agent's candidates by true distance, not an
+# optimum; random: chance); vlfm is the VLFM-style frontier baseline
 RANKER_CHOICES = ("semantic", "nonhier", "random", "nearest", "llm", "likelihood", "cooccurrence", "lgx", "oracle", "vlfm")
 FAILURE_POLICIES = ("fail", "fallback")
 
@@ -80,13 +81,20 @@ class ProtocolConfig:
     map: str = field(default="given", metadata=flag(
         "--map", "the agent's free-space map: given (the whole reachable grid, the paper's room protocol) or observed "
         "(its own occupancy grid from depth; houses use it)", choices=MAP_MODES))
+    constrained_rule: str = field(default="path", metadata=flag(
+        "--constrained-rule", "where a constrained movement stops: path (after 1.2 m of path) or radius (the "
+        "paper's wording: at the last path point within 1.2 m straight-line of where the movement began)",
+        choices=CONSTRAINED_RULES))
 
     def to_dict(self) -> dict[str, Any]:
-        """As data; ``map`` only when it is not ``given``, so configurations from before the field keep their
-        digest (and the committed results their bytes)."""
+        """As data; ``map`` only when it is not ``given`` and ``constrained_rule`` only when it is ``radius`` in the
+        constrained setting (the only one it acts in), so configurations from before the fields keep their digest
+        (and the committed results their bytes), whatever the defaults."""
         data = dataclasses.asdict(self)
         if data["map"] == "given":
             del data["map"]
+        if data["constrained_rule"] != "radius" or data["setting"] != "constrained":
+            del data["constrained_rule"]
         return data
 
 
@@ -262,6 +270,9 @@ def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:
         raise ConfigError(f"{name('arrive_tolerance')} must be in (0, 2] m, got {protocol.arrive_tolerance}")
     if protocol.map not in MAP_MODES:
         raise ConfigError(f"{name('map')} must be one of {', '.join(MAP_MODES)}, got {str(protocol.map)[:40]!r}")
+    if protocol.constrained_rule not in CONSTRAINED_RULES:
+        raise ConfigError(f"{name('constrained_rule')} must be one of {', '.join(CONSTRAINED_RULES)}, "
+                          f"got {str(protocol.constrained_rule)[:40]!r}")
 
 
 # ---------------------------------------------------------------- flags built from the configs

@@ -1,4 +1,4 @@
-"""The ``oracle`` ranker (the upper bound) and its config: only the episode runner may fill it.
+"""The ``oracle`` ranker (the oracle reference: not an optimum) and its config: only the episode runner may fill it.
 
 It reads the evaluator's ``SceneTruth``. Its adapter config builds an empty ``OracleSlot``; the runner
 (``hsgon_local.evaluation.runs.run_configured_episode``) fills the slot with an ``OracleRanker`` for one episode
@@ -28,7 +28,7 @@ class OracleOutsideRunnerError(RuntimeError):
 
 
 class OracleRanker:
-    """The upper bound: the agent's own unvisited workspaces (the semantic ranker's candidates), ordered by the
+    """The oracle reference: the agent's own unvisited workspaces (the semantic ranker's candidates), ordered by the
     true horizontal distance from each to the nearest instance of the target, closest first.
 
     Built only by ``run_configured_episode`` from the evaluator's ``SceneTruth``; it sees the agent's graph,
@@ -61,7 +61,7 @@ class OracleSlot:
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         if self.oracle is None:
             raise OracleOutsideRunnerError(
-                "the oracle ranker is an evaluator-side upper bound: only "
+                "the oracle ranker is an evaluator-side reference: only "
                 "hsgon_local.evaluation.runs.run_configured_episode builds it (from the environment's ground truth) "
                 "for the episode it runs; run the episode through it"
             )
@@ -71,7 +71,7 @@ class OracleSlot:
 @register_adapter("oracle", "ranker")
 @dataclass(frozen=True)
 class OracleRankerConfig(AdapterConfig):
-    """The upper bound (true distance to the target): it reads the evaluator's ground truth, so ``build()`` gives
+    """The oracle reference (true distance to the target): it reads the evaluator's ground truth, so ``build()`` gives
     only an empty slot that ``hsgon_local.evaluation.runs.run_configured_episode`` fills for each episode it runs;
     ranking with it anywhere else raises ``OracleOutsideRunnerError``."""
 
@@ -84,7 +84,7 @@ def truth_for_oracle(env: Environment, spec: EpisodeSpec, scan_horizon: float) -
     is loaded here at the pose ``run_episode`` starts from (its frame is the one the episode begins with)."""
     if not isinstance(env, GroundTruthSource):
         raise UserError(f"--ranker oracle needs the ground truth of the world, and {type(env).__name__} gives none; "
-                        "it is an upper bound for simulated or labelled worlds only")
+                        "it is a reference for simulated or labelled worlds only")
     start = spec.start or env.start_pose(spec.scene)
     env.reset(spec.scene, Pose(start.x, start.y, start.z, start.yaw, scan_horizon))
     return env.truth()

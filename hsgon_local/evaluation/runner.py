@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.mapping.grid import ReachableGrid, cut_path
+from hsgon_local.mapping.grid import ReachableGrid, cut_movement
 from hsgon_local.types import NavigateTo, Pose, Rotate
 from hsgon_local.types.interfaces import Agent, Environment, GroundTruthSource
 from hsgon_local.types.protocol import MAP_MODES, SETTINGS, Setting
@@ -205,12 +205,13 @@ def _move(env: Environment, action: NavigateTo, setting: Setting, map_mode: str)
     """Walk one move: metres walked, whether it stopped short of the goal, and (observed map only) whether the
     environment refused a step of the agent's own path."""
     if map_mode == "given":
-        walked = env.follow_path(env.grid.path(env.pose.xz, action.point), setting.max_step_metres)
+        walk = cut_movement(env.grid.path(env.pose.xz, action.point), setting.max_step_metres, setting.constrained_rule)
+        walked = env.follow_path(walk)
         return walked, math.dist(env.pose.xz, action.point) > 1e-6, None
     if action.path is None:
         raise ValueError(f"a {action.kind} move on the observed map carries no path: the agent plans it on its own map")
-    walk = cut_path(action.path, setting.max_step_metres) if setting.max_step_metres is not None else action.path
-    walked = env.follow_path(action.path, setting.max_step_metres)
+    walk = cut_movement(action.path, setting.max_step_metres, setting.constrained_rule)
+    walked = env.follow_path(walk)
     return walked, math.dist(env.pose.xz, action.point) > 1e-6, math.dist(env.pose.xz, walk[-1]) > 1e-6
 
 

@@ -2,7 +2,7 @@
 
 ``make_environment`` builds the world a ``RunConfig`` names and ``run_configured_episode`` runs one episode
 under the run's protocol and failure policy, with the agent ``hsgon_local.agent.assembly.make_agent`` builds
-(what a robot integrator builds too, without this module). The ``oracle`` ranker (the upper bound) is filled
+(what a robot integrator builds too, without this module). The ``oracle`` ranker (the oracle reference) is filled
 here, for the episode run, from the evaluator's truth (``hsgon_local.evaluation.oracle``).
 """
 
@@ -19,7 +19,7 @@ from hsgon_local.ranking.rankers import FallbackRanker
 from hsgon_local.types import Intrinsics
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.interfaces import Closable, Environment
-from hsgon_local.types.protocol import SETTINGS
+from hsgon_local.types.protocol import setting_for
 
 
 class ModelRankerFailure(RuntimeError):
@@ -66,7 +66,8 @@ def run_configured_episode(env: Environment, backend: Backend, spec: EpisodeSpec
     agent = agent or make_agent(backend, cache)
     truth = truth_for_oracle(env, spec, config.environment.horizon) if isinstance(agent.ranker, OracleSlot) else None
     with oracle_for_episode(agent.ranker, truth, spec.target):
-        result = run_episode(env, agent, spec, SETTINGS[config.protocol.setting], max_steps=config.protocol.max_steps,
+        result = run_episode(env, agent, spec, setting_for(config.protocol.setting, config.protocol.constrained_rule),
+                             max_steps=config.protocol.max_steps,
                              scan_horizon=config.environment.horizon, truth=truth,
                              success_distance=config.protocol.success_distance, map_mode=config.protocol.map)
     check_model_served(backend, result)

@@ -138,6 +138,35 @@ def path_length(path: Sequence[tuple[float, float]]) -> float:
     return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(path, path[1:], strict=False)))
 
 
+def cut_movement(path: Sequence[tuple[float, float]], max_metres: float | None,
+                 rule: str = "path") -> list[tuple[float, float]]:
+    """Where one movement along ``path`` stops (docs/protocol.md, "Settings"): the whole path without a limit;
+    ``rule`` "path": after ``max_metres`` of path (``cut_path``); "radius": at ``radius_cut`` of ``max_metres``."""
+    if max_metres is None:
+        return list(path)
+    if rule == "radius":
+        return radius_cut(path, max_metres)
+    if rule != "path":
+        raise ValueError(f"the constrained rule must be path or radius, got {rule!r}")
+    return cut_path(path, max_metres)
+
+
+def radius_cut(path: Sequence[tuple[float, float]], radius: float) -> list[tuple[float, float]]:
+    """The prefix of ``path`` up to its last point before it first leaves the ``radius`` circle (straight line,
+    x-z) around its first point: the paper's "stops once it reaches a point within 1.2 m from the initial position".
+
+    Around furniture or through a doorway this walks more than ``radius`` metres of path, never ends farther
+    than ``radius`` from the start, and ends on a grid point of the path."""
+    if radius < 0:
+        raise ValueError(f"radius must be >= 0, got {radius}")
+    kept = list(path[:1])
+    for point in path[1:]:
+        if math.dist(point, path[0]) > radius + 1e-9:
+            break
+        kept.append(point)
+    return kept
+
+
 def cut_path(path: Sequence[tuple[float, float]], max_metres: float) -> list[tuple[float, float]]:
     """The prefix of ``path`` no longer than ``max_metres``, ending on a grid point.
 

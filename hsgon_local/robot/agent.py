@@ -43,7 +43,7 @@ from hsgon_local.mapping.occupancy import DEFAULT_CAMERA_HEIGHT
 from hsgon_local.types import Action, Intrinsics, NavigateTo, Observation, Pose, Rotate
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.geometry import depth_problem
-from hsgon_local.types.protocol import SETTINGS
+from hsgon_local.types.protocol import SETTINGS, setting_for
 
 MAX_SIDE = 4096  # pixels; the largest frame side the run configuration accepts
 MAX_FREE_SPACE_POINTS = 200_000  # grid points; a 110 m x 110 m floor at 0.25 m
@@ -288,7 +288,8 @@ class RobotAgent:
         name = as_setting(setting or self.config.protocol.setting)
         seed = as_seed(seed)
         with self._lock:
-            self.agent.reset(target, grid, setting=SETTINGS[name], seed=seed, grid_size=size, camera_height=height)
+            movement = setting_for(name, self.config.protocol.constrained_rule)
+            self.agent.reset(target, grid, setting=movement, seed=seed, grid_size=size, camera_height=height)
             self.setting, self.steps, self._started = name, 0, True
             self._last_navigate = False
 

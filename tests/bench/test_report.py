@@ -25,6 +25,7 @@ from hsgon_local.bench.report import (
     curve_colours,
     findings,
     markdown,
+    parse_primary,
     summarise,
     to_csv,
     write_report,
@@ -190,7 +191,7 @@ def test_write_report_files(tmp_path: Path) -> None:
     paths = write_report(results, tmp_path / "report")
     assert set(paths) == {"markdown", "csv", "json", "chart", "by_step"}
     assert all(p.parent == tmp_path / "report" and p.exists() for p in paths.values())
-    rows = json.loads(paths["json"].read_text())
+    rows = json.loads(paths["json"].read_text())["rows"]
     assert [(r["ranker"], r["setting"]) for r in rows] == list(GROUPS)
     assert all(r["seconds_per_episode"] == pytest.approx(1.5) for r in rows)
     assert len(list(csv.DictReader(io.StringIO(paths["csv"].read_text())))) == len(GROUPS)
@@ -268,7 +269,7 @@ def bounded_records(setting: str = "constrained") -> list[dict[str, Any]]:
 
 def test_sr_at_k_from_a_built_results_file_equals_a_hand_count(tmp_path: Path) -> None:
     results = write_jsonl(tmp_path / "results.jsonl", bounded_records())
-    rows = {r["ranker"]: r for r in json.loads(write_report(results, tmp_path / "rep")["json"].read_text())}
+    rows = {r["ranker"]: r for r in json.loads(write_report(results, tmp_path / "rep")["json"].read_text())["rows"]}
     assert rows["oracle"]["sr_at_k"] == pytest.approx([1.0] * 5)
     assert rows["semantic"]["sr_at_k"] == pytest.approx([12 / 20, 12 / 20, 16 / 20, 16 / 20, 16 / 20])
     assert rows["random"]["sr_at_k"] == pytest.approx([2 / 20, 2 / 20, 2 / 20, 12 / 20, 12 / 20])
@@ -279,7 +280,7 @@ def test_sr_at_k_from_a_built_results_file_equals_a_hand_count(tmp_path: Path) -
     text = (tmp_path / "rep" / "report.md").read_text()
     sr_table = section(text, "## Success by step")
     assert "| HSG-ON-semantic | 0.6000 | 0.6000 | 0.8000 | 0.8000 | 0.8000 |" in sr_table
-    assert "| Random workspace (lower bound) | 0.1000 | 0.1000 | 0.1000 | 0.6000 | 0.6000 |" in sr_table
+    assert "| Random workspace (chance reference) | 0.1000 | 0.1000 | 0.1000 | 0.6000 | 0.6000 |" in sr_table
 
 
 def test_headroom_and_paired_comparisons_are_the_paired_statistics() -> None:
@@ -289,54 +290,53 @@ def test_headroom_and_paired_comparisons_are_the_paired_statistics() -> None:
     rows = {r["ranker"]: r for r in summarise(records)}
     group = {name: [r for r in records if r["ranker"] == name] for name in ("oracle", "semantic", "random")}
     expected = compare(group["oracle"], group["random"]).to_dict()
-    assert rows["oracle"]["comparisons"]["random"]["full"] == expected
+    full = rows["oracle"]["comparisons"]["random"]["full"]
+    assert {k: v for k, v in full.items() if k not in ("holm_p", "family")} == expected
     assert expected["delta_sr"] == pytest.approx(1.0 - 12 / 20)
     at_1 = rows["semantic"]["comparisons"]["random"]["at_1"]
-    assert at_1 == compare(group["semantic"], group["random"], k=1).to_dict()
+    assert {k: v for k, v in at_1.items() if k not in ("holm_p", "family")} == compare(
+        group["semantic"], group["random"], k=1).to_dict()
     assert at_1["delta_sr"] == pytest.approx(0.5) and (at_1["only_a"], at_1["only_b"]) == (10, 0)
     assert at_1["mcnemar_p"] == pytest.approx(2 / 2**10)
     assert set(rows["semantic"]["comparisons"]) == {"random"}  # not with itself
     assert set(rows["oracle"]["comparisons"]) == {"random", "semantic"}
     assert rows["random"]["comparisons"] == {}  # the reference: its pairs are already the others' rows
     text = markdown(list(rows.values()), "r.jsonl")
-    headroom = section(text, "## Bounds and headroom")
+    headroom = section(text, "## References and headroom")
     line = next(line for line in headroom if line.startswith("| episodes | constrained | 20 |"))
     assert f"| {expected['delta_sr']:+.3f} [{expected['sr_ci'][0]:+.3f}, {expected['sr_ci'][1]:+.3f}] |" in line
-    paired = section(text, "## Paired comparisons")
-    assert any(line.startswith("| HSG-ON-semantic | constrained | Random workspace (lower bound) | 20 | ")
+    paired = section(text, "## Exploratory paired comparisons")
+    assert any(line.startswith("| HSG-ON-semantic | constrained | Random workspace (chance reference) | 20 | ")
                and f"{at_1['delta_sr']:+.3f} [{at_1['sr_ci'][0]:+.3f}, {at_1['sr_ci'][1]:+.3f}]" in line
                for line in paired)
 
 
-def test_bounds_are_labelled_in_every_table() -> None:
+def test_references_are_labelled_in_every_table() -> None:
     text = markdown(summarise(bounded_records() + bounded_records("unconstrained")), "r.jsonl")
-    for heading in ("## SR and SPL", "## Paired comparisons", "## Success by step", "## Small/movable"):
+    for heading in ("## SR and SPL", "## Exploratory paired comparisons", "## Success by step", "## Small/movable"):
         lines = section(text, heading)
         named = [line for line in lines if "Oracle" in line or "Random" in line]
         assert named, heading
         for line in named:
-            assert ("Oracle workspace (upper bound)" in line) or ("Random workspace (lower bound)" in line), line
-    assert RANKER_LABELS["oracle"].endswith("(upper bound)") and RANKER_LABELS["random"].endswith("(lower bound)")
+            assert ("Oracle workspace (oracle reference)" in line) or ("Random workspace (chance reference)" in line), line
+    assert RANKER_LABELS["oracle"].endswith("(oracle reference)") and RANKER_LABELS["random"].endswith("(chance reference)")
+    assert "bound" not in text.lower()
 
 
-def test_findings_say_beats_only_when_the_paired_interval_excludes_zero() -> None:
+def test_findings_are_exploratory_and_never_say_beats() -> None:
     sentences = findings(summarise(bounded_records()))
-    headroom = next(s for s in sentences if "at most" in s)
-    assert "+0.400" in headroom and "SR@1 by +0.900" in headroom
+    headroom = next(s for s in sentences if "headroom" in s)
+    assert "+0.400 SR" in headroom and "+0.900 at first-choice success SR@1" in headroom
     semantic = next(s for s in sentences if s.startswith("HSG-ON-semantic:"))
-    assert "HSG-ON-semantic beats Random workspace (lower bound) on SR@1 (+0.500" in semantic
+    assert "Exploratory, HSG-ON-semantic − Random workspace (chance reference): SR +0.200" in semantic
+    assert "SR@1 +0.500 [" in semantic and "beats" not in " ".join(sentences)
     assert "lies inside random's 95 % interval [0.400, 0.800]" in semantic  # unpaired overlap, yet paired apart
-    assert "closes 56% of the SR@1 headroom" in semantic  # (0.6 - 0.1) / (1.0 - 0.1)
-    # two methods that never differ are "not told apart" and inside random's interval, never "beats"
+    assert "closes" not in " ".join(sentences)  # the headroom share had no interval: it went (issue 25)
     same = [r for r in bounded_records() if r["ranker"] == "random"]
     nearest = [{**r, "ranker": "nearest", "label": "nearest", "job": r["job"] + "n"} for r in same]
     words = " ".join(findings(summarise(same + nearest)))
-    assert "beats" not in words and "not told apart" in words and "inside random's 95 % interval" in words
+    assert "beats" not in words and "inside random's 95 % interval" in words
     assert "no headroom is measured" in words
-    below = [r for r in bounded_records() if r["ranker"] != "semantic"]
-    below += [{**r, "ranker": "nearest", "label": "nearest", "job": r["job"] + "n", "steps": r["steps"][:0] + [
-        {**r["steps"][0], "success": False}] + r["steps"][1:]} for r in bounded_records() if r["ranker"] == "random"]
-    assert "Nearest workspace falls below random at SR@1" in " ".join(findings(summarise(below)))
 
 
 def test_a_local_llm_row_is_named_after_its_model_never_the_papers_gpt4o_row() -> None:
@@ -366,12 +366,12 @@ def test_episode_sets_are_kept_apart_with_their_own_headroom(tmp_path: Path) -> 
                     "config_digest": scenes} for r in bounded_records()]
         files.append(tmp_path / name)
         files[-1].write_text(json.dumps(header) + "\n" + "".join(json.dumps(r) + "\n" for r in records))
-    rows = json.loads(write_report(files, tmp_path / "rep")["json"].read_text())
+    rows = json.loads(write_report(files, tmp_path / "rep")["json"].read_text())["rows"]
     assert {r["set"] for r in rows} == {"built-in scenes (rooms.json.gz)", "houses.json.gz"}  # built-in: its files
     assert all(r["budget"] == 7 and len(r["sr_at_k"]) == 7 for r in rows)  # the header's budget, not the steps run
     assert all(r["method"].startswith(("HSG-ON", "Oracle", "Random")) and "[config" not in r["method"] for r in rows)
     text = (tmp_path / "rep" / "report.md").read_text()
-    headroom = section(text, "## Bounds and headroom")
+    headroom = section(text, "## References and headroom")
     assert sum(line.startswith("| built-in scenes (rooms.json.gz) | constrained | 20 |") for line in headroom) == 1
     assert sum(line.startswith("| houses.json.gz | constrained | 20 |") for line in headroom) == 1
 
@@ -379,8 +379,8 @@ def test_episode_sets_are_kept_apart_with_their_own_headroom(tmp_path: Path) -> 
 def test_by_step_chart_draws_a_curve_per_method(tmp_path: Path) -> None:
     rows = summarise(bounded_records() + bounded_records("unconstrained"))
     colours = curve_colours(rows)
-    assert colours["Oracle workspace (upper bound)"] == (0, 0, 0)
-    assert colours["Random workspace (lower bound)"] == (150, 150, 150)
+    assert colours["Oracle workspace (oracle reference)"] == (0, 0, 0)
+    assert colours["Random workspace (chance reference)"] == (150, 150, 150)
     pixels = np.asarray(by_step_chart(rows).convert("RGB"))
     for method, colour in colours.items():
         assert (pixels == colour).all(axis=2).sum() > 200, method  # legend plus four curves
@@ -391,3 +391,131 @@ def test_an_episode_twice_in_one_configuration_is_refused_by_name() -> None:
     records.append({**records[1], "job": "again"})  # semantic's first episode, a second time
     with pytest.raises(ResultsFileError, match="S0/T"):
         summarise(records)
+
+
+# ---------------------------------------------------------------- references and the primary comparison (issue 25)
+
+
+def random_beats_oracle(setting: str = "unconstrained") -> list[dict[str, Any]]:
+    """Random finds 8 of 10 at step 1, the oracle 5 at step 1 and none after; semantic 6 at step 2."""
+    records = []
+    for e in range(10):
+        episode = f"R{e}/T"
+        records.append(stepped(episode, "oracle", setting, 1 if e < 5 else None))
+        records.append(stepped(episode, "random", setting, 1 if e < 8 else None))
+        records.append(stepped(episode, "semantic", setting, 2 if e < 6 else None))
+    return records
+
+
+def test_random_beating_the_oracle_is_reported_without_calling_either_a_bound(tmp_path: Path) -> None:
+    results = write_jsonl(tmp_path / "results.jsonl", random_beats_oracle())
+    paths = write_report(results, tmp_path / "rep")
+    text = paths["markdown"].read_text()
+    for path in paths.values():
+        if path.suffix != ".png":
+            assert "bound" not in path.read_text().lower(), path.name
+    assert "Oracle workspace (oracle reference)" in text and "Random workspace (chance reference)" in text
+    assert "not an optimum" in text
+    headroom = section(text, "## References and headroom")
+    assert any(line.startswith("| episodes | unconstrained | 10 | 0.5000 | 0.8000 | -0.300 [") for line in headroom)
+    assert any("Random scored above the oracle reference" in line for line in findings(summarise(random_beats_oracle())))
+    rows = json.loads(paths["json"].read_text())["rows"]
+    assert {r["ranker"]: r["reference"] for r in rows} == {"oracle": "oracle reference", "random": "chance reference",
+                                                          "semantic": None}
+    assert {r["ranker"]: r["reference"] for r in csv.DictReader(io.StringIO(paths["csv"].read_text()))} == {
+        "oracle": "oracle reference", "random": "chance reference", "semantic": ""}
+
+
+def test_without_primary_the_default_is_stated_in_the_header_and_recorded(tmp_path: Path) -> None:
+    results = write_jsonl(tmp_path / "results.jsonl", bounded_records() + bounded_records("unconstrained"))
+    paths = write_report(results, tmp_path / "rep")
+    text = paths["markdown"].read_text()
+    header = text.split("## ")[0]
+    assert "**Primary comparison**: HSG-ON-semantic − Random workspace (chance reference) at SR, unconstrained" in header
+    assert "the default, `semantic:random:SR:unconstrained`" in header
+    assert text.index("## Primary comparison") < text.index("## References and headroom")  # stated first
+    primary = json.loads(paths["json"].read_text())["primary"]
+    assert primary["spec"] == "semantic:random:SR:unconstrained" and primary["declared"] is False
+    # only constrained rows: the default falls back to constrained; no semantic/random pair: none, said so
+    constrained = write_report(write_jsonl(tmp_path / "c.jsonl", bounded_records()), tmp_path / "c")
+    assert json.loads(constrained["json"].read_text())["primary"]["spec"] == "semantic:random:SR:constrained"
+    lonely = [r for r in bounded_records() if r["ranker"] != "random"]
+    none = write_report(write_jsonl(tmp_path / "n.jsonl", lonely), tmp_path / "n")
+    assert "**Primary comparison: none.**" in none["markdown"].read_text()
+    assert json.loads(none["json"].read_text())["primary"] is None
+
+
+def test_the_primary_metric_equals_a_hand_count_and_says_beats_only_when_its_interval_excludes_zero(
+        tmp_path: Path) -> None:
+    results = write_jsonl(tmp_path / "results.jsonl", bounded_records())
+
+    def primary(spec: str) -> tuple[dict[str, Any], str]:
+        paths = write_report(results, tmp_path / spec.replace(":", "_").replace("@", "at"), spec)
+        return json.loads(paths["json"].read_text())["primary"], paths["markdown"].read_text()
+
+    # SR@1: semantic finds 12 of 20 at step 1, random 2 (both of them among semantic's 12): 10 discordant, all A's
+    at_1, text = primary("semantic:random:SR@1:constrained")
+    assert (at_1["a_value"], at_1["b_value"], at_1["episodes"]) == (pytest.approx(0.6), pytest.approx(0.1), 20)
+    assert at_1["delta"] == pytest.approx(0.5) and (at_1["only_a"], at_1["only_b"]) == (10, 0)
+    assert at_1["mcnemar_p"] == pytest.approx(2 / 2**10) and at_1["declared"] is True
+    assert "declared with `--primary semantic:random:SR@1:constrained`" in text
+    assert "HSG-ON-semantic beats Random workspace (chance reference) on SR@1, constrained (+0.500" in text
+    # SR@2 random vs the oracle by full label: 2 vs 20 at step 2; SPL: semantic 1/step of success, random 1/4
+    sr2, _ = primary("Random workspace (chance reference):oracle:SR@2:constrained")
+    assert (sr2["a_value"], sr2["b_value"], sr2["only_b"]) == (pytest.approx(0.1), pytest.approx(1.0), 18)
+    spl, text = primary("semantic:random:SPL:constrained")
+    assert spl["a_value"] == pytest.approx((12 + 4 / 3) / 20) and spl["b_value"] == pytest.approx((2 + 10 / 4) / 20)
+    assert spl["mcnemar_p"] is None and "SPL: no McNemar test" in text
+    # a primary whose interval includes 0: no "beats" anywhere in the report
+    never = [r for r in bounded_records() if r["ranker"] == "random"]
+    twin = [{**r, "ranker": "nearest", "label": "nearest", "job": r["job"] + "n"} for r in never]
+    tie = write_jsonl(tmp_path / "tie.jsonl", never + twin)
+    paths = write_report(tie, tmp_path / "tie", "nearest:random:SR:constrained")
+    text = paths["markdown"].read_text()
+    assert "beats" not in text and "do not show a difference between Nearest workspace and Random workspace" in text
+    assert json.loads(paths["json"].read_text())["primary"]["excludes_zero"] is False
+
+
+def test_the_exploratory_p_values_are_holm_adjusted_per_stated_family() -> None:
+    from hsgon_local.bench.report import analyse
+    from hsgon_local.bench.stats import holm
+
+    analysis = analyse(bounded_records(), primary=parse_primary("semantic:random:SR@1:constrained"))
+    rows = {r["ranker"]: r for r in analysis.rows}
+    family = next(f for f in analysis.families if f["metric"] == "SR@1")
+    assert family["size"] == 2 and "primary comparison excepted" in family["rule"]  # oracle-semantic, oracle-random
+    raw = [rows["oracle"]["comparisons"][name]["at_1"]["mcnemar_p"] for name in ("semantic", "random")]
+    assert [rows["oracle"]["comparisons"][name]["at_1"]["holm_p"] for name in ("semantic", "random")] == holm(raw)
+    assert rows["semantic"]["comparisons"]["random"]["at_1"]["holm_p"] is None  # the primary: not exploratory
+    assert next(f for f in analysis.families if f["metric"] == "SR")["size"] == 3
+    text = markdown(analysis.rows, "r.jsonl", analysis.primary, analysis.families)
+    assert ("Holm families: episodes | constrained | SR (3 comparisons); "
+            "episodes | constrained | SR@1 (2 comparisons)") in text
+
+
+@pytest.mark.parametrize("spec, words", [
+    ("semantic:random:SR", "--primary wants A:B:METRIC:SETTING"),
+    ("semantic:random:SR:constrained:x", "--primary wants A:B:METRIC:SETTING"),
+    (":random:SR:constrained", "--primary: A is empty"),
+    ("semantic:random:HIT@1:constrained", "--primary: METRIC must be SR, SPL or SR@K"),
+    ("semantic:random:SR@0:constrained", "--primary: METRIC must be SR, SPL or SR@K"),
+    ("semantic:random:SR@x:constrained", "--primary: METRIC must be SR, SPL or SR@K"),
+    ("semantic:random:SR:indoors", "--primary: SETTING must be constrained or unconstrained"),
+    ("semantic:semantic:SR:constrained", "--primary: A and B are both 'semantic'"),
+    ("llm:random:SR:constrained", "--primary: A 'llm' names no row of the constrained setting"),
+    ("semantic:HSG-ON-LLM:SR:constrained", "--primary: B 'HSG-ON-LLM' names no row"),
+    ("semantic:random:SR:unconstrained", "--primary: SETTING 'unconstrained' has no rows in the results"),
+    ("semantic:random:SR@6:constrained", "--primary: METRIC SR@6 counts more movements than the budget (5)"),
+    ("semantic:random:SR:constrained", "--primary: A 'semantic' is ambiguous: it names 2 rows"),
+])
+def test_a_bad_primary_is_refused_naming_the_part_before_anything_is_written(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], spec: str, words: str) -> None:
+    records = bounded_records()
+    other = [{**r, "job": r["job"] + "|b", "config_digest": "other"} for r in records if r["ranker"] == "semantic"]
+    results = write_jsonl(tmp_path / "results.jsonl", [{**r, "config_digest": "one"} for r in records] + (
+        other if "ambiguous" in words else []))
+    out = tmp_path / "rep"
+    assert main(["benchmark", "report", str(results), "--out", str(out), "--primary", spec]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not (out / "report.md").exists()

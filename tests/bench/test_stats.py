@@ -14,6 +14,7 @@ from hsgon_local.bench.stats import (
     bootstrap_interval,
     by_step,
     compare,
+    holm,
     mcnemar_exact,
     pair_by_episode,
     paired_bootstrap,
@@ -131,7 +132,7 @@ def test_verdict_says_beats_only_when_the_interval_excludes_zero() -> None:
     assert verdict("A", "B", -0.1, (-0.2, -0.01)) == ("B beats A on SR (+0.100, paired 95 % interval [+0.010, +0.200] "
                                                        "excludes 0).")
     text = verdict("A", "B", 0.05, (-0.01, 0.1))
-    assert "beats" not in text and "not told apart" in text
+    assert "beats" not in text and "do not show a difference between A and B" in text
     assert "beats" not in verdict("A", "B", 0.0, (0.0, 0.0))  # touching 0 is not excluding it
 
 
@@ -168,3 +169,12 @@ def test_bootstrap_interval() -> None:
     assert wide[1] - wide[0] > narrow[1] - narrow[0]
     a, b = [rng.uniform(0, 1) for _ in range(30)], [rng.uniform(0, 1) for _ in range(30)]
     assert paired_bootstrap(a, b)[1:] == bootstrap_interval([x - y for x, y in zip(a, b, strict=True)])  # one resampler
+
+
+def test_holm_against_a_hand_computed_case() -> None:
+    # sorted 0.01, 0.02, 0.03, 0.04 (m = 4): x4 = 0.04, x3 = 0.06, x2 = 0.06, x1 = 0.04 -> running max 0.04, 0.06,
+    # 0.06, 0.06; given out of order, each comes back in its own place
+    assert holm([0.03, 0.01, 0.04, 0.02]) == pytest.approx([0.06, 0.04, 0.06, 0.06])
+    # 0.001 x 3 = 0.003; 0.2 x 2 = 0.4; 0.6 x 1 = 0.6 (already monotone); a large one is capped at 1
+    assert holm([0.6, 0.001, 0.2]) == pytest.approx([0.6, 0.003, 0.4])
+    assert holm([0.5, 0.5]) == pytest.approx([1.0, 1.0]) and holm([]) == [] and holm([0.2]) == [0.2]

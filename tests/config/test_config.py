@@ -241,7 +241,7 @@ def test_a_report_over_two_configurations_keeps_them_apart(two_episodes: Path, t
     assert main(_bench(two_episodes, second, "--horizon", "10")) == 0
     assert main(["benchmark", "report", str(first), str(second), "--out", str(tmp_path / "rep"), "--json"]) == 0
     capsys.readouterr()
-    rows = json.loads((tmp_path / "rep" / "report.json").read_text())
+    rows = json.loads((tmp_path / "rep" / "report.json").read_text())["rows"]
     assert len(rows) == 2 and all(r["episodes"] == 2 for r in rows)
     assert {r["method"] for r in rows} == {f"HSG-ON-semantic [config {r['config_digest'][:8]}]" for r in rows}
     assert main(["benchmark", "report", str(first), str(first), "--out", str(tmp_path / "rep2")]) == EXIT_BAD_INPUT
@@ -333,6 +333,38 @@ def test_a_bad_map_mode_is_refused_naming_the_field(capsys) -> None:
     with pytest.raises(SystemExit) as exit_info:
         main(["episode", "--scene", "FloorPlan1", "--target", "Kettle", "--map", "seen"])
     assert exit_info.value.code == EXIT_BAD_INPUT and "--map" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- the constrained rule (issue 25)
+
+
+def test_the_constrained_rule_is_recorded_only_when_radius_in_the_constrained_setting() -> None:
+    path, explicit = make_run_config("local"), make_run_config("local", constrained_rule="path")
+    radius = make_run_config("local", constrained_rule="radius")
+    assert "constrained_rule" not in path.to_dict()["protocol"] and path.to_dict() == explicit.to_dict()
+    assert digest(provenance(path)) == digest(provenance(explicit))
+    record = provenance(radius)
+    assert record["config"]["protocol"]["constrained_rule"] == "radius"
+    assert record["derived"]["setting"]["constrained_rule"] == "radius" and "constrained_rule" not in (
+        provenance(path)["derived"]["setting"])
+    assert first_difference(provenance(path), record)[0] == "config.protocol.constrained_rule"
+    assert load_config_file_text(config_to_toml(radius)).protocol.constrained_rule == "radius"
+    # unconstrained, where no movement is cut, either rule is the same measurement: one digest
+    loose = [make_run_config("local", setting="unconstrained", constrained_rule=rule) for rule in ("path", "radius")]
+    assert digest(provenance(loose[0])) == digest(provenance(loose[1]))
+
+
+def test_a_bad_constrained_rule_is_refused_naming_the_field(capsys) -> None:
+    with pytest.raises(ConfigError, match="--constrained-rule"):
+        make_run_config("local", constrained_rule="circle")
+    with pytest.raises(ConfigError, match="protocol.constrained_rule must be one of path, radius"):
+        load_config_file_text('backend = "local"\n[protocol]\nconstrained_rule = "Radius"\n')
+    with pytest.raises(ConfigError, match="protocol.constrained_rule"):
+        load_config_file_text('backend = "local"\n[protocol]\nconstrained_rule = 1.2\n')
+    for bad in ("circle", ""):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["episode", "--scene", "FloorPlan1", "--target", "Kettle", "--constrained-rule", bad])
+        assert exit_info.value.code == EXIT_BAD_INPUT and "--constrained-rule" in capsys.readouterr().err
 
 
 def test_house_sets_default_to_the_observed_map_and_resume_across_modes_is_refused(tmp_path: Path, capsys) -> None:

@@ -29,6 +29,7 @@ from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.perception.pipeline import Perception
 from hsgon_local.ranking.rankers import NearestRanker, NonHierarchicalRanker, RandomRanker, SemanticRanker
 from hsgon_local.types import Pose, Ranking
+from hsgon_local.types.protocol import setting_for
 from hsgon_local.world.scenes import SceneError
 from hsgon_local.world.truth import SceneTruth
 
@@ -244,6 +245,21 @@ def test_episode_outcome_matches_our_computation(ithor_scenes, episodes, scene_n
 def test_episodes_cover_success_and_failure(episodes):
     outcomes = {result.success for result, _ in episodes.values()}
     assert outcomes == {True, False}
+
+
+def test_the_radius_rule_ends_every_movement_within_12m_straight_line_of_where_it_began(ithor_scenes, encoder):
+    env = OfflineEnvironment(ithor_scenes)
+    longer = 0
+    for scene, target in [*EPISODES, FAR_EPISODE]:
+        agent = HSGONAgent(oracle(), SemanticRanker(encoder))
+        spec = EpisodeSpec(scene, target, f"{scene}/{target}")
+        result = run_episode(env, agent, spec, setting_for("constrained", "radius"))
+        here = env.trajectory[0]
+        for step in result.steps:
+            assert math.dist(here, step["position"]) <= 1.2 + 1e-6
+            longer += step["walked"] > 1.2 + 1e-6  # around furniture the path is longer than the circle
+            here = tuple(step["position"])
+    assert longer > 0
 
 
 def test_constrained_steps_never_walk_more_than_12m(episodes):

@@ -1,4 +1,4 @@
-"""The oracle ranker (the upper bound): its order is the true distance to the target, only the runner builds it,
+"""The oracle ranker (the oracle reference): its order is the true distance to the target, only the runner builds it,
 and no agent-side object ever holds the evaluator's truth except the oracle the runner injected."""
 
 from __future__ import annotations

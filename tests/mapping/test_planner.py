@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hsgon_local.mapping.grid import ReachableGrid, UnreachableGoalError, cut_path, path_length
+from hsgon_local.mapping.grid import ReachableGrid, UnreachableGoalError, cut_movement, cut_path, path_length, radius_cut
 
 SCENES = ["FloorPlan1", "FloorPlan8", "FloorPlan15", "FloorPlan301", "FloorPlan329"]
 PAIRS_PER_SCENE = 25
@@ -213,3 +213,40 @@ def test_cut_path_edges(long_path):
 def test_cut_path_negative(metres):
     with pytest.raises(ValueError, match="max_metres"):
         cut_path([(0.0, 0.0), (0.25, 0.0)], metres)
+
+
+# ---------------------------------------------------------------- the constrained rules (issue 25)
+
+
+def l_shaped_path() -> list[tuple[float, float]]:
+    """A* on a one-cell-wide L: 1 m east along z = 0, then north along x = 1 m, to (1.0, 1.5)."""
+    cells = [(i, 0) for i in range(5)] + [(4, j) for j in range(1, 7)]
+    grid = ReachableGrid(np.array(cells, dtype=float) * G, G)
+    path = grid.path((0.0, 0.0), (1.0, 1.5))
+    assert path == [(i * G, 0.0) for i in range(5)] + [(1.0, j * G) for j in range(1, 7)]
+    return path
+
+
+def test_the_radius_rule_stops_at_the_last_point_inside_the_circle_and_the_path_rule_after_its_metres() -> None:
+    path = l_shaped_path()
+    # path rule: 1.0 m east, the next step would make 1.25 m of path > 1.2 m
+    assert cut_movement(path, 1.2, "path")[-1] == (1.0, 0.0) == cut_path(path, 1.2)[-1]
+    # radius rule: (1.0, 0.5) is 1.118 m from the start, (1.0, 0.75) 1.25 m: the first point outside the circle
+    radius = cut_movement(path, 1.2, "radius")
+    assert radius == path[:7] and radius[-1] == (1.0, 0.5) == radius_cut(path, 1.2)[-1]
+    assert path_length(radius) == pytest.approx(1.5)  # more path than the path rule allows, never beyond 1.2 m
+    assert cut_movement(path, None, "radius") == path == cut_movement(path, None, "path")  # unconstrained: whole
+
+
+def test_the_radius_rule_stops_where_the_path_first_leaves_the_circle_even_if_it_comes_back() -> None:
+    out_and_back = [(0.0, 0.0), (0.25, 0.0), (0.5, 0.0), (0.5, 0.25), (0.25, 0.25), (0.0, 0.25)]
+    assert radius_cut(out_and_back, 0.5) == out_and_back[:3]  # (0.5, 0.25) is 0.56 m away: stop at (0.5, 0)
+    assert radius_cut(out_and_back, 0.0) == out_and_back[:1] and radius_cut([], 1.2) == []
+    assert radius_cut(out_and_back[:3], 0.5) == out_and_back[:3]  # exactly on the circle: kept
+
+
+def test_a_bad_rule_or_radius_is_refused() -> None:
+    with pytest.raises(ValueError, match="path or radius"):
+        cut_movement(l_shaped_path(), 1.2, "circle")
+    with pytest.raises(ValueError, match="radius must be >= 0"):
+        radius_cut(l_shaped_path(), -1.0)
