@@ -122,9 +122,9 @@ def analyse(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] | 
     labels = [(set_name, label, setting) for set_name, label, setting, _ in groups]
     rows = []
     for (set_name, label, setting, config_digest), group in groups.items():
-        ranker = group[0]["ranker"]
+        ranker, base_label = group[0]["ranker"], label
         if labels.count((set_name, label, setting)) > 1:  # same method name, another configuration: say which
-            label = f"{label} [config {config_digest[:8]}]"
+            label = _configuration_label(groups, (set_name, label, setting, config_digest))
         success = [1.0 if r["success"] else 0.0 for r in group]
         spl = [float(r["spl"]) for r in group]
         budget = budget_of(group)
@@ -132,6 +132,7 @@ def analyse(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] | 
         first = [1.0 if success_at(r, 1) else 0.0 for r in group]
         row: dict[str, Any] = {
             "method": label, "ranker": ranker, "setting": setting, "episodes": len(group), "set": set_name,
+            "base_method": base_label, "constrained_rule": _rule(group[0]),
             "config_digest": config_digest, "reference": REFERENCE_NAMES.get(ranker), "model": model_of(group[0]),
             "sr": _mean(success), "sr_ci": bootstrap_interval(success), "spl": _mean(spl), "spl_ci": bootstrap_interval(spl),
             "budget": budget, "sr_at_k": sr_at_k, "spl_at_k": spl_at_k, "sr_at_1_ci": bootstrap_interval(first),
@@ -158,6 +159,22 @@ def analyse(records: list[dict[str, Any]], timings: dict[str, dict[str, Any]] | 
     return Analysis(rows, chosen, families)
 
 
+def _configuration_label(groups: dict[tuple[str, str, str, str], list[dict[str, Any]]],
+                         key: tuple[str, str, str, str]) -> str:
+    """A method's label where another configuration shares its name: by its constrained rule when that is what
+    tells them apart, else by its configuration digest."""
+    set_name, label, setting, config_digest = key
+    twins = [k for k in groups if k[:3] == key[:3]]
+    rules = [_rule(groups[k][0]) for k in twins]
+    if len(set(rules)) == len(rules):
+        return f"{label} [{_rule(groups[key][0])} rule]"
+    return f"{label} [config {config_digest[:8]}]"
+
+
+def _rule(record: dict[str, Any]) -> str:
+    return str(record.get("constrained_rule") or "path")
+
+
 def budget_of(group: list[dict[str, Any]]) -> int:
     """The movement budget of a group: its protocol's max_steps where the records know it, else the most steps run."""
     known = [r["max_steps"] for r in group if isinstance(r.get("max_steps"), int)]
@@ -169,17 +186,34 @@ def reference_rows(rows: list[dict[str, Any]], row: dict[str, Any]) -> dict[str,
     row is compared only with the references before it (semantic with random, random with none): no pair twice."""
     wanted = REFERENCES[:REFERENCES.index(row["ranker"])] if row["ranker"] in REFERENCES else REFERENCES
     found: dict[str, dict[str, Any]] = {}
+    for same_rule in (True, False):  # a reference under the row's own constrained rule first
+        for other in rows:
+            if (other["set"], other["setting"]) == (row["set"], row["setting"]) and other["ranker"] in wanted and (
+                    not same_rule or other["constrained_rule"] == row["constrained_rule"]):
+                found.setdefault(other["ranker"], other)
+    return found
+
+
+def configuration_twins(rows: list[dict[str, Any]], row: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The earlier rows of the same method (name) in the same set and setting under another configuration (e.g.
+    the constrained rule, the room layer off): each is paired with it, keyed by its label."""
+    found: dict[str, dict[str, Any]] = {}
     for other in rows:
-        if (other["set"], other["setting"]) == (row["set"], row["setting"]) and other["ranker"] in wanted:
-            found.setdefault(other["ranker"], other)
+        if other is row:
+            break
+        if (other["set"], other["setting"], other["base_method"]) == (row["set"], row["setting"], row["base_method"]):
+            found[other["method"]] = other
     return found
 
 
 def _add_comparisons(rows: list[dict[str, Any]]) -> None:
-    """Each row against random and semantic on their shared episodes, at the full budget and at SR@1."""
+    """Each row against random and semantic on their shared episodes, and against its own method's earlier
+    configurations, at the full budget and at SR@1."""
     for row in rows:
         row["comparisons"] = {}
-        for name, reference in reference_rows(rows, row).items():
+        references = reference_rows(rows, row)
+        twins = {k: v for k, v in configuration_twins(rows, row).items() if all(v is not r for r in references.values())}
+        for name, reference in {**references, **twins}.items():
             if reference is row:
                 continue
             try:
@@ -798,7 +832,8 @@ def _with_run_facts(record: dict[str, Any], header: dict[str, Any]) -> dict[str,
         files = [f.get("file") for f in fact("scenes", "files") or [] if isinstance(f, dict)]
         scenes = f"built-in scenes ({', '.join(map(str, files))})" if files else "built-in scenes"
     extra = {"episode_set": record.get("episode_set") or scenes,
-             "max_steps": record.get("max_steps") or fact("config", "protocol", "max_steps")}
+             "max_steps": record.get("max_steps") or fact("config", "protocol", "max_steps"),
+             "constrained_rule": record.get("constrained_rule") or fact("config", "protocol", "constrained_rule")}
     return {**record, **{k: v for k, v in extra.items() if v is not None}}
 
 

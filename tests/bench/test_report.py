@@ -519,3 +519,45 @@ def test_a_bad_primary_is_refused_naming_the_part_before_anything_is_written(
     err = capsys.readouterr().err
     assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (out / "report.md").exists()
+
+
+def rule_files(tmp_path: Path) -> list[Path]:
+    """The same 20 episodes under the path rule (bounded_records) and under the radius rule, where semantic finds 4
+    more at step 2 (episodes 16-19) and random is as before; each file's header says its rule (absent: path)."""
+    from hsgon_local.bench.benchmark import RESULTS_FORMAT
+
+    files = []
+    for rule in ("path", "radius"):
+        protocol = {"max_steps": 5, **({"constrained_rule": "radius"} if rule == "radius" else {})}
+        header = {"format": RESULTS_FORMAT, "header": {"config": {"protocol": protocol}}}
+        records = []
+        for r in bounded_records():
+            if r["ranker"] == "oracle":
+                continue
+            if rule == "radius" and r["ranker"] == "semantic" and not r["success"]:
+                r = stepped(r["episode_id"], "semantic", "constrained", 2)
+            records.append({**r, "job": f"{r['job']}|{rule}", "config_digest": f"{r['ranker']}-{rule}"})
+        files.append(tmp_path / f"{rule}.jsonl")
+        files[-1].write_text(json.dumps(header) + "\n" + "".join(json.dumps(r) + "\n" for r in records))
+    return files
+
+
+def test_two_constrained_rules_are_labelled_by_rule_and_paired_with_each_other(tmp_path: Path) -> None:
+    spec = "HSG-ON-semantic [radius rule]:HSG-ON-semantic [path rule]:SR:constrained"
+    paths = write_report(rule_files(tmp_path), tmp_path / "rep", spec)
+    report = json.loads(paths["json"].read_text())
+    rows = {r["method"]: r for r in report["rows"]}
+    assert set(rows) == {f"{m} [{rule} rule]" for m in ("HSG-ON-semantic", "Random workspace (chance reference)")
+                         for rule in ("path", "radius")}
+    radius = rows["HSG-ON-semantic [radius rule]"]
+    assert radius["comparisons"]["random"]["method"] == "Random workspace (chance reference) [radius rule]"
+    assert set(radius["comparisons"]) == {"random", "HSG-ON-semantic [path rule]"}
+    assert set(rows["Random workspace (chance reference) [radius rule]"]["comparisons"]) == {
+        "Random workspace (chance reference) [path rule]"}
+    primary = report["primary"]  # semantic: 20 of 20 under radius, 16 of 20 under path; 4 discordant, all radius's
+    assert (primary["a_value"], primary["b_value"]) == (pytest.approx(1.0), pytest.approx(0.8))
+    assert (primary["only_a"], primary["only_b"], primary["mcnemar_p"]) == (4, 0, pytest.approx(0.125))
+    twin = radius["comparisons"]["HSG-ON-semantic [path rule]"]["full"]
+    assert twin["holm_p"] is None  # the primary's own cell
+    assert "| HSG-ON-semantic [radius rule] | constrained | HSG-ON-semantic [path rule] | 20 |" in paths[
+        "markdown"].read_text()
