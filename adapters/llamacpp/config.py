@@ -9,6 +9,7 @@ from typing import Any
 from hsgon_local.config.adapter_registry import (
     LVLM_MODE_FLAG,
     ROOM_LAYER_FLAG,
+    ROOM_PRIOR_FLAG,
     AdapterConfig,
     BuildContext,
     ConfigError,
@@ -70,12 +71,13 @@ class LlamaCppCooccurrenceConfig(_LlamaCppRankerConfig):
     (hit@1 0.37 vs semantic 0.23 on 100 real graphs, benchmarks/reports/llm_quality.md)."""
 
     prefix_cache: str = "static"  # each decision runs the same evaluations whatever came before
-    room_layer: str = field(default="on", metadata=ROOM_LAYER_FLAG)  # off: no room prior in the sentences
+    room_prior: str = field(default="off", metadata=ROOM_PRIOR_FLAG)  # on: each sentence names its workspace's room
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.llamacpp.likelihood import LlamaCppCooccurrenceRanker
 
-        return LlamaCppCooccurrenceRanker(self.llama_config(context), room_prior=check_room_layer(self.room_layer))
+        return LlamaCppCooccurrenceRanker(self.llama_config(context),
+                                          room_prior=check_room_layer(self.room_prior, "--room-prior"))
 
 
 @register_adapter("llamacpp-lgx", "ranker")

@@ -331,16 +331,17 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
     ``batch``). Either way the same decision
     always runs the same evaluations, so its scores do not depend on what came before.
 
-    The room prior (``room_prior=True``, the default; the room layer, docs/protocol.md): when the open
-    workspaces lie in two rooms or more, each sentence names its workspace's room first, ``Items in the
-    kitchen, on or in the countertop: ...``, so the room's name conditions the continuation (room ->
-    workspace -> objects, in one sentence). With one room, or ``room_prior=False``, the sentences are the
-    room-less ones above, token for token.
+    The room prior (``room_prior=True``; the room layer, docs/protocol.md): when the open workspaces lie in
+    two rooms or more, each sentence names its workspace's room first, ``Items in the kitchen, on or in the
+    countertop: ...``, so the room's name conditions the continuation (room -> workspace -> objects, in one
+    sentence). With one room, or ``room_prior=False`` (the default: the ranker as it was before the prior, whose
+    committed results include living rooms that segment into two rooms), the sentences are the room-less ones
+    above, token for token.
     """
 
     name = "cooccurrence"
 
-    def __init__(self, config: LlamaCppConfig, batched: bool = True, room_prior: bool = True) -> None:
+    def __init__(self, config: LlamaCppConfig, batched: bool = True, room_prior: bool = False) -> None:
         super().__init__(config)
         self.batched, self.room_prior = batched, room_prior
         self._sequences: SequenceContext | None = None

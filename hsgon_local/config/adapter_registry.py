@@ -223,17 +223,21 @@ def check_threads(value: int, where: str) -> None:
         raise ConfigError(f"{where} must be 1..256, got {value}")
 
 
-# The room layer of a room-aware model ranker (docs/protocol.md, "The room layer"): "on" (its behaviour before the
-# switch existed, so omitted from the digest) or "off" (the ranker never sees the rooms). Semantic's is --room-weight.
+# The room layer of a room-aware model ranker (docs/protocol.md, "The room layer"), each switch omitted from the digest
+# at its default (the ranker's behaviour before the switch existed). HSG-ON-LLM's room level: on by default, as it was.
+# The co-occurrence ranker's room prior is new: off by default, so its committed results (the living rooms segment
+# into two rooms) stay as they were; on to use it. Semantic's is --room-weight.
 ROOM_LAYER_CHOICES = ("on", "off")
-ROOM_LAYER_FLAG = flag("--room-layer", "the model ranker's room layer (co-occurrence: the room prior in each sentence; "
-                       "HSG-ON-LLM: the room level of its dictionary): on (default) or off", choices=ROOM_LAYER_CHOICES,
-                       omit_at_default=True)
+ROOM_LAYER_FLAG = flag("--room-layer", "the LLM ranker's room layer (the room level of its dictionary with two rooms or "
+                       "more): on (default) or off", choices=ROOM_LAYER_CHOICES, omit_at_default=True)
+ROOM_PRIOR_FLAG = flag("--room-prior", "the co-occurrence ranker's room prior (each sentence names its workspace's "
+                       "room when the open workspaces lie in two rooms or more): off (default) or on",
+                       choices=ROOM_LAYER_CHOICES, omit_at_default=True)
 
-def check_room_layer(value: str) -> bool:
+def check_room_layer(value: str, flag_name: str = "--room-layer") -> bool:
     """Whether the room layer is on; anything but a declared choice is refused, naming the flag."""
     if value not in ROOM_LAYER_CHOICES:
-        raise ConfigError(f"--room-layer must be one of {', '.join(ROOM_LAYER_CHOICES)}, got {str(value)[:40]!r}")
+        raise ConfigError(f"{flag_name} must be one of {', '.join(ROOM_LAYER_CHOICES)}, got {str(value)[:40]!r}")
     return value == "on"
 
 

@@ -411,48 +411,59 @@ def test_the_room_term_chooses_the_door_to_the_room_that_matches_the_target(enco
 # ---------------------------------------------------------------- the model rankers' switch (contract 6)
 
 
-def test_the_room_layer_switch_reaches_every_room_aware_model_ranker_and_keeps_the_digest() -> None:
+def test_the_room_switches_reach_every_room_aware_model_ranker_and_keep_the_digest() -> None:
+    """--room-layer (the LLM rankers' room level, on by default as before) and --room-prior (co-occurrence's, new,
+    off by default): at the default nothing is recorded, so every existing configuration keeps its digest."""
     from hsgon_local.config.run_config import apply_field_flag, field_flags, make_run_config
 
-    spec = {f.flag: f for f in field_flags()}["--room-layer"]
-    assert {owner for owner, _ in spec.targets} == {"llamacpp-llm", "llamacpp-likelihood", "llamacpp-cooccurrence",
-                                                    "openai-llm"}
-    assert spec.choices == ("on", "off")
-    for choice in ("cooccurrence", "llm", "likelihood"):
+    specs = {f.flag: f for f in field_flags()}
+    layer, prior = specs["--room-layer"], specs["--room-prior"]
+    assert {owner for owner, _ in layer.targets} == {"llamacpp-llm", "llamacpp-likelihood", "openai-llm"}
+    assert prior.targets == (("llamacpp-cooccurrence", "room_prior"),)
+    assert layer.choices == prior.choices == ("on", "off")
+    for choice, spec, field_name, other in (("llm", layer, "room_layer", "off"), ("likelihood", layer, "room_layer", "off"),
+                                            ("cooccurrence", prior, "room_prior", "on")):
         config = make_run_config("local", choice)
-        assert "room_layer" not in config.ranker.to_dict()  # at the default: the digest of every existing run
-        off, applied = apply_field_flag(config, spec, "off")
-        assert applied and off.ranker.to_dict()["room_layer"] == "off"
-        assert off.validated().ranker.room_layer == "off"
-    _, applied = apply_field_flag(make_run_config("local", "semantic"), spec, "off")
-    assert not applied  # semantic's room layer is --room-weight 0
+        assert field_name not in config.ranker.to_dict()  # at the default: the digest of every existing run
+        changed, applied = apply_field_flag(config, spec, other)
+        assert applied and changed.ranker.to_dict()[field_name] == other
+        assert changed.validated().ranker.to_dict()[field_name] == other
+    for flag_spec in (layer, prior):
+        _, applied = apply_field_flag(make_run_config("local", "semantic"), flag_spec, "off")
+        assert not applied  # semantic's room layer is --room-weight 0
 
 
 @pytest.mark.parametrize("value", ['"maybe"', '"ON"', '""', "1", "true"])
-def test_a_room_layer_that_is_not_on_or_off_is_refused_naming_the_field(value: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize(("adapter", "field_name"), [("llamacpp-cooccurrence", "room_prior"),
+                                                     ("llamacpp-llm", "room_layer")])
+def test_a_room_switch_that_is_not_on_or_off_is_refused_naming_the_field(value: str, adapter: str, field_name: str,
+                                                                        tmp_path: Path) -> None:
     from hsgon_local.config.toml_io import load_config_file
 
     path = tmp_path / "bad.toml"
-    path.write_text(f'[ranker]\ntype = "llamacpp-cooccurrence"\nroom_layer = {value}\n')
-    with pytest.raises(ConfigError, match="room_layer must be") as info:
+    path.write_text(f'[ranker]\ntype = "{adapter}"\n{field_name} = {value}\n')
+    with pytest.raises(ConfigError, match=f"{field_name} must be") as info:
         load_config_file(path)
     assert str(path) in str(info.value) and "--" not in str(info.value)
 
 
-def test_a_room_layer_file_round_trips_and_off_is_recorded(tmp_path: Path) -> None:
+def test_a_room_prior_file_round_trips_and_on_is_recorded(tmp_path: Path) -> None:
     from hsgon_local.config.toml_io import config_to_toml, load_config_file
 
     path = tmp_path / "run.toml"
-    path.write_text('[ranker]\ntype = "llamacpp-cooccurrence"\nroom_layer = "off"\n')
+    path.write_text('[ranker]\ntype = "llamacpp-cooccurrence"\nroom_prior = "on"\n')
     config = load_config_file(path)
-    assert config.ranker.room_layer == "off" and 'room_layer = "off"' in config_to_toml(config)
+    assert config.ranker.room_prior == "on" and 'room_prior = "on"' in config_to_toml(config)
+    assert load_config_file(path) == config
 
 
 @pytest.mark.parametrize(("argv", "needle"), [
-    (["--ranker", "cooccurrence", "--room-layer", "maybe"], "--room-layer: invalid choice: 'maybe'"),
+    (["--ranker", "cooccurrence", "--room-prior", "maybe"], "--room-prior: invalid choice: 'maybe'"),
+    (["--ranker", "llm", "--room-layer", "of"], "--room-layer: invalid choice: 'of'"),
     (["--ranker", "semantic", "--room-layer", "off"], "--room-layer"),
+    (["--ranker", "llm", "--room-prior", "on"], "--room-prior"),
 ])
-def test_a_bad_room_layer_flag_is_exit_2_with_one_line(argv: list[str], needle: str, capsys) -> None:
+def test_a_bad_room_switch_flag_is_exit_2_with_one_line(argv: list[str], needle: str, capsys) -> None:
     from hsgon_local.cli import main
 
     try:
@@ -485,7 +496,8 @@ def cooccurrence():
     except (MissingDependencyError, ModelNotFoundError) as exc:
         skip_or_fail(str(exc))
     config = LlamaCppConfig(path, timeout_s=300.0)
-    return LlamaCppCooccurrenceRanker(config), LlamaCppCooccurrenceRanker(config, room_prior=False)
+    assert LlamaCppCooccurrenceRanker(config).room_prior is False  # the default: the ranker as it was
+    return LlamaCppCooccurrenceRanker(config, room_prior=True), LlamaCppCooccurrenceRanker(config)
 
 
 def _order_and_scores(ranking) -> list[tuple[str, float]]:
