@@ -54,7 +54,7 @@ LAYERS: dict[str, frozenset[str]] = {name: frozenset(allowed) for name, allowed 
 TYPE_ONLY: dict[str, frozenset[str]] = {"types": frozenset({"graph", "mapping", "world"})}
 TRUTH = ("world", "evaluation")
 BLIND_TO_TRUTH = ("agent", "perception", "ranking")
-CORE_PACKAGES = {"numpy", "PIL", "tomli"}  # module-level imports beyond the standard library
+CORE_PACKAGES = {"numpy", "PIL"}  # module-level imports beyond the standard library
 # modules that may import more at module level, because nothing imports them before their extra is checked
 HEAVY_MODULES = {"hsgon_local.robot.serve_http": "the HTTP side, imported only by robot.serve.http_stack"}
 # Cycles tolerated for now, each with its reason; an entry that no longer is a cycle fails, so the list only shrinks.

@@ -1,5 +1,5 @@
 """Run configurations as TOML: a small writer of our own (tables of scalars and lists) and the standard
-reader (``tomllib``; the ``tomli`` package on Python 3.10).
+reader (``tomllib``).
 
 TOML has no null: a field whose value is None is left out, and reading fills in its default.
 """
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-import sys
+import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -58,10 +58,6 @@ def _write_table(data: Mapping[str, Any], name: str, lines: list[str]) -> None:
 
 
 def loads(text: str, where: str) -> dict[str, Any]:
-    if sys.version_info >= (3, 11):
-        import tomllib
-    else:  # pragma: no cover - Python 3.10
-        import tomli as tomllib
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
