@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from hsgon_local.config.adapter_registry import (
     LVLM_MODE_FLAG,
@@ -13,6 +13,7 @@ from hsgon_local.config.adapter_registry import (
     AdapterConfig,
     BuildContext,
     ConfigError,
+    OneModel,
     check_lvlm_mode,
     check_room_layer,
     check_threads,
@@ -30,19 +31,14 @@ _THREADS = flag("--llm-threads", "CPU threads for llama.cpp models (default 2)")
 
 
 @dataclass(frozen=True)
-class _LlamaCppRankerConfig(AdapterConfig):
+class _LlamaCppRankerConfig(OneModel, AdapterConfig):
+    model_role: ClassVar[str] = "llm"
     model: str = field(default=DEFAULT_LOCAL_LLM, metadata=_LLM_MODEL)
     threads: int = field(default=2, metadata=_THREADS)
     # "longest": a decision reuses the KV cache of the episode's previous prompt (the graph grows at its end),
     # which cut decisions from ~3-5 s to ~1-1.8 s here; the agent resets the ranker, and so the cache, at every
     # episode start, so an answer depends only on its own episode.
     prefix_cache: str = "longest"
-
-    def model_name(self) -> str:
-        return short_model_name(self.model)
-
-    def model_files(self) -> dict[str, tuple[str, str]]:
-        return {"model": (self.model, "llm")}
 
     def llama_config(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig

@@ -213,6 +213,13 @@ class _OnnxDetector:
         self.labels: tuple[str, ...] = COCO80_CLASSES
         self.frames_run = 0
 
+    def _open(self, model_path: str | Path | None, default_model: str | None, threads: int) -> list[Any]:
+        """Load the model (the caller's path, else the registry's ``default_model``); the shape of its one input."""
+        self.model_path = resolve_model_path(model_path, default_model, self.what)
+        self._session = open_session(self.model_path, threads, self.what)
+        self.input_name, shape = _input(self._session, self.model_path, self.what, 4)
+        return shape
+
     def detect(self, observation: Observation) -> list[Detection]:
         rgb = frame_rgb(observation)
         height, width = rgb.shape[:2]
@@ -234,12 +241,11 @@ class _OnnxDetector:
 # --------------------------------------------------------------------------------------------- CenterNet
 
 
-class CenterNetDetector(_OnnxDetector):
-    """Detector: MobileNetV3 CenterNet (COCO-80) as ONNX; see the module docstring for its layout."""
+class _Coco80Detector(_OnnxDetector):
+    """CenterNet and NanoDet: the registry's model unless a path is given, COCO-80 labels (or the caller's, as
+    many as the model predicts)."""
 
-    name = "centernet"
-    what = "CenterNet detector"
-    output = "tower_0/detections"
+    default_model = ""
 
     def __init__(
         self,
@@ -251,9 +257,24 @@ class CenterNetDetector(_OnnxDetector):
         labels: Sequence[str] | str | Path | None = None,
     ) -> None:
         super().__init__(score_threshold, nms_iou, max_detections)
-        self.model_path = resolve_model_path(model_path, CENTERNET_MODEL if model_path is None else None, self.what)
-        self._session = open_session(self.model_path, threads, self.what)
-        self.input_name, shape = _input(self._session, self.model_path, self.what, 4)
+        classes = self._check_model(self._open(model_path, self.default_model, threads))
+        self.labels = read_labels(labels, classes, self.what)
+
+    def _check_model(self, shape: list[Any]) -> int:
+        """Refuse a model whose input ``shape`` or outputs are not this detector's; set the input size; the
+        number of classes it predicts."""
+        raise NotImplementedError
+
+
+class CenterNetDetector(_Coco80Detector):
+    """Detector: MobileNetV3 CenterNet (COCO-80) as ONNX; see the module docstring for its layout."""
+
+    name = "centernet"
+    what = "CenterNet detector"
+    default_model = CENTERNET_MODEL
+    output = "tower_0/detections"
+
+    def _check_model(self, shape: list[Any]) -> int:
         outputs = {o.name: o.shape for o in self._session.get_outputs()}
         if self.output not in outputs or shape[3] != 3 or not all(isinstance(s, int) for s in shape[1:3]):
             raise DetectorModelError(
@@ -261,7 +282,7 @@ class CenterNetDetector(_OnnxDetector):
                 f"outputs {sorted(outputs)} (expected {self.output})"
             )
         self.input_height, self.input_width = int(shape[1]), int(shape[2])
-        self.labels = read_labels(labels, len(COCO80_CLASSES), self.what)
+        return len(COCO80_CLASSES)
 
     def tensor(self, rgb: np.ndarray) -> np.ndarray:
         """The model's input for a frame: resized, float32 0-255, NHWC with a batch axis (no copy beyond the cast)."""
@@ -284,30 +305,19 @@ def gfl_distances(logits: np.ndarray, stride: float) -> np.ndarray:
     return (weights * np.arange(bins.shape[2])).sum(axis=2) * stride
 
 
-class NanoDetDetector(_OnnxDetector):
+class NanoDetDetector(_Coco80Detector):
     """Detector: NanoDet (COCO-80) as ONNX with GFL box decoding; see the module docstring."""
 
     name = "nanodet"
     what = "NanoDet detector"
+    default_model = NANODET_MODEL
 
-    def __init__(
-        self,
-        model_path: str | Path | None = None,
-        score_threshold: float = 0.25,
-        nms_iou: float = 0.5,
-        threads: int = 1,
-        max_detections: int = 100,
-        labels: Sequence[str] | str | Path | None = None,
-    ) -> None:
-        super().__init__(score_threshold, nms_iou, max_detections)
-        self.model_path = resolve_model_path(model_path, NANODET_MODEL if model_path is None else None, self.what)
-        self._session = open_session(self.model_path, threads, self.what)
-        self._input_name, shape = _input(self._session, self.model_path, self.what, 4)
+    def _check_model(self, shape: list[Any]) -> int:
         if shape[1] != 3 or not all(isinstance(s, int) for s in shape[2:]):
             raise DetectorModelError(f"{self.model_path} is not the NanoDet model: input {shape}, expected [1, 3, H, W]")
         self.input_height, self.input_width = int(shape[2]), int(shape[3])
         self.levels = self._pair_outputs()
-        self.labels = read_labels(labels, self._classes, self.what)
+        return self._classes
 
     def _pair_outputs(self) -> list[tuple[str, str, int]]:
         """(score output, box output, grid side) per stride level, finest first."""
@@ -332,7 +342,7 @@ class NanoDetDetector(_OnnxDetector):
     def _raw(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         image = resized(rgb, self.input_width, self.input_height).astype(np.float32) / 255.0
         names = [name for level in self.levels for name in level[:2]]
-        outputs = dict(zip(names, self._session.run(names, {self._input_name: image.transpose(2, 0, 1)[None]}), strict=True))
+        outputs = dict(zip(names, self._session.run(names, {self.input_name: image.transpose(2, 0, 1)[None]}), strict=True))
         all_boxes, all_scores, all_classes = [], [], []
         for score_name, box_name, side in self.levels:
             scores = outputs[score_name][0]
@@ -416,9 +426,7 @@ class YoloOnnxDetector(_OnnxDetector):
         super().__init__(score_threshold, nms_iou, max_detections)
         if model_path is None:
             raise DetectorModelError("the YOLO ONNX detector needs a model path (yolo export format=onnx writes one)")
-        self.model_path = resolve_model_path(model_path, None, self.what)
-        self._session = open_session(self.model_path, threads, self.what)
-        self._input_name, shape = _input(self._session, self.model_path, self.what, 4)
+        shape = self._open(model_path, None, threads)
         if shape[1] != 3:
             raise DetectorModelError(f"{self.model_path} is not a YOLO model: input {shape}, expected [1, 3, H, W]")
         # Dynamic exports name their sizes; then the caller's input_size (a multiple of 32) is used.
@@ -450,6 +458,6 @@ class YoloOnnxDetector(_OnnxDetector):
     def _raw(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         image, scale, left, top = letterbox(rgb, (self.input_width, self.input_height))
         tensor = (image.astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
-        output = self._session.run([self._output], {self._input_name: tensor})[0]
+        output = self._session.run([self._output], {self.input_name: tensor})[0]
         return decode_yolo_output(output, scale, left, top)
 

@@ -4,16 +4,17 @@ image encoder (the optional image_encoder role)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, ClassVar
 
 from hsgon_local.config.adapter_registry import (
     TORCH_THREADS_FLAG,
     AdapterConfig,
     BuildContext,
+    OneModel,
     check_threads,
     flag,
     register_adapter,
-    short_model_name,
 )
 from hsgon_local.models.files import resolve_model
 
@@ -23,43 +24,31 @@ _CLIP_ARCH = flag("--clip-architecture", "OpenCLIP architecture of a bare checkp
                   "folder with open_clip_config.json needs none", metavar="NAME")
 
 
-@register_adapter("openclip-text", "text_encoder")
 @dataclass(frozen=True)
-class OpenClipTextConfig(AdapterConfig):
+class _OpenClipConfig(OneModel, AdapterConfig):
+    model_role: ClassVar[str] = "text_encoder"
     model: str = field(default="openclip-vit-b-32", metadata=_CLIP_MODEL)
     architecture: str | None = field(default=None, metadata=_CLIP_ARCH)
     threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
 
-    def model_name(self) -> str:
-        return short_model_name(self.model)
+    def model_folder(self) -> Path:
+        check_threads(self.threads, "--torch-threads")
+        return resolve_model(self.model, self.model_role, "--clip-model", "hf")
 
-    def model_files(self) -> dict[str, tuple[str, str]]:
-        return {"model": (self.model, "text_encoder")}
 
+@register_adapter("openclip-text", "text_encoder")
+@dataclass(frozen=True)
+class OpenClipTextConfig(_OpenClipConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.openclip.encoders import OpenClipTextEncoder
 
-        check_threads(self.threads, "--torch-threads")
-        path = resolve_model(self.model, "text_encoder", "--clip-model", "hf")
-        return OpenClipTextEncoder(path, architecture=self.architecture, threads=self.threads)
+        return OpenClipTextEncoder(self.model_folder(), architecture=self.architecture, threads=self.threads)
 
 
 @register_adapter("openclip-image", "image_encoder")
 @dataclass(frozen=True)
-class OpenClipImageConfig(AdapterConfig):
-    model: str = field(default="openclip-vit-b-32", metadata=_CLIP_MODEL)
-    architecture: str | None = field(default=None, metadata=_CLIP_ARCH)
-    threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
-
-    def model_name(self) -> str:
-        return short_model_name(self.model)
-
-    def model_files(self) -> dict[str, tuple[str, str]]:
-        return {"model": (self.model, "text_encoder")}
-
+class OpenClipImageConfig(_OpenClipConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.openclip.encoders import OpenClipImageEncoder
 
-        check_threads(self.threads, "--torch-threads")
-        path = resolve_model(self.model, "text_encoder", "--clip-model", "hf")
-        return OpenClipImageEncoder(path, architecture=self.architecture, threads=self.threads)
+        return OpenClipImageEncoder(self.model_folder(), architecture=self.architecture, threads=self.threads)

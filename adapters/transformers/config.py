@@ -5,13 +5,15 @@ path; the folder format "hf" lets ``resolve_model`` accept a directory."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, ClassVar
 
 from hsgon_local.config.adapter_registry import (
     TORCH_THREADS_FLAG,
     AdapterConfig,
     BuildContext,
     ConfigError,
+    OneModel,
     check_fraction,
     check_threads,
     flag,
@@ -58,23 +60,24 @@ class LangSamConfig(AdapterConfig):
                                 max_instances=self.max_instances, threads=self.threads)
 
 
-@register_adapter("blip-text", "text_encoder")
 @dataclass(frozen=True)
-class BlipTextConfig(AdapterConfig):
+class _BlipConfig(OneModel, AdapterConfig):
+    model_role: ClassVar[str] = "text_encoder"
     model: str = field(default="blip-itm-base-coco", metadata=_BLIP_MODEL)
     threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
 
-    def model_name(self) -> str:
-        return short_model_name(self.model)
+    def model_folder(self) -> Path:
+        check_threads(self.threads, "--torch-threads")
+        return resolve_model(self.model, self.model_role, "--blip-model", "hf")
 
-    def model_files(self) -> dict[str, tuple[str, str]]:
-        return {"model": (self.model, "text_encoder")}
 
+@register_adapter("blip-text", "text_encoder")
+@dataclass(frozen=True)
+class BlipTextConfig(_BlipConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.transformers.models import BlipTextEncoder
 
-        check_threads(self.threads, "--torch-threads")
-        return BlipTextEncoder(resolve_model(self.model, "text_encoder", "--blip-model", "hf"), threads=self.threads)
+        return BlipTextEncoder(self.model_folder(), threads=self.threads)
 
 
 # Image encoders: the optional ``image_encoder`` role (``--image-encoder``, off by default): an embedding of each
@@ -83,18 +86,8 @@ class BlipTextConfig(AdapterConfig):
 
 @register_adapter("blip-image", "image_encoder")
 @dataclass(frozen=True)
-class BlipImageConfig(AdapterConfig):
-    model: str = field(default="blip-itm-base-coco", metadata=_BLIP_MODEL)
-    threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
-
-    def model_name(self) -> str:
-        return short_model_name(self.model)
-
-    def model_files(self) -> dict[str, tuple[str, str]]:
-        return {"model": (self.model, "text_encoder")}
-
+class BlipImageConfig(_BlipConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.transformers.models import BlipImageEncoder
 
-        check_threads(self.threads, "--torch-threads")
-        return BlipImageEncoder(resolve_model(self.model, "text_encoder", "--blip-model", "hf"), threads=self.threads)
+        return BlipImageEncoder(self.model_folder(), threads=self.threads)

@@ -167,6 +167,21 @@ class AdapterConfig:
         return replace(self, **{name: value})
 
 
+class OneModel:
+    """Mixin of a config whose adapter loads one model, its ``model`` field (a registry name or a path) of the
+    registry role ``model_role``: its model name and model files from that field. A plain class, so a dataclass
+    config that mixes it in declares (and orders) its fields itself."""
+
+    model: str
+    model_role: ClassVar[str]
+
+    def model_name(self) -> str:
+        return short_model_name(self.model)
+
+    def model_files(self) -> dict[str, tuple[str, str]]:
+        return {"model": (self.model, self.model_role)}
+
+
 def short_model_name(model: str) -> str:
     """A model path or name as reports print it: its base name without ``.gguf``."""
     text = str(model).rstrip("/").rsplit("/", 1)[-1]
