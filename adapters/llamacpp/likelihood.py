@@ -21,16 +21,16 @@ from hsgon_local.adapters.llamacpp.batch import SequenceContext, logprobs_of
 from hsgon_local.adapters.llamacpp.ranker import PromptedRanker
 from hsgon_local.adapters.llamacpp.runtime import (
     PROMPT_MODES,
-    Deadline,
     LlamaCppConfig,
     LlamaRuntime,
     ModelAdapter,
     cached_prefix,
+    deadline_check,
     unvisited_ids,
 )
 
 from hsgon_local.ranking import prompts
-from hsgon_local.ranking.rankers import id_order, open_room_names, sort_candidates
+from hsgon_local.ranking.rankers import id_order, nothing_to_rank, open_room_names, sort_candidates
 from hsgon_local.types import Candidate, Ranking
 from hsgon_local.types.interfaces import RankerError
 
@@ -195,12 +195,8 @@ class LlamaCppLikelihoodRanker(PromptedRanker):
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         unvisited = unvisited_ids(graph, visited)
         if not unvisited:
-            return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
-        deadline = Deadline(self.config.timeout_s)
-
-        def check() -> None:
-            if deadline.expired():
-                raise RankerError(f"likelihood ranker: no answer within {self.config.timeout_s:g} s")
+            return nothing_to_rank(self.name)
+        check = deadline_check(self.config.timeout_s, "likelihood ranker")
 
         start = time.perf_counter()
         model = self.runtime  # a missing model file or llama-cpp-python is fatal, not a fallback
@@ -359,12 +355,8 @@ class LlamaCppCooccurrenceRanker(ModelAdapter):
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         unvisited = unvisited_ids(graph, visited)
         if not unvisited:
-            return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
-        deadline = Deadline(self.config.timeout_s)
-
-        def check() -> None:
-            if deadline.expired():
-                raise RankerError(f"co-occurrence ranker: no answer within {self.config.timeout_s:g} s")
+            return nothing_to_rank(self.name)
+        check = deadline_check(self.config.timeout_s, "co-occurrence ranker")
 
         start = time.perf_counter()
         model = self.runtime

@@ -30,6 +30,7 @@ from hsgon_local.adapters.llamacpp.runtime import (
 )
 
 from hsgon_local.ranking import prompts
+from hsgon_local.ranking.rankers import nothing_to_rank
 from hsgon_local.types import Candidate, Ranking
 from hsgon_local.types.interfaces import RankerError
 
@@ -134,7 +135,7 @@ class LlamaCppRanker(PromptedRanker):
     def rank(self, target: str, graph: HierarchicalSceneGraph, visited: set[str]) -> Ranking:
         unvisited = unvisited_ids(graph, visited)
         if not unvisited:
-            return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
+            return nothing_to_rank(self.name)
         question = self._question(target, graph, visited)
         start = time.perf_counter()
         answer = self._generate(question)

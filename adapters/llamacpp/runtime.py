@@ -22,12 +22,13 @@ import json
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hsgon_local.types.errors import MissingDependencyError, missing_extra
+from hsgon_local.types.errors import MissingDependencyError, import_extra
+from hsgon_local.types.interfaces import RankerError
 
 if TYPE_CHECKING:
     from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
@@ -45,11 +46,7 @@ def import_llama_cpp() -> Any:
     # single decisions many times slower here (observed and stopped, not benchmarked). PASSIVE waits sleep; a
     # user's own setting wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    try:
-        import llama_cpp
-    except ImportError:
-        raise missing_extra("llama-cpp-python", "llamacpp", "the local LLM backend") from None
-    return llama_cpp
+    return import_extra("llama_cpp", "llamacpp", "the local LLM backend", package="llama-cpp-python")
 
 
 @dataclass(frozen=True)
@@ -252,6 +249,18 @@ class Deadline:
 
     def __call__(self, input_ids: Any, logits: Any) -> bool:
         return self.expired()
+
+
+def deadline_check(timeout_s: float | None, who: str) -> Callable[[], None]:
+    """A check to call between evaluations: raises ``RankerError`` ("WHO: no answer within T s") once the
+    decision's ``timeout_s``, counted from this call, is up."""
+    deadline = Deadline(timeout_s)
+
+    def check() -> None:
+        if deadline.expired():
+            raise RankerError(f"{who}: no answer within {timeout_s:g} s")
+
+    return check
 
 
 USAGE_KEYS = ("requests", "prompt_tokens", "completion_tokens")

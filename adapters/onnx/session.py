@@ -10,15 +10,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from hsgon_local.types.errors import missing_extra
+from hsgon_local.types.errors import import_extra
 
 
 def import_onnxruntime(what: str) -> Any:
-    try:
-        import onnxruntime
-    except ImportError:
-        raise missing_extra("onnxruntime", "onnx", what) from None
-    return onnxruntime
+    return import_extra("onnxruntime", "onnx", what)
 
 
 def open_session(path: Path, threads: int, what: str, load_error: Callable[[str], Exception]) -> Any:

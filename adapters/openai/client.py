@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 from hsgon_local.adapters.openai.urls import redact_url
 
 from hsgon_local.ranking import prompts
+from hsgon_local.ranking.rankers import nothing_to_rank
 from hsgon_local.types import Candidate, Detection, Observation, Ranking
 from hsgon_local.types.files import write_atomic
 from hsgon_local.types.interfaces import BackendError, RankerError
@@ -521,7 +522,7 @@ class OpenAIRanker:
         keys = list(graph_dict)
         unvisited = [ws_id for ws_id in graph.workspaces if ws_id not in visited]
         if not unvisited:
-            return Ranking([], self.name, info={"reason": "no unvisited workspace", "requests": 0})
+            return nothing_to_rank(self.name)
         # the paper's prompt (whole graph, visited workspaces as context) from the shared builder
         question = prompts.ranking_question(target, graph, style="paper", room_level=self.room_level)
         messages = [{"role": "system", "content": question.system}, {"role": "user", "content": question.user}]

@@ -26,7 +26,7 @@ from hsgon_local.adapters.transformers.models import TextCache, crop_boxes, enco
 from PIL import Image
 
 from hsgon_local.types import Observation
-from hsgon_local.types.errors import UserError, missing_extra
+from hsgon_local.types.errors import UserError, import_extra
 
 EXTRA = "openclip"
 CONFIG_FILE = "open_clip_config.json"
@@ -38,15 +38,7 @@ class OpenClipModelError(UserError, ValueError):
 
 
 def import_open_clip(what: str) -> tuple[Any, Any]:
-    try:
-        import torch
-    except ImportError:
-        raise missing_extra("torch", EXTRA, what) from None
-    try:
-        import open_clip
-    except ImportError:
-        raise missing_extra("open_clip_torch", EXTRA, what) from None
-    return torch, open_clip
+    return import_extra("torch", EXTRA, what), import_extra("open_clip", EXTRA, what, package="open_clip_torch")
 
 
 def model_identifier(path: Path, architecture: str | None, what: str) -> tuple[str, str | None]:

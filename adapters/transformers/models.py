@@ -36,7 +36,7 @@ import numpy as np
 from PIL import Image
 
 from hsgon_local.types import Box2D, Observation, Segment
-from hsgon_local.types.errors import UserError, missing_extra
+from hsgon_local.types.errors import UserError, import_extra
 
 EXTRA = "transformers"
 CROP_CONTEXT = 0.1  # share of the box's size added on each side of an image crop: a little surrounding helps
@@ -62,15 +62,7 @@ class BoxError(UserError, ValueError):
 
 def import_torch_transformers(what: str) -> tuple[Any, Any]:
     """torch and transformers, or the one-line error naming the extra that brings them."""
-    try:
-        import torch
-    except ImportError:
-        raise missing_extra("torch", EXTRA, what) from None
-    try:
-        import transformers
-    except ImportError:
-        raise missing_extra("transformers", EXTRA, what) from None
-    return torch, transformers
+    return import_extra("torch", EXTRA, what), import_extra("transformers", EXTRA, what)
 
 
 def model_type_of(folder: Path, what: str) -> str:

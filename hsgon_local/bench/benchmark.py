@@ -408,12 +408,9 @@ def _ray_results(groups: list[list[Job]], environment: EnvironmentConfig, worker
                  address: str | None, share_work: bool = True) -> Iterator[tuple[str, str]]:
     """Result lines in job order from Ray tasks, one per scene; a scene's lines are yielded when it and every
     scene before it are done (as the local pool does). Pending tasks are cancelled when the run stops."""
-    try:
-        import ray
-    except ImportError:
-        from hsgon_local.types.errors import missing_extra
+    from hsgon_local.types.errors import import_extra
 
-        raise missing_extra("ray", "ray", "--executor ray") from None
+    ray = import_extra("ray", "ray", "--executor ray")
     started_here = not ray.is_initialized()
     if started_here:  # a cluster address, or a local one sized by --workers (every core when not given)
         options = {"address": address} if address else {"num_cpus": workers if workers > 1 else os.cpu_count()}

@@ -81,6 +81,11 @@ def sort_candidates(candidates: Sequence[Candidate]) -> list[Candidate]:
     return sorted(candidates, key=lambda c: (-c.score, id_order(c.node_id)))
 
 
+def nothing_to_rank(ranker: str) -> Ranking:
+    """A model ranker's answer once every workspace is visited: no candidates, and no model asked."""
+    return Ranking([], ranker, info={"reason": "no unvisited workspace", "requests": 0})
+
+
 def id_order(node_id: str) -> tuple[str, int]:
     """``ws_10`` after ``ws_9``: ids compare by prefix, then numerically."""
     prefix, _, number = node_id.rpartition("_")

@@ -9,6 +9,9 @@ bug in our code: exit 1, a short message, and the traceback behind ``--debug`` (
 
 from __future__ import annotations
 
+import importlib
+from types import ModuleType
+
 
 class HsgonInputError(Exception):
     """Bad input the user can fix; the message names the thing (option, file, field) and the fix."""
@@ -19,6 +22,15 @@ UserError = HsgonInputError  # the older name; the same class
 
 class MissingDependencyError(UserError, ImportError):
     """An optional package is not installed; the message names the extra that brings it."""
+
+
+def import_extra(module: str, extra: str, what: str = "", package: str | None = None) -> ModuleType:
+    """``import module``, a heavy dependency, or the one-line ``missing_extra`` error naming the extra that brings it
+    (``package``: its name on PyPI where that is not the module's)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise missing_extra(package or module, extra, what) from None
 
 
 def missing_extra(package: str, extra: str, what: str = "") -> MissingDependencyError:
