@@ -41,14 +41,12 @@ class CostModelError(UserError, ValueError):
 
 def load_latency(path: Path) -> dict[str, Any]:
     from hsgon_local.bench.latency import REPORT_FORMAT
-    from hsgon_local.types.files import UserFileError, read_user_file
+    from hsgon_local.types.files import UserFileError, read_user_json
 
     try:
-        report = json.loads(read_user_file(path, 64 * 1024 * 1024, "latency report").decode("utf-8"))
+        report = read_user_json(path, 64 * 1024 * 1024, "latency report")
     except UserFileError as exc:
         raise CostModelError(str(exc)) from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CostModelError(f"{path}: not a readable latency report ({exc})") from None
     if not isinstance(report, dict) or report.get("format") != REPORT_FORMAT:
         raise CostModelError(f"{path}: not a latency report (format {REPORT_FORMAT}; make one with "
                              "`hsgon bench latency --out DIR`)")

@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from hsgon_local.mapping.grid import ReachableGrid, cut_path
+from hsgon_local.envs.walking import ResetScene, facing_yaw, walk_plan
+from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
 from hsgon_local.types.errors import UserError, missing_extra
 from hsgon_local.world.scenes import Scene, SceneError, largest_component, scene_from_ai2thor_metadata
@@ -194,7 +195,7 @@ def _validation_reason(text: str) -> str:
     return "; ".join(reasons) or text.strip().splitlines()[-1]
 
 
-class Ai2ThorEnvironment:
+class Ai2ThorEnvironment(ResetScene):
     """``Environment`` and ``GroundTruthSource`` over a live AI2-THOR controller.
 
     The controller starts at the first ``reset`` (or ``start_pose``/``load``), showing that scene, so
@@ -322,12 +323,6 @@ class Ai2ThorEnvironment:
         return _LiveScenes(self)
 
     @property
-    def scene(self) -> Scene:
-        if self._scene is None:
-            raise RuntimeError("call reset(scene) first")
-        return self._scene
-
-    @property
     def grid(self) -> ReachableGrid:
         if self._grid is None:
             raise RuntimeError("call reset(scene) first")
@@ -336,10 +331,6 @@ class Ai2ThorEnvironment:
     @property
     def pose(self) -> Pose:
         return _pose_of(self.controller.last_event.metadata)
-
-    @property
-    def distance_walked(self) -> float:
-        return self._walked
 
     @property
     def reported_reachable(self) -> list[dict[str, float]]:
@@ -386,10 +377,9 @@ class Ai2ThorEnvironment:
     def look_at(self, x: float, z: float) -> Observation:
         """Turn in place (one RotateRight/RotateLeft) to face a world point, yaw rounded to a degree as offline."""
         pose = self.pose
-        if math.hypot(x - pose.x, z - pose.z) > 1e-6:
-            yaw = round(math.degrees(math.atan2(x - pose.x, z - pose.z))) % 360
-            turn = (yaw - pose.yaw + 180.0) % 360.0 - 180.0
-            return self.rotate(turn)
+        yaw = facing_yaw(pose, x, z)
+        if yaw is not None:
+            return self.rotate((yaw - pose.yaw + 180.0) % 360.0 - 180.0)
         return self.observe()
 
     def follow_path(self, path: Sequence[tuple[float, float]], max_metres: float | None = None) -> float:
@@ -406,10 +396,7 @@ class Ai2ThorEnvironment:
         """
         if not path:
             return 0.0
-        if math.dist(path[0], self.pose.xz) > 1e-6:
-            raise ValueError(f"the path starts at {tuple(path[0])}, not at the agent's position {self.pose.xz}")
-        if max_metres is not None:
-            path = cut_path(path, max_metres)
+        path = walk_plan(path, self.pose.xz, max_metres)
         walked = 0.0
         for x, z in path[1:]:
             before = self.pose

@@ -42,18 +42,14 @@ HOUSE_LIMIT_BYTES = 256 * 1024 * 1024  # unpacked; a ProcTHOR house is about 1 M
 
 def read_house(path: Path) -> dict[str, Any]:
     """A ProcTHOR house (the JSON dict ``controller.reset(house)`` takes), minimally checked."""
-    from hsgon_local.types.files import UserFileError, read_user_data
+    from hsgon_local.types.files import UserFileError, read_user_json
 
     if not path.exists():
         raise Ai2ThorError(f"--house {path}: no such file")
     try:
-        house = json.loads(read_user_data(path, HOUSE_LIMIT_BYTES, "--house").decode("utf-8"))
+        house = read_user_json(path, HOUSE_LIMIT_BYTES, "--house")
     except UserFileError as exc:
         raise Ai2ThorError(str(exc)) from None
-    except UnicodeDecodeError as exc:
-        raise Ai2ThorError(f"--house {path}: can't read it ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise Ai2ThorError(f"--house {path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
     if not isinstance(house, dict):
         raise Ai2ThorError(f"--house {path}: expected a ProcTHOR house object, got {type(house).__name__}")
     missing = [key for key in ("rooms", "objects") if not isinstance(house.get(key), list)]

@@ -7,11 +7,11 @@ adapters and the evaluator read.
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from collections.abc import Hashable, Sequence
 
-from hsgon_local.mapping.grid import ReachableGrid, cut_path, path_length
+from hsgon_local.envs.walking import ResetScene, facing_yaw, walk_plan
+from hsgon_local.mapping.grid import ReachableGrid, path_length
 from hsgon_local.types import GroundTruth, Intrinsics, Observation, Pose
 from hsgon_local.world.render import Frame, Renderer
 from hsgon_local.world.scenes import Scene, SceneSet
@@ -58,7 +58,7 @@ def _frame_bytes(frame: Frame) -> int:
     return frame.rgb.nbytes + frame.depth.nbytes + frame.instance.nbytes
 
 
-class OfflineEnvironment:
+class OfflineEnvironment(ResetScene):
     """Environment over a SceneSet; rendered frames are kept in a ``FrameCache`` of ``cache_bytes``
     (0: none), across scenes."""
 
@@ -107,20 +107,10 @@ class OfflineEnvironment:
         return Pose(x, pose.y, z, pose.yaw % 360.0, pose.horizon)
 
     @property
-    def scene(self) -> Scene:
-        if self._scene is None:
-            raise RuntimeError("call reset(scene) first")
-        return self._scene
-
-    @property
     def pose(self) -> Pose:
         if self._pose is None:
             raise RuntimeError("call reset(scene) first")
         return self._pose
-
-    @property
-    def distance_walked(self) -> float:
-        return self._walked
 
     # -------------------------------------------------------------- sensing and moving
 
@@ -145,8 +135,8 @@ class OfflineEnvironment:
 
     def look_at(self, x: float, z: float) -> Observation:
         """Turn in place to face a world point (yaw rounded to a whole degree)."""
-        if math.hypot(x - self.pose.x, z - self.pose.z) > 1e-6:
-            yaw = round(math.degrees(math.atan2(x - self.pose.x, z - self.pose.z))) % 360
+        yaw = facing_yaw(self.pose, x, z)
+        if yaw is not None:
             self._pose = self.pose.with_yaw(float(yaw))
         return self.observe()
 
@@ -158,10 +148,7 @@ class OfflineEnvironment:
         is recorded in ``refusals`` (from and to)."""
         if not path:
             return 0.0
-        if math.dist(path[0], self.pose.xz) > 1e-6:
-            raise ValueError(f"the path starts at {tuple(path[0])}, not at the agent's position {self.pose.xz}")
-        if max_metres is not None:
-            path = cut_path(path, max_metres)
+        path = walk_plan(path, self.pose.xz, max_metres)
         for k in range(1, len(path)):
             if not self.grid.can_step(path[k - 1], path[k]):
                 self.refusals.append((tuple(path[k - 1]), tuple(path[k])))

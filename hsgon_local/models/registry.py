@@ -454,14 +454,7 @@ def parse_registry(data: Mapping[str, Any], origin: str = "<memory>") -> Registr
     if not isinstance(models, list) or not models:
         raise RegistryError(f'{origin}: "models" must be a non-empty list of model entries, got {_shown(models)}')
     entries: dict[str, ModelEntry] = {}
-    for raw in models:
-        try:
-            entry = ModelEntry.from_dict(raw)
-        except RegistryError as exc:
-            raise RegistryError(f"{origin}: {exc}") from None
-        if entry.name in entries:
-            raise RegistryError(f"{origin}: model {entry.name!r} is listed twice")
-        entries[entry.name] = entry
+    _add_entries(entries, models, origin, "is listed twice")
     for entry in entries.values():
         for name in entry.requires:
             if name not in entries:
@@ -472,18 +465,29 @@ def parse_registry(data: Mapping[str, Any], origin: str = "<memory>") -> Registr
     return Registry(entries=entries, origin=origin)
 
 
+def _add_entries(entries: dict[str, ModelEntry], raw: list[Any], where: str, repeated: str) -> None:
+    """Each raw entry parsed into ``entries``; a bad one, or a name already there (said as ``repeated``), is refused
+    naming ``where``."""
+    for item in raw:
+        try:
+            entry = ModelEntry.from_dict(item)
+        except RegistryError as exc:
+            raise RegistryError(f"{where}: {exc}") from None
+        if entry.name in entries:
+            raise RegistryError(f"{where}: model {entry.name!r} {repeated}")
+        entries[entry.name] = entry
+
+
 REGISTRY_LIMIT_BYTES = 16 * 1024 * 1024  # a manifest of a few hundred models is well under 1 MiB
 
 
 def _read(path: Path) -> dict[str, Any]:
-    from hsgon_local.types.files import UserFileError, read_user_text
+    from hsgon_local.types.files import UserFileError, read_user_json
 
     try:
-        return json.loads(read_user_text(path, REGISTRY_LIMIT_BYTES, "model registry"))
+        return read_user_json(path, REGISTRY_LIMIT_BYTES, "model registry")
     except UserFileError as exc:
         raise RegistryError(str(exc)) from None
-    except json.JSONDecodeError as exc:
-        raise RegistryError(f"model registry {path} is not valid JSON: {exc}") from None
 
 
 def registry_location() -> tuple[str, str]:
@@ -547,15 +551,7 @@ def with_user_models(registry: Registry, folder: str | Path | None = None) -> Re
         return registry
     where = str(user_registry_path(folder))
     entries = dict(registry.entries)
-    for item in raw:
-        try:
-            entry = ModelEntry.from_dict(item)
-        except RegistryError as exc:
-            raise RegistryError(f"{where}: {exc}") from None
-        if entry.name in entries:
-            raise RegistryError(f"{where}: model {entry.name!r} is already listed (in {registry.origin} or twice); "
-                                "rename it in the user registry")
-        entries[entry.name] = entry
+    _add_entries(entries, raw, where, f"is already listed (in {registry.origin} or twice); rename it in the user registry")
     return Registry(entries=entries, origin=f"{registry.origin} + {where}")
 
 
@@ -568,6 +564,26 @@ def add_user_entry(entry: ModelEntry, folder: str | Path | None = None, replace:
     entries.append(entry.to_dict())
     write_atomic(path, json.dumps({"schema": USER_SCHEMA, "models": entries}, indent=1) + "\n")  # never half a registry
     return path
+
+
+def is_user_recorded(name: str, folder: str | Path | None = None) -> bool:
+    """Whether the user registry (in ``folder``, default the user's) records a model ``name``."""
+    return any(e.get("name") == name for e in read_user_entries(folder))
+
+
+def record_user_copy(source: ModelEntry, source_path: Path, name: str, target: Path, folder: Path, *, file_format: str,
+                     description: str, conversion: str, notes: str = "", replace: bool = False,
+                     requires: tuple[str, ...] = ()) -> tuple[ModelEntry, Path]:
+    """Record ``target``, a copy of registry model ``source`` (read from ``source_path``) made on this machine, as
+    ``name`` in ``folder``'s user registry: its sha256 and size from the file, the source's role and licence, the
+    source's sha256 in its notes. Returns the entry and the registry's path."""
+    entry = ModelEntry(
+        name=name, role=source.role, format=file_format, file=target.name, sha256=sha256_file(target),
+        size_bytes=target.stat().st_size, license=source.license, requires=requires, description=description,
+        sources=(Source(kind="user", path=str(target), derived_from=source.name, conversion=conversion,
+                        notes=f"source sha256 {sha256_file(source_path)}{notes}"),),
+    )
+    return entry, add_user_entry(entry, folder, replace=replace)
 
 
 # ---------------------------------------------------------------- checking a model's file

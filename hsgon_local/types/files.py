@@ -13,13 +13,14 @@ before reading it. Both raise ``UserFileError`` naming the option or field and t
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from hsgon_local.types.errors import HsgonInputError
 
@@ -168,6 +169,20 @@ def read_user_text(path: str | os.PathLike[str], limit_bytes: int, what: str) ->
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise UserFileError(f"{what} {Path(path).expanduser()} is not UTF-8 text (byte {exc.start})") from None
+
+
+def read_user_json(path: str | os.PathLike[str], limit_bytes: int, what: str) -> Any:
+    """``read_user_data`` (gunzipped when the name ends in ``.gz``) parsed as UTF-8 JSON; bytes that aren't are a
+    ``UserFileError`` naming the file and where the first error is."""
+    path = Path(path).expanduser()
+    data = read_user_data(path, limit_bytes, what)
+    try:
+        return json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise UserFileError(f"{what} {path}: not a UTF-8 JSON file (byte {exc.start}; a gzipped one must be named "
+                            "*.gz)") from None
+    except json.JSONDecodeError as exc:
+        raise UserFileError(f"{what} {path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
 
 
 def check_regular(info: os.stat_result, path: Path, what: str) -> None:

@@ -8,7 +8,6 @@ and the field.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -262,18 +261,14 @@ SCENE_FILE_LIMIT_BYTES = 512 * 1024 * 1024  # unpacked; the shipped iTHOR rooms 
 
 
 def _read_json(path: Path) -> Any:
-    from hsgon_local.types.files import UserFileError, read_user_data
+    from hsgon_local.types.files import UserFileError, read_user_json
 
     if not path.exists():
         raise SceneError(f"{path}: no such scene file (set --scenes or {SCENES_ENV_VAR} to a scene file)")
     try:
-        return json.loads(read_user_data(path, SCENE_FILE_LIMIT_BYTES, "scene file").decode("utf-8"))
+        return read_user_json(path, SCENE_FILE_LIMIT_BYTES, "scene file")
     except UserFileError as exc:
         raise SceneError(str(exc)) from None
-    except UnicodeDecodeError as exc:
-        raise SceneError(f"{path}: not a UTF-8 JSON file (gzip it and name it .json.gz, or save as UTF-8 JSON)") from exc
-    except json.JSONDecodeError as exc:
-        raise SceneError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from exc
 
 
 def parse_scene_file(data: Any, source: str) -> SceneSet:

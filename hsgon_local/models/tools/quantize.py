@@ -20,11 +20,9 @@ from hsgon_local.models.locations import ENV_MODELS_DIR, models_dir
 from hsgon_local.models.registry import (
     ModelEntry,
     Registry,
-    Source,
-    add_user_entry,
+    is_user_recorded,
     load_registry,
-    read_user_entries,
-    sha256_file,
+    record_user_copy,
     user_models_dir,
 )
 from hsgon_local.types.errors import UserError
@@ -100,7 +98,7 @@ def quantize(
     check_writable_folder(base, "--folder" if folder is not None else
                           f"${ENV_MODELS_DIR}" if models_dir() is not None else "the user model folder")
     new_name = copy_name(name, qtype)
-    if not replace and any(e.get("name") == new_name for e in read_user_entries(base)):
+    if not replace and is_user_recorded(new_name, base):
         raise QuantizeError(f"{new_name} is already recorded in {base}: use it by that name, or pass replace")
     source_path = source.resolve()
     source_type = file_type_name(source_path)
@@ -108,19 +106,10 @@ def quantize(
     target.parent.mkdir(parents=True, exist_ok=True)
     with replacing(target) as partial:  # an earlier copy stays whole until the new one is complete
         _run_quantize(source_path, partial, qtype, threads)
-    entry = ModelEntry(
-        name=new_name,
-        role=source.role,
-        format="gguf",
-        file=target.name,
-        sha256=sha256_file(target),
-        size_bytes=target.stat().st_size,
-        license=source.license,
+    entry, registry_path = record_user_copy(
+        source, source_path, new_name, target, base, file_format="gguf", replace=replace,
         description=(f"{name} requantised from {source_type} to {qtype.upper()} on this machine (requantising a "
                      "quantised model costs some quality: see benchmarks/reports/llm_quality.md)"),
-        sources=(Source(kind="user", path=str(target), derived_from=name,
-                        conversion=f"hsgon models quantize {name} --type {qtype}",
-                        notes=f"source sha256 {sha256_file(source_path)}, requantised from {source_type}"),),
+        conversion=f"hsgon models quantize {name} --type {qtype}", notes=f", requantised from {source_type}",
     )
-    registry_path = add_user_entry(entry, base, replace=replace)
     return QuantizedCopy(entry, target, registry_path, source_type)

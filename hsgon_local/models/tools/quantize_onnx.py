@@ -28,11 +28,9 @@ import numpy as np
 from hsgon_local.models.registry import (
     ModelEntry,
     Registry,
-    Source,
-    add_user_entry,
+    is_user_recorded,
     load_registry,
-    read_user_entries,
-    sha256_file,
+    record_user_copy,
     user_models_dir,
 )
 from hsgon_local.types.errors import UserError, missing_extra
@@ -141,7 +139,7 @@ def quantize_detector(
     source = registry.get(name)
     base = Path(folder).expanduser() if folder is not None else user_models_dir()
     new_name = copy_name(name)
-    if not replace and any(e.get("name") == new_name for e in read_user_entries(base)):
+    if not replace and is_user_recorded(new_name, base):
         raise OnnxQuantizeError(f"{new_name} is already recorded in {base}: use it by that name, or pass replace")
     source_path = source.resolve(verify=True)
     input_name, tensor = _preprocessor(source_path)
@@ -151,15 +149,11 @@ def quantize_detector(
     target = base / new_name / f"{Path(source.file).stem}.int8.onnx"
     with replacing(target) as partial:  # an earlier copy stays whole until the new one is complete
         quantize_model(source_path, partial, input_name, [tensor(frame) for frame in views])
-    how = f"hsgon models quantize {name} --type int8"
-    entry = ModelEntry(
-        name=new_name, role=source.role, format="onnx", file=target.name, sha256=sha256_file(target),
-        size_bytes=target.stat().st_size, license=source.license, requires=source.requires,
+    entry, registry_path = record_user_copy(
+        source, source_path, new_name, target, base, file_format="onnx", replace=replace, requires=source.requires,
         description=(f"{name} quantised to int8 (onnxruntime static quantisation, QDQ, per-channel weights, calibrated "
                      f"on {len(views)} offline-world views; the head's output convolutions and decoding stay float); "
                      "same inputs and outputs: benchmarks/reports/perception_speed.md measures speed and agreement"),
-        sources=(Source(kind="user", path=str(target), derived_from=name, conversion=how,
-                        notes=f"source sha256 {sha256_file(source_path)}"),),
+        conversion=f"hsgon models quantize {name} --type int8",
     )
-    registry_path = add_user_entry(entry, base, replace=replace)
     return QuantizedDetector(entry, target, registry_path, len(views))
