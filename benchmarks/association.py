@@ -35,6 +35,7 @@ from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 from hsgon_local.adapters.oracle.perception import OracleDetector, OracleSegmenter, OracleWorkspaceLVLM
 
 from hsgon_local.agent.hsgon_agent import HSGONAgent
+from hsgon_local.bench.latency import cpu_description
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.evaluation.episodes import load_episodes
 from hsgon_local.evaluation.runner import SETTINGS, EpisodeSpec, run_episode
@@ -193,7 +194,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def markdown(results: dict[str, dict[str, Any]], command: str, seconds: dict[str, float], baseline: str) -> str:
     lines = ["# Instance association: graph object nodes vs true instances (oracle perception)", "",
              f"`{command}`", "",
-             f"Machine: {_cpu_model()}, {os.cpu_count()} cores shared with other jobs, Python "
+             f"Machine: {cpu_description()['model']}, {os.cpu_count()} cores shared with other jobs, Python "
              f"{platform.python_version()}; seconds are wall time.", "",
              "Semantic ranker, oracle perception (COCO-80 types), the protocol's scans. A true instance counts as "
              "seen when a detection with depth was mostly its pixels; its nodes are the graph nodes those detections "
@@ -217,16 +218,6 @@ def markdown(results: dict[str, dict[str, Any]], command: str, seconds: dict[str
               "before but on full-resolution occupancy, plus contact of compatible parts, containment and stacked "
               "parts, and a grown node fused with any older node it now associates with).", ""]
     return "\n".join(lines) + "\n"
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> None:

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from hsgon_local.bench.latency import cpu_description
 from hsgon_local.graph.local_graph import LocalObject, LocalSceneGraph, LocalWorkspace
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph, MergeReport
 
@@ -181,7 +182,7 @@ def chart(rows: list[dict[str, float]]) -> Image.Image:
 
 
 def markdown(rows: list[dict[str, float]], command: str, repeats: int) -> str:
-    cpu = _cpu_model()
+    cpu = cpu_description()["model"]
     lines = ["# Graph update at scale: per-frame merge time vs graph size", "", f"`{command}`", "",
              f"Machine: {cpu}, {os.cpu_count()} cores (shared with other work), Python {platform.python_version()}, "
              f"numpy {np.__version__}. Median of {repeats} frames per size, each merged into a fresh copy of the graph "
@@ -204,16 +205,6 @@ def markdown(rows: list[dict[str, float]], command: str, repeats: int) -> str:
               "machine was shared with other engineers' jobs (load average above 5 on 2 cores), hence the minima.",
               "", "![merge time vs objects](graph_scaling.png)", ""]
     return "\n".join(lines)
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> None:

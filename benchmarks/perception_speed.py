@@ -13,41 +13,26 @@ Usage: python benchmarks/perception_speed.py [--runs 20] [--yolo yolov8n.onnx] [
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import shutil
 import statistics
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
+from frames import ROOT, SHARED, real_frames
 from hsgon_local.adapters.depth.depth_plane import DepthPlaneSegmenter
 from hsgon_local.adapters.depth.support import SupportWorkspaceNamer
 from hsgon_local.adapters.onnx.detectors import CenterNetDetector, NanoDetDetector, YoloOnnxDetector
 from hsgon_local.adapters.oracle.perception import OracleDetector
-from PIL import Image
+from hsgon_local.adapters.ultralytics.random_model import offline_settings, random_onnx_export
 
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.types import Intrinsics, Observation, Pose
 from hsgon_local.world.scenes import load_scenes
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared"))
 SIZES = (224, 600)
-
-
-def real_frames(size: int) -> list[Observation]:
-    folder = SHARED / "ithor" / "frames"
-    index = json.loads((folder / "frames_index.json").read_text())
-    frames = []
-    for entry in index:
-        rgb = Image.open(folder / entry["file"]).convert("RGB")
-        rgb = np.asarray(rgb if rgb.size == (size, size) else rgb.resize((size, size), Image.BILINEAR))
-        frames.append(Observation(rgb, np.zeros((size, size), np.float32), Pose(0, 0, 0), Intrinsics(size, size, 90.0)))
-    return frames
 
 
 def rendered_frames(size: int) -> list[Observation]:
@@ -82,27 +67,12 @@ def median_ms(work: Callable[[Observation], object], frames: list[Observation], 
 
 def yolo_export(folder: Path) -> Path | None:
     try:
-        import torch
-        import ultralytics
-        import yaml
+        import torch  # noqa: F401
+        import ultralytics  # noqa: F401
     except ImportError:
         return None
-    (folder / "Ultralytics").mkdir(exist_ok=True)
-    font = next(iter(Path("/usr/share/fonts").rglob("DejaVuSans.ttf")), None) if Path("/usr/share/fonts").exists() else None
-    if font is not None:
-        shutil.copy(font, folder / "Ultralytics" / "Arial.ttf")
-    os.environ.update(YOLO_OFFLINE="1", YOLO_AUTOINSTALL="0", YOLO_CONFIG_DIR=str(folder), HF_HUB_OFFLINE="1")
-    cwd = os.getcwd()
-    try:
-        os.chdir(folder)
-        torch.set_num_threads(1)
-        torch.manual_seed(0)
-        model = ultralytics.YOLO("yolov8n.yaml")
-        coco = Path(ultralytics.__file__).parent / "cfg" / "datasets" / "coco.yaml"
-        model.model.names = yaml.safe_load(coco.read_text())["names"]
-        return folder / Path(model.export(format="onnx", imgsz=640, simplify=False, verbose=False)).name
-    finally:
-        os.chdir(cwd)
+    offline_settings(folder)
+    return random_onnx_export(folder, 640)
 
 
 def detector_rows(runs: int, yolo: Path | None, int8: Path | None = None) -> list[str]:

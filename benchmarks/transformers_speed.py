@@ -34,29 +34,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from frames import real_frames
 from PIL import Image
 
-from hsgon_local.types import Intrinsics, Observation, Pose
+from hsgon_local.types import Observation
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared"))
 SIZES = (224, 600)
 NAMES = ["countertop", "dining table", "sink"]
 TEXTS = ["mug", "kettle", "countertop", "dining table", "refrigerator", "sink basin", "bread", "coffee machine",
          "side table", "alarm clock"]
 STAGES = ("grounding", "masks", "image", "text")
-
-
-def real_frames(size: int) -> list[Observation]:
-    folder = SHARED / "ithor" / "frames"
-    index = json.loads((folder / "frames_index.json").read_text())
-    frames = []
-    for entry in index:
-        rgb = Image.open(folder / entry["file"]).convert("RGB")
-        rgb = np.asarray(rgb if rgb.size == (size, size) else rgb.resize((size, size), Image.BILINEAR))
-        frames.append(Observation(rgb, np.zeros((size, size), np.float32), Pose(0, 0, 0), Intrinsics(size, size, 90.0)))
-    return frames
 
 
 def boxes_for(size: int, count: int) -> list[tuple[int, int, int, int]]:

@@ -23,7 +23,6 @@ import argparse
 import ctypes
 import json
 import os
-import platform
 import resource
 import shutil
 import statistics
@@ -228,8 +227,9 @@ def _f(value: float) -> str:
 
 
 def report(results: list[dict[str, Any]], command: str) -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
+    from hsgon_local.bench.latency import cpu_description
+
+    cpu = cpu_description()["model"]
     lines = [
         "# What a local VLM workspace query costs on 2 CPU cores",
         "",

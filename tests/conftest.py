@@ -60,3 +60,13 @@ def ithor_scenes(ithor_path: Path):
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     return require_path("HSGON_SHARED", SHARED, "shared data folder")
+
+
+@pytest.fixture(scope="module")
+def thor() -> None:
+    """The real ai2thor package (its Controller and the WsgiServer our fake Unity peer talks to)."""
+    try:
+        import ai2thor.controller  # noqa: F401
+        import ai2thor.wsgi_server  # noqa: F401
+    except ImportError as exc:
+        skip_or_fail(f"ai2thor is not installed ({exc}): pip install 'hsgon-local[ai2thor]'")

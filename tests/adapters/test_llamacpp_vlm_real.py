@@ -230,20 +230,16 @@ def test_a_missing_projector_is_refused(models, tmp_path):
     one_line_error(exc, "--mmproj", str(missing))
 
 
-def test_a_text_only_gguf_as_the_projector_is_refused(models):
-    built = models("llava")
-    adapter = LlamaCppWorkspaceLVLM(LlamaCppConfig(str(built.model), n_ctx=4096), str(built.model), family="llava")
+@pytest.mark.parametrize(("given", "option", "reason"), [
+    ("model", "--mmproj", "language model, not a vision projector"),  # a text-only GGUF as the projector
+    ("mmproj", "--vlm-model", "not a language model"),  # a projector as the model
+])
+def test_one_file_as_both_model_and_projector_is_refused(models, given, option, reason):
+    path = str(getattr(models("llava"), given))
+    adapter = LlamaCppWorkspaceLVLM(LlamaCppConfig(path, n_ctx=4096), path, family="llava")
     with pytest.raises(vlm_module.VLMFileProblem) as exc:
         adapter.infer(frame(), BOXES[:1])
-    one_line_error(exc, "--mmproj", str(built.model), "language model, not a vision projector")
-
-
-def test_a_projector_as_the_model_is_refused(models):
-    built = models("llava")
-    adapter = LlamaCppWorkspaceLVLM(LlamaCppConfig(str(built.mmproj), n_ctx=4096), str(built.mmproj), family="llava")
-    with pytest.raises(vlm_module.VLMFileProblem) as exc:
-        adapter.infer(frame(), BOXES[:1])
-    one_line_error(exc, "--vlm-model", str(built.mmproj), "not a language model")
+    one_line_error(exc, option, path, reason)
 
 
 def test_a_text_only_llm_given_as_the_vlm_is_refused(models):

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import sys
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from hsgon_local.adapters.onnx.detectors import (
     letterbox_geometry,
     nms_per_class,
 )
+from hsgon_local.adapters.ultralytics.random_model import offline_settings, random_onnx_export
 from PIL import Image
 
 from hsgon_local.types import CAMERA_HEIGHT, Detection, Intrinsics, Observation, Pose
@@ -223,33 +223,16 @@ def test_yolo_output_decodes_back_to_frame_pixels() -> None:
 def yolo_export(tmp_path_factory) -> Path:
     """yolov8n.yaml with random weights (seeded), exported to ONNX at 320 px, offline."""
     try:
-        import torch
-        import ultralytics
-        import yaml
+        import torch  # noqa: F401
+        import ultralytics  # noqa: F401
     except ImportError:
         skip_or_fail("ultralytics and torch (torch==2.14.1 torchvision==0.29.1) are needed to build a YOLO export")
     folder = tmp_path_factory.mktemp("yolo")
-    font = next(iter(Path("/usr/share/fonts").rglob("DejaVuSans.ttf")), None) if Path("/usr/share/fonts").exists() else None
-    (folder / "Ultralytics").mkdir()
-    if font is not None:
-        shutil.copy(font, folder / "Ultralytics" / "Arial.ttf")  # stops ultralytics' font download
     saved = dict(os.environ)
-    os.environ.update(YOLO_OFFLINE="1", YOLO_AUTOINSTALL="0", YOLO_CONFIG_DIR=str(folder), HF_HUB_OFFLINE="1")
-    cwd = os.getcwd()
     try:
-        os.chdir(folder)
-        torch.set_num_threads(1)
-        torch.manual_seed(0)
-        from ultralytics import YOLO
-
-        model = YOLO("yolov8n.yaml")
-        # A yaml-built model is named "0".."79"; a trained yolov8n.pt carries the COCO names of
-        # ultralytics' own coco.yaml, so give the random model those (the export writes them as metadata).
-        coco = Path(ultralytics.__file__).parent / "cfg" / "datasets" / "coco.yaml"
-        model.model.names = yaml.safe_load(coco.read_text())["names"]
-        exported = folder / Path(model.export(format="onnx", imgsz=320, simplify=False, verbose=False)).name
+        offline_settings(folder)
+        exported = random_onnx_export(folder, 320)
     finally:
-        os.chdir(cwd)
         os.environ.clear()
         os.environ.update(saved)
     return exported

@@ -6,12 +6,12 @@ segmentation checkpoint, the run configuration, and every file a hostile user co
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import SHARED, skip_or_fail
+from hsgon_local.adapters.ultralytics.random_model import offline_settings, random_checkpoint
 from PIL import Image
 
 from hsgon_local.config.adapter_registry import BuildContext
@@ -25,43 +25,16 @@ from hsgon_local.types.vocabulary import COCO80_CLASSES
 def offline_ultralytics(tmp_path_factory):
     """Ultralytics with its settings in a temporary folder, a local font (no font download), offline."""
     try:
-        import torch
+        import torch  # noqa: F401
         import ultralytics  # noqa: F401
     except ImportError:
         skip_or_fail("ultralytics and torch (torch==2.14.1 torchvision==0.29.1) are needed for the ultralytics detector")
     folder = tmp_path_factory.mktemp("ultralytics")
-    (folder / "Ultralytics").mkdir()
-    font = next(iter(Path("/usr/share/fonts").rglob("DejaVuSans.ttf")), None) if Path("/usr/share/fonts").exists() else None
-    if font is not None:
-        shutil.copy(font, folder / "Ultralytics" / "Arial.ttf")
     saved = dict(os.environ)
-    os.environ.update(YOLO_OFFLINE="1", YOLO_AUTOINSTALL="0", YOLO_CONFIG_DIR=str(folder), HF_HUB_OFFLINE="1")
-    torch.set_num_threads(1)
+    offline_settings(folder)
     yield folder
     os.environ.clear()
     os.environ.update(saved)
-
-
-def random_checkpoint(folder: Path, yaml_name: str) -> Path:
-    """``yaml_name`` with seeded random weights and COCO names, saved as an Ultralytics checkpoint."""
-    import torch
-    import ultralytics
-    import yaml
-    from ultralytics import YOLO
-
-    cwd = os.getcwd()
-    try:
-        os.chdir(folder)
-        torch.manual_seed(0)
-        model = YOLO(yaml_name)
-        if not yaml_name.endswith("-cls.yaml"):
-            coco = Path(ultralytics.__file__).parent / "cfg" / "datasets" / "coco.yaml"
-            model.model.names = yaml.safe_load(coco.read_text())["names"]
-        path = folder / yaml_name.replace(".yaml", "-random.pt")
-        model.save(path)
-    finally:
-        os.chdir(cwd)
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import skip_or_fail
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "envs"))  # the fake Unity peer lives beside the env tests
 from fake_unity import FakeUnity, free_port, load_rooms  # noqa: E402
@@ -20,14 +19,6 @@ from hsgon_local.cli import main  # noqa: E402
 from hsgon_local.world.scenes import load_scenes  # noqa: E402
 
 ROOMS = ["FloorPlan1", "FloorPlan301"]
-
-
-@pytest.fixture(scope="module")
-def thor():
-    try:
-        import ai2thor.controller  # noqa: F401
-    except ImportError as exc:
-        skip_or_fail(f"ai2thor is not installed ({exc}): pip install 'hsgon-local[ai2thor]'")
 
 
 @pytest.fixture(scope="module")

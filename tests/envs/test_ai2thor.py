@@ -11,7 +11,6 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import skip_or_fail
 from fake_unity import AgentState, FakeUnity, Refusal, free_port, load_rooms, ray_cast
 
 from hsgon_local.envs.ai2thor import Ai2ThorEnvironment, Ai2ThorError, Ai2ThorOptions, _translate_start_error
@@ -25,15 +24,6 @@ from hsgon_local.world.truth import SceneTruth
 
 ROOMS = ("FloorPlan1", "FloorPlan301")
 SIZE = 64
-
-
-@pytest.fixture(scope="module")
-def thor():
-    try:
-        import ai2thor.controller  # noqa: F401
-        import ai2thor.wsgi_server  # noqa: F401
-    except ImportError as exc:
-        skip_or_fail(f"ai2thor is not installed ({exc}): pip install 'hsgon-local[ai2thor]'")
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.mapping.rooms import (
     MIN_DOOR_DEPTH,
     MIN_ROOM_AREA,
+    RoomSegmentation,
     distance_transform,
     door_candidates,
     segment_grid,
@@ -52,22 +53,29 @@ def _passage(house: Scene, own: dict[str, set[tuple[int, int]]]) -> np.ndarray:
     return np.array([p for p, k in zip(house.reachable, _keys(house.reachable), strict=True) if k not in every])
 
 
+def _segments_of_rooms(house: Scene, rooms: SceneSet) -> tuple[RoomSegmentation, dict[str, set[int]], np.ndarray]:
+    """The house segmented, the segments each composed room's own cells fall in (away from the doorways), and the
+    passage (the cells of no room's own grid)."""
+    seg = segment_rooms(house.reachable, house.grid_size)
+    own = _own_keys(house, rooms)
+    passage = _passage(house, own)
+    keys = _keys(house.reachable)
+    near_door = np.hypot(house.reachable[:, None, 0] - passage[None, :, 0],
+                         house.reachable[:, None, 1] - passage[None, :, 1]).min(axis=1) <= DOOR_SLACK + 1e-9
+    segments = {name: set(seg.labels[np.array([k in cells for k in keys]) & ~near_door].tolist())
+                for name, cells in own.items()}
+    return seg, segments, passage
+
+
 def test_every_composed_house_comes_back_room_by_room(houses: SceneSet, builtin: SceneSet) -> None:
     for house in houses.values():
-        seg = segment_rooms(house.reachable, house.grid_size)
-        own = _own_keys(house, builtin)
-        passage = _passage(house, own)
-        keys = _keys(house.reachable)
-        near_door = np.hypot(house.reachable[:, None, 0] - passage[None, :, 0],
-                             house.reachable[:, None, 1] - passage[None, :, 1]).min(axis=1) <= DOOR_SLACK + 1e-9
+        seg, segments, passage = _segments_of_rooms(house, builtin)
         found = {}
-        for name, cells in own.items():
-            mine = np.array([k in cells for k in keys])
-            labels = set(seg.labels[mine & ~near_door].tolist())
+        for name, labels in segments.items():
             assert len(labels) == 1, f"{house.name}: {name} split into segments {sorted(labels)}"
-            found[name] = labels.pop()
+            found[name] = min(labels)
         assert len(set(found.values())) == len(found), f"{house.name}: two rooms in one segment {found}"
-        assert seg.count == len(own), house.name
+        assert seg.count == len(segments), house.name
         # one segmented doorway per composed one, on its passage
         assert len(seg.doorways) == len(house.house.doorways), house.name  # type: ignore[union-attr]
         for door in seg.doorways:
@@ -194,21 +202,14 @@ def test_apartments_come_back_room_by_room() -> None:
     alone = {name: segment_rooms(scene.reachable, scene.grid_size) for name, scene in rooms.items()}
     assert sorted(name for name, seg in alone.items() if seg.count != 1) == ["FloorPlan201", "FloorPlan209", "FloorPlan212"]
     for house in compose_houses(list(rooms.values()), count=40, room_range=(3, 4), seed=7):
-        seg = segment_rooms(house.reachable, house.grid_size)
-        own = _own_keys(house, rooms)
-        passage = _passage(house, own)
-        keys = _keys(house.reachable)
-        near_door = np.hypot(house.reachable[:, None, 0] - passage[None, :, 0],
-                             house.reachable[:, None, 1] - passage[None, :, 1]).min(axis=1) <= DOOR_SLACK + 1e-9
+        seg, segments, passage = _segments_of_rooms(house, rooms)
         owner: dict[int, str] = {}
-        for name, cells in own.items():
-            mine = np.array([k in cells for k in keys])
-            labels = set(seg.labels[mine & ~near_door].tolist())
+        for name, labels in segments.items():
             assert len(labels) == alone[name].count, f"{house.name}: {name} in segments {sorted(labels)}"
             for label in labels:
                 assert owner.setdefault(label, name) == name, f"{house.name}: {name} and {owner[label]} share a segment"
-        assert seg.count == sum(alone[name].count for name in own), house.name
-        own_doors = sum(len(alone[name].doorways) for name in own)
+        assert seg.count == sum(alone[name].count for name in segments), house.name
+        own_doors = sum(len(alone[name].doorways) for name in segments)
         assert len(seg.doorways) == len(house.house.doorways) + own_doors, house.name  # type: ignore[union-attr]
         on_passage = [d for d in seg.doorways
                       if np.hypot(passage[:, 0] - d.point[0], passage[:, 1] - d.point[1]).min() < 1e-6]
