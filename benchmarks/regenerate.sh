@@ -76,6 +76,19 @@ hsgon benchmark run --episodes benchmarks/episodes_livingrooms_bathrooms_v1.json
   --out benchmarks/reports/local_ranker/livingrooms_bathrooms/results.jsonl"""
 report = 'hsgon benchmark report $RESULTS --out "$OUT" > /dev/null'
 
+[constrained_rule]
+kind = "episodes"
+path = "benchmarks/reports/constrained_rule"
+results = ["benchmarks/reports/constrained_rule/path.jsonl.gz", "benchmarks/reports/constrained_rule/radius.jsonl.gz"]
+rerun = """work=$(mktemp -d)
+for rule in path radius; do
+  hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --rankers oracle,semantic,nonhier,vlfm,random,nearest \
+    --settings constrained --constrained-rule $rule --workers 1 --out "$work/$rule.jsonl"
+  gzip -n -c "$work/$rule.jsonl" > benchmarks/reports/constrained_rule/$rule.jsonl.gz
+done"""
+report = """hsgon benchmark report $RESULTS --out "$OUT" \
+  --primary 'HSG-ON-semantic [radius rule]:HSG-ON-semantic [path rule]:SR:constrained' > /dev/null"""
+
 [perception_noise]
 kind = "measured"
 path = "benchmarks/reports/perception_noise/report.md"

@@ -416,10 +416,6 @@ def _sets(rows: list[dict[str, Any]]) -> list[tuple[str, str]]:
     return list(dict.fromkeys((r["set"], r["setting"]) for r in rows))
 
 
-def _bound(rows: list[dict[str, Any]], set_name: str, setting: str, ranker: str) -> dict[str, Any] | None:
-    return next((r for r in rows if (r["set"], r["setting"], r["ranker"]) == (set_name, setting, ranker)), None)
-
-
 def markdown(rows: list[dict[str, Any]], source: str, primary: dict[str, Any] | None = None,
              families: list[dict[str, Any]] | None = None) -> str:
     lines = [
@@ -484,16 +480,31 @@ def _headroom_section(rows: list[dict[str, Any]]) -> list[str]:
              "| set | setting | episodes | oracle SR | random SR | headroom SR | headroom SPL | headroom SR@1 |",
              "|---|---|---:|---:|---:|---|---|---|"]
     for set_name, setting in _sets(rows):
-        oracle, random_row = (_bound(rows, set_name, setting, r) for r in ("oracle", "random"))
-        if oracle is None or random_row is None or "random" not in oracle["comparisons"]:
+        pairs = reference_pairs(rows, set_name, setting)
+        if not pairs:
             lines.append(f"| {set_name} | {setting} | — | — | — | not measured: run the oracle and random references "
                          "(the default `--rankers`) | | |")
-            continue
-        full, first = oracle["comparisons"]["random"]["full"], oracle["comparisons"]["random"]["at_1"]
-        lines.append(f"| {set_name} | {setting} | {full['episodes']} | {oracle['sr']:.4f} | {random_row['sr']:.4f} | "
-                     f"{_delta(full['delta_sr'], full['sr_ci'])} | {_delta(full['delta_spl'], full['spl_ci'])} | "
-                     f"{_delta(first['delta_sr'], first['sr_ci'])} |")
+        for oracle, random_row, tag in pairs:
+            full, first = oracle["comparisons"]["random"]["full"], oracle["comparisons"]["random"]["at_1"]
+            lines.append(f"| {set_name} | {setting}{tag} | {full['episodes']} | {oracle['sr']:.4f} | "
+                         f"{random_row['sr']:.4f} | {_delta(full['delta_sr'], full['sr_ci'])} | "
+                         f"{_delta(full['delta_spl'], full['spl_ci'])} | {_delta(first['delta_sr'], first['sr_ci'])} |")
     return lines + [""]
+
+
+def reference_pairs(rows: list[dict[str, Any]], set_name: str,
+                    setting: str) -> list[tuple[dict[str, Any], dict[str, Any], str]]:
+    """(oracle row, the random row it was paired with, its configuration tag) for every oracle configuration of a
+    set and setting; the tag (" [radius rule]", " [config ...]") only where there are several."""
+    oracles = [r for r in rows if (r["set"], r["setting"], r["ranker"]) == (set_name, setting, "oracle")
+               and "random" in r["comparisons"]]
+    pairs = []
+    for oracle in oracles:
+        random_row = next(r for r in rows if r["method"] == oracle["comparisons"]["random"]["method"]
+                          and (r["set"], r["setting"]) == (set_name, setting))
+        tag = f" {oracle['method'][len(oracle['base_method']):].strip()}" if len(oracles) > 1 else ""
+        pairs.append((oracle, random_row, tag))
+    return pairs
 
 
 def _main_table(rows: list[dict[str, Any]]) -> list[str]:
@@ -565,9 +576,9 @@ def findings(rows: list[dict[str, Any]]) -> list[str]:
     sentence here says one method beats another; only the primary comparison does)."""
     sentences = []
     for set_name, setting in _sets(rows):
-        where = f"On {set_name}, {setting}:"
-        oracle, random_row = (_bound(rows, set_name, setting, r) for r in ("oracle", "random"))
-        if oracle is not None and "random" in oracle["comparisons"]:
+        pairs = reference_pairs(rows, set_name, setting)
+        for oracle, _, tag in pairs:
+            where = f"On {set_name}, {setting}{tag}:"
             full, first = oracle["comparisons"]["random"]["full"], oracle["comparisons"]["random"]["at_1"]
             sentences.append(
                 f"{where} headroom (oracle reference − chance reference) {full['delta_sr']:+.3f} SR (paired 95 % "
@@ -577,17 +588,20 @@ def findings(rows: list[dict[str, Any]]) -> list[str]:
                    if full["sr_ci"][0] <= 0 <= full["sr_ci"][1] else "")
                 + (" Random scored above the oracle reference here: the oracle is a reference, not an optimum."
                    if full["delta_sr"] < 0 or first["delta_sr"] < 0 else ""))
-        else:
-            sentences.append(f"{where} no headroom is measured (the oracle or random reference did not run).")
+        if not pairs:
+            sentences.append(f"On {set_name}, {setting}: no headroom is measured (the oracle or random reference did not "
+                             "run).")
         for r in rows:
             if (r["set"], r["setting"]) != (set_name, setting) or r["reference"]:
                 continue
-            sentences += _method_sentences(r, random_row, oracle)
+            versus = r["comparisons"].get("random", {}).get("method")
+            random_row = next((x for x in rows if x["method"] == versus and (x["set"], x["setting"]) == (
+                set_name, setting)), None)
+            sentences += _method_sentences(r, random_row)
     return sentences
 
 
-def _method_sentences(row: dict[str, Any], random_row: dict[str, Any] | None,
-                      oracle: dict[str, Any] | None) -> list[str]:
+def _method_sentences(row: dict[str, Any], random_row: dict[str, Any] | None) -> list[str]:
     """One finding per method: where its SR lies against random's interval and its exploratory paired differences
     (no verdict: a report concludes only from its primary comparison)."""
     name = row["method"]
