@@ -65,8 +65,8 @@ def test_workers_are_capped_at_the_scenes_to_run(few_episodes: Path, tmp_path: P
 
 
 @pytest.mark.parametrize(("argv", "words"), [
-    ([*EPISODE, "--width", "100000", "--height", "100000"], "--width/--height must be 16..4096"),
-    ([*EPISODE, "--width", "8"], "--width/--height"),
+    ([*EPISODE, "--width", "100000", "--height", "100000"], "--width must be 16..4096 pixels"),
+    ([*EPISODE, "--width", "8"], "--width"),
     ([*EPISODE, "--max-steps", "0"], "--max-steps must be 1..100"),
     ([*EPISODE, "--max-steps", "100000"], "--max-steps"),
     ([*EPISODE, "--fov", "180"], "--fov"),
@@ -740,6 +740,51 @@ def test_robot_float_depth_is_metres_within_range(robot_and_frame, value: float,
         as_depth(_depth_with(o.depth, value, where), o.intrinsics)
 
 
+@pytest.mark.parametrize(("millimetres", "words"), [
+    (20001, "depth reads up to 20001 mm (20.001 m), beyond 20000 mm"),
+    (65535, "uint16 depth is millimetres, with 0 for pixels without a reading"),
+])
+def test_robot_uint16_depth_is_millimetres_up_to_20_m(robot_and_frame, millimetres: int, words: str) -> None:
+    from hsgon_local.robot import RobotInputError, decode_png, encode_png
+    from hsgon_local.robot.agent import as_depth
+
+    _, o = robot_and_frame
+    deep = np.zeros(o.depth.shape, np.uint16)
+    assert as_depth(deep, o.intrinsics).max() == 0.0  # 0: no reading
+    deep[0, 0] = 20000  # 20 m: the farthest reading taken
+    assert as_depth(deep, o.intrinsics)[0, 0] == pytest.approx(20.0)
+    deep[1, 1] = millimetres
+    with pytest.raises(RobotInputError, match=re.escape(words)):
+        as_depth(deep, o.intrinsics)
+    with pytest.raises(RobotInputError, match=re.escape(words)):  # the PNG of HTTP and recorded sequences
+        decode_png(encode_png(deep), "depth", depth=True)
+
+
+def test_perceive_refuses_a_depth_png_beyond_20_m(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from hsgon_local.cli.perceive import read_depth
+    from hsgon_local.types.errors import HsgonInputError
+
+    Image.fromarray(np.full((48, 64), 30000, np.uint16)).save(tmp_path / "depth.png")
+    with pytest.raises(HsgonInputError, match=re.escape("depth.png reads up to 30000 mm (30 m), beyond 20000 mm")):
+        read_depth(tmp_path / "depth.png", (48, 64))
+    Image.fromarray(np.full((48, 64), 20000, np.uint16)).save(tmp_path / "depth.png")
+    assert read_depth(tmp_path / "depth.png", (48, 64)).max() == pytest.approx(20.0)
+
+
+def test_robot_act_on_a_frame_without_ground_truth_names_the_fix(robot_and_frame) -> None:
+    from hsgon_local.types import Observation
+    from hsgon_local.types.errors import HsgonInputError
+
+    robot, o = robot_and_frame  # oracle perception, as RobotAgent.from_profile() gives
+    robot.reset("Bread", [[0.0, 0.0], [0.25, 0.0]], "constrained", 0, 0.25)
+    bare = Observation(o.rgb, o.depth, o.pose, o.intrinsics)  # a camera frame: no ground-truth channel
+    with pytest.raises(HsgonInputError, match=r"oracle detector reads the simulator's ground truth .*has none.*"
+                                              r"perception=\"models\""):
+        robot.act_on(bare)
+
+
 @pytest.mark.parametrize(("intrinsics", "words"), [
     ({"width": 224, "height": 224, "vfov_deg": 90, "fy": 10}, "intrinsics.vfov_deg 90 and intrinsics.fy 10 disagree"),
     ({"width": 224.0, "height": 224, "vfov_deg": 90}, "intrinsics.width must be a whole number"),
@@ -788,3 +833,47 @@ def test_robot_with_oracle_perception_names_the_fix(robot_and_frame) -> None:
     with pytest.raises(RobotInputError, match=r"ground truth.*perception=\"models\""):
         robot.act(o.rgb, o.depth, o.pose, o.intrinsics)
     assert robot.timings()["frames"] == 0
+
+
+# ---------------------------------------------------------------- 16. issue #23's second sweep
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["scenes", "compose", "--out", "KEEP", "--rooms", "2", "--seed", "-1"], "--seed: must be a whole number in 0.."),
+    (["benchmark", "episodes", "--out", "KEEP", "--seed", "-5"], "--seed: must be a whole number in 0..4294967295"),
+    (["benchmark", "episodes", "--out", "KEEP", "--seed", "4294967296"], "--seed"),
+    (["models", "build-random", "--family", "smolvlm", "--out", "DIR", "--seed", "-1"], "--seed must be a whole number"),
+    (["models", "build-random", "--family", "smolvlm", "--out", "DIR", "--threads", "0"], "--threads must be 1..256"),
+    (["models", "build-random", "--family", "smolvlm", "--out", "/dev/null"], "--out /dev/null"),
+    (["models", "quantize", "centernet-coco80", "--type", "int8", "--folder", "/dev/null"], "--folder /dev/null"),
+    (["models", "quantize", "centernet-coco80", "--type", "int8", "--folder", "/proc"], "--folder /proc"),
+    (["config", "show", "--perception-noise", ""], "--perception-noise wants key=value items"),
+    (["config", "show", "--scenes", ""], "--scenes must not be empty"),
+    (["config", "show", "--scenes", "a,,b"], "--scenes 'a,,b' holds an empty file name"),
+    (["config", "show", "--image-encoder", "blip-image", "--blip-model", " "], "--blip-model must not be empty"),
+    (["config", "show", "--provenance", "--scenes", "nowhere.json"], "nowhere.json: no such scene file"),
+    (["benchmark", "run", "--episodes", str(EPISODES), "--out", "OUT", "--scenes", "nowhere.json,other.json"],
+     "nowhere.json: no such scene file"),
+])
+def test_second_sweep_bad_values_are_refused_before_work(argv: list[str], words: str, tmp_path: Path, capsys,
+                                                         monkeypatch) -> None:
+    monkeypatch.setenv("HSGON_MODELS_DIR", str(tmp_path / "models"))  # nothing reaches the user's model folder
+    keep = tmp_path / "keep.json"
+    keep.write_text("OLD")
+    argv = [{"KEEP": str(keep), "DIR": str(tmp_path / "built"), "OUT": str(tmp_path / "r.jsonl")}.get(a, a) for a in argv]
+    try:
+        refused(argv, capsys, words)
+    except SystemExit as exc:  # argparse's own refusal (a --seed out of range): exit 2, naming the flag
+        assert exc.code == EXIT_BAD_INPUT
+        assert words in capsys.readouterr().err
+    assert keep.read_text() == "OLD"
+    assert not (tmp_path / "built").exists() and not (tmp_path / "models").exists() and not (tmp_path / "r.jsonl").exists()
+
+
+def test_robot_act_on_refuses_what_is_not_an_observation(robot_and_frame) -> None:
+    from hsgon_local.robot import RobotInputError
+
+    robot, _ = robot_and_frame
+    robot.reset("Bread", [[0.0, 0.0], [0.25, 0.0]], "constrained", 0, 0.25)
+    with pytest.raises(RobotInputError, match="act_on takes an Observation .* got str"):
+        robot.act_on("frame.png")

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
-from hsgon_local.config.adapter_registry import AdapterConfig, BuildContext, register_adapter
+from hsgon_local.config.adapter_registry import PIXELS, AdapterConfig, BuildContext, bounds, register_adapter
 
 
 @register_adapter("support", "lvlm")
@@ -26,8 +26,8 @@ class DepthPlaneConfig(AdapterConfig):
     ``fitted_surfaces``) a segment for each surface the support namer fits under the frame's detections:
     COCO boxes no countertop, shelf or desk, the names the support namer gives most."""
 
-    plane_tolerance: float = 0.03
-    min_pixels: int = 20
+    plane_tolerance: float = field(default=0.03, metadata=bounds(0.001, 1.0, "m"))
+    min_pixels: int = field(default=20, metadata=PIXELS)
     fitted_surfaces: bool = True
 
     def build(self, context: BuildContext) -> Any:

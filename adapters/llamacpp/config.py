@@ -10,13 +10,14 @@ from hsgon_local.config.adapter_registry import (
     LVLM_MODE_FLAG,
     ROOM_LAYER_FLAG,
     ROOM_PRIOR_FLAG,
+    THREADS,
     AdapterConfig,
     BuildContext,
     ConfigError,
     OneModel,
+    bounds,
     check_lvlm_mode,
     check_room_layer,
-    check_threads,
     flag,
     register_adapter,
     short_model_name,
@@ -27,7 +28,7 @@ DEFAULT_LOCAL_LLM = "smollm2-135m-instruct-q4_1"
 
 _LLM_MODEL = flag("--llm-model", f"GGUF path or registry name for the local LLM rankers (default {DEFAULT_LOCAL_LLM})",
                   metavar="GGUF")
-_THREADS = flag("--llm-threads", "CPU threads for llama.cpp models (default 2)")
+_THREADS = flag("--llm-threads", "CPU threads for llama.cpp models (default 2)", **THREADS)
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,6 @@ class _LlamaCppRankerConfig(OneModel, AdapterConfig):
     def llama_config(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
 
-        check_threads(self.threads, "--llm-threads")
         path = resolve_model(self.model, "llm", "--llm-model", "gguf")
         return LlamaCppConfig(model_path=str(path), n_threads=self.threads, seed=context.seed,
                               prefix_cache=self.prefix_cache)
@@ -111,7 +111,7 @@ class LlamaCppVLMConfig(AdapterConfig):
     threads: int = field(default=2, metadata=_THREADS)
     image_max_tokens: int | None = field(default=None, metadata=flag(
         "--vlm-image-tokens", "cap on a frame's image tokens for VLMs of dynamic resolution (Qwen2-VL: the frame is "
-        "scaled down to fit; its smallest is 8); default: the model's own"))
+        "scaled down to fit; its smallest is 8); default: the model's own", **bounds(1, 16384, "tokens")))
 
     def model_name(self) -> str:
         return short_model_name(self.model or "")
@@ -127,7 +127,6 @@ class LlamaCppVLMConfig(AdapterConfig):
                 "says where to get them), or use --perception oracle"
             )
         check_lvlm_mode(self.mode)
-        check_threads(self.threads, "--llm-threads")
         from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
         from hsgon_local.adapters.llamacpp.vlm import VLM_FAMILIES, LlamaCppWorkspaceLVLM, check_vlm_files
 
@@ -136,8 +135,6 @@ class LlamaCppVLMConfig(AdapterConfig):
         model = resolve_model(self.model, "lvlm", "--vlm-model", "gguf")
         mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
         check_vlm_files(str(model), str(mmproj), self.family)  # a wrong pair fails now, not at the first query
-        if self.image_max_tokens is not None and not 1 <= self.image_max_tokens <= 16384:
-            raise ConfigError(f"--vlm-image-tokens must be 1..16384, got {self.image_max_tokens}")
         config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
         return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode,
                                      image_max_tokens=self.image_max_tokens)

@@ -7,13 +7,15 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 from hsgon_local.config.adapter_registry import (
+    DETECTOR_INPUT_SIZE,
+    DETECTOR_MAX_DETECTIONS,
     DETECTOR_MODEL_FLAG,
+    DETECTOR_NMS_IOU,
     DETECTOR_THRESHOLD_FLAG,
     PERCEPTION_THREADS_FLAG,
+    THREADS,
     AdapterConfig,
     BuildContext,
-    check_detector_options,
-    check_threads,
     register_adapter,
 )
 from hsgon_local.models.files import resolve_model
@@ -22,7 +24,7 @@ from hsgon_local.models.files import resolve_model
 @register_adapter("minilm", "text_encoder")
 @dataclass(frozen=True)
 class MiniLMConfig(AdapterConfig):
-    threads: int = 1
+    threads: int = field(default=1, metadata=THREADS)
 
     def model_files(self) -> dict[str, tuple[str, str]]:
         return {"model": ("minilm-l6-v2-int8", "text_encoder"), "tokenizer": ("minilm-l6-v2-tokenizer", "tokenizer")}
@@ -30,7 +32,6 @@ class MiniLMConfig(AdapterConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
 
-        check_threads(self.threads, "text_encoder.threads")
         return MiniLMTextEncoder(threads=self.threads)
 
 
@@ -39,15 +40,14 @@ class _OnnxDetectorConfig(AdapterConfig):
     detector_class: ClassVar[str] = ""  # the adapter class in hsgon_local.adapters.onnx.detectors
     model: str = ""
     score_threshold: float = field(default=0.25, metadata=DETECTOR_THRESHOLD_FLAG)
-    nms_iou: float = 0.45
+    nms_iou: float = field(default=0.45, metadata=DETECTOR_NMS_IOU)
     threads: int = field(default=1, metadata=PERCEPTION_THREADS_FLAG)
-    max_detections: int = 100
+    max_detections: int = field(default=100, metadata=DETECTOR_MAX_DETECTIONS)
 
     def model_files(self) -> dict[str, tuple[str, str]]:
         return {"model": (self.model, "detector")}
 
     def options(self) -> dict[str, Any]:
-        check_detector_options(self.score_threshold, self.nms_iou, self.threads)
         path = resolve_model(self.model, "detector", "--detector-model", "onnx")
         return {"model_path": path, "score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
                 "threads": self.threads, "max_detections": self.max_detections}
@@ -78,8 +78,8 @@ class YoloOnnxConfig(_OnnxDetectorConfig):
     """The paper's detector: an Ultralytics YOLOv8/YOLO11 ONNX export the user brings (no trained weights ship)."""
 
     model: str = field(default="yolov8n", metadata=DETECTOR_MODEL_FLAG)
-    max_detections: int = 300
-    input_size: int = 640
+    max_detections: int = field(default=300, metadata=DETECTOR_MAX_DETECTIONS)
+    input_size: int = field(default=640, metadata=DETECTOR_INPUT_SIZE)
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.onnx.detectors import YoloOnnxDetector

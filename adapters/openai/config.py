@@ -12,6 +12,7 @@ from hsgon_local.config.adapter_registry import (
     ROOM_LAYER_FLAG,
     AdapterConfig,
     BuildContext,
+    bounds,
     check_lvlm_mode,
     check_room_layer,
     flag,
@@ -30,8 +31,8 @@ class _OpenAIConfig(AdapterConfig):
     model: str = field(default=DEFAULT_OPENAI_MODEL, metadata=_OPENAI_MODEL)
     base_url: str | None = field(default=None, metadata=_BASE_URL)
     cache_dir: str | None = field(default=None, metadata=_CACHE_DIR)
-    timeout_s: float = 30.0
-    max_retries: int = 3
+    timeout_s: float = field(default=30.0, metadata=bounds(0.0, 3600.0, "s", open_low=True))
+    max_retries: int = field(default=3, metadata=bounds(0, 20, "retries"))
 
     def model_name(self) -> str:
         return self.model

@@ -12,7 +12,6 @@ from hsgon_local.config.adapter_registry import (
     AdapterConfig,
     BuildContext,
     OneModel,
-    check_threads,
     flag,
     register_adapter,
 )
@@ -32,7 +31,6 @@ class _OpenClipConfig(OneModel, AdapterConfig):
     threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
 
     def model_folder(self) -> Path:
-        check_threads(self.threads, "--torch-threads")
         return resolve_model(self.model, self.model_role, "--clip-model", "hf")
 
 

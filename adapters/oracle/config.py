@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from hsgon_local.config.adapter_registry import (
+    FRACTION,
+    PIXELS,
     AdapterConfig,
     BuildContext,
-    ConfigError,
-    check_fraction,
+    bounds,
     register_adapter,
 )
 
@@ -17,16 +18,14 @@ from hsgon_local.config.adapter_registry import (
 @register_adapter("oracle-detector", "detector")
 @dataclass(frozen=True)
 class OracleDetectorConfig(AdapterConfig):
-    miss_rate: float = 0.0  # seeded noise: share of instances not detected
-    min_pixels: int = 30
-    jitter: int = 0  # seeded noise: box corners moved by up to this many pixels (and no mask)
+    miss_rate: float = field(default=0.0, metadata=FRACTION)  # seeded noise: share of instances not detected
+    min_pixels: int = field(default=30, metadata=PIXELS)
+    # seeded noise: box corners moved by up to this many pixels (and no mask)
+    jitter: int = field(default=0, metadata=bounds(0, 1000, "pixels"))
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.oracle.perception import OracleDetector
 
-        check_fraction(self.miss_rate, "detector.miss_rate")
-        if not 0 <= self.jitter <= 1000:
-            raise ConfigError(f"detector.jitter must be 0..1000 pixels, got {self.jitter}")
         return OracleDetector(min_pixels=self.min_pixels, miss_rate=self.miss_rate, seed=context.seed,
                               jitter=self.jitter)
 
@@ -34,19 +33,19 @@ class OracleDetectorConfig(AdapterConfig):
 @register_adapter("oracle-lvlm", "lvlm")
 @dataclass(frozen=True)
 class OracleLVLMConfig(AdapterConfig):
-    wrong_rate: float = 0.0  # seeded noise: share of workspace names replaced by a wrong one
+    # seeded noise: share of workspace names replaced by a wrong one
+    wrong_rate: float = field(default=0.0, metadata=FRACTION)
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.oracle.perception import OracleWorkspaceLVLM
 
-        check_fraction(self.wrong_rate, "lvlm.wrong_rate")
         return OracleWorkspaceLVLM(wrong_rate=self.wrong_rate, seed=context.seed)
 
 
 @register_adapter("oracle-segmenter", "segmenter")
 @dataclass(frozen=True)
 class OracleSegmenterConfig(AdapterConfig):
-    min_pixels: int = 30
+    min_pixels: int = field(default=30, metadata=PIXELS)
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.oracle.perception import OracleSegmenter

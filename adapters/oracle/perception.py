@@ -16,19 +16,30 @@ from collections.abc import Sequence
 import numpy as np
 
 from hsgon_local.types import Detection, GroundTruth, Observation, Segment
+from hsgon_local.types.errors import HsgonInputError
 from hsgon_local.types.vocabulary import THOR_TO_COCO, natural_name
 
 # Wrong answers the noisy LVLM picks from: common household workspaces.
 DISTRACTOR_WORKSPACES = ("countertop", "dining table", "desk", "bed", "shelf", "floor", "sink", "dresser")
 
 
+class GroundTruthMissingError(HsgonInputError, ValueError):
+    """An oracle adapter was given an observation without the simulator's ground-truth channel (a camera frame)."""
+
+
 def _ground_truth(observation: Observation, adapter: str) -> GroundTruth:
     if observation.ground_truth is None:
-        raise ValueError(
-            f"the oracle {adapter} needs the simulator's ground-truth channel; this observation has none "
-            "(real frames need --perception models)"
+        raise GroundTruthMissingError(
+            f"the oracle {adapter} reads the simulator's ground truth (Observation.ground_truth), and this observation "
+            "has none (a camera frame carries none): use model perception (RobotAgent.from_profile(perception=\"models\"), "
+            "`--perception models`, or a config file naming a model detector, lvlm and segmenter), or pass an "
+            "observation from a simulated environment (env.observe()), which carries its ground truth"
         )
     return observation.ground_truth
+
+
+class OracleSettingError(HsgonInputError, ValueError):
+    """An oracle adapter built with a noise setting out of its range."""
 
 
 def _box_of(mask: np.ndarray) -> tuple[int, int, int, int]:
@@ -62,9 +73,9 @@ class OracleDetector:
         jitter: int = 0,
     ) -> None:
         if not 0.0 <= miss_rate <= 1.0:
-            raise ValueError(f"miss_rate must be in [0, 1], got {miss_rate}")
+            raise OracleSettingError(f"OracleDetector miss_rate must be in [0, 1], got {miss_rate}")
         if not 0 <= jitter <= 1000:
-            raise ValueError(f"jitter must be 0..1000 pixels, got {jitter}")
+            raise OracleSettingError(f"OracleDetector jitter must be 0..1000 pixels, got {jitter}")
         self.vocabulary = dict(THOR_TO_COCO if vocabulary is None else vocabulary)
         self.min_pixels, self.miss_rate, self.jitter = min_pixels, miss_rate, jitter
         self._seed = seed
@@ -103,7 +114,7 @@ class OracleWorkspaceLVLM:
 
     def __init__(self, wrong_rate: float = 0.0, seed: int = 0) -> None:
         if not 0.0 <= wrong_rate <= 1.0:
-            raise ValueError(f"wrong_rate must be in [0, 1], got {wrong_rate}")
+            raise OracleSettingError(f"OracleWorkspaceLVLM wrong_rate must be in [0, 1], got {wrong_rate}")
         self.wrong_rate = wrong_rate
         self._seed = seed
         self._rng = random.Random(seed)

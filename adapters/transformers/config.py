@@ -9,13 +9,12 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from hsgon_local.config.adapter_registry import (
+    FRACTION,
     TORCH_THREADS_FLAG,
     AdapterConfig,
     BuildContext,
-    ConfigError,
     OneModel,
-    check_fraction,
-    check_threads,
+    bounds,
     flag,
     register_adapter,
     short_model_name,
@@ -32,9 +31,10 @@ class LangSamConfig(AdapterConfig):
         "--grounding-model", "GroundingDINO folder for the langsam segmenter (path or registry name)", metavar="DIR"))
     sam_model: str = field(default="sam2-hiera-tiny", metadata=flag(
         "--sam-model", "SAM or SAM2 folder for the langsam segmenter (path or registry name)", metavar="DIR"))
-    box_threshold: float = 0.3  # LangSAM's default box threshold
-    nms_iou: float = 0.5
-    max_instances: int = 16  # boxes sent to SAM per frame, best first: bounds the mask decoder's cost
+    box_threshold: float = field(default=0.3, metadata=FRACTION)  # LangSAM's default box threshold
+    nms_iou: float = field(default=0.5, metadata=FRACTION)
+    # boxes sent to SAM per frame, best first: bounds the mask decoder's cost
+    max_instances: int = field(default=16, metadata=bounds(1, 1000, "boxes"))
     threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
 
     def model_name(self) -> str:
@@ -49,11 +49,6 @@ class LangSamConfig(AdapterConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.transformers.models import LangSamSegmenter
 
-        check_fraction(self.box_threshold, "segmenter.box_threshold")
-        check_fraction(self.nms_iou, "segmenter.nms_iou")
-        if not 1 <= self.max_instances <= 1000:
-            raise ConfigError(f"segmenter.max_instances must be 1..1000, got {self.max_instances}")
-        check_threads(self.threads, "--torch-threads")
         grounding = resolve_model(self.grounding_model, "grounding", "--grounding-model", "hf")
         sam = resolve_model(self.sam_model, "segmenter", "--sam-model", "hf")
         return LangSamSegmenter(grounding, sam, box_threshold=self.box_threshold, nms_iou=self.nms_iou,
@@ -67,7 +62,6 @@ class _BlipConfig(OneModel, AdapterConfig):
     threads: int = field(default=1, metadata=TORCH_THREADS_FLAG)
 
     def model_folder(self) -> Path:
-        check_threads(self.threads, "--torch-threads")
         return resolve_model(self.model, self.model_role, "--blip-model", "hf")
 
 

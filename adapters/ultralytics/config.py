@@ -6,13 +6,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hsgon_local.config.adapter_registry import (
+    DETECTOR_INPUT_SIZE,
+    DETECTOR_MAX_DETECTIONS,
     DETECTOR_MODEL_FLAG,
+    DETECTOR_NMS_IOU,
     DETECTOR_THRESHOLD_FLAG,
     PERCEPTION_THREADS_FLAG,
     AdapterConfig,
     BuildContext,
     ConfigError,
-    check_detector_options,
     register_adapter,
 )
 
@@ -25,10 +27,10 @@ class UltralyticsConfig(AdapterConfig):
 
     model: str = field(default="", metadata=DETECTOR_MODEL_FLAG)
     score_threshold: float = field(default=0.25, metadata=DETECTOR_THRESHOLD_FLAG)
-    nms_iou: float = 0.45
+    nms_iou: float = field(default=0.45, metadata=DETECTOR_NMS_IOU)
     threads: int = field(default=1, metadata=PERCEPTION_THREADS_FLAG)
-    max_detections: int = 300
-    input_size: int = 640
+    max_detections: int = field(default=300, metadata=DETECTOR_MAX_DETECTIONS)
+    input_size: int = field(default=640, metadata=DETECTOR_INPUT_SIZE)
 
     def model_files(self) -> dict[str, tuple[str, str]]:
         return {"model": (self.model, "detector")} if self.model else {}
@@ -38,7 +40,6 @@ class UltralyticsConfig(AdapterConfig):
 
         if not self.model:
             raise ConfigError("--detector ultralytics needs --detector-model PATH.pt (a local Ultralytics checkpoint)")
-        check_detector_options(self.score_threshold, self.nms_iou, self.threads)
         return UltralyticsDetector(self.model, score_threshold=self.score_threshold, nms_iou=self.nms_iou,
                                    max_detections=self.max_detections, input_size=self.input_size,
                                    threads=self.threads)

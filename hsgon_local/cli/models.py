@@ -225,7 +225,10 @@ def cmd_quantize(args: argparse.Namespace) -> int:
 
 def _quantize_detector(args: argparse.Namespace) -> int:
     from hsgon_local.envs.calibration import calibration_frames
+    from hsgon_local.models.tools.quantize import writable_model_folder
     from hsgon_local.models.tools.quantize_onnx import quantize_detector
+
+    writable_model_folder(args.folder)  # before the calibration frames are rendered
 
     copy = quantize_detector(args.name, registry=_registry(args), folder=args.folder, replace=args.replace,
                              frames=calibration_frames())

@@ -39,7 +39,7 @@ from hsgon_local.config.run_config import MAX_FRAME_SIDE, MIN_FRAME_SIDE, RunCon
 from hsgon_local.types import CAMERA_HEIGHT, Detection, GroundTruth, Observation, Pose, Segment
 from hsgon_local.types.errors import UserError
 from hsgon_local.types.files import replacing
-from hsgon_local.types.geometry import backproject, box_mask, depth_problem
+from hsgon_local.types.geometry import backproject, box_mask, depth_mm_problem, depth_problem
 
 DEFAULT_AGENT_Y = 1.576 - CAMERA_HEIGHT  # AI2-THOR's default: the camera 1.576 m above a floor at y = 0
 PALETTE = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
@@ -148,7 +148,11 @@ def read_depth(path: Path, shape: tuple[int, int]) -> np.ndarray:
                 if image.mode not in ("I;16", "I;16B", "I"):
                     raise UserError(f"--depth {path} is a {image.mode} PNG; give a 16-bit PNG of millimetres "
                                     "(an 8-bit picture of depth has lost the distances)")
-                depth = np.asarray(image, dtype=np.float64) / 1000.0
+                millimetres = np.asarray(image)
+                problem = depth_mm_problem(millimetres)
+                if problem is not None:
+                    raise UserError(f"--depth {path} {problem}")
+                depth = millimetres.astype(np.float64) / 1000.0
         except UserError:
             raise
         except (OSError, ValueError, Image.DecompressionBombError) as exc:

@@ -92,7 +92,7 @@ def base_config(args: argparse.Namespace) -> RunConfig:
         config = profile(args.backend or "local")
     if args.perception:
         config = with_perception(config, args.perception)
-    if args.perception_noise:
+    if args.perception_noise is not None:  # given empty is refused, not ignored
         config = with_perception_noise(config, args.perception_noise)
     for role in ALL_ROLES:
         name = getattr(args, role, None) if role != "ranker" else None

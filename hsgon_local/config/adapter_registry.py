@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import importlib
 import math
+import numbers
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import Field, dataclass, fields, replace
 from typing import Any, ClassVar, get_type_hints
+
+import numpy as np
 
 from hsgon_local.types.errors import UserError
 
@@ -53,9 +56,12 @@ def flag(name: str, help: str, **extra: Any) -> dict[str, Any]:  # noqa: A002 - 
     return {"flag": name, "help": help, **extra}
 
 
-def bounds(low: float, high: float, **extra: Any) -> dict[str, Any]:
-    """Field metadata: the closed range a number field takes (checked when the config is read, named by its field)."""
-    return {"bounds": (low, high), **extra}
+def bounds(low: float, high: float, unit: str = "", *, open_low: bool = False, open_high: bool = False,
+           **extra: Any) -> dict[str, Any]:
+    """Field metadata: the range a number field takes (closed unless ``open_low``/``open_high``; ``unit`` for
+    messages). Declared once beside the field; every edge (a config file's field, a flag, a library call) checks it
+    before any work, and a test checks that every number field of every config declares one."""
+    return {"bounds": (low, high), "open": (open_low, open_high), "unit": unit, **extra}
 
 
 FLAGS_SOURCE = ("config", "command line")  # a RunConfig validated under these names was set by flags, not a file
@@ -69,6 +75,67 @@ def field_name(where: str, section: str, name: str, flag_name: str | None = None
     return f"{where}: {section}.{name}"
 
 
+def range_words(f: Field[Any]) -> str:
+    """A declared range as messages write it: ``1..256`` for whole numbers, ``(0, 1]`` for numbers, with its unit."""
+    low, high = f.metadata["bounds"]
+    open_low, open_high = f.metadata.get("open", (False, False))
+    unit = f" {f.metadata['unit']}" if f.metadata.get("unit") else ""
+    if "int" in str(f.type) and "float" not in str(f.type):
+        return f"{low:d}..{high:d}{unit}"
+    return f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}{unit}"
+
+
+def range_problem(f: Field[Any], value: Any) -> str | None:
+    """What is wrong with ``value`` for the number field ``f`` (the words after its name), or None."""
+    if value is None and "None" in str(f.type):
+        return None
+    whole = "int" in str(f.type) and "float" not in str(f.type)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral if whole else numbers.Real):
+        return f"must be {'a whole number' if whole else 'a number'} in {range_words(f)}, got {shown(value)}"
+    low, high = f.metadata["bounds"]
+    open_low, open_high = f.metadata.get("open", (False, False))
+    number = as_float(value)
+    inside = math.isfinite(number) and (low < number if open_low else low <= number) and (
+        number < high if open_high else number <= high)
+    return None if inside else f"must be {'' if whole else 'in '}{range_words(f)}, got {shown(value)}"
+
+
+def shown(value: Any) -> str:
+    """A value as a message quotes it: its repr, cut to 40 characters (a 400-digit number is not echoed whole)."""
+    text = repr(plain_number(value))
+    return text if len(text) <= 40 else f"{text[:37]}..."
+
+
+def plain_number(value: Any) -> Any:
+    """A numpy scalar as the Python number it holds (configs hold plain values: TOML, JSON and digests need them)."""
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
+
+
+def as_float(value: Any) -> float:
+    """A number as a float; a whole number too large for one (a 400-digit TOML integer) is infinite."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf
+
+
+def ranged_fields(cls: type) -> dict[str, Field[Any]]:
+    return {f.name: f for f in fields(cls) if "bounds" in f.metadata}
+
+
+def check_ranges(cls: type, values: Mapping[str, Any], name: Callable[[Field[Any]], str]) -> None:
+    """Every given value of ``cls``'s number fields within its declared range; ``name`` says how to name a field."""
+    for key, f in ranged_fields(cls).items():
+        if key in values:
+            problem = range_problem(f, values[key])
+            if problem is not None:
+                raise ConfigError(f"{name(f)} {problem}")
+
+
 def check_bounds(instance: Any, where: str, section: str) -> None:
     """Every number field of a config dataclass within its declared ``bounds``, every field with declared
     ``choices`` one of them."""
@@ -77,12 +144,8 @@ def check_bounds(instance: Any, where: str, section: str) -> None:
         if "choices" in f.metadata and value not in f.metadata["choices"]:
             raise ConfigError(f"{field_name(where, section, f.name, f.metadata.get('flag'))} must be one of "
                               f"{', '.join(f.metadata['choices'])}, got {str(value)[:40]!r}")
-        if "bounds" not in f.metadata:
-            continue
-        low, high = f.metadata["bounds"]
-        if not low <= value <= high:
-            raise ConfigError(f"{field_name(where, section, f.name, f.metadata.get('flag'))} must be in "
-                              f"[{low:g}, {high:g}], got {value!r}")
+    check_ranges(type(instance), {f.name: getattr(instance, f.name) for f in fields(instance)},
+                 lambda f: field_name(where, section, f.name, f.metadata.get("flag")))
 
 
 _REGISTRY: dict[str, type[AdapterConfig]] = {}
@@ -132,6 +195,16 @@ class AdapterConfig:
     type_name: ClassVar[str] = ""
     role: ClassVar[str] = ""
 
+    def __post_init__(self) -> None:
+        """However it is made (a file, a flag, a library call), a config holds plain numbers in their declared
+        ranges: the edges name the user's file field or flag first; this names ``role.field`` for a library call."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if plain_number(value) is not value:
+                object.__setattr__(self, f.name, plain_number(value))
+        check_ranges(type(self), {f.name: getattr(self, f.name) for f in fields(self)},
+                     lambda f: f"{type(self).__name__}.{f.name}")
+
     def build(self, context: BuildContext) -> Any:
         raise NotImplementedError(f"{type(self).__name__}.build")
 
@@ -161,6 +234,7 @@ class AdapterConfig:
             if key not in known:
                 raise ConfigError(f"{where}: {cls.type_name} has no field {key!r}; its fields: {', '.join(known) or 'none'}")
             values[key] = check_value(value, hints[key], f"{where}.{key}")
+        check_ranges(cls, values, lambda f: f"{where}.{f.name}")
         return cls(**values)
 
     def with_field(self, name: str, value: Any) -> AdapterConfig:
@@ -197,22 +271,22 @@ def check_value(value: Any, hint: Any, where: str) -> Any:
             return None
         raise ConfigError(f"{where} must not be empty")
     if "bool" in text:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where} must be true or false, got {value!r}")
-    if "float" in text:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ConfigError(f"{where} must be a finite number, got {value!r}")
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        raise ConfigError(f"{where} must be true or false, got {shown(value)}")
+    if "float" in text:  # numpy scalars are numbers too (np.float32(0.3), np.int64(2))
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            raise ConfigError(f"{where} must be a number, got {shown(value)}")
+        if not math.isfinite(as_float(value)):
+            raise ConfigError(f"{where} must be a finite number, got {shown(value)}")
         return float(value)
     if "int" in text:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be a whole number, got {value!r}")
-        return value
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+            raise ConfigError(f"{where} must be a whole number, got {shown(value)}")
+        return int(value)
     if "str" in text:
         if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
+            raise ConfigError(f"{where} must be a string, got {shown(value)}")
         return value
     return value
 
@@ -228,14 +302,9 @@ class BuildContext:
 # ---------------------------------------------------------------- checks and flags several families share
 
 
-def check_fraction(value: float, where: str) -> None:
-    if not 0.0 <= value <= 1.0:
-        raise ConfigError(f"{where} must be in [0, 1], got {value}")
-
-
-def check_threads(value: int, where: str) -> None:
-    if not 1 <= value <= 256:
-        raise ConfigError(f"{where} must be 1..256, got {value}")
+FRACTION = bounds(0.0, 1.0)  # a rate or a threshold
+THREADS = bounds(1, 256, "threads")
+PIXELS = bounds(1, 1_000_000, "pixels")  # a pixel count (a 4096 x 4096 frame has 16.8 million)
 
 
 # The room layer of a room-aware model ranker (docs/protocol.md, "The room layer"), each switch omitted from the digest
@@ -268,14 +337,14 @@ def check_lvlm_mode(mode: str) -> None:
 # the detectors (ONNX exports, Ultralytics checkpoints) share their flags
 DETECTOR_MODEL_FLAG = flag("--detector-model", "detector weights: a registry name or a path (.onnx; with --detector "
                            "ultralytics a local .pt)", metavar="FILE")
-DETECTOR_THRESHOLD_FLAG = flag("--detector-threshold", "detector score threshold (default 0.25)")
-PERCEPTION_THREADS_FLAG = flag("--perception-threads", "CPU threads for each ONNX perception model (default 1)")
-
-
-def check_detector_options(score_threshold: float, nms_iou: float, threads: int) -> None:
-    if not 0.0 < score_threshold < 1.0 or not 0.0 < nms_iou <= 1.0:
-        raise ConfigError("--detector-threshold must be in (0, 1) and detector.nms_iou in (0, 1]")
-    check_threads(threads, "--perception-threads")
+DETECTOR_THRESHOLD_FLAG = flag("--detector-threshold", "detector score threshold (default 0.25)",
+                               **bounds(0.0, 1.0, open_low=True, open_high=True))
+DETECTOR_NMS_IOU = bounds(0.0, 1.0, open_low=True)
+DETECTOR_MAX_DETECTIONS = bounds(1, 10_000, "detections")
+DETECTOR_INPUT_SIZE = bounds(32, 4096, "pixels")
+PERCEPTION_THREADS_FLAG = flag("--perception-threads", "CPU threads for each ONNX perception model (default 1)",
+                               **THREADS)
 
 # torch threads are process-wide (1 stays steady on a busy 2-core machine): one flag for every torch model
-TORCH_THREADS_FLAG = flag("--torch-threads", "CPU threads for the torch models (LangSAM, BLIP, OpenCLIP; default 1)")
+TORCH_THREADS_FLAG = flag("--torch-threads", "CPU threads for the torch models (LangSAM, BLIP, OpenCLIP; default 1)",
+                          **THREADS)

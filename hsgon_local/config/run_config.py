@@ -25,7 +25,9 @@ from hsgon_local.config.adapter_registry import (
     ConfigError,
     adapter_class,
     adapter_types,
+    bounds,
     check_bounds,
+    check_ranges,
     check_value,
     field_name,
     flag,
@@ -34,6 +36,9 @@ from hsgon_local.config.adapter_registry import (
 )
 from hsgon_local.config.profiles import PERCEPTION_PRESETS, PROFILE_LVLM, PROFILES, RANKERS
 from hsgon_local.types.protocol import CONSTRAINED_RULES, MAP_MODES
+
+FRAME_SIDE = bounds(16, 4096, "pixels")  # larger frames exceed what the renderer and the models take
+SEED = bounds(0, 2**32 - 1)  # numpy's seeds are unsigned 32-bit
 
 # oracle and random are the references of every benchmark (oracle: the agent's candidates by true distance, not an
 # optimum; random: chance); vlfm is the VLFM-style frontier baseline
@@ -51,10 +56,13 @@ class EnvironmentConfig:
     scenes: str | None = field(default=None, metadata=flag(
         "--scenes", "scene file (.json/.json.gz), or several separated by commas; default $HSGON_ITHOR_SCENES, else the "
         "built-in scenes", metavar="PATH[,PATH...]"))
-    width: int = field(default=224, metadata=flag("--width", "camera image width in pixels (default 224)"))
-    height: int = field(default=224, metadata=flag("--height", "camera image height in pixels (default 224)"))
-    fov: float = field(default=90.0, metadata=flag("--fov", "vertical field of view in degrees (default 90)"))
-    horizon: float = field(default=30.0, metadata=flag("--horizon", "camera horizon while scanning, degrees down"))
+    width: int = field(default=224, metadata=flag("--width", "camera image width in pixels (default 224)", **FRAME_SIDE))
+    height: int = field(default=224, metadata=flag("--height", "camera image height in pixels (default 224)",
+                                                   **FRAME_SIDE))
+    fov: float = field(default=90.0, metadata=flag("--fov", "vertical field of view in degrees (default 90)",
+                                                   **bounds(1.0, 179.0, "degrees", open_high=True)))
+    horizon: float = field(default=30.0, metadata=flag("--horizon", "camera horizon while scanning, degrees down",
+                                                       **bounds(-90.0, 90.0, "degrees")))
     # --env ai2thor only: how to reach the simulator (see the README section "Running in AI2-THOR")
     thor_platform: str | None = field(default=None, metadata=flag(
         "--thor-platform", "CloudRendering (headless Vulkan) or Linux64 (X server); default ai2thor's", metavar="NAME"))
@@ -63,9 +71,10 @@ class EnvironmentConfig:
     thor_attach: bool = field(default=False, metadata=flag(
         "--thor-attach", "wait for a Unity editor/player you started to connect (no build is started)"))
     thor_port: int | None = field(default=None, metadata=flag(
-        "--thor-port", "port the controller listens on (attach: default 8200)", metavar="P"))
+        "--thor-port", "port the controller listens on (attach: default 8200)", metavar="P", **bounds(1, 65535)))
     thor_timeout: float = field(default=300.0, metadata=flag(
-        "--thor-timeout", "seconds to wait for Unity to start or connect (default 300)", metavar="S"))
+        "--thor-timeout", "seconds to wait for Unity to start or connect (default 300)", metavar="S",
+        **bounds(0.0, 86400.0, "s", open_low=True)))
 
 
 @dataclass(frozen=True)
@@ -74,10 +83,11 @@ class ProtocolConfig:
 
     setting: str = field(default="constrained", metadata=flag(
         "--setting", "constrained (1.2 m per step, 1.2 m depth) or unconstrained", choices=("constrained", "unconstrained")))
-    max_steps: int = field(default=5, metadata=flag("--max-steps", "movement steps per episode (default 5)"))
-    success_distance: float = 1.2
-    scan_step_deg: float = 30.0
-    arrive_tolerance: float = 0.3
+    max_steps: int = field(default=5, metadata=flag("--max-steps", "movement steps per episode (default 5)",
+                                                    **bounds(1, 100)))
+    success_distance: float = field(default=1.2, metadata=bounds(0.0, 10.0, "m", open_low=True))
+    scan_step_deg: float = field(default=30.0, metadata=bounds(0.0, 360.0, "degrees", open_low=True))  # and divides 360
+    arrive_tolerance: float = field(default=0.3, metadata=bounds(0.0, 2.0, "m", open_low=True))
     map: str = field(default="given", metadata=flag(
         "--map", "the agent's free-space map: given (the whole reachable grid, the paper's room protocol) or observed "
         "(its own occupancy grid from depth; houses use it)", choices=MAP_MODES))
@@ -120,7 +130,7 @@ class RunConfig:
     ranker_choice: str = "semantic"  # the name the user picked (llm, semantic, ...); ``ranker`` is what serves it
     on_model_failure: str = "fail"
     lvlm_cache: bool = True  # ask a model LVLM once per object instance (keyed by graph object)
-    seed: int = 0
+    seed: int = field(default=0, metadata=SEED)
     # visual embeddings for object association (docs/protocol.md's cosine rule); None: names and geometry only
     image_encoder: AdapterConfig | None = None
 
@@ -146,13 +156,13 @@ class RunConfig:
         for key, hint in (("backend", "str"), ("perception", "str"), ("ranker_choice", "str"),
                           ("on_model_failure", "str"), ("lvlm_cache", "bool"), ("seed", "int")):
             if key in data:
-                values[key] = check_value(data[key], hint, f"{where}.{key}")
+                values[key] = check_value(data[key], hint, f"{where}: {key}")
         for name, section in SECTIONS.items():
             if name in data:
-                values[name] = _section_from_dict(section, data[name], f"{where}.{name}", getattr(base, name))
+                values[name] = _section_from_dict(section, data[name], f"{where}: {name}", getattr(base, name))
         for role in ALL_ROLES:
             if role in data:
-                values[role] = adapter_from_dict(data[role], role, f"{where}.{role}")
+                values[role] = adapter_from_dict(data[role], role, f"{where}: {role}")
         backend = values.get("backend", base.backend)
         if "ranker_choice" in values and "ranker" not in values:  # the choice names the ranker: fill in its table
             values["ranker"] = ranker_for(backend, values["ranker_choice"], where=f"{where}: ranker_choice")
@@ -175,6 +185,7 @@ class RunConfig:
                                                               and len(self.perception) <= 64):
             raise ConfigError(f"{top or '--perception: '}perception must be one of {', '.join(PERCEPTION_PRESETS)}, "
                               f"got {self.perception[:80]!r}")
+        check_ranges(RunConfig, {"seed": self.seed}, lambda f: "--seed" if not top else f"{top}seed")
         validate_environment(self.environment, where)
         validate_protocol(self.protocol, where)
         for role, adapter in self.adapters().items():
@@ -220,12 +231,18 @@ def adapter_from_dict(data: Any, role: str, where: str) -> AdapterConfig:
     return adapter_class(str(data["type"]), role, where).from_dict(data, where)
 
 
-MIN_FRAME_SIDE, MAX_FRAME_SIDE = 16, 4096  # pixels: larger frames exceed what the renderer and the models take
+MIN_FRAME_SIDE, MAX_FRAME_SIDE = FRAME_SIDE["bounds"]
 
 
 def _section_field(where: str, section: type, name: str) -> str:
     flag_name = next(f.metadata.get("flag") for f in fields(section) if f.name == name)
     return field_name(where, next(k for k, v in SECTIONS.items() if v is section), name, flag_name)
+
+
+def _check_section_ranges(section: Any, where: str) -> None:
+    """Every number field of an environment or protocol within its declared range, named as the user gave it."""
+    check_ranges(type(section), {f.name: getattr(section, f.name) for f in fields(section)},
+                 lambda f: _section_field(where, type(section), f.name))
 
 
 def validate_environment(env: EnvironmentConfig, where: str = "config") -> None:
@@ -234,22 +251,16 @@ def validate_environment(env: EnvironmentConfig, where: str = "config") -> None:
 
     if env.type not in ENVIRONMENTS:
         raise ConfigError(f"{name('type')} must be one of {', '.join(ENVIRONMENTS)}, got {env.type!r}")
-    for side in ("width", "height"):
-        if not MIN_FRAME_SIDE <= getattr(env, side) <= MAX_FRAME_SIDE:
-            what = "--width/--height" if where in FLAGS_SOURCE else name(side)
-            raise ConfigError(f"{what} must be {MIN_FRAME_SIDE}..{MAX_FRAME_SIDE} pixels, got {env.width}x{env.height}")
-    if not 1.0 <= env.fov < 179.0:
-        raise ConfigError(f"{name('fov')} must be in [1, 179) degrees, got {env.fov}")
-    if not -90.0 <= env.horizon <= 90.0:
-        raise ConfigError(f"{name('horizon')} must be in [-90, 90] degrees, got {env.horizon}")
+    _check_section_ranges(env, where)
+    if env.scenes is not None and not all(part.strip() for part in env.scenes.split(",")):
+        raise ConfigError(f"{name('scenes')} {env.scenes[:80]!r} holds an empty file name (one scene file, or several "
+                          "separated by commas)")
     thor = [field_ for field_ in ("thor_platform", "thor_build", "thor_attach", "thor_port")
             if getattr(env, field_) not in (None, False)]
     if env.type != "ai2thor" and (thor or env.thor_timeout != 300.0):
         names = ", ".join(name(field_) for field_ in thor) or name("thor_timeout")
         needs = "--env ai2thor" if where in FLAGS_SOURCE else "environment.type is ai2thor"
         raise ConfigError(f"{names} only applies when {needs} (this run's environment is {env.type})")
-    if not (env.thor_timeout > 0 and math.isfinite(env.thor_timeout)):
-        raise ConfigError(f"{name('thor_timeout')} must be positive seconds, got {env.thor_timeout}")
 
 
 def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:
@@ -260,14 +271,9 @@ def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:
 
     if protocol.setting not in SETTINGS:
         raise ConfigError(f"{name('setting')} must be one of {', '.join(SETTINGS)}, got {protocol.setting!r}")
-    if not 1 <= protocol.max_steps <= 100:
-        raise ConfigError(f"{name('max_steps')} must be 1..100, got {protocol.max_steps}")
-    if not 0.0 < protocol.success_distance <= 10.0:
-        raise ConfigError(f"{name('success_distance')} must be in (0, 10] m, got {protocol.success_distance}")
-    if protocol.scan_step_deg <= 0 or 360.0 % protocol.scan_step_deg > 1e-9:
+    _check_section_ranges(protocol, where)
+    if 360.0 % protocol.scan_step_deg > 1e-9:
         raise ConfigError(f"{name('scan_step_deg')} must divide 360, got {protocol.scan_step_deg}")
-    if not 0.0 < protocol.arrive_tolerance <= 2.0:
-        raise ConfigError(f"{name('arrive_tolerance')} must be in (0, 2] m, got {protocol.arrive_tolerance}")
     if protocol.map not in MAP_MODES:
         raise ConfigError(f"{name('map')} must be one of {', '.join(MAP_MODES)}, got {str(protocol.map)[:40]!r}")
     if protocol.constrained_rule not in CONSTRAINED_RULES:
@@ -310,6 +316,8 @@ def apply_field_flag(config: RunConfig, spec: FieldFlag, value: Any) -> tuple[Ru
     """Set the flag's value on every part of the run that declares it; whether any part did."""
     used = False
     value = check_value(value, spec.hint, spec.flag)
+    if isinstance(value, str) and not value.strip():  # a path, a model or a name given empty is a mistake, not a default
+        raise ConfigError(f"{spec.flag} must not be empty (leave the flag out for the default)")
     for owner, name in spec.targets:
         if owner in SECTIONS:
             config = replace(config, **{owner: replace(getattr(config, owner), **{name: value})})
@@ -317,6 +325,7 @@ def apply_field_flag(config: RunConfig, spec: FieldFlag, value: Any) -> tuple[Ru
             continue
         for role, adapter in config.adapters().items():
             if adapter.type_name == owner:
+                check_ranges(type(adapter), {name: value}, lambda _: spec.flag)  # named as the user gave it
                 config = replace(config, **{role: adapter.with_field(name, value)})
                 used = True
     return config, used

@@ -4,11 +4,10 @@ with the evaluator that fills it (``hsgon_local.evaluation.oracle``)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from hsgon_local.config.adapter_registry import AdapterConfig, BuildContext, ConfigError, bounds, flag, register_adapter
+from hsgon_local.config.adapter_registry import AdapterConfig, BuildContext, bounds, flag, register_adapter
 
 
 @register_adapter("semantic", "ranker")
@@ -24,16 +23,13 @@ class SemanticConfig(AdapterConfig):
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.ranking.rankers import SemanticRanker
 
-        if not math.isfinite(self.room_weight) or self.room_weight < 0:
-            raise ConfigError(f"--room-weight (ranker.room_weight) must be a number >= 0 (0 turns the room term off), "
-                              f"got {self.room_weight}")
         return SemanticRanker(context.text_encoder, self.workspace_weight, self.object_weight, self.room_weight)
 
 
 @register_adapter("nonhier", "ranker")
 @dataclass(frozen=True)
 class NonHierarchicalConfig(AdapterConfig):
-    radius: float = field(default=0.7, metadata=bounds(0.01, 100.0))  # the paper's ablation: objects within this many
+    radius: float = field(default=0.7, metadata=bounds(0.01, 100.0, "m"))  # the paper's ablation: objects within this many
     # metres of object j
 
     def build(self, context: BuildContext) -> Any:
@@ -65,11 +61,10 @@ class NearestConfig(AdapterConfig):
 class VLFMConfig(AdapterConfig):
     """The VLFM-style baseline: frontiers of the observed grid, valued by a semantic value map (docs/protocol.md)."""
 
-    view_half_angle: float = 45.0  # degrees either side of the direction to an object that its value is painted on
+    # degrees either side of the direction to an object that its value is painted on
+    view_half_angle: float = field(default=45.0, metadata=bounds(0.0, 180.0, "degrees", open_low=True))
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.ranking.frontier import FrontierRanker
 
-        if not 0.0 < self.view_half_angle <= 180.0:
-            raise ConfigError(f"ranker.view_half_angle must be in (0, 180] degrees, got {self.view_half_angle}")
         return FrontierRanker(context.text_encoder, self.view_half_angle)

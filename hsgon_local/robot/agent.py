@@ -22,7 +22,8 @@ perception of the default profile can't serve real frames (its error says so) an
 perception (``--perception`` / the config file's detector, lvlm and segmenter). What this module refuses,
 with a ``RobotInputError`` naming the field: images whose size disagrees with the intrinsics or with each
 other, a colour image that is not HxWx3 uint8, a depth image that is not HxW uint16 (millimetres) or float
-(metres), non-finite poses or depths in metres, an empty or non-finite free-space grid, an unknown setting.
+(metres), depth beyond 20 m (20000 mm; 0 = no reading), non-finite poses or depths in metres, an empty or
+non-finite free-space grid, an unknown setting.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.mapping.occupancy import DEFAULT_CAMERA_HEIGHT
 from hsgon_local.types import Action, Intrinsics, NavigateTo, Observation, Pose, Rotate
 from hsgon_local.types.errors import UserError
-from hsgon_local.types.geometry import depth_problem
+from hsgon_local.types.geometry import depth_mm_problem, depth_problem
 from hsgon_local.types.protocol import SETTINGS, setting_for
 
 MAX_SIDE = 4096  # pixels; the largest frame side the run configuration accepts
@@ -178,6 +179,9 @@ def as_depth(depth: Any, intrinsics: Intrinsics, field: str = "depth") -> np.nda
         raise RobotInputError(f"{field} must be an HxW image, got shape {array.shape}")
     _check_size(array.shape, intrinsics, field)
     if array.dtype == np.uint16:
+        problem = depth_mm_problem(array)
+        if problem is not None:
+            raise RobotInputError(f"{field} {problem}")
         return (array.astype(np.float32) * np.float32(DEPTH_MM_TO_M)).astype(np.float32)
     if array.dtype.kind != "f":
         raise RobotInputError(f"{field} must be uint16 millimetres or float metres, got {array.dtype}")
@@ -298,10 +302,14 @@ class RobotAgent:
         enter as occupied and, at the next frame, chooses again at once, never the same goal point."""
         with self._lock:
             self._require_started()
-            if not self._last_navigate:
-                raise RobotInputError("blocked: the last answer was not a navigate_to, so no move can be blocked")
+            self.check_blocked()
             self.agent.report_blocked()
             self._last_navigate = False
+
+    def check_blocked(self) -> None:
+        """Refuse a ``blocked`` report that has no move to block (``report_blocked``'s check, nothing changed)."""
+        if not (self._started and self._last_navigate):
+            raise RobotInputError("blocked: the last answer was not a navigate_to, so no move can be blocked")
 
     def update_free_space(self, free_space: Any, grid_size: float | None = None) -> None:
         """A new free-space map (the robot's occupancy map grew, shrank or was replaced): later decisions plan on
@@ -314,6 +322,12 @@ class RobotAgent:
     def act(self, rgb: Any, depth: Any, pose: Pose | Mapping[str, Any],
             intrinsics: Intrinsics | Mapping[str, Any]) -> RobotAction:
         """One frame in (colour, depth, the agent's pose, the camera), the next action out."""
+        return self.act_on(self.frame(rgb, depth, pose, intrinsics))
+
+    def frame(self, rgb: Any, depth: Any, pose: Pose | Mapping[str, Any],
+              intrinsics: Intrinsics | Mapping[str, Any]) -> Observation:
+        """The checked observation of one frame, nothing changed: a caller applying other inputs with a frame
+        (``hsgon serve``'s map and ``blocked``) checks the frame first, so a bad frame changes nothing."""
         oracle = ground_truth_roles(self.config)
         if oracle:  # checked before the frame: a robot's frames have no ground-truth channel
             raise RobotInputError(
@@ -322,11 +336,13 @@ class RobotAgent:
                 "RobotAgent.from_profile(perception=\"models\") or a config file from `hsgon config show --perception "
                 "models --toml` (act_on takes simulated observations that carry ground truth)")
         camera = as_intrinsics(intrinsics)
-        observation = Observation(as_rgb(rgb, camera), as_depth(depth, camera), as_pose(pose), camera)
-        return self.act_on(observation)
+        return Observation(as_rgb(rgb, camera), as_depth(depth, camera), as_pose(pose), camera)
 
     def act_on(self, observation: Observation) -> RobotAction:
         """``act`` for an already-built observation (its ground-truth channel, if any, is the caller's)."""
+        if not isinstance(observation, Observation):
+            raise RobotInputError(f"act_on takes an Observation (hsgon_local.types), got {type(observation).__name__}; "
+                                  "for arrays, a pose and intrinsics use act(rgb, depth, pose, intrinsics)")
         with self._lock:
             self._require_started()
             action = robot_action(self.agent.act(observation))
@@ -394,8 +410,11 @@ def decode_png(data: bytes, field: str, depth: bool) -> np.ndarray:
         if image.mode not in ("I;16", "I;16B", "I;16L", "I"):
             raise RobotInputError(f"{field} must be a 16-bit greyscale PNG in millimetres, got mode {image.mode}")
         array = np.asarray(image)
-        if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
-            raise RobotInputError(f"{field} values must be 0..65535 millimetres")
+        if array.min(initial=0) < 0:
+            raise RobotInputError(f"{field} holds negative values; uint16 depth is millimetres, 0 for no reading")
+        problem = depth_mm_problem(array)
+        if problem is not None:
+            raise RobotInputError(f"{field} {problem}")
         return array.astype(np.uint16)
     if image.mode != "RGB":
         raise RobotInputError(f"{field} must be an 8-bit RGB PNG, got mode {image.mode}")

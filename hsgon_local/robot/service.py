@@ -121,13 +121,17 @@ class Episode:
     def step(self, rgb: Any, depth: Any, meta: dict[str, Any]) -> dict[str, Any]:
         """One observation (decoded images and a validated meta) in, the next action out."""
         with self.lock:
+            # every check before any change: a refused request leaves the episode as it was (its map, its last move)
+            observation = self.robot.frame(rgb, depth, meta["pose"], meta["intrinsics"])
+            if meta.get("blocked"):
+                self.robot.check_blocked()
             if meta.get("free_space") is not None and self.started:
-                self.robot.update_free_space(meta["free_space"], meta.get("grid_size"))
+                self.robot.update_free_space(meta["free_space"], meta.get("grid_size"))  # checked, then applied
             elif not self.started:  # no free_space at all: the agent builds its own map from depth
                 self.begin(meta.get("free_space"), meta.get("grid_size") or self.start["grid_size"])
             if meta.get("blocked"):
                 self.robot.report_blocked()
-            action = self.robot.act(rgb, depth, meta["pose"], meta["intrinsics"])
+            action = self.robot.act_on(observation)
             return {**action.to_json(), "frame": self.robot.steps}
 
     def graph(self) -> dict[str, Any]:

@@ -161,6 +161,18 @@ def _area(box: tuple[int, int, int, int]) -> float:
 
 
 MAX_DEPTH_M = 20.0  # metres: farther than any indoor depth camera reads; a median beyond it means millimetres
+MAX_DEPTH_MM = 20_000  # the same in uint16 millimetres
+
+
+def depth_mm_problem(millimetres: np.ndarray) -> str | None:
+    """What is wrong with a uint16 depth image in millimetres (0 = no reading, else 1..``MAX_DEPTH_MM``), or None.
+
+    The words complete a sentence that begins with the image's name, as ``depth_problem``'s do."""
+    deepest = int(millimetres.max(initial=0))
+    if deepest > MAX_DEPTH_MM:
+        return (f"reads up to {deepest} mm ({deepest / 1000:g} m), beyond {MAX_DEPTH_MM} mm (the {MAX_DEPTH_M:.0f} m a "
+                "depth camera indoors measures): uint16 depth is millimetres, with 0 for pixels without a reading")
+    return None
 
 
 def depth_problem(metres: np.ndarray) -> str | None:

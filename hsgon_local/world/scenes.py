@@ -216,6 +216,8 @@ def builtin_scene_files() -> list[Path]:
 def scene_file_paths(spec: str | os.PathLike[str]) -> list[Path]:
     """The files of a ``--scenes`` value: one path, or several separated by commas. A bare name of a packaged scene
     file (e.g. ``ithor_livingrooms_bathrooms_v1.json.gz``) that is no file here means the packaged one."""
+    from hsgon_local.types.files import UserFileError, check_regular
+
     folder = Path(str(resources.files("hsgon_local.data")))
     parts = [part.strip() for part in str(spec).split(",")] if not isinstance(spec, Path) else [str(spec)]
     if not all(parts):
@@ -225,6 +227,12 @@ def scene_file_paths(spec: str | os.PathLike[str]) -> list[Path]:
         path = Path(part).expanduser()
         if not path.exists() and part in PACKAGED_SCENE_FILES:
             path = folder / part
+        if not path.exists():  # every reader of the value (provenance's checksums, the loader) meets this first
+            raise SceneError(f"{path}: no such scene file (set --scenes or {SCENES_ENV_VAR} to a scene file)")
+        try:
+            check_regular(path.stat(), path, "scene file")
+        except UserFileError as exc:
+            raise SceneError(str(exc)) from None
         paths.append(path)
     if len(set(paths)) < len(paths):
         raise SceneError(f"--scenes {str(spec)!r}: names a file twice")

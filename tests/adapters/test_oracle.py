@@ -15,6 +15,7 @@ from hsgon_local.adapters.oracle.perception import (
 )
 
 from hsgon_local.types import Detection, GroundTruth, Intrinsics, Observation, Pose
+from hsgon_local.types.errors import HsgonInputError
 from hsgon_local.types.interfaces import Detector, Segmenter, WorkspaceLVLM
 from hsgon_local.types.vocabulary import THOR_TO_COCO, natural_name
 
@@ -180,8 +181,9 @@ def test_missing_ground_truth_is_a_clear_error():
         lambda: OracleWorkspaceLVLM().infer(obs, [Detection("cup", (0, 0, 2, 2))]),
         lambda: OracleSegmenter().segment(obs, ["countertop"]),
     ):
-        with pytest.raises(ValueError, match="ground-truth"):
+        with pytest.raises(HsgonInputError, match=r"reads the simulator's ground truth .* use model perception") as info:
             call()
+        assert isinstance(info.value, ValueError)  # what it raised before: callers catching that still catch it
 
 
 def test_no_simulator_id_in_synthetic_outputs():

@@ -95,11 +95,13 @@ def test_a_room_weight_that_is_negative_or_not_a_number_is_refused() -> None:
     for weight in (-0.5, math.nan, math.inf):
         with pytest.raises(ValueError, match="room_weight"):
             SemanticRanker(TableEncoder("bread", COSINES), room_weight=weight)
-    from hsgon_local.config.adapter_registry import BuildContext
+    from hsgon_local.config.run_config import make_run_config
     from hsgon_local.ranking.config import SemanticConfig
 
+    with pytest.raises(ConfigError, match=r"SemanticConfig.room_weight must be in \[0, 1000\]"):
+        SemanticConfig(room_weight=-1.0)
     with pytest.raises(ConfigError, match="--room-weight"):
-        SemanticConfig(room_weight=-1.0).build(BuildContext(text_encoder=TableEncoder("bread", COSINES)))
+        make_run_config(room_weight=-1.0)
     assert SemanticConfig().room_weight == 1.0  # the documented a-priori default
 
 

@@ -120,7 +120,7 @@ def test_a_config_file_and_the_same_flags_give_the_same_bytes(tmp_path: Path, ca
     (["--llm-model", "x.gguf"], "--llm-model is not used by this run's adapters"),
     (["--ranker", "llm", "--llm-model", "/no/such.gguf"], "does not exist"),
     (["--ranker", "likelihood", "--backend", "openai"], "not served by the openai backend"),
-    (["--width", "100000", "--height", "100000"], "--width/--height must be 16..4096"),
+    (["--width", "100000", "--height", "100000"], "--width must be 16..4096 pixels"),
     (["--config", "missing.toml"], "can't read"),
 ])
 def test_bad_run_options_exit_2_before_work(argv: list[str], words: str, tmp_path: Path, capsys, monkeypatch) -> None:

@@ -11,7 +11,6 @@ import pytest
 
 from hsgon_local.agent.assembly import make_backend
 from hsgon_local.agent.hsgon_agent import AgentConfig, HSGONAgent
-from hsgon_local.config.adapter_registry import BuildContext
 from hsgon_local.config.run_config import RANKER_CHOICES, ConfigError, make_run_config
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
 from hsgon_local.mapping.grid import ReachableGrid
@@ -178,9 +177,8 @@ def test_vlfm_is_a_ranker_choice_of_both_backends() -> None:
         config = make_run_config(backend, "vlfm")
         assert config.ranker.type_name == "vlfm"
         assert isinstance(make_backend(config, text_encoder=TinyEncoder()).ranker, FrontierRanker)
-    bad = make_run_config("local", "vlfm").ranker.with_field("view_half_angle", 0.0)
-    with pytest.raises(ConfigError, match="view_half_angle"):
-        bad.build(BuildContext(text_encoder=TinyEncoder()))
+    with pytest.raises(ConfigError, match=r"VLFMConfig.view_half_angle must be in \(0, 180\] degrees"):
+        make_run_config("local", "vlfm").ranker.with_field("view_half_angle", 0.0)
 
 
 def test_with_the_agents_own_frontiers_it_ranks_those_named_by_their_cell() -> None:

@@ -287,6 +287,8 @@ def _bad_requests(env: Any) -> list[tuple[str, Any, int, str | None]]:
         # observations: parts, images and meta
         ("wrong-size depth", lambda c, e: c.observe(e, small), 400, "depth"),
         ("depth as 8-bit", lambda c, e: c.observe(e, {**good, "depth": encode_png(observation.rgb)}), 400, "depth"),
+        ("depth beyond 20 m", lambda c, e: c.observe(e, {**good, "depth": encode_png(np.full(
+            observation.depth.shape, 20001, np.uint16))}), 400, "depth"),
         ("rgb not a PNG", lambda c, e: c.observe(e, {**good, "rgb": b"\x89PNG garbage"}), 400, "rgb"),
         ("rgb declaring 20000x20000", lambda c, e: c.observe(e, {**good, "rgb": png_header(20000, 20000)}), 400, "rgb"),
         ("rgb declaring 10000x10000", lambda c, e: c.observe(e, {**good, "rgb": png_header(10000, 10000)}), 400, "rgb"),
@@ -436,6 +438,9 @@ def test_free_space_may_come_with_the_first_frame_or_never(server, env) -> None:
     assert server.episodes.get(episode).robot.agent.map_mode == "observed"
     last = answers[-1][1]
     assert last["action"] == "navigate_to" and last["path"][0] == [env.pose.x, env.pose.z]
+    deep = {**_good_parts(env, blocked=True), "depth": encode_png(np.full(env.observe().depth.shape, 30000, np.uint16))}
+    status, body = client.observe(episode, deep)  # a refused frame changes nothing: the blocked report is not used up
+    assert (status, body["field"]) == (400, "depth") and "beyond 20000 mm" in body["error"], body
     status, body = client.observe(episode, _good_parts(env, blocked=True))  # it never moved: the move is blocked
     assert status == 200 and body["action"] == "navigate_to" and body["point"] != last["point"]
     client.request("DELETE", f"/episodes/{episode}")

@@ -76,6 +76,15 @@ def _run_quantize(source: Path, target: Path, qtype: str, threads: int) -> None:
         raise QuantizeError(f"llama_model_quantize failed on {source} (status {status}); is it a llama.cpp GGUF?")
 
 
+def writable_model_folder(folder: str | Path | None) -> Path:
+    """The folder a quantised copy goes to (``folder``, else the user model folder), checked writable before any work
+    and named as the user set it (``--folder``, ``$HSGON_MODELS_DIR``)."""
+    base = Path(folder).expanduser() if folder is not None else user_models_dir()
+    check_writable_folder(base, "--folder" if folder is not None else
+                          f"${ENV_MODELS_DIR}" if models_dir() is not None else "the user model folder")
+    return base
+
+
 def quantize(
     name: str,
     qtype: str,
@@ -94,9 +103,7 @@ def quantize(
         raise QuantizeError(
             f"model {name!r} is a {source.format} {source.role}: only GGUF language models can be requantised"
         )
-    base = Path(folder).expanduser() if folder is not None else user_models_dir()
-    check_writable_folder(base, "--folder" if folder is not None else
-                          f"${ENV_MODELS_DIR}" if models_dir() is not None else "the user model folder")
+    base = writable_model_folder(folder)
     new_name = copy_name(name, qtype)
     if not replace and is_user_recorded(new_name, base):
         raise QuantizeError(f"{new_name} is already recorded in {base}: use it by that name, or pass replace")

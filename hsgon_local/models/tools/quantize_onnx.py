@@ -31,8 +31,8 @@ from hsgon_local.models.registry import (
     is_user_recorded,
     load_registry,
     record_user_copy,
-    user_models_dir,
 )
+from hsgon_local.models.tools.quantize import writable_model_folder
 from hsgon_local.types.errors import UserError, missing_extra
 from hsgon_local.types.files import replacing
 
@@ -137,7 +137,7 @@ def quantize_detector(
         raise OnnxQuantizeError(f"{name!r}: only {', '.join(QUANTISABLE)} can be quantised to int8 here")
     registry = registry or load_registry()
     source = registry.get(name)
-    base = Path(folder).expanduser() if folder is not None else user_models_dir()
+    base = writable_model_folder(folder)
     new_name = copy_name(name)
     if not replace and is_user_recorded(new_name, base):
         raise OnnxQuantizeError(f"{new_name} is already recorded in {base}: use it by that name, or pass replace")

@@ -43,7 +43,7 @@ from typing import Any
 
 from hsgon_local.models.registry import ModelEntry, Source, add_user_entry, read_user_entries, sha256_file, user_models_dir
 from hsgon_local.types.errors import UserError, missing_extra
-from hsgon_local.types.files import replacing, write_atomic
+from hsgon_local.types.files import check_writable_folder, replacing, write_atomic
 
 FAMILIES = ("llava", "qwen2vl", "smolvlm")
 TEXT_QUANTS = {"q4_k_m": "LLAMA_FTYPE_MOSTLY_Q4_K_M", "q8_0": "LLAMA_FTYPE_MOSTLY_Q8_0", "f16": "LLAMA_FTYPE_MOSTLY_F16"}
@@ -530,10 +530,15 @@ def build_random_vlm(
     vlm = shape_of(family, size)
     if quant not in TEXT_QUANTS:
         raise BuildError(f"--quant {quant!r}: choose one of {', '.join(TEXT_QUANTS)}")
-    source = find_converter(converter, fetch=fetch)
-    stem = model_stem(family, size, seed)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= 2**32 - 1:
+        raise BuildError(f"--seed must be a whole number in 0..4294967295, got {seed!r}")
+    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= 256:
+        raise BuildError(f"--threads must be 1..256, got {threads!r}")
     base = Path(out_dir).expanduser() if out_dir is not None else (Path(registry_folder).expanduser() if registry_folder
                                                                    else user_models_dir())
+    check_writable_folder(base, "--out" if out_dir is not None else "the user model folder")
+    source = find_converter(converter, fetch=fetch)
+    stem = model_stem(family, size, seed)
     names = (f"{stem}-{quant}", f"{stem}-mmproj-f16")
     if record and not replace:
         taken = {e.get("name") for e in read_user_entries(registry_folder)} & set(names)
