@@ -230,7 +230,8 @@ import os, sys, tomllib
 table = tomllib.loads(os.environ["TABLE"])
 if sys.argv[1] not in table:
     known = ", ".join(table)
-    sys.exit(f"regenerate.sh: no report {sys.argv[1]!r} in the table; known: {known}")
+    print(f"regenerate.sh: no report {sys.argv[1]!r} in the table; known: {known}", file=sys.stderr)
+    sys.exit(2)  # bad input, as the other refusals here
 value = table[sys.argv[1]].get(sys.argv[2], "")
 print(" ".join(value) if isinstance(value, list) else value)' "$1" "$2"
 }
@@ -262,7 +263,11 @@ esac
 report=${1:?"usage: benchmarks/regenerate.sh [--results] REPORT [--out DIR] (--list shows the reports)"}
 shift
 out=""
-if [[ "${1:-}" == "--out" ]]; then out=${2:?"--out needs a folder"}; shift 2; fi
+if [[ "${1:-}" == "--out" ]]; then
+  [[ -n "${2:-}" ]] || { echo "regenerate.sh: --out needs a folder" >&2; exit 2; }
+  out=$2; shift 2
+  [[ ! -e "$out" || -d "$out" ]] || { echo "regenerate.sh: --out $out is not a folder" >&2; exit 2; }
+fi
 [[ $# -eq 0 ]] || { echo "regenerate.sh: unexpected arguments: $*" >&2; exit 2; }
 kind=$(field "$report" kind)
 

@@ -877,3 +877,14 @@ def test_robot_act_on_refuses_what_is_not_an_observation(robot_and_frame) -> Non
     robot.reset("Bread", [[0.0, 0.0], [0.25, 0.0]], "constrained", 0, 0.25)
     with pytest.raises(RobotInputError, match="act_on takes an Observation .* got str"):
         robot.act_on("frame.png")
+
+
+@pytest.mark.parametrize(("args", "words"), [
+    (["bogus"], "no report 'bogus' in the table"),
+    (["ithor_oracle", "--out"], "--out needs a folder"),
+    (["ithor_oracle", "--out", "/dev/null"], "--out /dev/null is not a folder"),
+])
+def test_regenerate_refuses_bad_arguments_with_exit_2(args: list[str], words: str) -> None:
+    result = subprocess.run(["bash", "benchmarks/regenerate.sh", *args], cwd=ROOT, capture_output=True, text=True,
+                            timeout=60, env={**os.environ, "HSGON_VENV": str(Path(sys.executable).parents[1])})
+    assert result.returncode == EXIT_BAD_INPUT and words in result.stderr, result.stderr
