@@ -256,7 +256,8 @@ for name, entry in tomllib.loads(os.environ["TABLE"]).items():
     print()'
     exit 0 ;;
   --results) rerun=1; shift ;;
-  ""|-h|--help) sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; exit 2 ;;
+  -h|--help) sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+  "") sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//' >&2; exit 2 ;;  # no REPORT: the usage, as an error
   *) rerun=0 ;;
 esac
 

@@ -883,6 +883,7 @@ def test_robot_act_on_refuses_what_is_not_an_observation(robot_and_frame) -> Non
     (["bogus"], "no report 'bogus' in the table"),
     (["ithor_oracle", "--out"], "--out needs a folder"),
     (["ithor_oracle", "--out", "/dev/null"], "--out /dev/null is not a folder"),
+    ([], "benchmarks/regenerate.sh REPORT"),
 ])
 def test_regenerate_refuses_bad_arguments_with_exit_2(args: list[str], words: str) -> None:
     result = subprocess.run(["bash", "benchmarks/regenerate.sh", *args], cwd=ROOT, capture_output=True, text=True,
