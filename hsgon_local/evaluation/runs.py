@@ -65,7 +65,9 @@ def run_configured_episode(env: Environment, backend: Backend, spec: EpisodeSpec
     config = backend.config
     agent = agent or make_agent(backend, cache)
     truth = truth_for_oracle(env, spec, config.environment.horizon) if isinstance(agent.ranker, OracleSlot) else None
-    with oracle_for_episode(agent.ranker, truth, spec.target):
+    # On the agent's own map the oracle ranks workspaces and frontiers by the true geodesic distance (the world's grid)
+    true_grid = env.grid if truth is not None and config.protocol.map == "observed" else None
+    with oracle_for_episode(agent.ranker, truth, spec.target, true_grid, config.protocol.success_distance):
         result = run_episode(env, agent, spec, setting_for(config.protocol.setting, config.protocol.constrained_rule),
                              max_steps=config.protocol.max_steps,
                              scan_horizon=config.environment.horizon, truth=truth,

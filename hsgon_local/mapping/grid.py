@@ -119,9 +119,24 @@ class ReachableGrid:
 
     def geodesic_distances(self, start: tuple[float, float]) -> np.ndarray:
         """Path length in metres from ``start`` to every grid point (``self.points`` order); inf if unreachable."""
-        source = self._snap(start, "start")
-        cost = {source: 0.0}
-        frontier = [(0.0, source)]
+        return self._dijkstra({self._snap(start, "start"): 0.0})
+
+    def distances_to(self, seeds: np.ndarray, seed_metres: np.ndarray) -> np.ndarray:
+        """Path length in metres to the nearest seed, every seed counted from its own start cost: ``seeds`` are
+        (N, 2) grid points, ``seed_metres`` (N,) metres already travelled there (a multi-source Dijkstra; the
+        grid is undirected, so it is also the distance from each point to its best seed). inf if unreachable."""
+        costs: dict[Cell, float] = {}
+        for (x, z), metres in zip(np.asarray(seeds, dtype=float).reshape(-1, 2), np.asarray(seed_metres, dtype=float),
+                                  strict=True):
+            cell = self._snap((float(x), float(z)), "seed")
+            costs[cell] = min(costs.get(cell, math.inf), float(metres) / self.grid_size)
+        return self._dijkstra(costs)
+
+    def _dijkstra(self, sources: dict[Cell, float]) -> np.ndarray:
+        """Dijkstra from ``sources`` (cell -> start cost in cells); metres per ``self.points`` entry."""
+        cost = dict(sources)
+        frontier = [(so_far, cell) for cell, so_far in sorted(sources.items())]
+        heapq.heapify(frontier)
         while frontier:
             so_far, cell = heapq.heappop(frontier)
             if so_far > cost[cell] + 1e-12:

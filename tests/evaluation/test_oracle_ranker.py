@@ -3,6 +3,7 @@ and no agent-side object ever holds the evaluator's truth except the oracle the 
 
 from __future__ import annotations
 
+import math
 import types
 from collections import deque
 from collections.abc import Iterator
@@ -19,6 +20,7 @@ from hsgon_local.evaluation.oracle import OracleOutsideRunnerError, OracleRanker
 from hsgon_local.evaluation.runner import EpisodeSpec, distance_to_target
 from hsgon_local.evaluation.runs import run_configured_episode
 from hsgon_local.graph.scene_graph import HierarchicalSceneGraph
+from hsgon_local.mapping.grid import ReachableGrid
 from hsgon_local.types import Intrinsics, NavigateTo, Observation
 from hsgon_local.world.scenes import Scene, load_scenes
 from hsgon_local.world.truth import SceneTruth, TruthObject
@@ -198,3 +200,81 @@ def test_an_oracle_episode_goes_to_the_workspace_nearest_the_target(env: Offline
         assert [c.score for c in candidates] == pytest.approx([-d for d in distances])
         assert distances == sorted(distances)  # closest first
         assert action.node_id == candidates[0].node_id or candidates[0].node_id in agent.visited
+
+
+# ---------------------------------------------------------------- the observed map: geodesic, over frontiers
+
+
+def walled_grid() -> ReachableGrid:
+    """Two 2 m x 2 m rooms side by side (x 0..2 and x 2.5..4.5), a wall between them with one opening at
+    z = 2.0 (the corridor cells x 2.25, z 2.0): a target just behind the wall is near in a straight line, far
+    on foot."""
+    points = [(0.25 * i, 0.25 * j) for i in range(9) for j in range(9)]
+    points += [(2.5 + 0.25 * i, 0.25 * j) for i in range(9) for j in range(9)]
+    points += [(2.25, 2.0)]
+    return ReachableGrid(np.array(points), 0.25)
+
+
+def test_on_the_observed_map_the_oracle_ranks_workspaces_and_frontiers_by_geodesic_distance() -> None:
+    grid = walled_grid()
+    truth = truth_with(("Bread", 3.75, 0.0))  # in the right room, 1.75 m from the wall, far from the opening
+    oracle = OracleRanker(truth, "Bread", grid, success_distance=1.2)
+    graph = HierarchicalSceneGraph()
+    add_workspace(graph, "ws_0", "shelf", (1.9, 1.0, 0.1))  # 1.85 m from the bread in a straight line, behind the wall
+    add_workspace(graph, "ws_1", "table", (4.0, 0.7, 2.0))  # 2.02 m straight, on the bread's side of the wall
+    frontier = np.zeros(len(grid.points), dtype=bool)
+    wall_side = grid.cells.index((8, 0))  # (2.0, 0.0): 1.75 m from the bread straight, over 4 m on foot
+    door_side = grid.cells.index((8, 8))  # (2.0, 2.0): 2.66 m straight, at the opening
+    frontier[[wall_side, door_side]] = True
+    slot = OracleSlot()
+    slot.oracle = oracle
+    slot.set_exploration(grid, [(0.0, 0.0)], None, frontier)
+    ranking = slot.rank("bread", graph, set())
+    order = [c.node_id for c in ranking.candidates]
+    # nearest on foot first: the table (the bread's room), the opening, then the two behind the wall (in a straight
+    # line the order would be nearly the reverse: frontier_8_0, ws_0, ws_1, frontier_8_8)
+    assert order == ["ws_1", "frontier_8_8", "frontier_8_0", "ws_0"], [(c.node_id, c.score) for c in ranking.candidates]
+    # each score is minus the walk to a point within 1.2 m of the bread plus the straight rest: never shorter than
+    # the straight line, never longer than the walk to the bread's own nearest cell
+    geodesic = grid.geodesic_distances(grid.nearest(3.75, 0.0))
+    for candidate in ranking.candidates:
+        x, z = candidate.position[0], candidate.position[2]
+        assert -candidate.score >= math.hypot(x - 3.75, z) - 1e-9
+        nearest = int(np.argmin(np.hypot(grid.points[:, 0] - x, grid.points[:, 1] - z)))
+        step = math.hypot(x - grid.points[nearest, 0], z - grid.points[nearest, 1])
+        assert -candidate.score <= step + geodesic[nearest] + 1e-9
+    assert -ranking.candidates[0].score == pytest.approx(1.0 + math.hypot(0.25, 1.0))  # (4, 2) -> (4, 1), then straight
+    assert -ranking.candidates[2].score > 4.0  # around the wall, not through it
+    # visited frontiers and workspaces leave; a frontier off the true grid ranks after everything
+    assert [c.node_id for c in slot.rank("bread", graph, {"ws_1", "frontier_8_8"}).candidates] == ["frontier_8_0", "ws_0"]
+    agent_grid = ReachableGrid(np.vstack([grid.points, [[2.25, 0.0]]]), 0.25)  # the agent believes the wall is floor
+    off = np.zeros(len(agent_grid.points), dtype=bool)
+    off[agent_grid.cells.index((9, 0))] = True
+    slot.set_exploration(agent_grid, [(0.0, 0.0)], None, off)
+    assert [c.node_id for c in slot.rank("bread", graph, set()).candidates][-1] == "frontier_9_0"
+    # a given map has no frontiers: the room set's definition, workspaces only, by straight line
+    slot.set_exploration(grid, [(0.0, 0.0)], None, None)
+    given = OracleRanker(truth, "Bread")
+    slot.oracle = given
+    assert [c.node_id for c in slot.rank("bread", graph, set()).candidates] == ["ws_0", "ws_1"]
+
+
+def test_an_observed_map_oracle_episode_ranks_every_candidate_by_the_true_geodesic(env: OfflineEnvironment) -> None:
+    backend = make_backend(make_run_config("local", "oracle", setting="constrained", map="observed"),
+                           text_encoder=TinyEncoder())
+    agent = watched(backend)
+    result = run_configured_episode(env, backend, EpisodeSpec(SCENE, TARGET, f"{SCENE}/{TARGET}"), agent=agent)
+    reference = OracleRanker(env.truth(), TARGET, env.grid)
+    kinds = set()
+    for action in agent.decisions:
+        if action.kind == "explore":
+            continue
+        candidates = action.ranking.candidates
+        kinds |= {c.node_id.split("_")[0] for c in candidates}
+        scores = [c.score for c in candidates]
+        assert scores == sorted(scores, reverse=True)  # closest on foot first
+        for c in candidates:
+            rule = reference.frontier_distance if c.node_id.startswith("frontier_") else reference.distance
+            assert -c.score == pytest.approx(rule(c.position[0], c.position[2]))
+    assert {"ws", "frontier"} <= kinds, kinds  # frontiers and workspaces ranked together
+    assert result.ranker == "oracle"

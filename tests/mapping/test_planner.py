@@ -250,3 +250,17 @@ def test_a_bad_rule_or_radius_is_refused() -> None:
         cut_movement(l_shaped_path(), 1.2, "circle")
     with pytest.raises(ValueError, match="radius must be >= 0"):
         radius_cut(l_shaped_path(), -1.0)
+
+
+def test_distances_to_seeds_counts_each_seed_from_its_own_start_cost():
+    # a 6 x 1 corridor: x = 0 .. 1.25 m
+    grid = ReachableGrid(np.array([[0.25 * i, 0.0] for i in range(6)]), 0.25)
+    one = grid.distances_to(np.array([[0.0, 0.0]]), np.array([0.0]))
+    assert one.tolist() == grid.geodesic_distances((0.0, 0.0)).tolist()  # one seed at 0: the plain geodesics
+    # two seeds: one at x=0 costing 1.0 m, one at x=1.25 costing 0.1 m; each point takes the cheaper way
+    both = grid.distances_to(np.array([[0.0, 0.0], [1.25, 0.0]]), np.array([1.0, 0.1]))
+    assert both == pytest.approx([1.0, 1.1, 0.85, 0.6, 0.35, 0.1])
+    with pytest.raises(ValueError):
+        grid.distances_to(np.array([[0.0, 0.0]]), np.array([0.0, 1.0]))
+    with pytest.raises(UnreachableGoalError, match="seed"):
+        grid.distances_to(np.array([[9.0, 9.0]]), np.array([0.0]))
