@@ -467,38 +467,44 @@ def doorway_set(apartments: SceneSet) -> dict[str, Any]:
 
 
 def test_every_doorway_episode_passes_its_filters_rechecked(apartments: SceneSet, doorway_set: dict[str, Any]) -> None:
-    from hsgon_local.evaluation.episodes import DOOR_START_RANGE, MIN_WORKSPACE_PIXELS, other_room_workspaces
-
     episodes = doorway_set["episodes"]
     assert len(episodes) >= 2 * DOORWAY_HOUSES and len(episodes) == doorway_set["summary"]["episodes"]
     for e in episodes:
-        house = apartments[e["scene"]]
-        layout = house.house
-        assert layout is not None
-        instances = house.objects_of_type(e["target"])
-        assert {room_of_object(house, o) for o in instances} == {e["target_room"]}, e["episode_id"]  # one room only
-        assert e["target"] not in STRUCTURAL_TYPES and not is_detectable(e["target"])
-        start = e["start"]
-        x, z, yaw = start["x"], start["z"], start["yaw"]
-        assert layout.room_at(x, z).name == e["start_room"] != e["target_room"]  # another room
-        assert np.hypot(house.reachable[:, 0] - x, house.reachable[:, 1] - z).min() < 1e-6  # on the grid
-        # 0.75-1.75 m from a doorway of the start room, facing its centre
-        door = next(d for d in layout.doorways if tuple(d.center) == tuple(e["start_doorway"]))
-        assert e["start_room"] in door.rooms
-        gap = math.hypot(door.center[0] - x, door.center[1] - z)
-        assert DOOR_START_RANGE[0] - 1e-9 <= gap <= DOOR_START_RANGE[1] + 1e-9
-        bearing = math.degrees(math.atan2(door.center[0] - x, door.center[1] - z)) % 360.0
-        assert abs((yaw - bearing + 180.0) % 360.0 - 180.0) < 0.01
-        xz = np.array([o.aabb_center for o in instances])[:, [0, 2]]
-        assert np.hypot(xz[:, 0] - x, xz[:, 1] - z).min() > SUCCESS_DISTANCE
-        # the start scan (a fresh renderer): no target pixel, a workspace of another room through the door
-        renderer = Renderer(house, VISIBILITY_INTRINSICS)
-        seen: Counter[int] = Counter()
-        for k in range(4):
-            seen.update(renderer.visible_pixel_counts(Pose(x, start["y"], z, (yaw + 90.0 * k) % 360.0, SCAN_HORIZON)))
-        wanted = {i for i, o in enumerate(house.objects) if o.type == e["target"]}
-        assert not wanted & seen.keys(), e["episode_id"]
-        assert any(seen.get(i, 0) >= MIN_WORKSPACE_PIXELS for i in other_room_workspaces(house, e["start_room"]))
+        recheck_doorway_episode(apartments[e["scene"]], e, render=True)
+
+
+def recheck_doorway_episode(house: Scene, e: dict[str, Any], render: bool) -> None:
+    """Every filter of a doorway episode, from the built house (``render``: the start scan too, a fresh renderer)."""
+    from hsgon_local.evaluation.episodes import DOOR_START_RANGE, MIN_WORKSPACE_PIXELS, other_room_workspaces
+
+    layout = house.house
+    assert layout is not None
+    instances = house.objects_of_type(e["target"])
+    assert instances and {room_of_object(house, o) for o in instances} == {e["target_room"]}, e["episode_id"]
+    assert e["target"] not in STRUCTURAL_TYPES and not is_detectable(e["target"])
+    start = e["start"]
+    x, z, yaw = start["x"], start["z"], start["yaw"]
+    assert layout.room_at(x, z).name == e["start_room"] != e["target_room"]  # another room
+    assert np.hypot(house.reachable[:, 0] - x, house.reachable[:, 1] - z).min() < 1e-6  # on the grid
+    # 0.75-1.75 m from a doorway of the start room, facing its centre
+    door = next(d for d in layout.doorways if tuple(d.center) == tuple(e["start_doorway"]))
+    assert e["start_room"] in door.rooms
+    gap = math.hypot(door.center[0] - x, door.center[1] - z)
+    assert DOOR_START_RANGE[0] - 1e-9 <= gap <= DOOR_START_RANGE[1] + 1e-9, e["episode_id"]
+    bearing = math.degrees(math.atan2(door.center[0] - x, door.center[1] - z)) % 360.0
+    assert abs((yaw - bearing + 180.0) % 360.0 - 180.0) < 0.01, e["episode_id"]
+    xz = np.array([o.aabb_center for o in instances])[:, [0, 2]]
+    assert np.hypot(xz[:, 0] - x, xz[:, 1] - z).min() > SUCCESS_DISTANCE
+    if not render:
+        return
+    # the start scan (a fresh renderer): no target pixel, a workspace of another room through the door
+    renderer = Renderer(house, VISIBILITY_INTRINSICS)
+    seen: Counter[int] = Counter()
+    for k in range(4):
+        seen.update(renderer.visible_pixel_counts(Pose(x, start["y"], z, (yaw + 90.0 * k) % 360.0, SCAN_HORIZON)))
+    wanted = {i for i, o in enumerate(house.objects) if o.type == e["target"]}
+    assert not wanted & seen.keys(), e["episode_id"]
+    assert any(seen.get(i, 0) >= MIN_WORKSPACE_PIXELS for i in other_room_workspaces(house, e["start_room"]))
 
 
 def test_a_start_faces_a_doorway_within_the_stated_distance(apartments: SceneSet) -> None:
@@ -538,3 +544,41 @@ def test_cli_starts_option_is_checked(argv: list[str], needle: str, tmp_path: Pa
     assert main(["benchmark", "episodes", "--out", str(tmp_path / "e.json"), *argv]) == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err
+
+
+# ---------------------------------------------------------------- the committed house set v2 (doorway starts)
+
+HOUSES_V2 = ROOT / "benchmarks" / "houses_v2.json.gz"
+EPISODES_V2 = ROOT / "benchmarks" / "episodes_houses_v2.json"
+V2_RENDER_EVERY = 10  # the start scans of every 10th episode are rendered again (all of them take minutes)
+
+
+@pytest.fixture(scope="module")
+def houses_v2() -> SceneSet:
+    return load_scenes(HOUSES_V2)
+
+
+def test_committed_v2_set_is_the_frozen_protocol_with_every_filter_rechecked(houses_v2: SceneSet) -> None:
+    from hsgon_local.evaluation.episodes import DOORWAY_DROP_REASONS, episode_set_map
+
+    content = json.loads(EPISODES_V2.read_text())
+    assert content["protocol"] == {"kind": "house", "max_steps": 10}  # docs/protocol.md, "The house protocol"
+    assert episode_set_map(EPISODES_V2) == "observed" and episode_set_max_steps(EPISODES_V2) == 10
+    generator = content["generator"]
+    assert generator["starts"] == "doorway" and generator["seed"] == 2025
+    assert generator["rules"] == list(DOORWAY_DROP_REASONS)
+    assert content["scenes_source"] == HOUSES_V2.name
+    episodes = content["episodes"]
+    assert len(houses_v2) >= 100 and len(episodes) >= 300 and content["summary"]["episodes"] == len(episodes)
+    for n, e in enumerate(episodes):  # the geometry of every episode; the start scan of every 10th
+        recheck_doorway_episode(houses_v2[e["scene"]], e, render=n % V2_RENDER_EVERY == 0)
+    assert len(load_episodes(EPISODES_V2)) == len(episodes)
+
+
+def test_committed_v2_set_matches_a_fresh_generation(houses_v2: SceneSet) -> None:
+    committed = json.loads(EPISODES_V2.read_text())
+    names = list(houses_v2)[:2]
+    fresh = generate_episodes(subset(houses_v2, names), seed=committed["generator"]["seed"],
+                              per_scene=committed["generator"]["targets_per_scene"], kind="house", starts="doorway")
+    assert fresh["generator"] == committed["generator"] and fresh["protocol"] == committed["protocol"]
+    assert fresh["episodes"] == [e for e in committed["episodes"] if e["scene"] in names]

@@ -196,12 +196,31 @@ def test_apartments_come_back_room_by_room() -> None:
     the segments its rooms have on their own (three real living rooms, FloorPlan201, 209 and 212, are two rooms on
     their own grid: a furniture-narrowed alcove or half) plus one segmented doorway per composed one."""
     from hsgon_local.world.houses import compose_houses
-    from hsgon_local.world.scenes import ITHOR_LIVINGROOMS_BATHROOMS, ITHOR_SCENES
 
-    rooms = load_scenes(f"{ITHOR_SCENES},{ITHOR_LIVINGROOMS_BATHROOMS}")
+    rooms = four_room_types()
     alone = {name: segment_rooms(scene.reachable, scene.grid_size) for name, scene in rooms.items()}
     assert sorted(name for name, seg in alone.items() if seg.count != 1) == ["FloorPlan201", "FloorPlan209", "FloorPlan212"]
-    for house in compose_houses(list(rooms.values()), count=40, room_range=(3, 4), seed=7):
+    check_room_by_room(compose_houses(list(rooms.values()), count=40, room_range=(3, 4), seed=7), rooms, alone)
+
+
+def test_every_house_of_the_committed_v2_set_comes_back_room_by_room() -> None:
+    """The same on every house of benchmarks/houses_v2.json.gz: each composed room is the segments it is on its own
+    grid (one, or two for FloorPlan201/209/212: compared with the room's own segmentation, not with one)."""
+    rooms = four_room_types()
+    alone = {name: segment_rooms(scene.reachable, scene.grid_size) for name, scene in rooms.items()}
+    houses = load_scenes(ROOT / "benchmarks" / "houses_v2.json.gz")
+    assert len(houses) >= 100
+    check_room_by_room(list(houses.values()), rooms, alone)
+
+
+def four_room_types() -> SceneSet:
+    from hsgon_local.world.scenes import ITHOR_LIVINGROOMS_BATHROOMS, ITHOR_SCENES
+
+    return load_scenes(f"{ITHOR_SCENES},{ITHOR_LIVINGROOMS_BATHROOMS}")
+
+
+def check_room_by_room(houses: list[Scene], rooms: SceneSet, alone: dict) -> None:
+    for house in houses:
         seg, segments, passage = _segments_of_rooms(house, rooms)
         owner: dict[int, str] = {}
         for name, labels in segments.items():

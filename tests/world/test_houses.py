@@ -418,3 +418,31 @@ def test_cli_composes_apartments_from_both_room_sets(tmp_path: Path, capsys: pyt
     content = json.loads(gzip.decompress(out.read_bytes()))
     assert content["generator"]["scenes_source"] == scenes
     assert len(load_scenes(out)) == 3
+
+
+# ---------------------------------------------------------------- the committed house set v2 (3-4 room apartments)
+
+V2 = ROOT / "benchmarks" / "houses_v2.json.gz"
+V2_COUNT, V2_SEED = 110, 2025  # hsgon scenes compose --rooms 3-4 --count 110 --seed 2025 --scenes <both room files>
+
+
+@pytest.fixture(scope="module")
+def houses_v2() -> SceneSet:
+    return load_scenes(V2)
+
+
+def test_the_committed_v2_file_is_a_fresh_composition(four_types: SceneSet, tmp_path: Path) -> None:
+    content = json.loads(gzip.decompress(V2.read_bytes()))
+    assert content["generator"]["seed"] == V2_SEED and content["generator"]["count"] == V2_COUNT
+    fresh = compose_houses(list(four_types.values()), count=V2_COUNT, room_range=(3, 4), seed=V2_SEED)
+    out = tmp_path / "houses.json.gz"
+    write_house_file(house_file_content(fresh, content["generator"]), out)
+    assert out.read_bytes() == V2.read_bytes()
+
+
+def test_every_v2_house_is_one_connected_grid_with_doorways_where_the_walls_were(houses_v2: SceneSet,
+                                                                                 four_types: SceneSet) -> None:
+    assert len(houses_v2) == V2_COUNT
+    assert all(3 <= len(h.house.rooms) <= 4 for h in houses_v2.values())  # type: ignore[union-attr]
+    test_every_house_is_one_connected_grid_the_planner_crosses(houses_v2)
+    _check_doorways_where_the_walls_were(houses_v2, four_types)
