@@ -7,7 +7,8 @@ registers it by name with ``@register_adapter``. This module imports none of the
 says which module registers which name, and a name is imported the first time it is looked up, so a run
 loads only the configs it names (a robot's ``RunConfig`` loads no benchmark or unused adapter's config).
 Listing every adapter (``adapter_types``, the CLI's flags) loads them all. What this module refuses: an
-unknown adapter, a field an adapter does not have, a value of the wrong type, non-finite numbers.
+unknown adapter, a field an adapter does not have, a value of the wrong type, non-finite numbers, a number outside
+the range its field declares (``bounds``: checked however a config is made, named as the user wrote it).
 """
 
 from __future__ import annotations
