@@ -190,7 +190,9 @@ kind = "measured"
 path = "benchmarks/reports/install_time.md"
 rerun = """t=$(mktemp -d); TIMEFORMAT="%R %U %S"
 { time { PIP_CACHE_DIR=$t/pipcache UV_CACHE_DIR=$t/uvcache HSGON_VENV=$t/venv ./install.sh demo >$t/log 2>&1; }; } 2>$t/time
-# the `before` column: the same in a checkout of 50a0f0f (git worktree add ../before 50a0f0f)"""
+# the `before` column: the same in a checkout of 50a0f0f (git worktree add ../before 50a0f0f)
+# the unlocked test install and its newest-versions check (wall and CPU seconds printed):
+# PIP_CACHE_DIR=$t/pipcache UV_CACHE_DIR=$t/uvcache tools/check-newest --keep test"""
 
 [perception_models]
 kind = "measured"
