@@ -209,6 +209,25 @@ hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$work/no
 hsgon benchmark report "$work/models.jsonl" "$work/oracle.jsonl" --out "$work/report"
 echo "results and report: $work\""""
 
+[houses_v2_rooms]
+kind = "episodes"
+path = "benchmarks/reports/houses_v2_rooms"
+results = ["benchmarks/reports/houses_v2_rooms/rooms_on_unconstrained.jsonl.gz",
+           "benchmarks/reports/houses_v2_rooms/rooms_off_unconstrained.jsonl.gz",
+           "benchmarks/reports/houses_v2_rooms/rooms_on_constrained.jsonl.gz",
+           "benchmarks/reports/houses_v2_rooms/rooms_off_constrained.jsonl.gz"]
+rerun = """work=$(mktemp -d)
+for setting in unconstrained constrained; do  # the first 60 episodes of house set v2 (a declared prefix)
+  rule=(); [ "$setting" = constrained ] && rule=(--constrained-rule radius)
+  run() { hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
+    --limit 60 --workers 1 --settings "$setting" "${rule[@]}" "$@"; }
+  run --rankers semantic,cooccurrence,random --room-prior on --out "$work/rooms_on_$setting.jsonl"
+  run --rankers semantic,cooccurrence --room-weight 0 --out "$work/rooms_off_$setting.jsonl"
+  for f in on off; do gzip -n -c "$work/rooms_${f}_$setting.jsonl" > benchmarks/reports/houses_v2_rooms/rooms_${f}_$setting.jsonl.gz; done
+done"""
+report = """hsgon benchmark report $RESULTS --out "$OUT" \
+  --primary "HSG-ON-semantic [config f236fc9c]:HSG-ON-semantic [config a112ba5b]:SR:unconstrained" > /dev/null"""
+
 [room_layer]
 kind = "measured"
 path = "benchmarks/reports/room_layer.md"
