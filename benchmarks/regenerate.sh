@@ -228,6 +228,40 @@ done"""
 report = """hsgon benchmark report $RESULTS --out "$OUT" \
   --primary "HSG-ON-semantic [config f236fc9c]:HSG-ON-semantic [config a112ba5b]:SR:unconstrained" > /dev/null"""
 
+[houses_v2]
+kind = "episodes"
+path = "benchmarks/reports/houses_v2"
+results = ["benchmarks/reports/houses_v2/unconstrained.jsonl.gz", "benchmarks/reports/houses_v2/constrained.jsonl.gz"]
+also = ["benchmarks/houses_v2.json.gz", "benchmarks/episodes_houses_v2.json"]
+rerun = """work=$(mktemp -d)
+hsgon scenes compose --rooms 3-4 --count 110 --seed 2025 --out benchmarks/houses_v2.json.gz \
+  --scenes ithor_kitchens_bedrooms_v1.json.gz,ithor_livingrooms_bathrooms_v1.json.gz
+hsgon benchmark episodes --kind house --starts doorway --seed 2025 --scenes benchmarks/houses_v2.json.gz \
+  --out benchmarks/episodes_houses_v2.json
+rankers=oracle,random,semantic,nonhier,nearest,vlfm
+hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
+  --rankers $rankers --settings unconstrained --limit 60 --workers 2 --out "$work/unconstrained.jsonl"
+hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
+  --rankers $rankers --settings constrained --constrained-rule radius --limit 40 --workers 2 --out "$work/constrained.jsonl"
+for f in unconstrained constrained; do gzip -n -c "$work/$f.jsonl" > benchmarks/reports/houses_v2/$f.jsonl.gz; done"""
+report = 'hsgon benchmark report $RESULTS --primary oracle:random:SR:unconstrained --out "$OUT" > /dev/null'
+
+[houses_v2_seed2026]
+kind = "episodes"
+path = "benchmarks/reports/houses_v2_seed2026"
+results = ["benchmarks/reports/houses_v2_seed2026/seed2026.jsonl.gz"]
+also = ["benchmarks/houses_v2_2026.json.gz", "benchmarks/episodes_houses_v2_2026.json"]
+rerun = """work=$(mktemp -d)
+hsgon scenes compose --rooms 3-4 --count 40 --seed 2026 --out benchmarks/houses_v2_2026.json.gz \
+  --scenes ithor_kitchens_bedrooms_v1.json.gz,ithor_livingrooms_bathrooms_v1.json.gz
+hsgon benchmark episodes --kind house --starts doorway --seed 2026 --scenes benchmarks/houses_v2_2026.json.gz \
+  --out benchmarks/episodes_houses_v2_2026.json
+hsgon benchmark run --episodes benchmarks/episodes_houses_v2_2026.json --scenes benchmarks/houses_v2_2026.json.gz \
+  --rankers oracle,random,semantic,nonhier,nearest,vlfm --settings unconstrained --limit 30 --workers 2 \
+  --out "$work/seed2026.jsonl"
+gzip -n -c "$work/seed2026.jsonl" > benchmarks/reports/houses_v2_seed2026/seed2026.jsonl.gz"""
+report = 'hsgon benchmark report $RESULTS --primary oracle:random:SR:unconstrained --out "$OUT" > /dev/null'
+
 [room_layer]
 kind = "measured"
 path = "benchmarks/reports/room_layer.md"
