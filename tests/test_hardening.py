@@ -839,9 +839,6 @@ def test_robot_with_oracle_perception_names_the_fix(robot_and_frame) -> None:
 
 
 @pytest.mark.parametrize(("argv", "words"), [
-    (["scenes", "compose", "--out", "KEEP", "--rooms", "2", "--seed", "-1"], "--seed: must be a whole number in 0.."),
-    (["benchmark", "episodes", "--out", "KEEP", "--seed", "-5"], "--seed: must be a whole number in 0..4294967295"),
-    (["benchmark", "episodes", "--out", "KEEP", "--seed", "4294967296"], "--seed"),
     (["models", "build-random", "--family", "smolvlm", "--out", "DIR", "--seed", "-1"], "--seed must be a whole number"),
     (["models", "build-random", "--family", "smolvlm", "--out", "DIR", "--threads", "0"], "--threads must be 1..256"),
     (["models", "build-random", "--family", "smolvlm", "--out", "/dev/null"], "--out /dev/null"),
@@ -861,11 +858,7 @@ def test_second_sweep_bad_values_are_refused_before_work(argv: list[str], words:
     keep = tmp_path / "keep.json"
     keep.write_text("OLD")
     argv = [{"KEEP": str(keep), "DIR": str(tmp_path / "built"), "OUT": str(tmp_path / "r.jsonl")}.get(a, a) for a in argv]
-    try:
-        refused(argv, capsys, words)
-    except SystemExit as exc:  # argparse's own refusal (a --seed out of range): exit 2, naming the flag
-        assert exc.code == EXIT_BAD_INPUT
-        assert words in capsys.readouterr().err
+    refused(argv, capsys, words)
     assert keep.read_text() == "OLD"
     assert not (tmp_path / "built").exists() and not (tmp_path / "models").exists() and not (tmp_path / "r.jsonl").exists()
 

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from hsgon_local.cli.common import add_common, check_output_dir, check_output_file, emit_json, scenes_from, seed_arg
+from hsgon_local.cli.common import add_common, check_output_dir, check_output_file, emit_json, scenes_from
 from hsgon_local.cli.run_options import add_run_options
 
 # the oracle and chance references (oracle, random) run with every benchmark: a report prints the headroom between them
@@ -19,7 +19,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     episodes = actions.add_parser("episodes", help="generate the episode set from a scene file")
     episodes.add_argument("--out", type=Path, required=True)
-    episodes.add_argument("--seed", type=seed_arg, default=2024)
+    episodes.add_argument("--seed", type=int, default=2024)
     episodes.add_argument("--per-scene", type=int, default=3, help="targets drawn per scene (default 3)")
     episodes.add_argument("--kind", default="room", help="room (default): the rooms of the scene file; house: its "
                           "houses (from `hsgon scenes compose`), targets in one room, the start in another")

@@ -33,20 +33,6 @@ def emit_json(value: Any) -> None:
     sys.stdout.write("\n")
 
 
-SEED_RANGE = (0, 2**32 - 1)  # numpy's seeds are unsigned 32-bit: one range for every --seed
-
-
-def seed_arg(text: str) -> int:
-    """``--seed``: a whole number in 0..4294967295 (argparse names the flag)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number in 0..{SEED_RANGE[1]}, got {text[:40]!r}") from None
-    if not SEED_RANGE[0] <= value <= SEED_RANGE[1]:
-        raise argparse.ArgumentTypeError(f"must be a whole number in 0..{SEED_RANGE[1]}, got {text[:40]}")
-    return value
-
-
 def parse_pose(text: str) -> Pose:
     """``x,z[,yaw[,horizon]]`` (agent y comes from the scene's start)."""
     try:

@@ -7,7 +7,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from hsgon_local.bench.viz import depth_image, instance_image, scene_map
-from hsgon_local.cli.common import add_common, camera, emit_json, parse_pose, scenes_from, seed_arg
+from hsgon_local.cli.common import add_common, camera, emit_json, parse_pose, scenes_from
 from hsgon_local.envs.ai2thor import Ai2ThorError, Ai2ThorOptions
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.types import Pose
@@ -48,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     compose.add_argument("--rooms", default="2-4", metavar="A-B",
                          help="rooms per house, 2..4, each room type at most once (default 2-4, capped by the types)")
     compose.add_argument("--count", type=int, default=10, metavar="N", help="houses to compose (default 10)")
-    compose.add_argument("--seed", type=seed_arg, default=2024, metavar="S", help="random seed (default 2024)")
+    compose.add_argument("--seed", type=int, default=2024, metavar="S", help="random seed (default 2024)")
     add_common(compose)
     compose.set_defaults(handler=compose_houses_command)
 

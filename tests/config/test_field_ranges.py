@@ -14,7 +14,12 @@ import numpy as np
 import pytest
 
 from hsgon_local.cli import EXIT_BAD_INPUT, main
-from hsgon_local.config.adapter_registry import ConfigError, load_all_adapter_configs, range_problem
+from hsgon_local.config.adapter_registry import (
+    BUILTIN_CONFIG_MODULES,
+    ConfigError,
+    load_all_adapter_configs,
+    range_problem,
+)
 from hsgon_local.config.run_config import SECTIONS, RunConfig, field_flags, make_run_config, profile
 from hsgon_local.config.toml_io import load_config_file
 
@@ -27,7 +32,8 @@ def _is_number(f: Any) -> bool:
 def _owners() -> list[tuple[str, str | None, type]]:
     """(TOML section, adapter type or None, class) of every config a user can set."""
     owners: list[tuple[str, str | None, type]] = [(name, None, cls) for name, cls in SECTIONS.items()]
-    owners += [(cls.role, name, cls) for name, cls in sorted(load_all_adapter_configs().items())]
+    builtin = {name for names in BUILTIN_CONFIG_MODULES.values() for name in names}  # not a plugin a test registered
+    owners += [(cls.role, name, cls) for name, cls in sorted(load_all_adapter_configs().items()) if name in builtin]
     return owners
 
 
