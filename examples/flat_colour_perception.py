@@ -20,13 +20,13 @@ in the sense that nothing is detected.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
-from hsgon_local.config.adapter_registry import AdapterConfig, BuildContext, adapter_types, register_adapter
+from hsgon_local.config.adapter_registry import PIXELS, AdapterConfig, BuildContext, adapter_types, register_adapter
 from hsgon_local.config.run_config import RunConfig, make_run_config
 from hsgon_local.types import Detection, Observation, Segment
 from hsgon_local.types.geometry import backproject
@@ -152,7 +152,7 @@ def _register(name: str, role: str) -> Any:
 class FlatColourDetectorConfig(AdapterConfig):
     scene: str = "FloorPlan1"
     scenes: str | None = None  # scene file; None: the built-in iTHOR scenes
-    min_pixels: int = 30
+    min_pixels: int = field(default=30, metadata=PIXELS)  # a declared range, as every config number (design.md 4)
 
     def build(self, context: BuildContext) -> Any:
         return FlatColourDetector(self.scenes, self.scene, self.min_pixels)
@@ -173,7 +173,7 @@ class FlatColourLVLMConfig(AdapterConfig):
 class FlatColourSegmenterConfig(AdapterConfig):
     scene: str = "FloorPlan1"
     scenes: str | None = None
-    min_pixels: int = 30
+    min_pixels: int = field(default=30, metadata=PIXELS)  # a declared range, as every config number (design.md 4)
 
     def build(self, context: BuildContext) -> Any:
         return FlatColourSegmenter(self.scenes, self.scene, self.min_pixels)
