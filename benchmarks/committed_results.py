@@ -9,7 +9,7 @@ file can be rebuilt from the file alone (``plan_of``): the configuration from th
 rule acts only in the constrained setting):
 
     .venv/bin/python benchmarks/committed_results.py rerun benchmarks/reports/ithor_llm/results.jsonl \\
-        --settings constrained [--workers 2]
+        --settings constrained --constrained-rule radius [--workers 2]
 
 It reruns every job of the given settings (resumable: the jobs go to ``FILE.rerun.jsonl`` first, with the whole
 plan's header and job keys, exactly the lines a full run writes) and keeps each other job's committed outcome,
@@ -22,6 +22,7 @@ timing file likewise (kept jobs keep their committed wall times, so a report's t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gzip
 import json
 import sys
@@ -80,13 +81,21 @@ def episodes_of(ids: list[str]) -> list[EpisodeSpec]:
     raise ValueError(f"no committed episode file holds {ids[:3]}...")
 
 
-def plan_of(header: dict[str, Any], records: Sequence[dict[str, Any]]) -> BenchmarkPlan:
-    """The plan of these records' jobs (each ranker x setting of the records, their episodes in file order)."""
+def plan_of(header: dict[str, Any], records: Sequence[dict[str, Any]],
+            protocol: dict[str, dict[str, Any]] | None = None) -> BenchmarkPlan:
+    """The plan of these records' jobs (each ranker x setting of the records, their episodes in file order).
+    ``protocol``: per setting, protocol fields to set in its jobs' configurations (a rerun under another rule)."""
     rankers = list(dict.fromkeys(r["ranker"] for r in records))
     settings = list(dict.fromkeys(r["setting"] for r in records))
     episodes = episodes_of(list(dict.fromkeys(r["episode_id"] for r in records)))
     own = {(r["ranker"], r["setting"]): r for r in records}
-    return plan_jobs(episodes, lambda ranker, setting: config_of(header, own[(ranker, setting)]), rankers, settings)
+
+    def config(ranker: str, setting: str) -> RunConfig:
+        made = config_of(header, own[(ranker, setting)])
+        changes = (protocol or {}).get(setting)
+        return dataclasses.replace(made, protocol=dataclasses.replace(made.protocol, **changes)) if changes else made
+
+    return plan_jobs(episodes, config, rankers, settings)
 
 
 def _identity(record: dict[str, Any]) -> tuple[str, str, str]:
@@ -110,14 +119,16 @@ def _kept_line(old: dict[str, Any], old_header: dict[str, Any], job: Job) -> str
     return json.dumps(record, sort_keys=True, allow_nan=False) + "\n"
 
 
-def rerun(path: Path, settings: Sequence[str], workers: int) -> None:
+def rerun(path: Path, settings: Sequence[str], workers: int, rule: str | None = None,
+          rankers: Sequence[str] = ()) -> None:
+    """Rerun the jobs of ``settings`` (and, whatever their setting, of ``rankers``: a ranker whose code changed)."""
     lines = read_lines(path)
     old_header, records = json.loads(lines[0])["header"], [json.loads(line) for line in lines[1:]]
-    plan = plan_of(old_header, records)
+    plan = plan_of(old_header, records, {s: {"constrained_rule": rule} for s in settings} if rule else None)
     unknown = set(settings) - {job.setting for job in plan.jobs}
     if unknown:
         raise SystemExit(f"--settings: {path} has no {', '.join(sorted(unknown))} jobs")
-    fresh = BenchmarkPlan([job for job in plan.jobs if job.setting in settings], plan.header)
+    fresh = BenchmarkPlan([job for job in plan.jobs if job.setting in settings or job.ranker in rankers], plan.header)
     work = path.with_name("results.rerun.jsonl")
     if fresh.jobs:
         run_benchmark(fresh, work, workers=workers, resume=True)
@@ -128,7 +139,7 @@ def rerun(path: Path, settings: Sequence[str], workers: int) -> None:
     new_timing = _timing(timing_path(work))
     out_lines, out_timing = [header_line(plan)], []
     for job in plan.jobs:
-        if job.setting in settings:
+        if job.setting in settings or job.ranker in rankers:
             out_lines.append(rerun_lines[job.key])
             if job.key in new_timing:
                 out_timing.append(new_timing[job.key])
@@ -168,8 +179,12 @@ def main(argv: list[str] | None = None) -> int:
     again.add_argument("results", type=Path)
     again.add_argument("--settings", default="constrained", help="comma list; empty: rerun nothing, rekey every job")
     again.add_argument("--workers", type=int, default=1)
+    again.add_argument("--rankers", default="", help="comma list: also rerun these rankers' jobs in every setting")
+    again.add_argument("--constrained-rule", choices=("path", "radius"), default=None,
+                       help="rerun those settings' jobs under this rule (a header that names none means path)")
     args = parser.parse_args(argv)
-    rerun(args.results, [s for s in args.settings.split(",") if s], args.workers)
+    rerun(args.results, [s for s in args.settings.split(",") if s], args.workers, args.constrained_rule,
+          [r for r in args.rankers.split(",") if r])
     return 0
 
 

@@ -25,7 +25,7 @@ kind = "episodes"
 path = "benchmarks/reports/ithor_oracle"
 results = ["benchmarks/reports/ithor_oracle/results.jsonl"]
 rerun = "benchmarks/run_episode_benchmark.sh"
-report = 'hsgon benchmark report $RESULTS --out "$OUT" > /dev/null'
+report = 'hsgon benchmark report $RESULTS --primary semantic:random:SR@1:unconstrained --out "$OUT" > /dev/null'
 
 [ithor_llm]
 kind = "episodes"
@@ -35,7 +35,7 @@ rerun = """rm -f benchmarks/reports/ithor_llm/results.jsonl benchmarks/reports/i
 hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --limit 40 --backend local \
   --rankers oracle,semantic,cooccurrence,lgx,random --settings constrained,unconstrained --workers 2 \
   --out benchmarks/reports/ithor_llm/results.jsonl"""
-report = 'hsgon benchmark report $RESULTS --out "$OUT" > /dev/null'
+report = 'hsgon benchmark report $RESULTS --primary cooccurrence:semantic:SR@1:unconstrained --out "$OUT" > /dev/null'
 
 [houses_oracle]
 kind = "episodes"
@@ -45,7 +45,7 @@ rerun = """work=$(mktemp -d)
 hsgon benchmark run --episodes benchmarks/episodes_houses_v1.json --scenes benchmarks/houses_v1.json.gz --map given \
   --limit 100 --workers 2 --out "$work/results.jsonl"
 gzip -n -c "$work/results.jsonl" > benchmarks/reports/houses_oracle/results.jsonl.gz"""
-report = 'hsgon benchmark report $RESULTS --out "$OUT" > /dev/null'
+report = 'hsgon benchmark report $RESULTS --primary semantic:random:SR@1:unconstrained --out "$OUT" > /dev/null'
 
 [map_modes]
 kind = "episodes"
@@ -57,24 +57,32 @@ python benchmarks/map_modes.py given benchmarks/reports/ithor_oracle/results.jso
 hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --limit 60 --rankers oracle,semantic,vlfm,random \
   --settings constrained,unconstrained --map observed --workers 2 --out "$work/observed.jsonl"
 gzip -n -c "$work/observed.jsonl" > benchmarks/reports/map_modes/observed.jsonl.gz"""
-report = """hsgon benchmark report $RESULTS --out "$OUT" > /dev/null
+report = """hsgon benchmark report $RESULTS --primary 'HSG-ON-semantic [config 9312a1a8]:HSG-ON-semantic [config 39627412]:SR:unconstrained' \
+  --out "$OUT" > /dev/null
 python benchmarks/map_modes.py compare $RESULTS > "$OUT/compare.md\""""
 
-[local_ranker]
+[local_ranker_rooms]
 kind = "episodes"
-path = "benchmarks/reports/local_ranker"
-results = ["benchmarks/reports/local_ranker/kitchens_bedrooms/results.jsonl.gz",
-           "benchmarks/reports/local_ranker/livingrooms_bathrooms/results.jsonl"]
-rerun = """for set in kitchens_bedrooms livingrooms_bathrooms; do rm -f benchmarks/reports/local_ranker/$set/results*; done
+path = "benchmarks/reports/local_ranker/kitchens_bedrooms"
+also = ["benchmarks/reports/local_ranker/README.md"]
+results = ["benchmarks/reports/local_ranker/kitchens_bedrooms/results.jsonl.gz"]
+rerun = """rm -f benchmarks/reports/local_ranker/kitchens_bedrooms/results*
 hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --backend local \
   --rankers oracle,semantic,cooccurrence,random --settings unconstrained --workers 1 \
   --out benchmarks/reports/local_ranker/kitchens_bedrooms/results.jsonl
-gzip -n benchmarks/reports/local_ranker/kitchens_bedrooms/results.jsonl   # over 1 MB
+gzip -n benchmarks/reports/local_ranker/kitchens_bedrooms/results.jsonl   # over 1 MB"""
+report = 'hsgon benchmark report $RESULTS --primary cooccurrence:semantic:SR@1:unconstrained --out "$OUT" > /dev/null'
+
+[local_ranker_held_out]
+kind = "episodes"
+path = "benchmarks/reports/local_ranker/livingrooms_bathrooms"
+results = ["benchmarks/reports/local_ranker/livingrooms_bathrooms/results.jsonl"]
+rerun = """rm -f benchmarks/reports/local_ranker/livingrooms_bathrooms/results*
 hsgon benchmark episodes --scenes ithor_livingrooms_bathrooms_v1.json.gz --out benchmarks/episodes_livingrooms_bathrooms_v1.json
 hsgon benchmark run --episodes benchmarks/episodes_livingrooms_bathrooms_v1.json --scenes ithor_livingrooms_bathrooms_v1.json.gz \
   --backend local --rankers oracle,semantic,cooccurrence,random --settings unconstrained --workers 1 \
   --out benchmarks/reports/local_ranker/livingrooms_bathrooms/results.jsonl"""
-report = 'hsgon benchmark report $RESULTS --out "$OUT" > /dev/null'
+report = 'hsgon benchmark report $RESULTS --primary cooccurrence:semantic:SR@1:unconstrained --out "$OUT" > /dev/null'
 
 [constrained_rule]
 kind = "episodes"
@@ -200,12 +208,12 @@ path = "benchmarks/reports/perception_models.md"
 rerun = """work=$(mktemp -d)
 export HSGON_ITHOR_SCENES=${HSGON_SHARED:-../shared}/ithor/ithor_kitchens_bedrooms_v1.json.gz
 hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$work/models.jsonl" \
-  --rankers semantic,random,oracle --settings constrained --limit 30 --perception models --workers 1
+  --rankers semantic,random,oracle --settings constrained --constrained-rule path --limit 30 --perception models --workers 1
 hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$work/oracle.jsonl" \
-  --rankers semantic,random,oracle --settings constrained --limit 30 --perception oracle --workers 1
+  --rankers semantic,random,oracle --settings constrained --constrained-rule path --limit 30 --perception oracle --workers 1
 hsgon config show --perception models --toml | sed 's/fitted_surfaces = true/fitted_surfaces = false/' > "$work/nofit.toml"
 hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$work/nofit.jsonl" \
-  --rankers semantic --settings constrained --limit 30 --config "$work/nofit.toml" --workers 1
+  --rankers semantic --settings constrained --constrained-rule path --limit 30 --config "$work/nofit.toml" --workers 1
 hsgon benchmark report "$work/models.jsonl" "$work/oracle.jsonl" --out "$work/report"
 echo "results and report: $work\""""
 
@@ -268,7 +276,7 @@ path = "benchmarks/reports/room_layer.md"
 rerun = """work=$(mktemp -d)
 for w in 1 0; do
   hsgon benchmark run --episodes benchmarks/episodes_houses_v1.json --scenes benchmarks/houses_v1.json.gz \
-    --map given --rankers semantic --workers 2 --room-weight $w --out "$work/houses_w$w.jsonl"
+    --map given --constrained-rule path --rankers semantic --workers 2 --room-weight $w --out "$work/houses_w$w.jsonl"
 done
 echo "results: $work (the paired figures: the snippet at the end of room_layer.md)\""""
 EOF

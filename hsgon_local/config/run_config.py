@@ -91,15 +91,16 @@ class ProtocolConfig:
     map: str = field(default="given", metadata=flag(
         "--map", "the agent's free-space map: given (the whole reachable grid, the paper's room protocol) or observed "
         "(its own occupancy grid from depth; houses use it)", choices=MAP_MODES))
-    constrained_rule: str = field(default="path", metadata=flag(
-        "--constrained-rule", "where a constrained movement stops: path (after 1.2 m of path) or radius (the "
-        "paper's wording: at the last path point within 1.2 m straight-line of where the movement began)",
+    constrained_rule: str = field(default="radius", metadata=flag(
+        "--constrained-rule", "where a constrained movement stops: radius (the default, the paper's wording: at the "
+        "last path point within 1.2 m straight-line of where the movement began) or path (after 1.2 m of path)",
         choices=CONSTRAINED_RULES))
 
     def to_dict(self) -> dict[str, Any]:
         """As data; ``map`` only when it is not ``given`` and ``constrained_rule`` only when it is ``radius`` in the
-        constrained setting (the only one it acts in), so configurations from before the fields keep their digest
-        (and the committed results their bytes), whatever the defaults."""
+        constrained setting (the only one it acts in), so configurations from before the fields keep their digest,
+        whatever the defaults. Read back (``RunConfig.from_dict``), a protocol that doesn't name the rule means
+        ``path``: the rule of every configuration written before the default became ``radius`` (issue 25)."""
         data = dataclasses.asdict(self)
         if data["map"] == "given":
             del data["map"]
@@ -160,6 +161,7 @@ class RunConfig:
         for name, section in SECTIONS.items():
             if name in data:
                 values[name] = _section_from_dict(section, data[name], f"{where}: {name}", getattr(base, name))
+        values["protocol"] = _recorded_rule(values.get("protocol", base.protocol), data.get("protocol"))
         for role in ALL_ROLES:
             if role in data:
                 values[role] = adapter_from_dict(data[role], role, f"{where}: {role}")
@@ -210,6 +212,13 @@ class RunConfig:
         """How reports name this run's method: the choice, plus the model where one serves it."""
         model = getattr(self.ranker, "model", None)
         return f"{self.ranker_choice} ({short_model_name(model)})" if model else self.ranker_choice
+
+
+def _recorded_rule(protocol: ProtocolConfig, data: Any) -> ProtocolConfig:
+    """Data that doesn't name ``constrained_rule`` was written under the path rule (``to_dict`` records only
+    radius), whatever today's default: so a results header or a configuration file keeps its meaning."""
+    named = isinstance(data, Mapping) and "constrained_rule" in data
+    return protocol if named else replace(protocol, constrained_rule="path")
 
 
 def _section_from_dict(section: type, data: Any, where: str, base: Any) -> Any:

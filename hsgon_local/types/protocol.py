@@ -18,7 +18,7 @@ class Setting:
     name: str
     max_step_metres: float | None  # a movement is cut at this many metres (None: no limit), by ``constrained_rule``
     depth_range: float | None  # farther depth pixels are not perceived (the paper: the same 1.2 m)
-    constrained_rule: str = "path"  # one of CONSTRAINED_RULES; acts only where max_step_metres is set
+    constrained_rule: str = "radius"  # one of CONSTRAINED_RULES; acts only where max_step_metres is set
 
 
 SETTINGS = {
@@ -28,7 +28,7 @@ SETTINGS = {
 
 
 
-def setting_for(name: str, constrained_rule: str = "path") -> Setting:
+def setting_for(name: str, constrained_rule: str = "radius") -> Setting:
     """The named setting (``SETTINGS``) with the movement rule a protocol chose."""
     if constrained_rule not in CONSTRAINED_RULES:
         raise ValueError(f"constrained_rule must be one of {', '.join(CONSTRAINED_RULES)}, got {constrained_rule!r}")

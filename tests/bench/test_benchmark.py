@@ -350,8 +350,9 @@ def test_resume_with_other_jobs_is_an_error(tiny: dict[str, Any], tmp_path: Path
                          (("--rankers", "random,semantic"), "(line 2) was made with a different configuration"),
                          (("--rankers", ",".join(RANKERS), "--settings", "unconstrained"),
                           "config.protocol.setting"),
+                         # constrained only: the header now holds the radius rule its jobs recorded each
                          (("--rankers", ",".join(RANKERS), "--limit", "1", "--settings", "constrained"),
-                          "protocol.setting was")):
+                          "was made with a different configuration: config.protocol.")):
         code, err = _run_cli(tiny, out, capsys, *extra, "--resume")
         assert code == EXIT_BAD_INPUT, extra
         assert str(out) in err and words in err, (extra, err)

@@ -4,6 +4,7 @@ pictures, and one-line errors with exit code 2."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -33,7 +34,10 @@ def test_episode_json(capsys):
     assert record["setting"] == "constrained" and record["ranker"] == "semantic"
     assert record["backend"]["text_encoder"] == "minilm" and record["backend"]["detector"] == "oracle-detector"
     assert record["provenance"]["config"]["backend"] == "local"
-    assert all(step["walked"] <= 1.2 + 1e-9 for step in record["steps"])
+    # the radius rule (the default): every movement ends within 1.2 m straight-line of where it began
+    assert record["provenance"]["config"]["protocol"]["constrained_rule"] == "radius"
+    ends = [step["position"] for step in record["steps"]]
+    assert all(math.dist(a, b) <= 1.2 + 1e-6 for a, b in zip(ends, ends[1:], strict=False))
     if record["success"]:
         assert record["steps"][-1]["distance_to_target"] <= 1.2
         assert record["spl"] == pytest.approx(min(1.0, record["shortest_path"] / record["path_length"]), abs=1e-5)

@@ -339,10 +339,17 @@ def test_a_bad_map_mode_is_refused_naming_the_field(capsys) -> None:
 
 
 def test_the_constrained_rule_is_recorded_only_when_radius_in_the_constrained_setting() -> None:
-    path, explicit = make_run_config("local"), make_run_config("local", constrained_rule="path")
-    radius = make_run_config("local", constrained_rule="radius")
-    assert "constrained_rule" not in path.to_dict()["protocol"] and path.to_dict() == explicit.to_dict()
-    assert digest(provenance(path)) == digest(provenance(explicit))
+    path = make_run_config("local", constrained_rule="path")
+    radius, default = make_run_config("local", constrained_rule="radius"), make_run_config("local")
+    assert default.protocol.constrained_rule == "radius"  # the paper's wording, the default since issue 25
+    assert default.to_dict() == radius.to_dict() and digest(provenance(default)) == digest(provenance(radius))
+    assert "constrained_rule" not in path.to_dict()["protocol"]
+    # data that names no rule was written under the path rule: it reads back as path, whatever the default
+    assert RunConfig.from_dict(path.to_dict()).protocol.constrained_rule == "path"
+    assert digest(provenance(RunConfig.from_dict(path.to_dict()))) == digest(provenance(path))
+    assert RunConfig.from_dict(radius.to_dict()).protocol.constrained_rule == "radius"
+    assert load_config_file_text(config_to_toml(path)).protocol.constrained_rule == "path"
+    assert load_config_file_text('backend = "local"\n').protocol.constrained_rule == "path"
     record = provenance(radius)
     assert record["config"]["protocol"]["constrained_rule"] == "radius"
     assert record["derived"]["setting"]["constrained_rule"] == "radius" and "constrained_rule" not in (

@@ -131,12 +131,13 @@ def shared_env(scenes) -> OfflineEnvironment:
     return _SHARED_ENVS[id(scenes)]
 
 
-def run(scenes, encoder, scene, target, setting="constrained", ranker=None, seed=0, cache=None, fresh=False):
+def run(scenes, encoder, scene, target, setting="constrained", ranker=None, seed=0, cache=None, fresh=False, rule=None):
     """One episode with a new agent; the environment is shared per scene set (rendering is pure and
-    cached by pose) unless ``fresh``."""
+    cached by pose) unless ``fresh``; ``rule``: the constrained rule (default: the protocol's, radius)."""
     env = OfflineEnvironment(scenes) if fresh else shared_env(scenes)
     agent = HSGONAgent(oracle(), ranker or SemanticRanker(encoder), cache=cache)
-    result = run_episode(env, agent, EpisodeSpec(scene, target, f"{scene}/{target}", seed=seed), SETTINGS[setting])
+    movement = setting_for(setting, rule) if rule else SETTINGS[setting]
+    result = run_episode(env, agent, EpisodeSpec(scene, target, f"{scene}/{target}", seed=seed), movement)
     return result, SimpleNamespace(pose=env.pose, trajectory=list(env.trajectory))  # the env is reused
 
 
@@ -262,11 +263,10 @@ def test_the_radius_rule_ends_every_movement_within_12m_straight_line_of_where_i
     assert longer > 0
 
 
-def test_constrained_steps_never_walk_more_than_12m(episodes):
+def test_under_the_path_rule_constrained_steps_never_walk_more_than_12m(episodes, ithor_scenes, encoder):
     cut_steps = 0
-    for (_, _, setting), (result, _) in episodes.items():
-        if setting != "constrained":
-            continue
+    for scene, target in EPISODES:
+        result, _ = run(ithor_scenes, encoder, scene, target, "constrained", rule="path")
         for step in result.steps:
             assert step["walked"] <= 1.2 + 1e-9
             if step["cut"]:
@@ -291,12 +291,13 @@ def test_far_target_stops_at_exactly_five_steps(ithor_scenes, encoder):
     scene_name, target = FAR_EPISODE
     scene = ithor_scenes[scene_name]
     assert my_shortest(scene, my_start(scene), target) > 5 * 1.2  # can't be reached in 5 cut steps
-    for ranker in (RandomRanker(), SemanticRanker(encoder)):
-        result, env = run(ithor_scenes, encoder, scene_name, target, "constrained", ranker=ranker)
+    for ranker, rule in ((RandomRanker(), "path"), (SemanticRanker(encoder), "path"), (SemanticRanker(encoder), None)):
+        result, env = run(ithor_scenes, encoder, scene_name, target, "constrained", ranker=ranker, rule=rule)
         assert not result.success and result.spl == 0.0
         assert len(result.steps) == 5
-        assert all(step["walked"] <= 1.2 + 1e-9 for step in result.steps)
-        assert result.path_length <= 5 * 1.2 + 1e-9
+        if rule == "path":  # the radius rule (the default) bounds the straight line, not the path: its own test
+            assert all(step["walked"] <= 1.2 + 1e-9 for step in result.steps)
+            assert result.path_length <= 5 * 1.2 + 1e-9
 
 
 class NeverHelps:
