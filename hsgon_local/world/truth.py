@@ -1,6 +1,6 @@
 """The evaluator's view of a scene: where every object really is.
 
-Only the episode runner, the metrics and the upper-bound (oracle) ranker built by the runner read
+Only the episode runner, the metrics and the oracle reference ranker built by the runner read
 this; the agent never receives it. An offline scene, a live AI2-THOR controller's metadata or a
 labelled robot log can all produce one, so one runner serves them all.
 """
