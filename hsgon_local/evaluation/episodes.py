@@ -138,11 +138,7 @@ def house_candidates(scene: Scene, drops: Counter[str], seed: int) -> list[tuple
     renderer = Renderer(scene, VISIBILITY_INTRINSICS)
     kept = []
     for target in scene.types:
-        reason = _kind_of_type(target)
-        room = None
-        if reason is None:
-            room = target_room(scene, target)
-            reason = "in several rooms" if room is None else None
+        room, reason = _target_room_or_reason(scene, target)
         if reason is None and room is not None:
             start_name, start = start_room(scene, room, seed, target)
             reason = _drop_reason(scene, renderer, target, np.array(start.xz))
@@ -152,6 +148,15 @@ def house_candidates(scene: Scene, drops: Counter[str], seed: int) -> list[tuple
             assert room is not None
             kept.append((target, room, start_name, start))
     return kept
+
+
+def _target_room_or_reason(scene: Scene, target: str) -> tuple[str | None, str | None]:
+    """The one room a house's target type stands in, or why the type is dropped (its kind, or several rooms)."""
+    reason = _kind_of_type(target)
+    if reason is not None:
+        return None, reason
+    room = target_room(scene, target)
+    return (None, "in several rooms") if room is None else (room, None)
 
 
 def _kind_of_type(target: str) -> str | None:
@@ -327,11 +332,9 @@ def doorway_candidates(scene: Scene, drops: Counter[str],
     starts = {room.name: doorway_starts(scene, room.name) for room in scene.house.rooms}
     kept = []
     for target in scene.types:
-        reason = _kind_of_type(target)
-        room = None
+        room, reason = _target_room_or_reason(scene, target)
         if reason is None:
-            room = target_room(scene, target)
-            reason = "in several rooms" if room is None else _drop_reason(scene, renderer, target, None)
+            reason = _drop_reason(scene, renderer, target, None)
         found = None
         if reason is None and room is not None:
             found, reason = _doorway_start(scene, scans, target, room, starts, others, seed)
