@@ -69,7 +69,7 @@ def config_of(header: dict[str, Any], record: dict[str, Any]) -> RunConfig:
         data["environment"]["scenes"] = None
     elif (BENCHMARKS / scenes).is_file():
         data["environment"]["scenes"] = str(BENCHMARKS / scenes)
-    return RunConfig.from_dict(data)
+    return RunConfig.from_dict(data, recorded=True)
 
 
 def episodes_of(ids: list[str]) -> list[EpisodeSpec]:

@@ -440,7 +440,7 @@ def child_main() -> int:
             os.sched_setaffinity(0, set(request["cpus"]))
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(len(request["cpus"]))
-        config = RunConfig.from_dict(request["config"], "latency request")
+        config = RunConfig.from_dict(request["config"], "latency request", recorded=True)
         inputs = Inputs(config)
         baseline = peak_rss_mib()
         result = CHILDREN[request["component"]](config, inputs, int(request["repeat"]))

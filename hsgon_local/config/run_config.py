@@ -99,8 +99,9 @@ class ProtocolConfig:
     def to_dict(self) -> dict[str, Any]:
         """As data; ``map`` only when it is not ``given`` and ``constrained_rule`` only when it is ``radius`` in the
         constrained setting (the only one it acts in), so configurations from before the fields keep their digest,
-        whatever the defaults. Read back (``RunConfig.from_dict``), a protocol that doesn't name the rule means
-        ``path``: the rule of every configuration written before the default became ``radius`` (issue 25)."""
+        whatever the defaults. Read back as a record (``RunConfig.from_dict(..., recorded=True)``: a results
+        header), a protocol that doesn't name the rule means ``path``: the rule of every configuration recorded
+        before the default became ``radius`` (issue 25)."""
         data = dataclasses.asdict(self)
         if data["map"] == "given":
             del data["map"]
@@ -146,7 +147,9 @@ class RunConfig:
         return {**top, **sections, **{role: cfg.to_dict() for role, cfg in self.adapters().items()}}
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], where: str = "config") -> RunConfig:
+    def from_dict(cls, data: Mapping[str, Any], where: str = "config", recorded: bool = False) -> RunConfig:
+        """A run from data: a user's configuration file (a field left out takes today's default) or, with
+        ``recorded``, a configuration a result recorded (``to_dict``'s data, where a missing rule means path)."""
         data = dict(data)
         unknown = sorted(set(data) - {"backend", "perception", "ranker_choice", "on_model_failure", "lvlm_cache", "seed",
                                       *SECTIONS, *ALL_ROLES})
@@ -161,7 +164,8 @@ class RunConfig:
         for name, section in SECTIONS.items():
             if name in data:
                 values[name] = _section_from_dict(section, data[name], f"{where}: {name}", getattr(base, name))
-        values["protocol"] = _recorded_rule(values.get("protocol", base.protocol), data.get("protocol"))
+        if recorded:
+            values["protocol"] = _recorded_rule(values.get("protocol", base.protocol), data.get("protocol"))
         for role in ALL_ROLES:
             if role in data:
                 values[role] = adapter_from_dict(data[role], role, f"{where}: {role}")
@@ -215,8 +219,8 @@ class RunConfig:
 
 
 def _recorded_rule(protocol: ProtocolConfig, data: Any) -> ProtocolConfig:
-    """Data that doesn't name ``constrained_rule`` was written under the path rule (``to_dict`` records only
-    radius), whatever today's default: so a results header or a configuration file keeps its meaning."""
+    """Recorded data that doesn't name ``constrained_rule`` was written under the path rule (``to_dict`` records
+    only radius), whatever today's default: so a results header keeps its meaning."""
     named = isinstance(data, Mapping) and "constrained_rule" in data
     return protocol if named else replace(protocol, constrained_rule="path")
 

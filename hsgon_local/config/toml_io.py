@@ -65,7 +65,11 @@ def loads(text: str, where: str) -> dict[str, Any]:
 
 
 def config_to_toml(config: RunConfig) -> str:
-    return dumps(config.to_dict())
+    """The run as a configuration file. Unlike the recorded data (``to_dict``), the file names the constrained
+    rule always: a file a user reads back takes today's default for what it leaves out."""
+    data = config.to_dict()
+    data["protocol"] = {**data["protocol"], "constrained_rule": config.protocol.constrained_rule}
+    return dumps(data)
 
 
 CONFIG_LIMIT_BYTES = 1_000_000

@@ -344,12 +344,17 @@ def test_the_constrained_rule_is_recorded_only_when_radius_in_the_constrained_se
     assert default.protocol.constrained_rule == "radius"  # the paper's wording, the default since issue 25
     assert default.to_dict() == radius.to_dict() and digest(provenance(default)) == digest(provenance(radius))
     assert "constrained_rule" not in path.to_dict()["protocol"]
-    # data that names no rule was written under the path rule: it reads back as path, whatever the default
-    assert RunConfig.from_dict(path.to_dict()).protocol.constrained_rule == "path"
-    assert digest(provenance(RunConfig.from_dict(path.to_dict()))) == digest(provenance(path))
-    assert RunConfig.from_dict(radius.to_dict()).protocol.constrained_rule == "radius"
+    # recorded data that names no rule was written under the path rule: it reads back as path, whatever the default
+    assert RunConfig.from_dict(path.to_dict(), recorded=True).protocol.constrained_rule == "path"
+    assert digest(provenance(RunConfig.from_dict(path.to_dict(), recorded=True))) == digest(provenance(path))
+    assert RunConfig.from_dict(radius.to_dict(), recorded=True).protocol.constrained_rule == "radius"
+    # a user's configuration file: the file names the rule it was saved with; one that leaves it out gets the default
     assert load_config_file_text(config_to_toml(path)).protocol.constrained_rule == "path"
-    assert load_config_file_text('backend = "local"\n').protocol.constrained_rule == "path"
+    assert load_config_file_text('backend = "local"\n').protocol.constrained_rule == "radius"
+    constrained_file = 'backend = "local"\n[protocol]\nsetting = "constrained"\n'
+    assert load_config_file_text(constrained_file).protocol.constrained_rule == "radius"
+    loose_file = config_to_toml(make_run_config("local", setting="unconstrained", constrained_rule="path"))
+    assert load_config_file_text(loose_file).protocol.constrained_rule == "path"  # kept, though it acts only constrained
     record = provenance(radius)
     assert record["config"]["protocol"]["constrained_rule"] == "radius"
     assert record["derived"]["setting"]["constrained_rule"] == "radius" and "constrained_rule" not in (
