@@ -49,15 +49,26 @@ class _LlamaCppRankerConfig(OneModel, AdapterConfig):
                               prefix_cache=self.prefix_cache)
 
 
-@register_adapter("llamacpp-llm", "ranker")
 @dataclass(frozen=True)
-class LlamaCppLLMConfig(_LlamaCppRankerConfig):
+class _RoomLevelRankerConfig(_LlamaCppRankerConfig):
+    """A ranker whose prompt's dictionary carries the room level (the room layer), which ``room_layer`` turns off."""
+
     room_layer: str = field(default="on", metadata=ROOM_LAYER_FLAG)  # off: the flat dictionary, whatever the rooms
 
+    def ranker_class(self) -> type:
+        raise NotImplementedError
+
     def build(self, context: BuildContext) -> Any:
+        return self.ranker_class()(self.llama_config(context), room_level=check_room_layer(self.room_layer))
+
+
+@register_adapter("llamacpp-llm", "ranker")
+@dataclass(frozen=True)
+class LlamaCppLLMConfig(_RoomLevelRankerConfig):
+    def ranker_class(self) -> type:
         from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
 
-        return LlamaCppRanker(self.llama_config(context), room_level=check_room_layer(self.room_layer))
+        return LlamaCppRanker
 
 
 @register_adapter("llamacpp-cooccurrence", "ranker")
@@ -89,13 +100,11 @@ class LlamaCppLGXConfig(_LlamaCppRankerConfig):
 
 @register_adapter("llamacpp-likelihood", "ranker")
 @dataclass(frozen=True)
-class LlamaCppLikelihoodConfig(_LlamaCppRankerConfig):
-    room_layer: str = field(default="on", metadata=ROOM_LAYER_FLAG)  # off: the flat dictionary, whatever the rooms
-
-    def build(self, context: BuildContext) -> Any:
+class LlamaCppLikelihoodConfig(_RoomLevelRankerConfig):
+    def ranker_class(self) -> type:
         from hsgon_local.adapters.llamacpp.likelihood import LlamaCppLikelihoodRanker
 
-        return LlamaCppLikelihoodRanker(self.llama_config(context), room_level=check_room_layer(self.room_layer))
+        return LlamaCppLikelihoodRanker
 
 
 @register_adapter("llamacpp-vlm", "lvlm")

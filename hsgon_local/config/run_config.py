@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, get_type_hints
 
@@ -252,8 +252,14 @@ def _section_field(where: str, section: type, name: str) -> str:
     return field_name(where, next(k for k, v in SECTIONS.items() if v is section), name, flag_name)
 
 
-def _check_section_ranges(section: Any, where: str) -> None:
-    """Every number field of an environment or protocol within its declared range, named as the user gave it."""
+def _check_section(section: Any, where: str, choices: Mapping[str, Sequence[str]]) -> None:
+    """Each field of ``choices`` one of its values, then every number field of an environment or protocol within its
+    declared range; each named as the user gave it (a file's field or a flag)."""
+    for field_, allowed in choices.items():
+        value = getattr(section, field_)
+        if value not in allowed:
+            raise ConfigError(f"{_section_field(where, type(section), field_)} must be one of {', '.join(allowed)}, "
+                              f"got {str(value)[:40]!r}")
     check_ranges(type(section), {f.name: getattr(section, f.name) for f in fields(section)},
                  lambda f: _section_field(where, type(section), f.name))
 
@@ -262,9 +268,7 @@ def validate_environment(env: EnvironmentConfig, where: str = "config") -> None:
     def name(field_: str) -> str:
         return _section_field(where, EnvironmentConfig, field_)
 
-    if env.type not in ENVIRONMENTS:
-        raise ConfigError(f"{name('type')} must be one of {', '.join(ENVIRONMENTS)}, got {env.type!r}")
-    _check_section_ranges(env, where)
+    _check_section(env, where, {"type": ENVIRONMENTS})
     if env.scenes is not None and not all(part.strip() for part in env.scenes.split(",")):
         raise ConfigError(f"{name('scenes')} {env.scenes[:80]!r} holds an empty file name (one scene file, or several "
                           "separated by commas)")
@@ -279,19 +283,10 @@ def validate_environment(env: EnvironmentConfig, where: str = "config") -> None:
 def validate_protocol(protocol: ProtocolConfig, where: str = "config") -> None:
     from hsgon_local.types.protocol import SETTINGS
 
-    def name(field_: str) -> str:
-        return _section_field(where, ProtocolConfig, field_)
-
-    if protocol.setting not in SETTINGS:
-        raise ConfigError(f"{name('setting')} must be one of {', '.join(SETTINGS)}, got {protocol.setting!r}")
-    _check_section_ranges(protocol, where)
+    _check_section(protocol, where, {"setting": SETTINGS, "map": MAP_MODES, "constrained_rule": CONSTRAINED_RULES})
     if 360.0 % protocol.scan_step_deg > 1e-9:
-        raise ConfigError(f"{name('scan_step_deg')} must divide 360, got {protocol.scan_step_deg}")
-    if protocol.map not in MAP_MODES:
-        raise ConfigError(f"{name('map')} must be one of {', '.join(MAP_MODES)}, got {str(protocol.map)[:40]!r}")
-    if protocol.constrained_rule not in CONSTRAINED_RULES:
-        raise ConfigError(f"{name('constrained_rule')} must be one of {', '.join(CONSTRAINED_RULES)}, "
-                          f"got {str(protocol.constrained_rule)[:40]!r}")
+        raise ConfigError(f"{_section_field(where, ProtocolConfig, 'scan_step_deg')} must divide 360, "
+                          f"got {protocol.scan_step_deg}")
 
 
 # ---------------------------------------------------------------- flags built from the configs
