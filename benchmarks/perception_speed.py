@@ -28,6 +28,7 @@ from hsgon_local.adapters.onnx.detectors import CenterNetDetector, NanoDetDetect
 from hsgon_local.adapters.oracle.perception import OracleDetector
 from hsgon_local.adapters.ultralytics.random_model import offline_settings, random_onnx_export
 
+from hsgon_local.envs.calibration import CALIBRATION_SCENE_STEP, CALIBRATION_SIZE
 from hsgon_local.envs.offline import OfflineEnvironment
 from hsgon_local.types import Intrinsics, Observation, Pose
 from hsgon_local.world.scenes import load_scenes
@@ -105,30 +106,52 @@ def box_iou(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> float
     return inter / max((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter, 1)
 
 
+AGREEMENT_YAWS = (45.0, 135.0, 225.0, 315.0)
+
+
+def held_out_views() -> list[Observation]:
+    """Offline-world views the int8 calibration never saw: four yaws (between the calibration's) from the start of
+    the scenes halfway between its every-sixth scenes, 224 x 224, as the episodes render them."""
+    scenes = load_scenes()
+    env = OfflineEnvironment(scenes, Intrinsics(CALIBRATION_SIZE, CALIBRATION_SIZE, 90.0))
+    views = []
+    for name in sorted(scenes)[CALIBRATION_SCENE_STEP // 2 :: CALIBRATION_SCENE_STEP]:
+        start = scenes[name].agent_start
+        views += [env.reset(name, Pose(start.x, start.y, start.z, (start.yaw + yaw) % 360, 30.0)) for yaw in AGREEMENT_YAWS]
+    return views
+
+
+def matched(reference: list, ours: list) -> int:
+    """Detections of ``reference`` found again in ``ours``: same label, IoU >= 0.5, each matched once, best IoU first."""
+    pairs = sorted(((box_iou(r.box, o.box), i, j) for i, r in enumerate(reference) for j, o in enumerate(ours)
+                    if r.label == o.label), reverse=True)
+    used_r: set[int] = set()
+    used_o: set[int] = set()
+    for iou, i, j in pairs:
+        if iou >= 0.5 and i not in used_r and j not in used_o:
+            used_r.add(i)
+            used_o.add(j)
+    return len(used_r)
+
+
 def agreement_lines(int8: Path) -> list[str]:
-    """The int8 CenterNet against the float one on the real frames: the float detections it finds again (same
-    label, IoU >= 0.5, each matched once, best IoU first) and its detections the float model has."""
+    """The int8 CenterNet against the float one on the real frames and on held-out offline-world views: the float
+    detections it finds again (``matched``) and its detections the float model has."""
     floating = CenterNetDetector(SHARED / "models" / "detectors" / "centernet_coco80.onnx")
     quantised = CenterNetDetector(int8)
-    lines = ["## int8 CenterNet against the float model (real iTHOR frames)", "",
+    lines = ["## int8 CenterNet against the float model", "",
              "| frames | float detections | int8 detections | matched (label, IoU >= 0.5) | recall of float | precision |",
              "|---|---:|---:|---:|---:|---:|"]
-    for size in SIZES:
-        found = made = matched = 0
-        for frame in real_frames(size):
+    views = held_out_views()
+    frame_sets = [(f"3 real frames at {size}²", real_frames(size)) for size in SIZES]
+    frame_sets.append((f"{len(views)} offline-world views at 224² (scenes and yaws the calibration doesn't use)", views))
+    for label, frames in frame_sets:
+        found = made = agreed = 0
+        for frame in frames:
             reference, ours = floating.detect(frame), quantised.detect(frame)
-            found, made = found + len(reference), made + len(ours)
-            pairs = sorted(((box_iou(r.box, o.box), i, j) for i, r in enumerate(reference) for j, o in enumerate(ours)
-                            if r.label == o.label), reverse=True)
-            used_r: set[int] = set()
-            used_o: set[int] = set()
-            for iou, i, j in pairs:
-                if iou >= 0.5 and i not in used_r and j not in used_o:
-                    used_r.add(i)
-                    used_o.add(j)
-            matched += len(used_r)
-        lines.append(f"| 3 real frames at {size}² | {found} | {made} | {matched} | {matched / max(found, 1):.2f} | "
-                     f"{matched / max(made, 1):.2f} |")
+            found, made, agreed = found + len(reference), made + len(ours), agreed + matched(reference, ours)
+        recall, precision = agreed / max(found, 1), agreed / max(made, 1)
+        lines.append(f"| {label} | {found} | {made} | {agreed} | {recall:.2f} | {precision:.2f} |")
     return lines + [""]
 
 

@@ -41,7 +41,9 @@ class _OnnxDetectorConfig(AdapterConfig):
     model: str = ""
     score_threshold: float = field(default=0.25, metadata=DETECTOR_THRESHOLD_FLAG)
     nms_iou: float = field(default=0.45, metadata=DETECTOR_NMS_IOU)
-    threads: int = field(default=1, metadata=PERCEPTION_THREADS_FLAG)
+    # Both cores of the 2-core robot: the detector runs between frames, when nothing else does (on a quiet machine
+    # the full-perception episode took 2.96 s with 2 threads against 3.5 s with 1; perception_speed.md).
+    threads: int = field(default=2, metadata=PERCEPTION_THREADS_FLAG)
     max_detections: int = field(default=100, metadata=DETECTOR_MAX_DETECTIONS)
 
     def model_files(self) -> dict[str, tuple[str, str]]:

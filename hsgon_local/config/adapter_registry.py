@@ -343,8 +343,8 @@ DETECTOR_THRESHOLD_FLAG = flag("--detector-threshold", "detector score threshold
 DETECTOR_NMS_IOU = bounds(0.0, 1.0, open_low=True)
 DETECTOR_MAX_DETECTIONS = bounds(1, 10_000, "detections")
 DETECTOR_INPUT_SIZE = bounds(32, 4096, "pixels")
-PERCEPTION_THREADS_FLAG = flag("--perception-threads", "CPU threads for each ONNX perception model (default 1)",
-                               **THREADS)
+PERCEPTION_THREADS_FLAG = flag("--perception-threads", "CPU threads for the detector (default 2 for the ONNX "
+                               "detectors, 1 for Ultralytics)", **THREADS)
 
 # torch threads are process-wide (1 stays steady on a busy 2-core machine): one flag for every torch model
 TORCH_THREADS_FLAG = flag("--torch-threads", "CPU threads for the torch models (LangSAM, BLIP, OpenCLIP; default 1)",
