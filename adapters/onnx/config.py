@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from hsgon_local.adapters.onnx.session import SPIN_CHOICES
+
 from hsgon_local.config.adapter_registry import (
     DETECTOR_INPUT_SIZE,
     DETECTOR_MAX_DETECTIONS,
@@ -16,9 +18,14 @@ from hsgon_local.config.adapter_registry import (
     THREADS,
     AdapterConfig,
     BuildContext,
+    flag,
     register_adapter,
 )
 from hsgon_local.models.files import resolve_model
+
+# omitted from the digest at its default, so configurations from before the field keep theirs
+SPIN_FLAG = flag("--perception-spin", "how the detector's worker threads wait between operators: off (sleep at once) "
+                 "or run (spin while a frame's run lasts, sleep when it ends)", choices=SPIN_CHOICES, omit_at_default=True)
 
 
 @register_adapter("minilm", "text_encoder")
@@ -45,6 +52,7 @@ class _OnnxDetectorConfig(AdapterConfig):
     # the full-perception episode took 2.96 s with 2 threads against 3.5 s with 1; perception_speed.md).
     threads: int = field(default=2, metadata=PERCEPTION_THREADS_FLAG)
     max_detections: int = field(default=100, metadata=DETECTOR_MAX_DETECTIONS)
+    spin: str = field(default="off", metadata=SPIN_FLAG)
 
     def model_files(self) -> dict[str, tuple[str, str]]:
         return {"model": (self.model, "detector")}
@@ -52,7 +60,7 @@ class _OnnxDetectorConfig(AdapterConfig):
     def options(self) -> dict[str, Any]:
         path = resolve_model(self.model, "detector", "--detector-model", "onnx")
         return {"model_path": path, "score_threshold": self.score_threshold, "nms_iou": self.nms_iou,
-                "threads": self.threads, "max_detections": self.max_detections}
+                "threads": self.threads, "max_detections": self.max_detections, "spin": self.spin}
 
     def build(self, context: BuildContext) -> Any:
         from hsgon_local.adapters.onnx import detectors

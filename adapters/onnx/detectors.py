@@ -83,14 +83,16 @@ def resolve_model_path(model_path: str | Path | None, registry_name: str | None,
     return path
 
 
-def open_session(path: Path, threads: int, what: str) -> Any:
+def open_session(path: Path, threads: int, what: str, spin: str = "off") -> Any:
     """An onnxruntime CPU session on ``path`` (``onnx_session``); any load failure becomes one line naming the file."""
     if threads < 1:
         raise DetectorModelError(f"threads must be >= 1 for the {what}, got {threads}")
+    if spin not in onnx_session.SPIN_CHOICES:
+        raise DetectorModelError(f"spin must be one of {', '.join(onnx_session.SPIN_CHOICES)} for the {what}, got {spin!r}")
     def load_error(detail: str) -> DetectorModelError:
         return DetectorModelError(f"{path} is not a loadable ONNX model for the {what}: {detail}")
 
-    return onnx_session.open_session(path, threads, what, load_error)
+    return onnx_session.open_session(path, threads, what, load_error, spin)
 
 
 def check_thresholds(score_threshold: float, nms_iou: float, max_detections: int) -> None:
@@ -213,10 +215,10 @@ class _OnnxDetector:
         self.labels: tuple[str, ...] = COCO80_CLASSES
         self.frames_run = 0
 
-    def _open(self, model_path: str | Path | None, default_model: str | None, threads: int) -> list[Any]:
+    def _open(self, model_path: str | Path | None, default_model: str | None, threads: int, spin: str) -> list[Any]:
         """Load the model (the caller's path, else the registry's ``default_model``); the shape of its one input."""
         self.model_path = resolve_model_path(model_path, default_model, self.what)
-        self._session = open_session(self.model_path, threads, self.what)
+        self._session = open_session(self.model_path, threads, self.what, spin)
         self.input_name, shape = _input(self._session, self.model_path, self.what, 4)
         return shape
 
@@ -255,9 +257,10 @@ class _Coco80Detector(_OnnxDetector):
         threads: int = 1,
         max_detections: int = 100,
         labels: Sequence[str] | str | Path | None = None,
+        spin: str = "off",
     ) -> None:
         super().__init__(score_threshold, nms_iou, max_detections)
-        classes = self._check_model(self._open(model_path, self.default_model, threads))
+        classes = self._check_model(self._open(model_path, self.default_model, threads, spin))
         self.labels = read_labels(labels, classes, self.what)
 
     def _check_model(self, shape: list[Any]) -> int:
@@ -422,11 +425,12 @@ class YoloOnnxDetector(_OnnxDetector):
         max_detections: int = 300,
         labels: Sequence[str] | str | Path | None = None,
         input_size: int = 640,
+        spin: str = "off",
     ) -> None:
         super().__init__(score_threshold, nms_iou, max_detections)
         if model_path is None:
             raise DetectorModelError("the YOLO ONNX detector needs a model path (yolo export format=onnx writes one)")
-        shape = self._open(model_path, None, threads)
+        shape = self._open(model_path, None, threads, spin)
         if shape[1] != 3:
             raise DetectorModelError(f"{self.model_path} is not a YOLO model: input {shape}, expected [1, 3, H, W]")
         # Dynamic exports name their sizes; then the caller's input_size (a multiple of 32) is used.

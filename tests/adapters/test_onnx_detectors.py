@@ -167,6 +167,36 @@ def test_detection_is_deterministic(centernet: CenterNetDetector, nanodet: NanoD
         assert [(d.label, d.box, d.score) for d in first] == [(d.label, d.box, d.score) for d in second]
 
 
+def test_threads_and_spinning_give_the_same_detections(detectors_dir: Path, centernet: CenterNetDetector) -> None:
+    frames = [photo(SHARED / "images" / "coco-samples" / "dog.jpg"), *(photo(SHARED / "ithor" / "frames" / e["file"])
+                                                                   for e in frames_index()[:2])]
+    spinning = CenterNetDetector(detectors_dir / "centernet_coco80.onnx", threads=2, spin="run")
+    for observation in frames:
+        ours, reference = spinning.detect(observation), centernet.detect(observation)
+        assert [(d.label, d.box) for d in ours] == [(d.label, d.box) for d in reference]
+        assert np.allclose([d.score for d in ours], [d.score for d in reference], atol=1e-5)
+
+
+def test_the_spin_option_is_checked_everywhere_and_left_out_of_the_digest_at_its_default(
+    detectors_dir: Path, tmp_path: Path, capsys
+) -> None:
+    from hsgon_local.adapters.onnx.config import CenterNetConfig
+
+    from hsgon_local.cli import main
+
+    assert "spin" not in CenterNetConfig().to_dict() and CenterNetConfig(spin="run").to_dict()["spin"] == "run"
+    with pytest.raises(DetectorModelError, match="spin must be one of off, run"):
+        CenterNetDetector(detectors_dir / "centernet_coco80.onnx", spin="always")
+    common = ["episode", "--scene", "FloorPlan1", "--target", "Kettle", "--perception", "models"]
+    with pytest.raises(SystemExit) as exited:
+        main([*common, "--perception-spin", "always"])
+    assert exited.value.code == 2 and "--perception-spin" in capsys.readouterr().err
+    config = tmp_path / "run.toml"
+    config.write_text('backend = "local"\nperception = "models"\n[detector]\ntype = "centernet-onnx"\nspin = "always"\n')
+    assert main(["episode", "--scene", "FloorPlan1", "--target", "Kettle", "--config", str(config)]) == 2
+    assert "spin must be one of off, run" in capsys.readouterr().err
+
+
 def test_a_higher_threshold_keeps_a_subset(detectors_dir: Path) -> None:
     observation = photo(SHARED / "images" / "coco-samples" / "dog.jpg")
     loose = CenterNetDetector(detectors_dir / "centernet_coco80.onnx", score_threshold=0.2).detect(observation)
