@@ -132,6 +132,11 @@ kind = "measured"
 path = "benchmarks/reports/support_namer.md"
 rerun = "python benchmarks/support_namer.py --scenes ithor_kitchens_bedrooms_v1.json.gz"
 
+[room_namer]
+kind = "measured"
+path = "benchmarks/reports/room_namer.md"
+rerun = "python benchmarks/room_namer.py --out benchmarks/reports/room_namer.md"
+
 [graph_scaling]
 kind = "measured"
 path = "benchmarks/reports/graph_scaling.md"

@@ -27,8 +27,10 @@ from scene labels. It plans on the full reachable grid, but its rooms come only 
    that small). Rooms are numbered in the segmentation's order. A room nobody has observed has no node;
 3. **workspaces**: each workspace goes to the room of the observed grid point nearest (straight line, x-z)
    its position; ties go to the first point in (x, z) order. So every workspace is in exactly one room;
-4. **names**: each room is named by the agent's room namer from the names of its workspaces and their
-   objects (``ranking.rankers.TextRoomNamer``: the text encoder against ``ranking.rankers.ROOM_NAMES``); a room with
+4. **names**: each room is named by the agent's room namer from the names of its workspaces, their objects and
+   the objects standing in it on no workspace (a bed, a toilet, a fridge: each in the room of the observed point
+   nearest it, as a workspace; they name a room better than anything else and are in no room's ``workspace_ids``)
+   (``ranking.rankers.TextRoomNamer``: the text encoder against ``ranking.rankers.ROOM_NAMES``); a room with
    nothing in it, the only room, or an agent without a namer gives ``"room"``. Room ids are renumbered at
    every build.
 """
@@ -437,24 +439,30 @@ def build_rooms(graph: HierarchicalSceneGraph, grid: ReachableGrid, observed: np
 
 def rooms_of(graph: HierarchicalSceneGraph, segments: ObservedSegments, namer: RoomNamer | None) -> list[RoomNode]:
     """Rules 3-4 on a segmentation: each workspace in the room of the observed point nearest it, each room named
-    from what it holds. One room takes every workspace without a search."""
+    from what it holds (its workspaces, their objects, and the objects on no workspace nearest it). One room takes
+    every workspace without a search, and is not named."""
     points, labels = segments.points, segments.labels
     if not segments.kept:
         return []
     members: dict[int, list[str]] = {int(k): [] for k in segments.kept}
     if len(members) == 1:
         members[int(segments.kept[0])] = list(graph.workspaces)
-    else:
-        for ws in graph.workspaces.values():
-            nearest = int(np.argmin(np.hypot(points[:, 0] - ws.position[0], points[:, 1] - ws.position[2])))
-            members[int(labels[nearest])].append(ws.id)
+        return [RoomNode("room_0", UNNAMED_ROOM, members[int(segments.kept[0])], segments.areas[segments.kept[0]])]
+
+    def nearest_room(position: Sequence[float]) -> int:
+        return int(labels[int(np.argmin(np.hypot(points[:, 0] - position[0], points[:, 1] - position[2])))])
+
+    for ws in graph.workspaces.values():
+        members[nearest_room(ws.position)].append(ws.id)
+    standing: dict[int, list[str]] = {label: [] for label in members}
+    for obj in graph.objects.values():
+        if obj.workspace_id is None:
+            standing[nearest_room(obj.position)].append(obj.name)
     rooms = []
     for number, (label, workspace_ids) in enumerate(members.items()):
         names = [graph.workspaces[i].name for i in workspace_ids]
-        names += [o.name for i in workspace_ids for o in graph.objects_in(i)]
-        # One room's name is never used (no room level in the score or the prompt): no encoder call for it.
-        named = namer is not None and names and len(members) > 1
-        name = namer.name_room(names) if named else UNNAMED_ROOM  # type: ignore[union-attr]
+        names += [o.name for i in workspace_ids for o in graph.objects_in(i)] + standing[label]
+        name = namer.name_room(names) if namer is not None and names else UNNAMED_ROOM
         rooms.append(RoomNode(f"room_{number}", name, workspace_ids, segments.areas[label]))
     return rooms
 

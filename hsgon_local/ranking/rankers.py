@@ -9,8 +9,13 @@
   is 0 for every workspace of the best room, and the ranker skips it (no encoder call, the same
   floats) with one room, so a single room ranks exactly as without the layer. w_room = 1.0 (the
   default) weighs the room level as the paper weighs the other two, fixed before any run on houses.
-* ``TextRoomNamer``: a room's name is the entry of ``ROOM_NAMES`` with the highest mean cosine to the
-  distinct names of its workspaces and objects (ties: the earlier entry).
+* ``TextRoomNamer``: a room's name is the entry of ``ROOM_NAMES`` with the highest mean cosine between "a <room
+  name>" and "a <name>" over the distinct names of its workspaces and objects (ties: the earlier entry). Chosen
+  among issue 24 item 5's candidates (votes, prompts, cosines centred per room name, workspace names only) by a
+  rule declared beforehand, on the real iTHOR kitchens and bedrooms only, and checked on the held-out living rooms
+  and bathrooms (``benchmarks/room_namer.py``, ``benchmarks/reports/room_namer.md``: it names kitchens, bedrooms
+  and bathrooms, and living rooms mostly "bedroom"). ``TextRoomNamer(encoder, room_prompt="{}",
+  item_prompt="{}")`` is the bare-name namer used before.
 * ``NonHierarchicalRanker`` (the paper's ablation): the score of object j is the mean
   similarity of the objects within 0.7 m of it (itself included); candidates are objects.
 * ``RandomRanker`` (seeded) and ``NearestRanker``: what any method must beat.
@@ -59,20 +64,64 @@ class RoomNamer(Protocol):
 
 
 class TextRoomNamer:
-    """The room name (of ``room_names``) with the highest mean cosine to the room's distinct content names."""
+    """Names a room (one of ``room_names``) from the distinct names of its contents, with the text encoder.
 
-    def __init__(self, encoder: TextEncoder, room_names: Sequence[str] = ROOM_NAMES) -> None:
+    ``room_prompt`` / ``item_prompt`` wrap a room name / a content name (at ``{}``) before encoding. ``reference``:
+    names whose mean cosine to each room name is subtracted from that room name's cosines (its pull toward every
+    object, e.g. ``COCO80_CLASSES``); empty (the default): no centring. ``scale``: the centred cosines also divided
+    by the room name's standard deviation over the reference. ``votes``: each content name votes for the room name
+    it is closest to and the most votes win (ties: the higher mean); else the highest mean cosine wins."""
+
+    def __init__(self, encoder: TextEncoder, room_names: Sequence[str] = ROOM_NAMES,
+                 reference: Sequence[str] = (), votes: bool = False, scale: bool = False,
+                 room_prompt: str = "a {}", item_prompt: str = "a {}") -> None:
         if not room_names:
             raise ValueError("the list of room names is empty")
-        self.encoder, self.room_names = encoder, tuple(room_names)
+        for label, names in (("room_names", room_names), ("reference", reference)):
+            if isinstance(names, str) or not all(isinstance(n, str) and n.strip() for n in names):
+                raise ValueError(f"{label} must be a sequence of non-empty names, got {str(names)[:80]!r}")
+        for label, prompt in (("room_prompt", room_prompt), ("item_prompt", item_prompt)):
+            rest = prompt.replace("{}", "", 1) if isinstance(prompt, str) else "{"
+            if not isinstance(prompt, str) or "{}" not in prompt or "{" in rest or "}" in rest:
+                raise ValueError(f"{label} must hold one '{{}}' (where the name goes) and no other braces, "
+                                 f"got {str(prompt)[:80]!r}")
+        for label, flag_value in (("votes", votes), ("scale", scale)):
+            if not isinstance(flag_value, bool):
+                raise ValueError(f"{label} must be True or False, got {str(flag_value)[:40]!r}")
+        if scale and len(set(reference)) < 2:
+            raise ValueError("scale needs a reference of two names or more (a standard deviation per room name)")
+        self.encoder, self.room_names, self.reference = encoder, tuple(room_names), tuple(reference)
+        self.votes, self.scale, self.room_prompt, self.item_prompt = votes, scale, room_prompt, item_prompt
+        self._prompted_rooms = [room_prompt.format(r) for r in self.room_names]
+        self._statistics: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _reference_statistics(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each room name's mean (and spread) of cosines over the reference, encoded once; 0 (1) without one."""
+        if self._statistics is None:
+            bias, spread = np.zeros(len(self.room_names)), np.ones(len(self.room_names))
+            if self.reference:
+                items = [self.item_prompt.format(n) for n in self.reference]
+                vectors = self.encoder.encode([*self._prompted_rooms, *items])
+                cosines = vectors[:len(self.room_names)] @ vectors[len(self.room_names):].T
+                bias = cosines.mean(axis=1)
+                spread = np.maximum(cosines.std(axis=1), 1e-9) if self.scale else spread
+            self._statistics = bias, spread
+        return self._statistics
 
     def name_room(self, names: Sequence[str]) -> str:
         contents = sorted(set(names))
         if not contents:
             return UNNAMED_ROOM
-        vectors = self.encoder.encode([*self.room_names, *contents])
+        bias, spread = self._reference_statistics()
+        vectors = self.encoder.encode([*self._prompted_rooms, *(self.item_prompt.format(n) for n in contents)])
         rooms, things = vectors[:len(self.room_names)], vectors[len(self.room_names):]
-        return self.room_names[int(np.argmax((rooms @ things.T).mean(axis=1)))]
+        centred = (rooms @ things.T - bias[:, None]) / spread[:, None]  # rows: room names; columns: contents
+        mean = centred.mean(axis=1)
+        if not self.votes:
+            return self.room_names[int(np.argmax(mean))]
+        votes = np.bincount(np.argmax(centred, axis=0), minlength=len(self.room_names))
+        best = np.flatnonzero(votes == votes.max())  # the most votes; among them the higher mean, then the earlier
+        return self.room_names[int(best[np.argmax(mean[best])])]
 
 
 def sort_candidates(candidates: Sequence[Candidate]) -> list[Candidate]:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import skip_or_fail
-from fakes import add_workspace
+from fakes import add_object, add_workspace
 
 from hsgon_local.agent.hsgon_agent import build_rooms, ray_mask, sight_mask
 from hsgon_local.config.run_config import ConfigError
@@ -136,7 +136,7 @@ def test_a_room_is_named_by_its_contents() -> None:
                 out[row, len(rooms) + things.index(text)] = math.sqrt(1.0 - float(out[row, :4] @ out[row, :4]))
             return out
 
-    namer = TextRoomNamer(PairEncoder())
+    namer = TextRoomNamer(PairEncoder(), room_prompt="{}", item_prompt="{}")  # the bare names: the pairs' texts
     assert namer.name_room(["countertop", "sink", "sink"]) == "kitchen"
     assert namer.name_room(["bed", "lamp"]) == "bedroom"
     assert namer.name_room([]) == UNNAMED_ROOM
@@ -184,6 +184,32 @@ def test_a_room_never_seen_has_no_node_and_its_workspaces_go_to_the_room_seen() 
     assert [(r.key, r.workspace_ids) for r in rooms] == [("kitchen(room_0)", ["ws_0"]), ("bedroom(room_1)", ["ws_1"])]
     graph.set_rooms(rooms)
     assert graph.room_of("ws_1").name == "bedroom"
+
+
+class RecordingNamer:
+    def __init__(self) -> None:
+        self.asked: list[list[str]] = []
+
+    def name_room(self, names: Sequence[str]) -> str:
+        self.asked.append(sorted(names))
+        return "kitchen"
+
+
+def test_an_object_on_no_workspace_names_the_room_it_stands_in_and_joins_no_room() -> None:
+    """A toilet or a bed stands on the floor (no workspace holds it): its name joins the names of the room of the
+    observed point nearest it, never another room's, and no room's workspaces."""
+    graph = HierarchicalSceneGraph()
+    add_workspace(graph, "ws_0", "countertop", (0.5, 0.9, 1.8), [("obj_0", "bowl", (0.5, 1.0, 1.8))])
+    add_workspace(graph, "ws_1", "shelf", (3.5, 0.5, 1.0))
+    add_object(graph, "obj_1", "toilet", (4.0, 0.4, 0.5))  # on the floor of the right-hand room
+    namer = RecordingNamer()
+    rooms = build_rooms(graph, TWO_ROOMS, np.ones(len(TWO_ROOMS.points), dtype=bool), namer)
+    assert namer.asked == [["bowl", "countertop"], ["shelf", "toilet"]]
+    assert [r.workspace_ids for r in rooms] == [["ws_0"], ["ws_1"]]
+    graph.workspaces.clear()  # a room that holds only a standing object is still named from it
+    namer.asked.clear()
+    build_rooms(graph, TWO_ROOMS, np.ones(len(TWO_ROOMS.points), dtype=bool), namer)
+    assert namer.asked == [["toilet"]]
 
 
 def test_the_floor_behind_a_wall_is_not_in_sight_however_near() -> None:
