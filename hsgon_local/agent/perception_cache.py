@@ -19,6 +19,7 @@ configuration (the benchmark keeps one per scene and configuration); it stays bo
 
 from __future__ import annotations
 
+import weakref
 import zlib
 from collections import OrderedDict
 from collections.abc import Hashable
@@ -39,8 +40,26 @@ Chain = tuple[Hashable, ...]  # the free-space map and depth range, then every f
 def frame_key(observation: Observation, depth_range: float | None) -> FrameKey:
     """A frame's identity for perception: its pose, the depth range it is read with and a checksum of its pixels."""
     pose = observation.pose
-    digest = zlib.crc32(np.ascontiguousarray(observation.rgb).data)
-    return (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, depth_range, digest)
+    return (pose.x, pose.y, pose.z, pose.yaw, pose.horizon, depth_range, pixel_digest(observation.rgb))
+
+
+_DIGESTS: dict[int, tuple[weakref.ref[np.ndarray], int]] = {}  # id -> (the array, its checksum), read-only arrays only
+_MAX_DIGESTS = 4096
+
+
+def pixel_digest(rgb: np.ndarray) -> int:
+    """The CRC-32 of an image's bytes. A read-only array (the offline world's cached frames, which every job turning
+    to that pose shares) is checksummed once while it lives: ~50 us saved per frame seen again."""
+    if rgb.flags.writeable:
+        return zlib.crc32(np.ascontiguousarray(rgb).data)
+    known = _DIGESTS.get(id(rgb))
+    if known is not None and known[0]() is rgb:
+        return known[1]
+    digest = zlib.crc32(np.ascontiguousarray(rgb).data)
+    if len(_DIGESTS) >= _MAX_DIGESTS:
+        _DIGESTS.clear()
+    _DIGESTS[id(rgb)] = (weakref.ref(rgb), digest)
+    return digest
 
 
 def chain_start(grid: ReachableGrid, depth_range: float | None) -> Chain:

@@ -7,7 +7,9 @@ The association rules that use them are in ``graph.association``; the reasons fo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -21,8 +23,14 @@ def bound_points(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
     """At most ``limit`` points, evenly spaced through the array (deterministic)."""
     if len(points) <= limit:
         return points
-    index = np.linspace(0, len(points) - 1, limit).round().astype(int)
-    return points[index]
+    return points[_spread(len(points), limit)]
+
+
+@lru_cache(maxsize=1024)  # ~12 MB at most: clouds of the same size recur (two views of a node, one frame per setting)
+def _spread(count: int, limit: int) -> np.ndarray:
+    index = np.linspace(0, count - 1, limit).round().astype(int)
+    index.flags.writeable = False
+    return index
 
 
 def sorted_unique(codes: np.ndarray) -> np.ndarray:
@@ -132,10 +140,11 @@ class PointCloud:
         full = np.asarray(points, dtype=float)
         if full.ndim != 2 or full.shape[1] != 3 or len(full) == 0:
             raise ValueError(f"a node's points must be a non-empty (N, 3) array, got shape {full.shape}")
-        if not np.isfinite(full).all():
-            raise ValueError("a node's points hold NaN or infinite coordinates: drop invalid depth before building nodes")
         columns = [full[:, k] for k in range(3)]  # three column reductions: ~10x faster than one along axis 0
-        extent = ([float(c.min()) - VOXEL for c in columns], [float(c.max()) + VOXEL for c in columns])
+        lows, highs = [float(c.min()) for c in columns], [float(c.max()) for c in columns]
+        if not all(map(math.isfinite, lows + highs)):  # a NaN makes its column's min and max NaN, an inf one of them
+            raise ValueError("a node's points hold NaN or infinite coordinates: drop invalid depth before building nodes")
+        extent = ([v - VOXEL for v in lows], [v + VOXEL for v in highs])
         voxels = voxel_keys(full)  # before the bound: a subsample leaves holes in a big face's occupancy
         points = bound_points(full)
         return cls(points, voxels, extent, tuple(float(v) for v in points.mean(axis=0)))  # type: ignore[arg-type]

@@ -24,6 +24,7 @@ from hsgon_local.types.interfaces import (
     ImageEncoder,
     InstanceKeyed,
     Segmenter,
+    UsageReporting,
     UsesDetections,
     WorkspaceLVLM,
     usage_of,
@@ -69,6 +70,14 @@ class PerceptionPipeline:
         self.timer = timer or Timer()
         self._keyed = perception.lvlm if isinstance(perception.lvlm, InstanceKeyed) else None
         self._refines = perception.segmenter if isinstance(perception.segmenter, UsesDetections) else None
+        self._reports: dict[int, tuple[object, bool]] = {}  # id -> (adapter, reports usage): a Protocol check costs ~20 us
+
+    def _usage(self, adapter: object) -> dict[str, float]:
+        """``usage_of``, with the capability checked once per adapter rather than on every frame."""
+        known = self._reports.get(id(adapter))
+        if known is None or known[0] is not adapter:
+            known = self._reports[id(adapter)] = (adapter, isinstance(adapter, UsageReporting))
+        return usage_of(adapter) if known[1] else {}
 
     @property
     def keyed(self) -> InstanceKeyed | None:
@@ -82,13 +91,13 @@ class PerceptionPipeline:
         detector, lvlm, segmenter = self.perception.detector, self.perception.lvlm, self.perception.segmenter
         with self.timer.span("detect", detector.name) as span:
             detections = detector.detect(observation)
-            span.add(frames=1, detections=len(detections), **usage_of(detector))
+            span.add(frames=1, detections=len(detections), **self._usage(detector))
         frame = PerceivedFrame(observation, detections, counters={"detect": dict(span.counters)})
         encoder = self.perception.image_encoder
         if encoder is not None and detections:
             with self.timer.span("embed", encoder.name) as span:
                 rows = encoder.encode_images(observation, [d.box for d in detections])
-                span.add(boxes=len(detections), **usage_of(encoder))
+                span.add(boxes=len(detections), **self._usage(encoder))
             frame.counters["embed"] = dict(span.counters)
             frame.embeddings = dict(enumerate(np.asarray(rows, dtype=np.float32)))
         if detections:
@@ -99,7 +108,7 @@ class PerceptionPipeline:
                     frame.names = lvlm.infer(observation, detections, instance_keys=keys)  # type: ignore[call-arg]
                 else:
                     frame.names = lvlm.infer(observation, detections)
-                span.add(objects=len(detections), **usage_of(lvlm))
+                span.add(objects=len(detections), **self._usage(lvlm))
             frame.counters["lvlm"] = dict(span.counters)
         if frame.names:
             if self._refines is not None:
@@ -107,7 +116,7 @@ class PerceptionPipeline:
             workspace_names = sorted(set(frame.names.values()))
             with self.timer.span("segment", segmenter.name) as span:
                 frame.segments = segmenter.segment(observation, workspace_names)
-                span.add(queries=len(workspace_names), segments=len(frame.segments), **usage_of(segmenter))
+                span.add(queries=len(workspace_names), segments=len(frame.segments), **self._usage(segmenter))
             frame.counters["segment"] = dict(span.counters)
         return frame
 

@@ -56,6 +56,19 @@ CEILING_COLOUR = (232, 232, 226)
 DEFAULT_INTRINSICS = Intrinsics()  # 224 x 224, vertical field of view 90 degrees
 
 _AXES = tuple(np.uint8(axis) for axis in range(3))  # a face value per world axis, as the face buffer holds it
+
+
+def _face_code_table() -> np.ndarray:
+    """Face code by ``face value << 3 | sign bits``: for the shell and world-aligned boxes (face value k < 3) the code
+    is 2k + the sign bit of the ray along axis k; oriented boxes stored 3 + their code already."""
+    table = np.zeros(16 << 3, dtype=np.uint8)
+    for value in range(16):
+        for signs in range(8):
+            table[value << 3 | signs] = 2 * value + (signs >> value & 1) if value < 3 else (value - 3) & 0xFF
+    return table
+
+
+_FACE_CODE = _face_code_table()
 _EDGES = np.array([(k, k | (1 << a)) for k in range(8) for a in range(3) if not k & (1 << a)])  # (12, 2)
 
 
@@ -96,10 +109,17 @@ class _Buffers:
         self.face2 = self.face.reshape(height, width)
         self.dirs3 = self.dirs.reshape(3, height, width)
         self.inv3 = self.inv.reshape(3, height, width)
+        self.camera = self.origin.tolist()  # as Python floats, for set-up on a few numbers
 
 
 class Renderer:
     """Renders one scene; everything that depends only on the scene and intrinsics is built here."""
+
+    # Small world-aligned boxes drawn one by one give the batch's frame bit for bit (the same float32 products and
+    # comparisons, and drawn in order a later box wins a tie as in the batch), with far fewer numpy calls; an oriented
+    # one sends a frame's small boxes to the batch (its einsum need not round like a box's own matrix product).
+    # False: always the batch (tests compare the two).
+    small_boxes_alone = True
 
     def __init__(self, scene: Scene, intrinsics: Intrinsics = DEFAULT_INTRINSICS) -> None:
         self.scene = scene
@@ -131,6 +151,12 @@ class Renderer:
         self._oriented_parts = np.array([k for k, obb in enumerate(self._part_obb) if obb], dtype=np.int64)
         self._aabb_min = np.array([c - h for c, _, h in aligned]).reshape(-1, 3)
         self._aabb_max = np.array([c + h for c, _, h in aligned]).reshape(-1, 3)
+        # the same as Python floats: a part drawn alone does its per-axis set-up on three numbers
+        self._aabb_bounds = list(zip(self._aabb_min.tolist(), self._aabb_max.tolist(), strict=True))
+        self._part_is_guest = np.array([bool(hosts) for hosts in self._part_hosts], dtype=bool)
+        self._part_obb_array = np.array(self._part_obb, dtype=bool)
+        self._part_slot_array = np.array(self._part_slot, dtype=np.int64)
+        self._part_object_array = np.array(self._part_object, dtype=np.int32)
         self._obb_centre = np.array([c for c, _, _ in oriented]).reshape(-1, 3)
         self._obb_axes = np.array([a for _, a, _ in oriented]).reshape(-1, 3, 3)
         self._obb_half = np.array([h for _, _, h in oriented]).reshape(-1, 3)
@@ -150,7 +176,10 @@ class Renderer:
         base = np.array([type_colour(obj.type) for obj in objects] + [WALL_COLOUR, FLOOR_COLOUR, CEILING_COLOUR], float)
         lut[:] = base[:, None, :] * intensity[:, :, None]
         self._lut = np.clip(np.rint(lut), 0, 255).astype(np.uint8).reshape(-1, 3)
+        self._lut_rows = self._lut.view(np.dtype("V3")).reshape(-1)  # a colour as one 3-byte item: a faster take
         self._n = n
+        self._instance_of_row = np.arange(n + 3, dtype=np.int32)  # row index -> instance: the shell's rows are -1
+        self._instance_of_row[n:] = -1
 
         rays = pixel_rays_camera(intrinsics)  # (H, W, 3)
         self._rays = np.ascontiguousarray(rays.reshape(-1, 3).T, dtype=np.float32)  # (3, H*W)
@@ -159,14 +188,13 @@ class Renderer:
 
     def render(self, pose: Pose) -> Frame:
         depth, index, face, signs = self._rasterise(pose)
-        # face value -> face code 2k + s: for the shell and world-aligned boxes s is the sign bit of
-        # the ray direction along the hit axis; oriented boxes stored 3 + their code already
-        aligned = face < 3
-        positive = (signs >> np.minimum(face, 2)) & 1
-        code = np.where(aligned, 2 * face + positive, face - 3)
-        rgb = self._lut.take(index * 6 + code, axis=0)
+        face <<= 3  # (face value, sign bits) -> face code, one table look-up (_FACE_CODE)
+        face |= signs
+        row = index * 6
+        row += _FACE_CODE.take(face)
+        rgb = self._lut_rows.take(row).view(np.uint8)
         height, width = self.intrinsics.height, self.intrinsics.width
-        instance = np.where(index >= self._n, -1, index).astype(np.int32)
+        instance = self._instance_of_row.take(index)
         return Frame(
             rgb=rgb.reshape(height, width, 3),
             depth=depth.reshape(height, width),
@@ -198,7 +226,9 @@ class Renderer:
             inv = 1.0 / dirs  # +-inf where a ray runs parallel to a plane: the slab tests stay right
         positive = inv > 0  # also right for a signed zero
         bits = positive.view(np.uint8)  # 0 or 1: shifts stay in bytes
-        signs = bits[0] | (bits[1] << 1) | (bits[2] << 2)
+        signs = bits[2] << 2
+        signs |= bits[1] << 1
+        signs |= bits[0]
 
         # the room shell, from the inside; widened to hold the camera if it strays outside
         lo = (np.minimum(self._shell_min, origin - 0.01) - origin).astype(f32)
@@ -212,27 +242,27 @@ class Renderer:
         vertical &= ~wall_z
         face = wall_z.view(np.uint8) << 1
         face |= vertical
-        n = self._n
-        index = np.full(depth.shape, n, dtype=np.int32)
-        index[vertical] = n + 1
-        index[vertical & positive[1]] = n + 2
+        ceiling = vertical & positive[1]
+        shell = ceiling.view(np.uint8) + vertical.view(np.uint8)  # 0 wall, 1 floor, 2 ceiling
+        index = np.add(shell, self._n, dtype=np.int32)
 
-        # boxes: big rectangles one by one, small ones in one vectorised batch, guests last
-        # (after their hosts, which are bigger)
+        # boxes: big rectangles one by one, small ones in one vectorised batch (or one by one too where all
+        # are world-aligned, see small_boxes_alone), guests last (after their hosts, which are bigger)
         buffers = _Buffers(self.intrinsics, depth, index, face, dirs, inv, origin)
-        big, small, guests = [], [], []
-        for rect in self._screen_rects(pose, origin):
-            k, x0, x1, y0, y1, _ = rect
-            if self._part_hosts[k]:
-                guests.append(rect)
-            elif (x1 - x0) * (y1 - y0) <= BATCH_AREA:
-                small.append(rect)
-            else:
-                big.append(rect)
+        parts, bounds, nearest = self._screen_rects(pose, origin)
+        guest = self._part_is_guest[parts]
+        small = (bounds[:, 2] - bounds[:, 0]) * (bounds[:, 3] - bounds[:, 1]) <= BATCH_AREA
+        small &= ~guest
+        big = ~(small | guest)
+        batch = not self.small_boxes_alone or bool((small & self._part_obb_array[parts]).any())
+        big, small, guests = (_rect_list(parts[which], bounds[which], nearest[which]) for which in (big, small, guest))
         for rect in big:
             self._draw_part(buffers, *rect)
-        if small:
+        if batch and small:
             self._draw_batch(buffers, small)
+        else:
+            for k, x0, x1, y0, y1, _ in small:
+                self._draw_part(buffers, k, x0, x1, y0, y1, -np.inf)  # no early return: the batch has none
         for rect in guests:
             self._draw_part(buffers, *rect)
         return depth, index, face, signs
@@ -250,11 +280,10 @@ class Renderer:
             # world-aligned box, camera outside it: along an axis whose slab doesn't hold the
             # camera, rays enter through the near face and leave through the far one, both
             # per-frame constants; inside a slab they only leave
-            rel_min = self._aabb_min[slot] - buf.origin
-            rel_max = self._aabb_max[slot] - buf.origin
+            low, high = self._aabb_bounds[slot]
             t_near = t_far = hit_axis = None
             for axis in range(3):
-                a, b = float(rel_min[axis]), float(rel_max[axis])
+                a, b = low[axis] - buf.camera[axis], high[axis] - buf.camera[axis]
                 iv = buf.inv3[axis, y0:y1, x0:x1]
                 if a > 0.0 or b < 0.0:
                     near, far = (a, b) if a > 0.0 else (b, a)
@@ -333,8 +362,8 @@ class Renderer:
         t_near = np.empty(total, dtype=f32)
         t_far = np.empty(total, dtype=f32)
         face = np.empty(total, dtype=np.uint8)
-        obb = np.asarray(self._part_obb)[part]
-        slot = np.asarray(self._part_slot)[part]
+        obb = self._part_obb_array[part]
+        slot = self._part_slot_array[part]
         for oriented in (False, True):
             rows = np.flatnonzero(obb == oriented)
             if not len(rows):
@@ -370,15 +399,16 @@ class Renderer:
         pixel = pixel[t_near == buf.depth[pixel]][::-1]
         _, first = np.unique(pixel, return_index=True)
         won, pixel = won[first], pixel[first]
-        buf.index[pixel] = np.asarray(self._part_object, dtype=np.int32)[part[won]]
+        buf.index[pixel] = self._part_object_array[part[won]]
         buf.face[pixel] = face[won]
 
-    def _screen_rects(self, pose: Pose, origin: np.ndarray) -> list[tuple[int, int, int, int, int, float]]:
-        """(part, x0, x1, y0, y1, nearest depth) for every part that may cover a pixel and doesn't hold the camera."""
+    def _screen_rects(self, pose: Pose, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every part that may cover a pixel and doesn't hold the camera, in draw order: (parts,), its screen
+        rectangle (parts, 4: x0, y0, x1, y1) and its nearest depth (parts,)."""
         corners = self._corners
         m = len(corners)
         if m == 0:
-            return []
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 4), dtype=np.int64), np.zeros(0)
         intr = self.intrinsics
         uv, z = project_points(corners.reshape(-1, 3), pose, intr)
         uv = uv.reshape(m, 8, 2)
@@ -406,11 +436,7 @@ class Renderer:
         keep = (n_front > 0) & ~self._camera_inside(origin) & np.all(stop > start, axis=1)
         parts = np.flatnonzero(keep)
         nearest = np.maximum(z[parts].min(axis=1), 0.0)
-        rects = np.concatenate([start[parts], stop[parts]], axis=1).astype(np.int64).tolist()
-        return [
-            (k, x0, x1, y0, y1, near)
-            for k, (x0, y0, x1, y1), near in zip(parts.tolist(), rects, nearest.tolist(), strict=True)
-        ]
+        return parts, np.concatenate([start[parts], stop[parts]], axis=1).astype(np.int64), nearest
 
     def _camera_inside(self, origin: np.ndarray) -> np.ndarray:
         """Per part, in draw order: does the box hold the camera?"""
@@ -419,3 +445,9 @@ class Renderer:
         local = np.einsum("kji,kj->ki", self._obb_axes, origin - self._obb_centre)
         inside[self._oriented_parts] = np.all(np.abs(local) < self._obb_half, axis=1)
         return inside
+
+
+def _rect_list(parts: np.ndarray, bounds: np.ndarray, nearest: np.ndarray) -> list[tuple[int, int, int, int, int, float]]:
+    """(part, x0, x1, y0, y1, nearest depth) tuples, as the drawing functions take them."""
+    x0, y0, x1, y1 = bounds.T.tolist()
+    return list(zip(parts.tolist(), x0, x1, y0, y1, nearest.tolist(), strict=True))

@@ -409,6 +409,31 @@ def test_rendering_is_deterministic(ithor_scenes, renderers):
         assert np.array_equal(x.instance, y.instance)
 
 
+def test_small_world_aligned_boxes_drawn_alone_give_the_batchs_frame(ithor_scenes, monkeypatch):
+    """Renderer.small_boxes_alone changes no bit: scans of kitchens and bedrooms, from their starts, looking down
+    and level, with and without it (some of these frames have only world-aligned small boxes, some oriented ones)."""
+    alone = batched = 0
+    for name in ("FloorPlan1", "FloorPlan2", "FloorPlan19", "FloorPlan301", "FloorPlan310", "FloorPlan320"):
+        scene = ithor_scenes[name]
+        renderer = Renderer(scene)
+        for yaw in range(0, 360, 45):
+            for horizon in (0.0, 30.0):
+                pose = Pose(scene.agent_start.x, scene.agent_start.y, scene.agent_start.z, float(yaw), horizon)
+                monkeypatch.setattr(Renderer, "small_boxes_alone", True)
+                fast = renderer.render(pose)
+                monkeypatch.setattr(Renderer, "small_boxes_alone", False)
+                batch = renderer.render(pose)
+                for a, b in ((fast.rgb, batch.rgb), (fast.depth, batch.depth), (fast.instance, batch.instance)):
+                    assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), (name, yaw, horizon)
+                parts, bounds, _ = renderer._screen_rects(pose, np.asarray(pose.camera_position, dtype=float))
+                small = (bounds[:, 2] - bounds[:, 0]) * (bounds[:, 3] - bounds[:, 1]) <= 256
+                small &= ~renderer._part_is_guest[parts]
+                oriented = (small & renderer._part_obb_array[parts]).any()
+                alone += small.any() and not oriented
+                batched += bool(oriented)
+    assert alone > 10 and batched > 10  # both paths were compared
+
+
 def test_pixel_counts_match_the_instance_mask(ithor_scenes, renderers):
     scene = ithor_scenes["FloorPlan301"]
     renderer = renderers("FloorPlan301")
