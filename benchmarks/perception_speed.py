@@ -4,8 +4,10 @@ Detectors: CenterNet and NanoDet (the real ONNX weights in ../shared/models/dete
 real AI2-THOR frames (600x600, and the same frames resized to 224x224), and a YOLOv8n ONNX export
 (``--yolo PATH``; without it a random-weights yolov8n is exported at 640 px by ultralytics in a temp
 folder when ultralytics is installed: random weights cost the same time as trained ones). Each at 1
-and 2 onnxruntime threads. The ``support`` namer and the ``depth-plane`` segmenter run on rendered
-frames of the real scenes with the oracle's boxes (their cost does not depend on who drew the boxes).
+and 2 onnxruntime threads, 2 both with workers that sleep when they wait (``--perception-spin off``) and
+with workers that spin while a frame's run lasts (``run``). The ``support`` namer and the
+``depth-plane`` segmenter run on rendered frames of the real scenes with the oracle's boxes (their
+cost does not depend on who drew the boxes).
 
 Usage: python benchmarks/perception_speed.py [--runs 20] [--yolo yolov8n.onnx] [--out benchmarks/reports/perception_speed.md]
 """
@@ -76,25 +78,31 @@ def yolo_export(folder: Path) -> Path | None:
     return random_onnx_export(folder, 640)
 
 
+# --perception-spin: off sleeps a waiting worker at once, run lets it spin while a frame's run lasts
+THREADS_AND_SPIN = ((1, "off"), (2, "off"), (2, "run"))
+
+
 def detector_rows(runs: int, yolo: Path | None, int8: Path | None = None) -> list[str]:
     models = SHARED / "models" / "detectors"
-    builders: list[tuple[str, Callable[[int], object]]] = [
-        ("CenterNet (512x512 input)", lambda t: CenterNetDetector(models / "centernet_coco80.onnx", threads=t)),
-        ("NanoDet (416x416 input)", lambda t: NanoDetDetector(models / "nanodet_coco80.onnx", threads=t)),
+    builders: list[tuple[str, Callable[[int, str], object]]] = [
+        ("CenterNet (512x512 input)", lambda t, s: CenterNetDetector(models / "centernet_coco80.onnx", threads=t, spin=s)),
+        ("NanoDet (416x416 input)", lambda t, s: NanoDetDetector(models / "nanodet_coco80.onnx", threads=t, spin=s)),
     ]
     if int8 is not None:
-        builders.insert(1, ("CenterNet int8 (512x512 input)", lambda t: CenterNetDetector(int8, threads=t)))
+        builders.insert(1, ("CenterNet int8 (512x512 input)", lambda t, s: CenterNetDetector(int8, threads=t, spin=s)))
     if yolo is not None:
-        builders.append(("YOLOv8n ONNX (640x640 input, random weights)", lambda t: YoloOnnxDetector(yolo, threads=t)))
+        builders.append(("YOLOv8n ONNX (640x640 input, random weights)",
+                         lambda t, s: YoloOnnxDetector(yolo, threads=t, spin=s)))
     frames = {size: real_frames(size) for size in SIZES}
     rows = []
     for label, build in builders:
-        for threads in (1, 2):
-            detector = build(threads)
+        for threads, spin in THREADS_AND_SPIN:
+            detector = build(threads, spin)
             cells = [median_ms(detector.detect, frames[size], runs) for size in SIZES]  # type: ignore[attr-defined]
             if threads == 1:
                 CPU_224[label.split(" (")[0]] = cells[0][1]
-            rows.append(f"| {label} | real iTHOR frames | {threads} | " + " | ".join(cell(c) for c in cells) + " |")
+            how = f"{threads}" if threads == 1 else f"{threads}, spin {spin}"
+            rows.append(f"| {label} | real iTHOR frames | {how} | " + " | ".join(cell(c) for c in cells) + " |")
             print(rows[-1], flush=True)
     return rows
 
@@ -212,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                         "quantize centernet-coco80 --type int8` makes centernet-coco80-int8)")
     args = parser.parse_args(argv)
     header = [
-        "| adapter | frames | threads | 224² ms (wall / CPU) | 600² ms (wall / CPU) |",
+        "| adapter | frames | threads (spin) | 224² ms (wall / CPU) | 600² ms (wall / CPU) |",
         "|---|---|---|---|---|",
     ]
     with tempfile.TemporaryDirectory() as scratch:

@@ -92,7 +92,22 @@ def _import_quantization() -> Any:
     return quantization
 
 
-def quantize_model(source: Path, target: Path, input_name: str, tensors: Sequence[np.ndarray]) -> None:
+@dataclass(frozen=True)
+class QuantizationChoices:
+    """onnxruntime ``quantize_static``'s choices: the defaults are what ``models quantize --type int8`` writes;
+    benchmarks/int8_variants.py measures the others."""
+
+    method: str = "MinMax"  # CalibrationMethod: MinMax, Percentile, Entropy
+    quant_format: str = "QDQ"  # QuantFormat: QDQ, QOperator
+    per_channel: bool = True
+    reduce_range: bool = False  # 7-bit weights
+    weight_type: str = "QInt8"  # QuantType: QInt8 (u8s8), QUInt8 (u8u8)
+    op_types: tuple[str, ...] = ()  # only these operators quantised (empty: all onnxruntime can)
+    float_head: bool = True  # the head's output convolutions and the decoding after them stay float (head_nodes)
+
+
+def quantize_model(source: Path, target: Path, input_name: str, tensors: Sequence[np.ndarray],
+                   choices: QuantizationChoices = QuantizationChoices()) -> None:
     """Static int8 quantisation of ``source`` into ``target``, calibrated on ``tensors`` (the model's inputs)."""
     quantization = _import_quantization()
     import onnx
@@ -109,11 +124,15 @@ def quantize_model(source: Path, target: Path, input_name: str, tensors: Sequenc
     with tempfile.TemporaryDirectory(prefix="hsgon-quant-") as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         quant_pre_process(str(source), str(prepared), skip_symbolic_shape=True)
+        kept_float = sorted(head_nodes(onnx.load(str(prepared)))) if choices.float_head else []
         quantization.quantize_static(
-            str(prepared), str(target), Frames(), quant_format=quantization.QuantFormat.QDQ, per_channel=True,
-            activation_type=quantization.QuantType.QUInt8, weight_type=quantization.QuantType.QInt8,
-            calibrate_method=quantization.CalibrationMethod.MinMax,
-            nodes_to_exclude=sorted(head_nodes(onnx.load(str(prepared)))))
+            str(prepared), str(target), Frames(), quant_format=getattr(quantization.QuantFormat, choices.quant_format),
+            per_channel=choices.per_channel, reduce_range=choices.reduce_range,
+            activation_type=quantization.QuantType.QUInt8, weight_type=getattr(quantization.QuantType, choices.weight_type),
+            calibrate_method=getattr(quantization.CalibrationMethod, choices.method), nodes_to_exclude=kept_float,
+            op_types_to_quantize=list(choices.op_types) or None,
+            # MinMax keeps every frame's intermediate outputs until the end without a bound: 16 at a time
+            extra_options={"CalibMaxIntermediateOutputs": 16})
 
 
 def _preprocessor(path: Path) -> tuple[str, Callable[[np.ndarray], np.ndarray]]:
