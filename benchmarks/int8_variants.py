@@ -5,6 +5,7 @@ views (``perception_speed.held_out_views``): float detections found again (same 
 frame (1 thread, median). Writes benchmarks/reports/int8_variants.md.
 
 Usage: python benchmarks/int8_variants.py [--runs 20] [--out benchmarks/reports/int8_variants.md]
+(about 15 minutes on 2 busy cores; the Percentile and Entropy calibrators take up to 14 GB of memory)
 """
 
 from __future__ import annotations
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *header,
         *rows,
+        "",
+        "Why none agrees: `perception_speed.md` (the float model's activation outliers).",
         "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)

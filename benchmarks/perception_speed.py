@@ -160,7 +160,23 @@ def agreement_lines(int8: Path) -> list[str]:
             found, made, agreed = found + len(reference), made + len(ours), agreed + matched(reference, ours)
         recall, precision = agreed / max(found, 1), agreed / max(made, 1)
         lines.append(f"| {label} | {found} | {made} | {agreed} | {recall:.2f} | {precision:.2f} |")
-    return lines + [""]
+    return lines + ["", *INT8_NOTES, ""]
+
+
+INT8_NOTES = [
+    "The int8 CenterNet is `hsgon models quantize centernet-coco80 --type int8` (onnxruntime static quantisation, "
+    "QDQ, per-channel int8 weights, uint8 activations, min/max calibration on the offline-world views of "
+    "`envs.calibration`; the head's output convolutions and decoding stay float), run here with `HSGON_MODELS_DIR` "
+    "pointing at the folder it was written to. It is an option, not the local profile's detector: it finds too few "
+    "of the float model's detections, on the offline world's own views as on the real frames, and it is not twice "
+    "as fast (the float head and decoding it keeps are about a fifth of the float model's time). No calibration "
+    "choice fixes it (`int8_variants.md`: Percentile, Entropy, 7-bit or uint8 weights, only the convolutions, "
+    "QOperator): the float model's activations have outliers (in the early ReLU blocks a tensor's largest value is "
+    "50-100 times its standard deviation: the expand output of the second block reaches 130 with a standard "
+    "deviation of 2.6), so one uint8 scale per tensor leaves the typical values a few levels. Per-channel "
+    "activation scales, cross-layer equalisation or quantisation-aware training would be the fix; onnxruntime's "
+    "static quantisation offers none of them.",
+]
 
 
 WORKSPACES = ["dining table", "bed", "sink", "refrigerator", "chair"]
@@ -247,7 +263,10 @@ def main(argv: list[str] | None = None) -> int:
         "the detectors resize every frame to their fixed input, so the frame size changes only the resize. "
         "Each cell is wall-clock / CPU time (all threads of the process): on a busy machine the wall time "
         "grows with the load and the CPU time stays near what the work costs; with 2 threads the CPU time "
-        "counts both. The support namer and depth-plane segmenter run in numpy (one thread).",
+        "counts both. The support namer and depth-plane segmenter run in numpy (one thread). With 2 threads the "
+        "ONNX detectors default to workers that sleep when they wait (`--perception-spin off`); `run` lets them "
+        "spin between the operators of one frame and stops them when the frame is done, which only a quiet "
+        "machine can judge (on a busy one the spinning worker competes with the thread it waits for).",
         "",
         *header,
         *rows,

@@ -149,6 +149,11 @@ path = "benchmarks/reports/perception_speed.md"
 rerun = """hsgon models quantize centernet-coco80 --type int8
 python benchmarks/perception_speed.py --runs 20 --int8 centernet-coco80-int8"""
 
+[int8_variants]
+kind = "measured"
+path = "benchmarks/reports/int8_variants.md"
+rerun = "python benchmarks/int8_variants.py --runs 20"
+
 [transformers_speed]
 kind = "measured"
 path = "benchmarks/reports/transformers_speed.md"
