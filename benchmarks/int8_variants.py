@@ -93,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "Why none agrees: `perception_speed.md` (the float model's activation outliers).",
         "",
+        "Regenerate: `benchmarks/regenerate.sh int8_variants` (its entry in that script holds the exact command).",
+        "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(report), encoding="utf-8")

@@ -274,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         *scan_budget(),
         "",
         *agreement,
+        "Regenerate: `benchmarks/regenerate.sh perception_speed` (its entry in that script holds the exact commands).",
+        "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(report), encoding="utf-8")
