@@ -65,6 +65,10 @@ class _RoomLevelRankerConfig(_LlamaCppRankerConfig):
 @register_adapter("llamacpp-llm", "ranker")
 @dataclass(frozen=True)
 class LlamaCppLLMConfig(_RoomLevelRankerConfig):
+    # the fixed instruction evaluated on its own and kept across episodes, then "longest" within an episode:
+    # an episode's first decision evaluates only the graph and the target (issue 22: ~70 of its ~240 tokens saved)
+    prefix_cache: str = "static+longest"
+
     def ranker_class(self) -> type:
         from hsgon_local.adapters.llamacpp.ranker import LlamaCppRanker
 

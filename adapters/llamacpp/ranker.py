@@ -2,11 +2,15 @@
 
 By default the ranker asks for the top-1 workspace only, as the paper acts on it (its Section 4: "we
 deliberately focus on selecting the single most probable workspace"): the answer's opening
-``{"ranking": ["`` is part of the prompt, the grammar (``top1_gbnf``) allows exactly one unvisited key and
-its closing ``"]}``, and generation stops as soon as the key is complete, so a decision generates the key's
-few tokens and nothing else. With ``max_ranked`` > 1 or None the grammar (from ``prompts.ranking_schema``
-over the *unvisited* keys) allows a non-empty list of known, unvisited workspace keys. Either way every
-answer parses. Chat models get their GGUF chat
+``{"ranking": ["`` is part of the prompt and the answer is exactly one unvisited key and its closing ``"]}``.
+At temperature 0 (the default) the key is decoded greedily over the allowed answers (``greedy_top1``): at each
+step the most likely token among those that spell the beginning of some allowed answer, which is the token
+llama.cpp's grammar sampler would pick, and decoding stops as soon as only one key is left, since the rest
+of the answer is then forced. That skips the grammar sampler's pass over the whole vocabulary per token and
+the evaluation of the forced tokens. At a higher temperature the grammar (``top1_gbnf``) allows exactly one
+unvisited key and its closing ``"]}`` and generation stops once the key is complete. With ``max_ranked`` > 1
+or None the grammar (from ``prompts.ranking_schema`` over the *unvisited* keys) allows a non-empty list of
+known, unvisited workspace keys. Either way every answer parses. Chat models get their GGUF chat
 template, base models (no template, e.g. gemma-3-270m) a plain completion prompt with the same
 grammar. This module asks and parses; it does not pick models or fall back (a failure raises
 ``RankerError`` and the agent falls back to the semantic ranker).
@@ -14,17 +18,20 @@ grammar. This module asks and parses; it does not pick models or fall back (a fa
 
 from __future__ import annotations
 
+import json
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 from hsgon_local.adapters.llamacpp import runtime
 from hsgon_local.adapters.llamacpp.runtime import (
     PROMPT_MODES,
     Deadline,
     LlamaCppConfig,
     ModelAdapter,
+    VocabularyPieces,
     gbnf_literal,
     unvisited_ids,
 )
@@ -86,6 +93,50 @@ def top1_gbnf(keys: Sequence[str]) -> str:
     if not keys:
         raise ValueError("no key to choose from")
     return f"root ::= key {gbnf_literal(TOP1_SUFFIX)}\nkey ::= " + " | ".join(gbnf_literal(k) for k in keys) + "\n"
+
+
+def top1_answer(key: str) -> str:
+    """The answer record of a top-1 decision, ``{"ranking": ["desk(ws_3)"]}`` (valid JSON whatever the key holds)."""
+    return '{"ranking": [' + json.dumps(key, ensure_ascii=False) + "]}"
+
+
+def greedy_top1(
+    keys: Sequence[str],
+    pieces: VocabularyPieces,
+    logits: np.ndarray,
+    step: Callable[[int], np.ndarray],
+    max_tokens: int,
+    expired: Callable[[], bool] = lambda: False,
+) -> tuple[int | None, list[int]]:
+    """Greedy decoding of one of ``keys`` followed by ``TOP1_SUFFIX``, given the logits after the prompt.
+
+    Each step takes the most likely token (the lowest id among equals, as llama.cpp's greedy sampler) among
+    the tokens whose text continues some allowed answer, exactly the tokens a grammar matching only those
+    answers allows, and ``step(token)`` evaluates it for the next logits, only when another choice is left:
+    once one key is left the rest is forced, and once the text holds a key and its closing quote that key is
+    the answer. Returns (the key's index or None when ``max_tokens`` or the time ran out first, the tokens
+    chosen). Raises ValueError when no token of the vocabulary spells how an allowed answer goes on.
+    """
+    if not keys:
+        raise ValueError("no key to choose from")
+    answers = [(key + TOP1_SUFFIX).encode("utf-8") for key in keys]
+    closed = [len(key.encode("utf-8")) + 1 for key in keys]  # the key and its closing quote
+    alive, text, chosen = list(range(len(keys))), b"", []
+    while True:
+        alive = [i for i in alive if answers[i].startswith(text)]
+        done = [i for i in alive if len(text) >= closed[i]]
+        if done or len(alive) == 1:
+            return (done or alive)[0], chosen
+        if len(chosen) >= max_tokens or expired():
+            return None, chosen
+        if chosen:
+            logits = step(chosen[-1])
+        allowed = pieces.spelling(answers[i][len(text):] for i in alive)
+        if not allowed:
+            raise ValueError(f"no token of the vocabulary continues {text!r} towards an allowed key")
+        token = allowed[int(np.argmax(np.asarray(logits)[allowed]))]
+        chosen.append(token)
+        text += pieces.pieces[token]
 
 
 class PromptedRanker(ModelAdapter):
@@ -167,6 +218,13 @@ class LlamaCppRanker(PromptedRanker):
         model = self.runtime  # a missing model file or llama-cpp-python is fatal, not a fallback
         mode = model.prompt_mode(config.chat_format)
         top1 = self.max_ranked == 1 and mode in PROMPT_MODES
+        if top1 and config.temperature == 0.0:
+            return self._greedy_top1(question, mode)
+        return self._grammar_answer(question, mode, top1)
+
+    def _grammar_answer(self, question: prompts.RankingQuestion, mode: str, top1: bool) -> dict[str, Any]:
+        """The answer sampled by llama.cpp under the grammar (top-1 or a ranking)."""
+        config, model = self.config, self.runtime
         stop: RankingStop | FirstKeyStop | None = None
         cached = 0
         try:
@@ -218,6 +276,52 @@ class LlamaCppRanker(PromptedRanker):
             "cached_prompt_tokens": cached,
             "stopped_on_repeat": bool(isinstance(stop, RankingStop) and stop.repeated),
             "timed_out": bool(stop and stop.hit),
+        }
+
+    def _greedy_top1(self, question: prompts.RankingQuestion, mode: str) -> dict[str, Any]:
+        """The top-1 question at temperature 0, decoded by ``greedy_top1``: the prompt is evaluated as
+        ``create_completion`` would (the same KV reuse, the same batch), so the key is the one the grammar path
+        picks; only the tokens after the first that still choose between keys are evaluated."""
+        config, model = self.config, self.runtime
+        deadline = Deadline(config.timeout_s)
+        try:
+            with model.lock:
+                tokens, text = model.render(mode, question.system, question.user, TOP1_PREFIX)
+                if len(tokens) + config.max_tokens > config.n_ctx:
+                    raise RankerError(
+                        f"llama.cpp ranker: the prompt ({len(tokens)} tokens) plus max_tokens ({config.max_tokens}) "
+                        f"exceeds n_ctx ({config.n_ctx})"
+                    )
+                self._usage.count("requests")
+                static = model.static_length(tokens, text, mode, question.static_end)
+                _, cached = model.prepare(tokens, static, config.prefix_cache)
+                pieces = model.pieces()
+                llama = model.llama
+                runtime.evaluate_prompt(llama, tokens)
+
+                def step(token: int) -> np.ndarray:
+                    llama.eval([token])
+                    return runtime.last_logits(llama)
+
+                chosen, generated = greedy_top1(question.keys, pieces, runtime.last_logits(llama), step,
+                                                config.max_tokens, deadline.expired)
+        except RankerError:
+            raise
+        except Exception as exc:  # llama.cpp errors come as ValueError/RuntimeError/OSError...: all mean "no answer"
+            raise RankerError(f"llama.cpp ranker: {type(exc).__name__}: {exc}") from exc
+        partial = b"".join(pieces.pieces[t] for t in generated).decode("utf-8", errors="replace")
+        if chosen is None and not deadline.hit:
+            raise RankerError(f"llama.cpp ranker: the answer stopped before its key was complete: "
+                              f"{TOP1_PREFIX + partial!r}")
+        self._usage.count("prompt_tokens", len(tokens))
+        self._usage.count("completion_tokens", len(generated))
+        return {
+            "raw": top1_answer(question.keys[chosen]) if chosen is not None else TOP1_PREFIX + partial,
+            "prompt_tokens": len(tokens),
+            "completion_tokens": len(generated),
+            "cached_prompt_tokens": cached,
+            "stopped_on_repeat": False,
+            "timed_out": deadline.hit,
         }
 
     def _chat_format_answer(self, mode: str, question: prompts.RankingQuestion, grammar: Any) -> tuple[str, dict]:

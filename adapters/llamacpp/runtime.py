@@ -18,14 +18,17 @@ rankers), and control over what a decision reuses of the KV cache (``LlamaCppCon
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from hsgon_local.types.errors import MissingDependencyError, import_extra
 from hsgon_local.types.interfaces import RankerError
@@ -35,7 +38,7 @@ if TYPE_CHECKING:
 
 COMPLETION_SUFFIX = "\n\nAnswer: "  # base models: system line, user prompt, then this
 PROMPT_MODES = ("template", "completion")  # besides None (auto) and llama-cpp-python format names
-PREFIX_CACHE_POLICIES = ("static", "longest", "off")
+PREFIX_CACHE_POLICIES = ("static", "longest", "static+longest", "off")
 
 __all__ = ["LlamaCppConfig", "LlamaRuntime", "MissingDependencyError", "create_llama", "gbnf_literal", "import_llama_cpp",
            "make_gbnf_grammar", "make_grammar"]
@@ -106,6 +109,72 @@ def make_gbnf_grammar(text: str) -> Any:
     return llama_cpp.LlamaGrammar.from_string(text, verbose=False)
 
 
+def token_pieces(llama: Any) -> list[bytes]:
+    """Each token's text as llama.cpp's grammar matches it (``token_to_piece`` with special tokens by their
+    text, no space stripped); ``b""`` for end-of-generation tokens, which no answer contains (tests replace this)."""
+    llama_cpp = import_llama_cpp()
+    vocab, size = llama._model.vocab, 256
+    buffer = ctypes.create_string_buffer(size)
+    pieces = []
+    for token in range(llama.n_vocab()):
+        if llama_cpp.llama_vocab_is_eog(vocab, token):
+            pieces.append(b"")
+            continue
+        n = llama_cpp.llama_token_to_piece(vocab, token, buffer, size, 0, True)
+        if n < 0:  # longer than the buffer: -n is its length
+            buffer, size = ctypes.create_string_buffer(-n), -n
+            n = llama_cpp.llama_token_to_piece(vocab, token, buffer, size, 0, True)
+        pieces.append(buffer.raw[:n])
+    return pieces
+
+
+def last_logits(llama: Any) -> np.ndarray:
+    """The logits after the last evaluated token (a view into llama.cpp's buffer: read it before the next
+    evaluation; tests replace this)."""
+    llama_cpp = import_llama_cpp()
+    return np.ctypeslib.as_array(llama_cpp.llama_get_logits_ith(llama.ctx, -1), shape=(llama.n_vocab(),))
+
+
+class VocabularyPieces:
+    """Which tokens spell the beginning of a given text: the model's token texts, indexed by text.
+
+    A token counts when its text is non-empty and does not start with a NUL byte (llama.cpp's grammar rejects
+    those), so the tokens offered for a text are the ones a grammar matching exactly that text would allow.
+    """
+
+    def __init__(self, pieces: Sequence[bytes]) -> None:
+        self.pieces = list(pieces)
+        tokens_of: dict[bytes, list[int]] = {}
+        for token, piece in enumerate(self.pieces):
+            if piece and piece[0] != 0:
+                tokens_of.setdefault(piece, []).append(token)
+        self.tokens_of = {piece: tuple(tokens) for piece, tokens in tokens_of.items()}
+        self.longest = max((len(p) for p in self.tokens_of), default=0)
+
+    def spelling(self, texts: Iterable[bytes]) -> list[int]:
+        """Every token (ascending id) whose text is a prefix of one of ``texts``."""
+        found: set[int] = set()
+        for text in texts:
+            for end in range(1, min(len(text), self.longest) + 1):
+                found.update(self.tokens_of.get(text[:end], ()))
+        return sorted(found)
+
+
+def evaluate_prompt(llama: Any, tokens: Sequence[int]) -> int:
+    """Evaluate a prompt as llama-cpp-python's ``generate`` does before sampling (0.3.36): keep the longest prefix
+    the KV cache shares with it, but at least one token short of the whole, and evaluate the rest in one call; so
+    the logits are the ones ``create_completion`` would sample from. Returns how many tokens were kept."""
+    tokens = [int(t) for t in tokens]
+    keep = min(cached_prefix(llama, tokens), len(tokens) - 1) if llama.n_tokens > 0 else 0
+    if keep > 0 and llama._ctx.kv_cache_seq_rm(-1, keep, -1):
+        llama.n_tokens = keep
+    else:
+        llama.reset()
+        keep = 0
+    llama.eval(tokens[keep:])
+    return keep
+
+
 def gbnf_literal(text: str) -> str:
     """A GBNF string literal matching exactly ``text`` (JSON's escapes are GBNF's)."""
     return json.dumps(text)
@@ -147,6 +216,13 @@ class LlamaRuntime:
         self.lock = threading.RLock()
         self._formatter: Any = None
         self._static: tuple[int, ...] | None = None  # the static prefix, when the KV cache holds it evaluated alone
+        self._pieces: VocabularyPieces | None = None
+
+    def pieces(self) -> VocabularyPieces:
+        """The model's token texts (read once: ~0.1 CPU-s for a 49k vocabulary)."""
+        if self._pieces is None:
+            self._pieces = VocabularyPieces(token_pieces(self.llama))
+        return self._pieces
 
     def static_length(self, tokens: Sequence[int], text: str, mode: str, static_end: str) -> int:
         """How many leading tokens of a rendered prompt belong to its fixed part (up to ``static_end``)."""
@@ -186,6 +262,9 @@ class LlamaRuntime:
             llama.eval(list(head))
             self._static = head
             reused = 0
+        if policy == "static+longest" and reused:
+            kept = max(static, min(cached_prefix(llama, tokens), len(tokens) - 1))
+            return kept, kept
         llama.n_tokens = static
         return static, reused
 
@@ -194,9 +273,14 @@ class LlamaRuntime:
         self._static = None
 
     def reset(self) -> None:
+        """Forget what the KV cache holds, but for a static prefix evaluated on its own (``prepare``): the same
+        tokens evaluated alone again would give the same entries, so they are kept."""
         with self.lock:
-            self.llama.reset()
-            self._static = None
+            if self._static is not None and cached_prefix(self.llama, self._static) == len(self._static):
+                self.llama.n_tokens = len(self._static)  # what follows is dropped by the next evaluation
+            else:
+                self.llama.reset()
+                self._static = None
 
     def prompt_mode(self, chat_format: str | None) -> str:
         if chat_format in (None, "auto"):

@@ -269,8 +269,18 @@ def test_gemma_base_model_ranks_through_plain_completion(gemma_config):
 # ---------------------------------------------------------------- faults, with a fake Llama
 
 
+class FakeContext:
+    def kv_cache_seq_rm(self, seq: int, start: int, end: int) -> bool:
+        return True
+
+
+FAKE_PIECES = [b"", b"", b""] + [bytes([t]) for t in range(3, 256)]  # 1 = BOS, 2 = EOS: one byte a token
+
+
 class FakeLlama:
-    """Just enough of llama_cpp.Llama for the ranker's plain-completion path."""
+    """Just enough of llama_cpp.Llama for the rankers' plain-completion paths: a byte vocabulary whose logits
+    (``logits``) favour, byte by byte, the fake's ``answer`` after the prompt (as the greedy top-1 path reads
+    them), or its whole ``answer`` from ``create_completion`` (the grammar path)."""
 
     def __init__(self, answer=None, error: Exception | None = None) -> None:
         self.metadata: dict[str, str] = {}  # no chat template: plain completion, no llama_cpp import needed
@@ -279,12 +289,17 @@ class FakeLlama:
         self.n_tokens = 0
         self.prompts: list[list[int]] = []
         self.evals: list[int] = []
+        self.generated = 0  # single tokens evaluated since the last prompt
+        self._ctx = FakeContext()
 
     def tokenize(self, text: bytes, add_bos: bool = True, special: bool = False) -> list[int]:
         return ([1] if add_bos else []) + list(text)
 
     def detokenize(self, tokens, prev_tokens=None, special=False) -> bytes:
         return bytes(t for t in tokens if 1 < t < 256)
+
+    def n_vocab(self) -> int:
+        return 256
 
     def token_bos(self) -> int:
         return 1
@@ -296,9 +311,23 @@ class FakeLlama:
         self.n_tokens = 0
 
     def eval(self, tokens) -> None:
+        if self.error is not None:
+            raise self.error
         self.evals.append(len(tokens))
         self.input_ids[self.n_tokens : self.n_tokens + len(tokens)] = tokens
         self.n_tokens += len(tokens)
+        if len(tokens) > 1:
+            self.prompts.append([int(t) for t in self.input_ids[: self.n_tokens]])
+            self.generated = 0
+        else:
+            self.generated += 1
+
+    def logits(self) -> np.ndarray:
+        row = np.zeros(256, dtype=np.float32)
+        answer = (self.answer or "").encode()
+        if self.generated < len(answer):
+            row[answer[self.generated]] = 10.0
+        return row
 
     def create_completion(self, prompt, stopping_criteria=None, **kwargs):
         self.prompts.append(list(prompt))
@@ -307,6 +336,12 @@ class FakeLlama:
         if stopping_criteria is not None and stopping_criteria(np.asarray(prompt), None):
             return {"choices": [{"text": ""}], "usage": {"prompt_tokens": len(prompt), "completion_tokens": 0}}
         return {"choices": [{"text": self.answer}], "usage": {"prompt_tokens": len(prompt), "completion_tokens": 9}}
+
+
+def fake_decoding(monkeypatch) -> None:
+    """The greedy top-1 path's two reads of a real Llama (token texts, logits) served by the fake."""
+    monkeypatch.setattr(runtime, "token_pieces", lambda llama: list(FAKE_PIECES))
+    monkeypatch.setattr(runtime, "last_logits", lambda llama: llama.logits())
 
 
 @pytest.fixture
@@ -321,11 +356,13 @@ def fake(monkeypatch):
     monkeypatch.setattr(runtime, "create_llama", lambda path, **kwargs: holder["llama"])
     monkeypatch.setattr(runtime, "make_grammar", lambda schema: schemas.append(schema) or "grammar")
     monkeypatch.setattr(runtime, "make_gbnf_grammar", lambda text: schemas.append(text) or "gbnf")
+    fake_decoding(monkeypatch)
     install.schemas = schemas
     return install
 
 
 FAKE_CONFIG = LlamaCppConfig("/nonexistent/fake.gguf", timeout_s=30.0)
+SAMPLED = LlamaCppConfig("/nonexistent/fake.gguf", timeout_s=30.0, temperature=0.5)  # the grammar path, also top-1
 
 
 def test_fake_answer_is_parsed_and_grammar_allows_only_unvisited_keys(fake):
@@ -356,13 +393,13 @@ def test_fake_exception_becomes_ranker_error(fake):
 def test_fake_empty_or_unknown_answer_becomes_ranker_error(fake, answer):
     fake(answer)
     with pytest.raises(RankerError):
-        LlamaCppRanker(FAKE_CONFIG).rank("apple", build_graph(KITCHEN), set())
+        LlamaCppRanker(SAMPLED).rank("apple", build_graph(KITCHEN), set())
 
 
 def test_fake_answer_naming_only_visited_workspaces_is_an_error(fake):
     fake('countertop(ws_0)"]}')  # a grammar would not allow it; the check does not rely on that
     with pytest.raises(RankerError, match="no known workspace"):
-        LlamaCppRanker(FAKE_CONFIG).rank("apple", build_graph(KITCHEN), {"ws_0"})
+        LlamaCppRanker(SAMPLED).rank("apple", build_graph(KITCHEN), {"ws_0"})
     fake('{"ranking": ["countertop(ws_0)"]}')
     with pytest.raises(RankerError):
         LlamaCppRanker(FAKE_CONFIG, max_ranked=None).rank("apple", build_graph(KITCHEN), {"ws_0"})
@@ -370,14 +407,36 @@ def test_fake_answer_naming_only_visited_workspaces_is_an_error(fake):
 
 def test_fake_top1_answer_is_one_key_and_the_whole_json_is_recorded(fake):
     llama = fake('desk(ws_3)"]}')
-    ranking = LlamaCppRanker(FAKE_CONFIG).rank("laptop", build_graph(KITCHEN), {"ws_0"})
+    ranking = LlamaCppRanker(SAMPLED).rank("laptop", build_graph(KITCHEN), {"ws_0"})
     assert [c.node_id for c in ranking.candidates] == ["ws_3"] and ranking.info["raw"] == '{"ranking": ["desk(ws_3)"]}'
     grammar = fake.schemas[-1]
     assert grammar == ('root ::= key "\\"]}"\nkey ::= "bed(ws_1)" | "sink(ws_2)" | "desk(ws_3)" | "fridge(ws_4)"\n')
     assert bytes(t for t in llama.prompts[-1] if t > 1).decode().endswith('Answer: {"ranking": ["')
     fake('desk(ws_')  # max_tokens ran out inside the key: never read as ws_ anything
     with pytest.raises(RankerError, match="before its key was complete"):
-        LlamaCppRanker(FAKE_CONFIG).rank("laptop", build_graph(KITCHEN), set())
+        LlamaCppRanker(SAMPLED).rank("laptop", build_graph(KITCHEN), set())
+
+
+def test_fake_greedy_top1_decodes_until_one_key_is_left(fake):
+    """At temperature 0 no grammar is built: the key is decoded over the allowed answers, and only the tokens
+    that still choose between keys are evaluated (``desk`` is the only key starting with ``d``)."""
+    llama = fake('desk(ws_3)"]}')
+    ranking = LlamaCppRanker(FAKE_CONFIG).rank("laptop", build_graph(KITCHEN), {"ws_0"})
+    assert [c.node_id for c in ranking.candidates] == ["ws_3"] and ranking.info["raw"] == '{"ranking": ["desk(ws_3)"]}'
+    assert fake.schemas == [] and ranking.info["completion_tokens"] == 1 and llama.evals[-1] > 1  # no token evaluated
+    assert bytes(t for t in llama.prompts[-1] if t > 1).decode().endswith('Answer: {"ranking": ["')
+    llama = fake('countertop(ws_0)"]}')  # the model wants the visited workspace: it can only name an unvisited one
+    ranking = LlamaCppRanker(FAKE_CONFIG).rank("apple", build_graph(TWO_COUNTERS), {"ws_0"})
+    assert ranking.info["raw"] == '{"ranking": ["countertop(ws_1)"]}' and [c.node_id for c in ranking.candidates] == ["ws_1"]
+    assert ranking.info["completion_tokens"] == 1  # "c": the one unvisited countertop
+    llama = fake('countertop(ws_1)"]}')
+    ranking = LlamaCppRanker(FAKE_CONFIG).rank("apple", build_graph(TWO_COUNTERS), set())
+    assert ranking.info["raw"] == '{"ranking": ["countertop(ws_1)"]}'
+    assert ranking.info["completion_tokens"] == len("countertop(ws_1") and llama.generated == len("countertop(ws_")
+    fake('countertop(ws_')  # max_tokens ran out inside the key
+    config = LlamaCppConfig("/nonexistent/fake.gguf", max_tokens=5)
+    with pytest.raises(RankerError, match="before its key was complete"):
+        LlamaCppRanker(config).rank("apple", build_graph(TWO_COUNTERS), set())
 
 
 def test_timeout_becomes_ranker_error(fake):
@@ -412,7 +471,7 @@ def test_plain_completion_prompt_for_base_models(fake):
 
 def test_static_prefix_is_reused_and_evaluated_alone(fake):
     llama = fake('countertop(ws_0)"]}')
-    ranker = LlamaCppRanker(FAKE_CONFIG, prompt_style=PAPER)
+    ranker = LlamaCppRanker(SAMPLED, prompt_style=PAPER)
     first = ranker.rank("laptop", build_graph(KITCHEN), set())
     second = ranker.rank("cup", build_graph(TWO_COUNTERS), set())
     head = f"{prompts.RANKING_SYSTEM}\n\n{prompts.RANKING_FORMAT_EXPLANATION}\n\n"
@@ -438,6 +497,7 @@ def test_each_ranker_owns_its_kv_cache(monkeypatch):
     monkeypatch.setattr(runtime, "create_llama", lambda path, **kwargs: made.append(FakeLlama('bed(ws_1)"]}'))
                         or made[-1])
     monkeypatch.setattr(runtime, "make_grammar", lambda schema: "grammar")
+    fake_decoding(monkeypatch)
     config = LlamaCppConfig("/nonexistent/fake.gguf", prefix_cache="longest")
     first, second = LlamaCppRanker(config), LlamaCppLikelihoodRanker(config)
     first.rank("laptop", build_graph(KITCHEN), set())
@@ -623,3 +683,138 @@ def test_lgx_baseline_on_the_real_model_names_a_seen_object(smol_config):
     ranking = LlamaCppObjectRanker(smol_config).rank("mouse", graph, set())
     assert ranking.best.node_id in graph.objects and ranking.best.score == 1.0
     assert prompts.parse_object(ranking.info["raw"], [o.key for o in graph.objects.values()]) == ranking.best.node_id
+
+
+# ---------------------------------------------------------------- greedy top-1 decoding (issue 22)
+
+# A vocabulary a hostile user could face: every byte, pieces that span words, ids and the closing quote, a whole
+# key as one token, a NUL-led piece and end-of-generation tokens (b"": never offered), multi-byte characters.
+HOSTILE_PIECES = [b"", b"", b"\x00x"] + [bytes([b]) for b in range(256)] + [
+    b"cab", b"cabinet", b"inet", b"(ws_", b"(ws_1", b"1)", b')"', b'"]}', b'"]', b"sink(ws_2)", "é".encode(),
+    "ère".encode(), b' "hi', b'hi"', "🪴".encode()[:2], b"z", b"]}"]
+HOSTILE_KEYS = ["cabinet(ws_1)", "cabinet(ws_10)", "cabinet(ws_11)", "sink(ws_2)", 'say "hi"(ws_5)', "étagère(ws_6)",
+                "🪴 pot(ws_7)", "c(ws_8)", 'q"(ws_9)', 'q"x(ws_12)']
+
+
+def reference_top1(keys, pieces, logits_at, max_tokens=64):
+    """What a grammar matching exactly ``key + '"]}'`` allows, found by trying every token, greedy over it, stopped
+    at the first closed key or when one key is left: the oracle ``greedy_top1`` is checked against."""
+    answers = [(k + '"]}').encode() for k in keys]
+    text, chosen = b"", []
+    while True:
+        alive = [i for i, a in enumerate(answers) if a.startswith(text)]
+        done = [i for i in alive if len(text) > len(keys[i].encode())]
+        if done or len(alive) == 1:
+            return (done or alive)[0], chosen
+        if len(chosen) >= max_tokens:
+            return None, chosen
+        row = logits_at(len(chosen))
+        allowed = [t for t, p in enumerate(pieces) if p and p[0] != 0 and any(answers[i][len(text):].startswith(p)
+                                                                             for i in alive)]
+        token = max(allowed, key=lambda t: (row[t], -t))
+        chosen.append(token)
+        text += pieces[token]
+
+
+def test_greedy_top1_can_only_produce_one_allowed_key_whatever_the_logits():
+    """Hostile logits (random, the largest on tokens no key allows) over keys sharing prefixes, a one-token key,
+    multi-token keys, keys holding quotes, unicode and a split emoji: every answer is one of the keys, decoded
+    as the brute-force grammar oracle decodes it, token for token."""
+    from hsgon_local.adapters.llamacpp.ranker import greedy_top1
+    from hsgon_local.adapters.llamacpp.runtime import VocabularyPieces
+
+    pieces = VocabularyPieces(HOSTILE_PIECES)
+    assert pieces.spelling([b"cabinet(ws_1)"]) == sorted(
+        [HOSTILE_PIECES.index(p) for p in (b"c", b"cab", b"cabinet")])
+    forbidden = [0, 1, 2, HOSTILE_PIECES.index(b"z"), HOSTILE_PIECES.index(b"]}"), 3 + ord("x"), 3 + ord("]")]
+    seen = set()
+    for seed in range(150):
+        rng = np.random.default_rng(seed)
+        rows = rng.normal(0.0, 3.0, size=(64, len(HOSTILE_PIECES))).astype(np.float32)
+        rows[:, forbidden] = 1e4
+        rows[:, rng.integers(len(HOSTILE_PIECES), size=5)] = 7.0  # ties: the lowest id wins, as llama.cpp's greedy
+        keys = [HOSTILE_KEYS[i] for i in sorted(rng.choice(len(HOSTILE_KEYS), size=rng.integers(1, 8), replace=False))]
+        steps: list[int] = []
+
+        def step(token: int, rows=rows, steps=steps) -> np.ndarray:
+            steps.append(token)
+            return rows[len(steps)]
+
+        chosen, tokens = greedy_top1(keys, pieces, rows[0], step, 64)
+        assert chosen is not None and (chosen, tokens) == reference_top1(keys, HOSTILE_PIECES, rows.__getitem__)
+        assert (keys[chosen] + '"]}').encode().startswith(b"".join(HOSTILE_PIECES[t] for t in tokens))
+        assert steps == tokens[:-1]  # each chosen token evaluated only when another choice followed
+        seen.add(keys[chosen])
+    assert len(seen) == len(HOSTILE_KEYS)  # every kind of key was produced
+
+
+def test_greedy_top1_stops_on_max_tokens_the_deadline_or_a_vocabulary_that_cannot_spell_a_key():
+    from hsgon_local.adapters.llamacpp.ranker import greedy_top1
+    from hsgon_local.adapters.llamacpp.runtime import VocabularyPieces
+
+    pieces = VocabularyPieces(HOSTILE_PIECES)
+    row = np.zeros(len(HOSTILE_PIECES), dtype=np.float32)
+    keys = ["cabinet(ws_10)", "cabinet(ws_11)"]
+    assert greedy_top1(keys, pieces, row, lambda t: row, max_tokens=3)[0] is None
+    assert greedy_top1(keys, pieces, row, lambda t: row, 64, expired=lambda: True) == (None, [])
+    assert greedy_top1(["sink(ws_2)"], pieces, row, lambda t: row, 64) == (0, [])  # one key: nothing to choose
+    with pytest.raises(ValueError, match="no key"):
+        greedy_top1([], pieces, row, lambda t: row, 64)
+    with pytest.raises(ValueError, match="no token of the vocabulary"):
+        greedy_top1(["ab(ws_1)", "ac(ws_2)"], VocabularyPieces([b"a", b"x"]), np.zeros(2), lambda t: np.zeros(2), 64)
+
+
+def test_fake_greedy_top1_records_valid_json_for_a_key_holding_a_quote(fake):
+    from hsgon_local.adapters.llamacpp.ranker import top1_answer
+
+    assert top1_answer("desk(ws_3)") == '{"ranking": ["desk(ws_3)"]}'
+    assert json.loads(top1_answer('say "hi"(ws_5)')) == {"ranking": ['say "hi"(ws_5)']}
+    fake('say "hi"(ws_0)"]}')
+    graph = build_graph([('say "hi"', ["cup"]), ("say", [])])
+    ranking = LlamaCppRanker(FAKE_CONFIG).rank("cup", graph, set())
+    assert [c.node_id for c in ranking.candidates] == ["ws_0"]
+    assert json.loads(ranking.info["raw"]) == {"ranking": ['say "hi"(ws_0)']}
+
+
+def test_reset_keeps_only_a_static_prefix_evaluated_alone(fake):
+    """``static`` and ``static+longest`` keep the fixed head across reset() (the same tokens evaluated alone again
+    would give the same entries); ``static+longest`` also reuses the episode's longest common prefix."""
+    llama = fake('countertop(ws_0)"]}')
+    ranker = LlamaCppRanker(FAKE_CONFIG)
+    first = ranker.rank("laptop", build_graph(KITCHEN), set())
+    static = len(llama.prompts[0])  # the head, the first evaluation, on its own
+    ranker.reset()
+    assert llama.n_tokens == static and first.info["cached_prompt_tokens"] == 0
+    again = ranker.rank("laptop", build_graph(KITCHEN), set())
+    assert again.info["cached_prompt_tokens"] == static and again.info["raw"] == first.info["raw"]
+    assert llama.prompts[-1] == llama.prompts[1]  # the same prompt, its rest evaluated on the same head
+
+    llama = fake('countertop(ws_0)"]}')
+    ranker = LlamaCppRanker(LlamaCppConfig("/nonexistent/fake.gguf", prefix_cache="static+longest"))
+    ranker.rank("laptop", build_graph(KITCHEN), set())
+    static = len(llama.prompts[0])
+    follow = ranker.rank("laptop", build_graph(KITCHEN), {"ws_4"})  # the last line goes: all before it is kept
+    assert follow.info["cached_prompt_tokens"] > static
+    assert llama.evals[-1] == follow.info["prompt_tokens"] - follow.info["cached_prompt_tokens"]
+    ranker.reset()
+    assert llama.n_tokens == static
+    LlamaCppRanker(LlamaCppConfig("/nonexistent/fake.gguf", prefix_cache="longest")).reset()  # nothing loaded: fine
+
+
+def test_greedy_top1_chooses_as_the_grammar_does_on_built_decisions(smol_config, ithor_scenes):
+    """The real SmolLM2 on 6 real iTHOR graphs, each decision then its follow-up (the first choice visited),
+    under the ranker's default cache policy: the greedy decoding names the key the grammar path names, every time;
+    it evaluates fewer tokens."""
+    from dataclasses import replace
+
+    config = replace(smol_config, prefix_cache="static+longest")
+    greedy, grammar = LlamaCppRanker(config), LlamaCppRanker(config)
+    grammar._greedy_top1 = lambda question, mode: grammar._grammar_answer(question, mode, True)
+    for target, graph in built_decisions(ithor_scenes, 6):
+        greedy.reset()
+        grammar.reset()
+        fast, slow = greedy.rank(target, graph, set()), grammar.rank(target, graph, set())
+        assert fast.info["raw"] == slow.info["raw"] and fast.info["prompt_tokens"] == slow.info["prompt_tokens"]
+        assert fast.info["completion_tokens"] <= slow.info["completion_tokens"]
+        visited = {fast.best.node_id}
+        assert greedy.rank(target, graph, visited).info["raw"] == grammar.rank(target, graph, visited).info["raw"]

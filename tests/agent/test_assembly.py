@@ -27,7 +27,7 @@ def test_local_llm_ranker_resolves_smollm2_through_the_registry_lazily() -> None
     backend = make_backend(make_run_config("local", "llm"), text_encoder=TinyEncoder())
     assert isinstance(backend.ranker, FallbackRanker) and backend.ranker.name == "llm"
     config = backend.ranker.primary.config
-    assert config.model_path.endswith("SmolLM2-135M-Instruct.Q4_1.gguf") and config.prefix_cache == "longest"
+    assert config.model_path.endswith("SmolLM2-135M-Instruct.Q4_1.gguf") and config.prefix_cache == "static+longest"
     assert backend.describe()["ranker"] == "llm (smollm2-135m-instruct-q4_1)"
 
 
