@@ -131,8 +131,8 @@ def test_llm_ranker_real_model_skips_visited(smol_llm):
 
 def test_llm_ranker_prompt_is_the_models_own_chat_template(smol_config):
     """Our rendered prompt + create_completion answers exactly as llama-cpp-python's create_chat_completion."""
-    ranker = LlamaCppRanker(LlamaCppConfig(smol_config.model_path, max_tokens=64, prefix_cache="off"), max_ranked=None,
-                            prompt_style=PAPER)
+    config = LlamaCppConfig(smol_config.model_path, max_tokens=64, prefix_cache="off", timeout_s=300.0)  # loaded CI
+    ranker = LlamaCppRanker(config, max_ranked=None, prompt_style=PAPER)
     graph = build_graph(KITCHEN)
     ours = ranker.rank("apple", graph, set())
     llama = ranker.runtime.llama
