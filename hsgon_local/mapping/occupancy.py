@@ -7,12 +7,23 @@ grids are) is one of three states:
   it is beside where the agent stood (its footprint: the 8 cells around, which a camera tilted 30° down never
   sees), and nothing was seen above the floor in it;
 * **occupied**: something was seen in it above the floor, up to ``OBSTACLE_TOP`` (what an agent 1.8 m tall
-  would hit: furniture, a wall), or below the floor (a drop), or the robot reported it could not enter it;
+  would hit: furniture, a wall), or below the floor (a drop), or the robot reported it could not enter it, or
+  (with ``robot_radius`` > 0, off by default) its centre lies within ``robot_radius`` of such an obstacle point
+  (the robot's footprint: the classic inflated occupancy map);
 * **unknown**: nothing was seen in it.
 
 The floor's height comes from the camera: ``camera height above the floor`` (default AI2-THOR's standing agent,
 0.901 m + 0.675 m) below the camera. Every ``OCCUPANCY_STRIDE``-th pixel row and column with a valid depth
 within the setting's range counts; readings beyond it say nothing.
+
+Why the footprint is off by default (issue 24, measured; docs/protocol.md, "The agent's map"): the world
+(AI2-THOR's reachable positions, replayed by the offline world) lets the agent stand where its 0.2 m capsule
+clears the *real* meshes, but the box world draws axis-aligned boxes bigger than those meshes, and reachable cells
+lie 0.10-0.20 m from a drawn box; and 38 % of the refused steps are onto cells >= 0.5 m from anything seen.
+Inflating by ``ROBOT_RADIUS`` cut the refused movements on the development houses (oracle 87 % -> 73 %, random
+72 % -> 55 %) but lost the approach cells beside counters in the rooms (room set, observed map, 20 episodes: the
+oracle's constrained SR 0.85 -> 0.60, semantic's 0.60 -> 0.35). Obstacle points inflate, not obstacle cells: a
+point near a cell's edge must not push the robot a whole cell farther away.
 
 The agent plans on the **free cells it has seen** plus where it stood (``plannable``); a **frontier** is a free
 cell with an unknown 8-neighbour (the classic definition, as in VLFM). Cells are counted, not overwritten: once
@@ -21,6 +32,7 @@ something was seen in a cell it stays occupied (a robot should not drive into wh
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import numpy as np
@@ -34,6 +46,7 @@ OBSTACLE_TOP = 1.8  # metres above the floor; higher points (the ceiling, a shel
 OCCUPANCY_STRIDE = 4  # every 4th pixel row and column (56 x 56 at 224 x 224: a 25 cm cell gets hits to ~5 m)
 AGENT_Y_ABOVE_FLOOR = 0.901  # AI2-THOR: a standing agent's y over the floor
 DEFAULT_CAMERA_HEIGHT = AGENT_Y_ABOVE_FLOOR + CAMERA_HEIGHT  # 1.576 m: the camera over the floor
+ROBOT_RADIUS = 0.2  # metres; AI2-THOR's agent capsule (CharacterController radius 0.2 m): a robot's footprint to pass
 _GROW = 16  # cells of slack added around the arrays when a point falls outside them
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, 2
@@ -43,18 +56,23 @@ NEIGHBOURS = tuple((di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj
 class OccupancyGrid:
     """Floor and obstacle hit counts per lattice cell, in arrays that grow as the agent sees farther."""
 
-    def __init__(self, grid_size: float = 0.25, camera_height: float = DEFAULT_CAMERA_HEIGHT) -> None:
+    def __init__(self, grid_size: float = 0.25, camera_height: float = DEFAULT_CAMERA_HEIGHT,
+                 robot_radius: float = 0.0) -> None:
         if not 0.01 <= grid_size <= 5.0:
             raise ValueError(f"grid_size must be 0.01..5 metres, got {grid_size}")
         if not 0.05 <= camera_height <= 5.0:
             raise ValueError(f"camera_height must be 0.05..5 metres above the floor, got {camera_height}")
-        self.grid_size, self.camera_height = grid_size, camera_height
+        if not 0.0 <= robot_radius <= 2.0:  # NaN fails too
+            raise ValueError(f"robot_radius must be 0..2 metres, got {robot_radius}")
+        self.grid_size, self.camera_height, self.robot_radius = grid_size, camera_height, robot_radius
+        self._offsets = _disc_offsets(robot_radius, grid_size)
         self.origin = np.zeros(2, dtype=np.int64)  # the lattice cell of array index (0, 0)
         self.floor = np.zeros((0, 0), dtype=np.int32)
         self.obstacle = np.zeros((0, 0), dtype=np.int32)
         self.stood = np.zeros((0, 0), dtype=bool)
         self.footprint = np.zeros((0, 0), dtype=bool)
         self.blocked = np.zeros((0, 0), dtype=bool)
+        self.crowded = np.zeros((0, 0), dtype=bool)  # centre within robot_radius of an obstacle point seen
         self.version = 0  # bumped whenever a cell's state may have changed
 
     # -------------------------------------------------------------- evidence
@@ -70,14 +88,32 @@ class OccupancyGrid:
         floor = np.abs(height) <= FLOOR_BAND
         obstacle = ~floor & (height <= OBSTACLE_TOP)
         cells = np.rint(points[:, [0, 2]] / self.grid_size).astype(np.int64)
-        self.record(cells[floor], cells[obstacle])
+        self.record(cells[floor], cells[obstacle], points[obstacle][:, [0, 2]])
 
-    def record(self, floor_cells: np.ndarray, obstacle_cells: np.ndarray) -> None:
+    def record(self, floor_cells: np.ndarray, obstacle_cells: np.ndarray,
+               obstacle_points: np.ndarray | None = None) -> None:
         """One more floor hit in each of ``floor_cells`` and one more obstacle hit in each of ``obstacle_cells``
-        ((N, 2) lattice cells; a cell may repeat)."""
+        ((N, 2) lattice cells; a cell may repeat); the cells within the robot's radius of ``obstacle_points``
+        ((M, 2) x, z; by default the obstacle cells' centres) are crowded."""
+        obstacle_cells = np.asarray(obstacle_cells, dtype=np.int64).reshape(-1, 2)
         self._count("floor", np.asarray(floor_cells, dtype=np.int64).reshape(-1, 2))
-        self._count("obstacle", np.asarray(obstacle_cells, dtype=np.int64).reshape(-1, 2))
+        self._count("obstacle", obstacle_cells)
+        self._crowd(obstacle_cells * self.grid_size if obstacle_points is None
+                    else np.asarray(obstacle_points, dtype=float).reshape(-1, 2))
         self.version += 1
+
+    def _crowd(self, points: np.ndarray) -> None:
+        """Mark crowded every cell whose centre lies closer than ``robot_radius`` to one of ``points`` (x, z)."""
+        if not len(points) or not len(self._offsets):
+            return
+        around = np.rint(points / self.grid_size).astype(np.int64)[:, None, :] + self._offsets[None, :, :]
+        gaps = around * self.grid_size - points[:, None, :]
+        cells = around[gaps[..., 0] ** 2 + gaps[..., 1] ** 2 < (self.robot_radius - 1e-9) ** 2]
+        if not len(cells):
+            return
+        self._cover(cells)
+        index = cells - self.origin  # repeated cells are set twice: cheaper than sorting them out
+        self.crowded[index[:, 0], index[:, 1]] = True
 
     def stand(self, xz: tuple[float, float]) -> None:
         """The agent stands here: its cell is free, the 8 around it are its footprint (free unless seen occupied)."""
@@ -118,7 +154,7 @@ class OccupancyGrid:
         new_end = np.maximum(high + 1, end) + _GROW if self.floor.size else high + 1 + _GROW
         shape = tuple(int(v) for v in new_end - new_low)
         at = self.origin - new_low
-        for name in ("floor", "obstacle", "stood", "footprint", "blocked"):
+        for name in ("floor", "obstacle", "stood", "footprint", "blocked", "crowded"):
             old = getattr(self, name)
             grown = np.zeros(shape, dtype=old.dtype)
             grown[at[0]: at[0] + old.shape[0], at[1]: at[1] + old.shape[1]] = old
@@ -129,7 +165,7 @@ class OccupancyGrid:
 
     def states(self) -> np.ndarray:
         """The state (FREE, OCCUPIED, UNKNOWN) of every array cell."""
-        occupied = ((self.obstacle > 0) | self.blocked) & ~self.stood
+        occupied = ((self.obstacle > 0) | self.blocked | self.crowded) & ~self.stood
         free = ((self.floor > 0) | self.footprint) & ~occupied | self.stood
         return np.where(occupied, OCCUPIED, np.where(free, FREE, UNKNOWN)).astype(np.int8)
 
@@ -163,8 +199,8 @@ class ObservedMap:
     every point of that grid is observed by construction. Built again from the occupancy only when it changed."""
 
     def __init__(self, grid_size: float = 0.25, depth_range: float | None = None,
-                 camera_height: float = DEFAULT_CAMERA_HEIGHT) -> None:
-        self.occupancy = OccupancyGrid(grid_size, camera_height)
+                 camera_height: float = DEFAULT_CAMERA_HEIGHT, robot_radius: float = 0.0) -> None:
+        self.occupancy = OccupancyGrid(grid_size, camera_height, robot_radius)
         self.depth_range = depth_range
         self.grid_size = grid_size
         self.positions: list[tuple[float, float]] = []
@@ -206,3 +242,12 @@ class ObservedMap:
         grid = self.grid
         frontier = {(int(i), int(j)) for i, j in self.occupancy.frontier_cells().tolist()}
         return np.array([cell in frontier for cell in grid.cells], dtype=bool)
+
+
+def _disc_offsets(radius: float, grid_size: float) -> np.ndarray:
+    """(K, 2) cell offsets around a point's own cell that a disc of ``radius`` about the point may reach."""
+    if radius <= 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    reach = math.floor(radius / grid_size + 0.5)  # a point lies within half a cell of its own cell's centre
+    span = range(-reach, reach + 1)
+    return np.array([(di, dj) for di in span for dj in span], dtype=np.int64)
