@@ -198,10 +198,13 @@ cp "$work"/cooccurrence.* "$work"/llm.* benchmarks/reports/latency/quiet/"""
 kind = "measured"
 path = "benchmarks/reports/benchmark_speed.md"
 rerun = """work=$(mktemp -d)
-for name in before after; do  # before: a checkout of cd8cb43 (git worktree add ../before cd8cb43), after: this one
-  hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$work/run_$name.jsonl" \
-    --rankers semantic,nonhier,random,nearest --settings constrained,unconstrained --workers 2
-done"""
+# first section: before = a checkout of cd8cb43 (git worktree add ../before cd8cb43); second section: before = 04bd643,
+# after = 08a8cfa; each run from its own checkout (cd there), user CPU seconds and wall from /usr/bin/time, uptime around
+for name in before after; do
+  uptime; /usr/bin/time -v hsgon benchmark run --episodes benchmarks/episodes_ithor_v1.json --out "$work/run_$name.jsonl" \
+    --rankers semantic,nonhier,random,nearest --settings constrained,unconstrained --workers 2; uptime
+done
+cmp "$work/run_before.jsonl" "$work/run_after.jsonl""""
 
 [install_time]
 kind = "measured"
