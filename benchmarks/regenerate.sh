@@ -184,7 +184,10 @@ path = "benchmarks/reports/latency/issue22"
 rerun = """work=$(mktemp -d)
 hsgon bench latency --backend local --ranker cooccurrence --components rank --cpus 2 --repeat 30 --out "$work" --name cooccurrence
 hsgon bench latency --backend local --ranker llm --components rank --cpus 2 --repeat 30 --out "$work" --name llm
-cp "$work"/cooccurrence.* "$work"/llm.* benchmarks/reports/latency/issue22/"""
+cp "$work"/cooccurrence.md "$work"/cooccurrence.json "$work"/llm.md "$work"/llm.json benchmarks/reports/latency/issue22/
+# CPU seconds a decision (README.md's table; prints JSON):
+taskset -c 0,1 python benchmarks/reports/latency/issue22/cpu_per_decision.py llm
+taskset -c 0,1 python benchmarks/reports/latency/issue22/cpu_per_decision.py cooccurrence"""
 
 [latency_quiet]
 kind = "measured"
