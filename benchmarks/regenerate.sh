@@ -162,7 +162,14 @@ rerun = "python benchmarks/transformers_speed.py --runs 20 --threads 1 --budget 
 [vlm_cost]
 kind = "measured"
 path = "benchmarks/reports/vlm_cost.md"
-rerun = "nice python benchmarks/vlm_cost.py --llama-cpp-source DIR --models smolvlm-256m-512,qwen2vl-2b-min"
+rerun = """nice python benchmarks/vlm_cost.py --llama-cpp-source DIR \
+  --models smolvlm-256m-512,smolvlm-256m-512-overview,smolvlm-256m-512-compact
+# Qwen2-VL-2B at its minimum (quoted in the page from an earlier run; ~25 min and 5 GB to build): --models qwen2vl-2b-min"""
+
+[lvlm_queries]
+kind = "measured"
+path = "benchmarks/reports/lvlm_queries.md"
+rerun = "python benchmarks/lvlm_queries.py"
 
 [llm_latency]
 kind = "measured"

@@ -36,21 +36,59 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 REPORT = ROOT / "benchmarks" / "reports" / "vlm_cost.md"
 FRAME = Path(os.environ.get("HSGON_SHARED", ROOT.parent / "shared")) / "ithor" / "frames" / "FloorPlan1_first_person.png"
-# model -> (family, text quantisation as the real GGUF releases ship it, builder size, image token cap or None)
-MODELS = {"smolvlm-256m": ("smolvlm", "q8_0", "smolvlm-256m", None),
-          "smolvlm-500m": ("smolvlm", "q8_0", "smolvlm-500m", None),
-          # one 512 px tile: the projector built with a 512 px longest edge (its own registry name and hash)
-          "smolvlm-256m-512": ("smolvlm", "q8_0", "smolvlm-256m-512", None),
-          "smolvlm-500m-512": ("smolvlm", "q8_0", "smolvlm-500m-512", None),
-          "qwen2vl-2b": ("qwen2vl", "q4_k_m", "qwen2vl-2b", None),
+# model -> (family, text quantisation as the real GGUF releases ship it, builder size, image token cap or None,
+# the adapter's views and prompt)
+MODELS = {"smolvlm-256m": ("smolvlm", "q8_0", "smolvlm-256m", None, "all", "full"),
+          "smolvlm-500m": ("smolvlm", "q8_0", "smolvlm-500m", None, "all", "full"),
+          # one 512 px tile: the projector built with a 512 px longest edge (its own registry name and hash); mtmd
+          # still encodes that tile and the overview (the same pixels twice)
+          "smolvlm-256m-512": ("smolvlm", "q8_0", "smolvlm-256m-512", None, "all", "full"),
+          "smolvlm-500m-512": ("smolvlm", "q8_0", "smolvlm-500m-512", None, "all", "full"),
+          # the same files, the overview alone (--vlm-views overview: SmolVLM without image splitting)
+          "smolvlm-256m-512-overview": ("smolvlm", "q8_0", "smolvlm-256m-512", None, "overview", "full"),
+          # ... and the short question without the list of names (--vlm-prompt compact; the grammar keeps the names)
+          "smolvlm-256m-512-compact": ("smolvlm", "q8_0", "smolvlm-256m-512", None, "overview", "compact"),
+          "qwen2vl-2b": ("qwen2vl", "q4_k_m", "qwen2vl-2b", None, "all", "full"),
           # at its minimum pixel budget: mtmd's smallest image-token count for Qwen2-VL (8 merged 28 px patches)
-          "qwen2vl-2b-min": ("qwen2vl", "q4_k_m", "qwen2vl-2b", 8)}
+          "qwen2vl-2b-min": ("qwen2vl", "q4_k_m", "qwen2vl-2b", 8, "all", "full")}
+WARM_REPEATS = 3  # warm queries at 224x224 (the median is reported): a shared machine's load moves between them
 SIZES = ((224, 224), (640, 480))
 BOXES = ((40, 120, 110, 200), (120, 60, 200, 150), (150, 150, 215, 215))  # in 224x224 pixels, scaled to the frame
 PAPER_GPT4O_S = 3.584  # the paper's seconds per GPT-4o LVLM query
+TARGETS = {"smolvlm": 3.0, "qwen2vl": 6.0}  # issue 22's CPU-s per 224x224 query
+# The figures of earlier runs of this script (quoted, not rerun: each row took its own ~10-25 minutes here)
+EARLIER = (
+    "## Earlier runs of this script (quoted from the previous versions of this report)",
+    "",
+    "| model | CPU-s per query (warm, 224²) | CPU-s per frame, 3 boxes batched | image tokens | load average |",
+    "|---|---:|---:|---:|---|",
+    "| smolvlm-256m (17 tiles of 512 px, before issue 22) | 94.88 | 97.76 | 1088 | 12.1 13.1 14.0 |",
+    "| qwen2vl-2b (the frame's own size, before issue 22) | 15.28 | 21.18 | 64 | 12.2 12.0 13.1 |",
+    "| smolvlm-256m-512 (issue 22, first pass: the tile and the overview) | 6.91 | 7.80 | 128 | 15.7 16.6 15.9 |",
+    "| qwen2vl-2b-min (issue 22: `--vlm-image-tokens 8`) | 3.56 | 5.78 | 4 | 5.1 6.8 9.8 |",
+    "",
+    "Qwen2-VL-2B at its minimum reached its <= 6 CPU-s target then and was not rerun (its build takes ~25 minutes",
+    "and 5 GB here); `--models qwen2vl-2b-min` reruns it.",
+    "",
+)
 NOTES = (
     "## What the path does, whatever the weights",
     "",
+    "- `--vlm-views overview` (SmolVLM): mtmd's idefics3 layout always encodes the image's 512 px tiles *and* a 512 px",
+    "  overview; with the 512 px projector edge the one tile is the overview's very pixels, encoded a second time.",
+    "  The adapter then lays the prompt out as SmolVLM's processor does with image splitting off",
+    "  (`<fake_token_around_image><global-img>` + 64 embeddings + `<fake_token_around_image>`): the tile and its",
+    "  delimiters are left out of the chunks the chat handler evaluates, so the vision tower runs once.",
+    "- `--vlm-prompt compact`: a short question (`Workspace of the bread in the red box?`) without the list of 24",
+    "  allowed names; the grammar still forces the answer onto one of them. The list is what a trained model reads",
+    "  the choices from, so this trades some naming quality (not measured here: random weights) for ~150 positions.",
+    "  The token counts are those of the builder's small trained tokenizer, not SmolVLM's own (which splits the",
+    "  names into fewer tokens).",
+    "- What is left once both are on: the vision tower (12 layers, 768 wide, on 32x32 patches: ~210 GFLOP a view)",
+    "  is 75-85 % of a query's wall time in the table above; the LLM's 97 positions and the answer are the rest.",
+    "  Under 3 CPU-s needs that one encoding well under 2.5 CPU-s, which this shared machine did not give at load",
+    "  8-11 (the same files measured 3.1-3.5 CPU-s a query, full prompt, at load 7 while developing). A quiet",
+    "  machine's rerun decides; the ratios (0.54x with the overview alone, 0.47x with the compact prompt too) hold.",
     "- SmolVLM's preprocessing (idefics3 in mtmd, with `longest_edge` 2048 and 512 px tiles as the builder writes",
     "  them from SmolVLM's published preprocessor config, quoted from memory: check `clip.vision.preproc_image_size`",
     "  in a real mmproj) resizes every image so that its longest side is 2048 px, then encodes 512 px tiles plus a",
@@ -147,13 +185,15 @@ def _query(adapter: Any, timings: MtmdTimings, width: int, height: int) -> dict[
             "answer_tokens": usage["completion_tokens"]}
 
 
-def measure(model: str, mmproj: str, family: str, threads: int, image_max_tokens: int | None = None) -> dict[str, Any]:
+def measure(model: str, mmproj: str, family: str, threads: int, image_max_tokens: int | None = None,
+            views: str = "all", prompt: str = "full") -> dict[str, Any]:
     from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
     from hsgon_local.adapters.llamacpp.vlm import LlamaCppWorkspaceLVLM
 
     config = LlamaCppConfig(model, n_threads=threads, n_ctx=8192, n_batch=512, timeout_s=None)
     start = time.perf_counter()
-    adapter = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="per_object", image_max_tokens=image_max_tokens)
+    adapter = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="per_object", image_max_tokens=image_max_tokens,
+                                    views=views, prompt=prompt)
     adapter.runtime  # noqa: B018 - loads the model and attaches (warms up) the projector
     load_s = time.perf_counter() - start
     rss_load = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -161,13 +201,14 @@ def measure(model: str, mmproj: str, family: str, threads: int, image_max_tokens
     out: dict[str, Any] = {"load_s": load_s, "rss_after_load_mib": rss_load, "sizes": {}}
     for width, height in SIZES:
         cold = _query(adapter, timings, width, height)
-        # a query costs tens of CPU-seconds at real size: one warm repeat, and at 224x224 only
-        warm = [_query(adapter, timings, width, height)] if width == 224 else []
+        # warm repeats at 224x224 only (the size the issue's figure is for)
+        warm = [_query(adapter, timings, width, height) for _ in range(WARM_REPEATS)] if width == 224 else []
         out["sizes"][f"{width}x{height}"] = {"cold": cold, "warm": warm}
     # Per object, 3 boxes = 3 queries like the warm one above: the chat handler clears the KV cache and
     # encodes the image again for every query, so nothing is shared (checked on the tiny models).
     obs, boxes = _observation(224, 224), _detections(224, 224, 3)
-    batched = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="batched", image_max_tokens=image_max_tokens)
+    batched = LlamaCppWorkspaceLVLM(config, mmproj, family=family, mode="batched", image_max_tokens=image_max_tokens,
+                                    views=views, prompt=prompt)
     batched._runtime = adapter.runtime  # the same loaded model: only the prompting differs
     start, cpu = time.perf_counter(), time.process_time()
     named = batched.infer(obs, boxes)
@@ -188,7 +229,7 @@ _pending: list[str] = []  # the models of this run not measured yet
 
 def build_and_measure(name: str, source: str, threads: int, work: Path) -> dict[str, Any]:
     from hsgon_local.models.tools import vlm_builder
-    family, quant, size, image_max_tokens = MODELS[name]
+    family, quant, size, image_max_tokens, views, prompt = MODELS[name]
     folder = work / size
     start = time.perf_counter()
     built = _built.get(size)
@@ -199,7 +240,7 @@ def build_and_measure(name: str, source: str, threads: int, work: Path) -> dict[
     sizes = {"model_mib": built.model.stat().st_size / 2**20, "mmproj_mib": built.mmproj.stat().st_size / 2**20}
     # the child inherits this process's niceness (10): niced further it got a fifth of a core here
     command = [sys.executable, __file__, "--measure", str(built.model), str(built.mmproj), built.vlm_family,
-               "--threads", str(threads)]
+               "--threads", str(threads), "--views", views, "--prompt", prompt]
     if image_max_tokens is not None:
         command += ["--image-max-tokens", str(image_max_tokens)]
     done = subprocess.run(command, capture_output=True, text=True, check=False)
@@ -226,6 +267,28 @@ def _f(value: float) -> str:
     return f"{value:.2f}"
 
 
+def _summary(results: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "## Issue 22: CPU-seconds per 224x224 query and per frame",
+        "",
+        "| model | views, prompt | image tokens | prompt positions | CPU-s per query (warm, median of "
+        f"{WARM_REPEATS}) | CPU-s per frame, 3 boxes batched | target per query | load average |",
+        "|---|---|---:|---:|---:|---:|---|---|",
+    ]
+    for r in results:
+        if "error" in r:
+            continue
+        family, _, _, _, views, prompt = MODELS[r["name"]]
+        warm = r["sizes"]["224x224"]["warm"]
+        cpu = statistics.median(w["cpu_s"] for w in warm)
+        target = TARGETS[family]
+        verdict = "reached" if cpu <= target else "**not reached**"
+        lines.append(f"| {r['name']} | {views}, {prompt} | {int(warm[0]['image_tokens'])} | "
+                     f"{int(warm[0]['prompt_tokens'])} | {_f(cpu)} | {_f(r['batched_3_cpu_s'])} | <= {target:g}: "
+                     f"{verdict} | {' '.join(f'{x:.1f}' for x in r['load_average'])} |")
+    return [*lines, ""]
+
+
 def report(results: list[dict[str, Any]], command: str) -> str:
     from hsgon_local.bench.latency import cpu_description
 
@@ -247,6 +310,7 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         "",
         f"    {command}",
         "",
+        *_summary(results),
         "## One per-object query (seconds)",
         "",
         "| model (text quant) | image | image tokens | cold: wall | CPU | encode | prompt eval | answer | warm: wall | "
@@ -271,8 +335,8 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         "*answer*: generating the workspace name under the grammar. Encode, prompt eval and answer are wall seconds on",
         "the shared machine too (scale them by CPU / wall for a quiet one). The rest of",
         "the wall time is PNG encoding/decoding and preprocessing. *Cold* is the first query at that image size in the",
-        "process (the model already loaded and the projector warmed up); *warm* the same query again (one repeat,",
-        "at 224x224 only: a real-size query costs tens of CPU-seconds and the whole run had to stay near 20 minutes).",
+        "process (the model already loaded and the projector warmed up); *warm* the same query again (the median",
+        f"of {WARM_REPEATS} repeats, at 224x224 only).",
         "",
         "## Load, memory, per object vs batched (224x224, 3 boxes), against GPT-4o",
         "",
@@ -284,7 +348,8 @@ def report(results: list[dict[str, Any]], command: str) -> str:
         if "error" in r:
             lines.append(f"| {r['name']} | failed: {r['error']} | | | | | | | |")
             continue
-        warm_run = r["sizes"]["224x224"]["warm"][0]
+        runs = r["sizes"]["224x224"]["warm"]
+        warm_run = {k: statistics.median(w[k] for w in runs) for k in runs[0]}
         warm = warm_run["cpu_s"] / 2  # about a quiet 2-core machine's wall time
         lines.append(
             f"| {r['name']} | {r['model_mib']:.0f} + {r['mmproj_mib']:.0f} MiB | {r['build_s']:.0f} s | "
@@ -293,7 +358,8 @@ def report(results: list[dict[str, Any]], command: str) -> str:
             f"{_f(r['batched_3_s'])} s ({_f(r['batched_3_cpu_s'])} CPU) "
             f"({r['batched_named']}/3 named) | {warm / PAPER_GPT4O_S:.1f}x | "
             f"{' '.join(f'{x:.1f}' for x in r['load_average'])} |")
-    lines += ["", *NOTES]
+    lines += ["", *EARLIER, *NOTES, "",
+              "Regenerate: `benchmarks/regenerate.sh vlm_cost` (its entry in that script holds the exact commands)."]
     return "\n".join(lines) + "\n"
 
 
@@ -305,9 +371,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(REPORT))
     parser.add_argument("--measure", nargs=3, metavar=("MODEL", "MMPROJ", "FAMILY"), help=argparse.SUPPRESS)
     parser.add_argument("--image-max-tokens", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--views", default="all", help=argparse.SUPPRESS)
+    parser.add_argument("--prompt", default="full", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.measure:
-        print(json.dumps(measure(*args.measure, threads=args.threads, image_max_tokens=args.image_max_tokens)))
+        print(json.dumps(measure(*args.measure, threads=args.threads, image_max_tokens=args.image_max_tokens,
+                                 views=args.views, prompt=args.prompt)))
         return 0
     os.nice(10)
     names = [n for n in args.models.split(",") if n]

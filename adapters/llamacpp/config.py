@@ -125,6 +125,15 @@ class LlamaCppVLMConfig(AdapterConfig):
     image_max_tokens: int | None = field(default=None, metadata=flag(
         "--vlm-image-tokens", "cap on a frame's image tokens for VLMs of dynamic resolution (Qwen2-VL: the frame is "
         "scaled down to fit; its smallest is 8); default: the model's own", **bounds(1, 16384, "tokens")))
+    # both new: at their defaults they leave the config (and its digest) as it was
+    views: str = field(default="all", metadata=flag(
+        "--vlm-views", "which of an image's views the VLM encodes: all (default) or overview (SmolVLM without image "
+        "splitting: the whole-image view alone, one encoding instead of tiles plus overview)", choices=("all", "overview"),
+        omit_at_default=True))
+    prompt: str = field(default="full", metadata=flag(
+        "--vlm-prompt", "the question: full (default: the paper's, with the allowed names) or compact (a short "
+        "question; the grammar alone keeps the answer on an allowed name)", choices=("full", "compact"),
+        omit_at_default=True))
 
     def model_name(self) -> str:
         return short_model_name(self.model or "")
@@ -141,7 +150,14 @@ class LlamaCppVLMConfig(AdapterConfig):
             )
         check_lvlm_mode(self.mode)
         from hsgon_local.adapters.llamacpp.runtime import LlamaCppConfig
-        from hsgon_local.adapters.llamacpp.vlm import VLM_FAMILIES, LlamaCppWorkspaceLVLM, check_vlm_files
+        from hsgon_local.adapters.llamacpp.vlm import (
+            VLM_FAMILIES,
+            VLM_PROMPTS,
+            VLM_VIEWS,
+            LlamaCppWorkspaceLVLM,
+            check_overview_projector,
+            check_vlm_files,
+        )
 
         if self.family not in VLM_FAMILIES:
             raise ConfigError(f"--vlm-family must be one of {', '.join(sorted(VLM_FAMILIES))}, got {self.family!r}")
@@ -149,5 +165,11 @@ class LlamaCppVLMConfig(AdapterConfig):
         mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
         check_vlm_files(str(model), str(mmproj), self.family)  # a wrong pair fails now, not at the first query
         config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
+        if self.views not in VLM_VIEWS:
+            raise ConfigError(f"--vlm-views must be one of {', '.join(VLM_VIEWS)}, got {self.views!r}")
+        if self.prompt not in VLM_PROMPTS:
+            raise ConfigError(f"--vlm-prompt must be one of {', '.join(VLM_PROMPTS)}, got {self.prompt!r}")
+        if self.views != "all":
+            check_overview_projector(str(mmproj))
         return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode,
-                                     image_max_tokens=self.image_max_tokens)
+                                     image_max_tokens=self.image_max_tokens, views=self.views, prompt=self.prompt)

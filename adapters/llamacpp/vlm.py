@@ -19,6 +19,7 @@ given as the projector, and a projector llama.cpp can't attach to the model (ano
 
 from __future__ import annotations
 
+import ctypes
 import json
 import struct
 from collections.abc import Sequence
@@ -61,6 +62,14 @@ FAMILY_PROJECTORS = {
 }
 VLM_USAGE_KEYS = ("requests", "prompt_tokens", "completion_tokens")
 LVLM_MODES = ("per_object", "batched")
+# "all": every view mtmd lays an image out in; "overview": only the whole-image view, as SmolVLM runs with image
+# splitting off (idefics3 projectors: mtmd always adds 512 px tiles beside the overview; with a 512 px longest edge
+# the one tile holds the very pixels of the overview, so the image is encoded twice for nothing)
+VLM_VIEWS = ("all", "overview")
+OVERVIEW_PROJECTORS = ("idefics3",)
+# "full": the paper's question, a request for a short answer and the allowed names; "compact": a short question and no
+# list (the grammar alone keeps the answer on an allowed name): a small model's prompt is mostly these words
+VLM_PROMPTS = ("full", "compact")
 
 # What the grammar lets an answer be by default: the natural names of the AI2-THOR receptacle types
 # that are workspaces in the paper's sense (surfaces and containers objects sit on or in).
@@ -142,6 +151,16 @@ def check_vlm_files(model_path: str, mmproj_path: str, family: str) -> None:
                              "(`hsgon models list` says which) or its own mmproj")
 
 
+def check_overview_projector(mmproj_path: str) -> None:
+    """``--vlm-views overview`` lays out only what an idefics3 projector (SmolVLM) gives: refuse any other."""
+    projector = gguf_metadata(mmproj_path)
+    kind = projector.get("clip.projector_type") or projector.get("clip.vision.projector_type")
+    if kind not in OVERVIEW_PROJECTORS:
+        raise VLMFileProblem(f"--vlm-views overview: {mmproj_path} is a {kind or 'untyped'} projector; only "
+                             f"{', '.join(OVERVIEW_PROJECTORS)} (SmolVLM) projectors have an overview to keep alone; "
+                             "use --vlm-views all")
+
+
 def _mismatch(model_path: str, mmproj_path: str) -> VLMFileProblem:
     model, projector = gguf_metadata(model_path), gguf_metadata(mmproj_path)
     width = model.get(f"{model.get('general.architecture')}.embedding_length")
@@ -181,7 +200,100 @@ class _ImageTokenCap:
         return params
 
 
-def make_chat_handler(family: str, mmproj_path: str, image_max_tokens: int | None = None) -> Any:
+class _TextChunk:
+    """A text chunk of the overview-only layout: the tokens mtmd wrote, less those that frame the tiles."""
+
+    def __init__(self, tokens: Sequence[int]) -> None:
+        self.tokens = (ctypes.c_int32 * len(tokens))(*tokens)
+
+
+class _OverviewOnly:
+    """llama-cpp-python's ``mtmd_cpp`` as a chat handler sees it, with each tokenized prompt laid out as SmolVLM's
+    processor does without image splitting: ``<fake_token_around_image><global-img>`` + the overview's embeddings +
+    ``<fake_token_around_image>``; the tiles (mtmd's idefics3 layout puts them first, each after
+    ``<fake_token_around_image><row_R_col_C>``, rows ended by a line break, then ``\n\n`` before the overview) are
+    left out, so they are never encoded. The handler walks the chunks through ``self._mtmd_cpp`` (0.3.36's
+    ``MTMDChatHandler.__call__``), which is what this wraps; a layout it does not recognise is refused."""
+
+    def __init__(self, mtmd_cpp: Any) -> None:
+        self._inner = mtmd_cpp
+        self._views: dict[int, list[Any]] = {}
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    @staticmethod
+    def _key(chunks: Any) -> int:
+        return ctypes.cast(chunks, ctypes.c_void_p).value or 0
+
+    def mtmd_tokenize(self, ctx: Any, chunks: Any, text: Any, bitmaps: Any, n_bitmaps: int) -> int:
+        status = self._inner.mtmd_tokenize(ctx, chunks, text, bitmaps, n_bitmaps)
+        if status == 0:
+            self._views[self._key(chunks)] = overview_layout(self._chunk_list(chunks))
+        return status
+
+    def _chunk_list(self, chunks: Any) -> list[tuple[str, Any]]:
+        inner, out = self._inner, []
+        for i in range(inner.mtmd_input_chunks_size(chunks)):
+            chunk = inner.mtmd_input_chunks_get(chunks, i)
+            if inner.mtmd_input_chunk_get_type(chunk) == inner.MTMD_INPUT_CHUNK_TYPE_TEXT:
+                count = ctypes.c_size_t()
+                pointer = inner.mtmd_input_chunk_get_tokens_text(chunk, ctypes.byref(count))
+                out.append(("text", [int(pointer[j]) for j in range(count.value)]))
+            else:
+                out.append(("media", chunk))
+        return out
+
+    def mtmd_input_chunks_size(self, chunks: Any) -> int:
+        view = self._views.get(self._key(chunks))
+        return len(view) if view is not None else self._inner.mtmd_input_chunks_size(chunks)
+
+    def mtmd_input_chunks_get(self, chunks: Any, index: int) -> Any:
+        view = self._views.get(self._key(chunks))
+        return view[index] if view is not None else self._inner.mtmd_input_chunks_get(chunks, index)
+
+    def mtmd_input_chunk_get_type(self, chunk: Any) -> int:
+        if isinstance(chunk, _TextChunk):
+            return self._inner.MTMD_INPUT_CHUNK_TYPE_TEXT
+        return self._inner.mtmd_input_chunk_get_type(chunk)
+
+    def mtmd_input_chunk_get_tokens_text(self, chunk: Any, count: Any) -> Any:
+        if not isinstance(chunk, _TextChunk):
+            return self._inner.mtmd_input_chunk_get_tokens_text(chunk, count)
+        count._obj.value = len(chunk.tokens)  # count is ctypes.byref(c_size_t()), as the handler passes it
+        return chunk.tokens
+
+    def mtmd_input_chunks_free(self, chunks: Any) -> None:
+        self._views.pop(self._key(chunks), None)
+        self._inner.mtmd_input_chunks_free(chunks)
+
+
+# the tokens that open an idefics3 overview in mtmd's layout ("\n\n" <fake_token_around_image> <global-img>) and a
+# tile (<fake_token_around_image> <row_R_col_C>): the overview keeps its last two, a tile's two go
+_OVERVIEW_OPENING, _TILE_OPENING = 3, 2
+
+
+def overview_layout(chunks: Sequence[tuple[str, Any]]) -> list[Any]:
+    """The chunks of one prompt with its image's tiles left out (see ``_OverviewOnly``): ``chunks`` are
+    ``("text", tokens)`` and ``("media", chunk)`` in mtmd's order; text comes back as ``_TextChunk``. A prompt with no
+    tiles comes back as it was; anything but one image of tiles followed by its overview is refused."""
+    media = [i for i, (kind, _) in enumerate(chunks) if kind == "media"]
+    if len(media) <= 1:
+        return [_TextChunk(v) if kind == "text" else v for kind, v in chunks]
+    first, overview = media[0], media[-1]
+    before, opening = chunks[first - 1], chunks[overview - 1]
+    if (first == 0 or before[0] != "text" or len(before[1]) < _TILE_OPENING or opening[0] != "text"
+            or len(opening[1]) < _OVERVIEW_OPENING or opening[1][-2] != before[1][-_TILE_OPENING]):
+        raise VLMFileProblem("--vlm-views overview: the projector's image layout is not SmolVLM's tiles followed by "
+                             "an overview; use --vlm-views all")
+    head = [_TextChunk(v) if kind == "text" else v for kind, v in chunks[: first - 1]]
+    tail = [_TextChunk(v) if kind == "text" else v for kind, v in chunks[overview + 1:]]
+    joined = list(before[1][:-_TILE_OPENING]) + list(opening[1][-2:])
+    return [*head, _TextChunk(joined), chunks[overview][1], *tail]
+
+
+def make_chat_handler(family: str, mmproj_path: str, image_max_tokens: int | None = None,
+                      views: str = "all") -> Any:
     """The multimodal chat handler for a model family (tests replace this with a fake); ``image_max_tokens`` caps the
     image tokens of models with a dynamic resolution (Qwen2-VL: the image is scaled down to fit; None: the model's
     own limit)."""
@@ -200,6 +312,8 @@ def make_chat_handler(family: str, mmproj_path: str, image_max_tokens: int | Non
     handler = handler_class(clip_model_path=str(mmproj_path), verbose=False)
     if image_max_tokens is not None:
         handler._mtmd_cpp = _ImageTokenCap(handler._mtmd_cpp, image_max_tokens)
+    if views == "overview":
+        handler._mtmd_cpp = _OverviewOnly(handler._mtmd_cpp)
     return handler
 
 
@@ -235,6 +349,16 @@ def choices_sentence(names: Sequence[str]) -> str:
     return " Choose from: " + ", ".join(names) + "."
 
 
+def compact_question(label: str) -> str:
+    """The per-object question of ``prompt="compact"`` (the grammar gives the answer its form and its names)."""
+    return f"Workspace of the {label} in the red box?"
+
+
+def compact_batched_question(labels: Sequence[str]) -> str:
+    numbered = ", ".join(f"{i + 1}: {label}" for i, label in enumerate(labels))
+    return f"Workspace of each object in the numbered red boxes ({numbered})?"
+
+
 class LlamaCppWorkspaceLVLM(ModelAdapter):
     """WorkspaceLVLM: ``infer(observation, detections) -> {detection index: workspace name}``.
 
@@ -258,7 +382,15 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         max_answer_tokens: int = 16,
         workspace_names: Sequence[str] | None = DEFAULT_WORKSPACE_NAMES,
         image_max_tokens: int | None = None,
+        views: str = "all",
+        prompt: str = "full",
     ) -> None:
+        if prompt not in VLM_PROMPTS:
+            raise ValueError(f"prompt must be one of {', '.join(VLM_PROMPTS)}, got {prompt!r}")
+        if prompt == "compact" and workspace_names is None:
+            raise ValueError("prompt='compact' needs workspace_names: only the grammar says what an answer may be")
+        if views not in VLM_VIEWS:
+            raise ValueError(f"views must be one of {', '.join(VLM_VIEWS)}, got {views!r}")
         if image_max_tokens is not None and image_max_tokens < 1:
             raise ValueError(f"image_max_tokens must be >= 1 or None, got {image_max_tokens}")
         if mode not in LVLM_MODES:
@@ -276,13 +408,17 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         self.max_answer_tokens = max_answer_tokens
         self.workspace_names = tuple(names) if names is not None else None
         self.image_max_tokens = image_max_tokens
+        self.views = views
+        self.prompt = prompt
 
     def _load(self) -> Any:
         check_vlm_files(self.config.model_path, self.mmproj_path, self.family)
-        if self.image_max_tokens is None:  # tests' fake handlers take the two arguments the real ones need
+        if self.views != "all":
+            check_overview_projector(self.mmproj_path)
+        if self.image_max_tokens is None and self.views == "all":  # tests' fakes take the two arguments real ones need
             handler = make_chat_handler(self.family, self.mmproj_path)
         else:
-            handler = make_chat_handler(self.family, self.mmproj_path, self.image_max_tokens)
+            handler = make_chat_handler(self.family, self.mmproj_path, self.image_max_tokens, self.views)
         llama = runtime.load_llama(self.config, chat_handler=handler)
         attach_projector(handler, llama, self.config.model_path, self.mmproj_path)
         return llama
@@ -336,8 +472,11 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         if self.workspace_names is None:
             return prompts.normalise_workspace_name(self._chat(question, image))
         grammar = make_gbnf_grammar(workspace_choice_gbnf(self.workspace_names))
-        text = self._chat(question + choices_sentence(self.workspace_names), image, grammar=grammar,
-                          max_tokens=self._choice_tokens())
+        if self.prompt == "compact":
+            question = compact_question(detection.label)
+        else:
+            question += choices_sentence(self.workspace_names)
+        text = self._chat(question, image, grammar=grammar, max_tokens=self._choice_tokens())
         return self._parse_choice(text)
 
     def _ask_batched(self, observation: Observation, detections: Sequence[Detection]) -> dict[int, str]:
@@ -349,7 +488,10 @@ class LlamaCppWorkspaceLVLM(ModelAdapter):
         else:
             grammar = make_gbnf_grammar(batched_choice_gbnf(len(detections), self.workspace_names))
             per_box = self._choice_tokens()
-            question += choices_sentence(self.workspace_names)
+            if self.prompt == "compact":
+                question = compact_batched_question([d.label for d in detections])
+            else:
+                question += choices_sentence(self.workspace_names)
         # per box: the name, its key, quotes and separators, a byte per token at worst
         text = self._chat(question, image, grammar=grammar, max_tokens=(per_box + 8) * len(detections) + 8)
         try:

@@ -265,3 +265,58 @@ def test_batched_grammar_for_real_on_a_text_model():
     text = out["choices"][0]["text"]
     answers = prompts.parse_batched_answer(text, 3)
     assert set(answers) <= {0, 1, 2} and answers, text
+
+
+# ---------------------------------------------------------------- compact prompt, overview-only layout (issue 22)
+
+
+def test_compact_prompt_is_short_and_the_grammar_still_holds_the_names(vlm):
+    adapter = vlm(lambda q: '"shelf"', prompt="compact", workspace_names=["desk", "shelf"])
+    assert adapter.infer(frame(), [BREAD]) == {0: "shelf"}
+    call = adapter.fake.calls[0]
+    assert question_of(call) == "Workspace of the bread in the red box?"
+    assert "Choose from" not in question_of(call) and call["grammar"] == ("gbnf", adapter.made["gbnf"][0])
+    assert adapter.made["gbnf"] == [vlm_module.workspace_choice_gbnf(["desk", "shelf"])]
+    batched = vlm(lambda q: '{"1": "desk", "2": "sofa"}', mode="batched", prompt="compact",
+                  workspace_names=["desk", "shelf"])
+    assert batched.infer(frame(), [BREAD, CUP]) == {0: "desk"}  # "sofa" is not an allowed name
+    text = question_of(batched.fake.calls[0])
+    assert text == "Workspace of each object in the numbered red boxes (1: bread, 2: cup)?"
+    assert batched.made["gbnf"][-1] == vlm_module.batched_choice_gbnf(2, ["desk", "shelf"])
+
+
+@pytest.mark.parametrize(("kwargs", "needle"), [({"prompt": "tiny"}, "prompt"), ({"views": "tiles"}, "views"),
+                                                 ({"prompt": "compact", "workspace_names": None}, "workspace_names")])
+def test_bad_prompt_or_views_are_refused(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        LlamaCppWorkspaceLVLM(CONFIG, MMPROJ, **kwargs)
+
+
+FAKE, ROW, BREAK2, GLOBAL, NL = 4, 7, 392, 5, 9  # token ids as mtmd writes them (any ids: only their places count)
+
+
+def test_overview_layout_leaves_the_tiles_and_their_delimiters_out():
+    """mtmd's idefics3 layout of a 1x2 grid: text + <fake><row_1_col_1>, tile, <fake><row_1_col_2>, tile,
+    "\\n\\n"<fake><global-img>, overview, <fake> + the question. Kept: SmolVLM's unsplit layout."""
+    tile1, tile2, overview = object(), object(), object()
+    chunks = [("text", [1, 95, FAKE, ROW]), ("media", tile1), ("text", [FAKE, ROW + 1]), ("media", tile2),
+              ("text", [BREAK2, FAKE, GLOBAL]), ("media", overview), ("text", [FAKE, 358, 3])]
+    laid = vlm_module.overview_layout(chunks)
+    assert len(laid) == 3 and laid[1] is overview
+    assert list(laid[0].tokens) == [1, 95, FAKE, GLOBAL] and list(laid[2].tokens) == [FAKE, 358, 3]
+
+
+def test_overview_layout_keeps_a_prompt_without_tiles_and_refuses_a_strange_one():
+    image = object()
+    laid = vlm_module.overview_layout([("text", [1, 2]), ("media", image), ("text", [3])])
+    assert [list(c.tokens) if isinstance(c, vlm_module._TextChunk) else c for c in laid] == [[1, 2], image, [3]]
+    with pytest.raises(vlm_module.VLMFileProblem, match="--vlm-views overview"):  # two images, no delimiters
+        vlm_module.overview_layout([("media", object()), ("media", object()), ("text", [3])])
+
+
+def test_overview_only_is_refused_for_a_projector_without_an_overview(tmp_path, monkeypatch):
+    monkeypatch.setattr(vlm_module, "gguf_metadata", lambda path: {"clip.projector_type": "qwen2vl_merger"})
+    with pytest.raises(vlm_module.VLMFileProblem, match="--vlm-views overview: .* qwen2vl_merger projector"):
+        vlm_module.check_overview_projector(str(tmp_path / "mmproj.gguf"))
+    monkeypatch.setattr(vlm_module, "gguf_metadata", lambda path: {"clip.projector_type": "idefics3"})
+    vlm_module.check_overview_projector(str(tmp_path / "mmproj.gguf"))  # SmolVLM's: accepted

@@ -175,6 +175,57 @@ def test_the_same_seed_builds_identical_files_and_another_seed_does_not(models, 
     assert other.sha256["model"] != first.sha256["model"] and other.sha256["mmproj"] != first.sha256["mmproj"]
 
 
+def test_smolvlm_overview_alone_encodes_one_view_and_still_answers_an_offered_name(models):
+    """--vlm-views overview: the tiles of the tiny SmolVLM (a 2x2 grid at 160x120) are left out of the prompt."""
+    built = models("smolvlm")
+    every = adapter_for(built)
+    overview = adapter_for(built, views="overview")
+    compact = adapter_for(built, views="overview", prompt="compact")
+    for adapter in (every, overview, compact):
+        answers = adapter.infer(frame(), BOXES[:1])
+        assert set(answers) == {0} and answers[0] in NAMES, answers
+    positions = [usage_of(a)["prompt_tokens"] for a in (every, overview, compact)]
+    assert positions[0] > positions[1] > positions[2], positions
+    batched = adapter_for(built, views="overview", prompt="compact", mode="batched")
+    answers = batched.infer(frame(), BOXES)
+    assert set(answers) == {0, 1, 2} and set(answers.values()) <= set(NAMES), answers
+
+
+def test_overview_alone_is_refused_for_another_projector(models):
+    built = models("qwen2vl")
+    adapter = adapter_for(built, views="overview")
+    with pytest.raises(vlm_module.VLMFileProblem) as exc:
+        adapter.infer(frame(), BOXES[:1])
+    one_line_error(exc, "--vlm-views overview", str(built.mmproj), "qwen2vl_merger")
+
+
+def test_a_q8_0_projector_is_its_own_registry_entry_and_a_changed_file_is_refused(models, converter, monkeypatch):
+    (models.folder / "q8").mkdir()
+    built = vlm_builder.build_random_vlm("smolvlm", "tiny", models.folder / "q8", seed=0, converter=converter,
+                                         registry_folder=models.folder / "q8", mmproj_quant="q8_0")
+    f16 = models("smolvlm")
+    assert built.names[1].endswith("-mmproj-q8_0") and built.mmproj.name.endswith(".q8_0.gguf")
+    assert built.sha256["mmproj"] != vlm_builder.sha256_file(f16.mmproj)
+    assert built.sha256["model"] == vlm_builder.sha256_file(f16.model)  # the text model is the same build
+    monkeypatch.setenv("HSGON_MODELS_DIR", str(models.folder / "q8"))
+    assert resolve_model(built.names[1], "mmproj", "--mmproj", "gguf") == built.mmproj
+    answers = adapter_for(built, views="overview").infer(frame(), BOXES[:1])
+    assert set(answers) == {0} and answers[0] in NAMES
+    with built.mmproj.open("ab") as handle:  # the file is no longer the recorded one
+        handle.write(b"\0")
+    with pytest.raises(UserError) as exc:
+        resolve_model(built.names[1], "mmproj", "--mmproj", "gguf")
+    one_line_error(exc, "--mmproj", "sha256")
+
+
+@pytest.mark.parametrize(("family", "quant", "needle"), [("smolvlm", "q4_0", "--mmproj-quant 'q4_0'"),
+                                                         ("llava", "q8_0", "writes f16 only")])
+def test_a_projector_quantisation_the_converter_cannot_write_is_refused(family, quant, needle, tmp_path):
+    with pytest.raises(vlm_builder.BuildError) as exc:
+        vlm_builder.build_random_vlm(family, "tiny", tmp_path, mmproj_quant=quant, record=False)
+    one_line_error(exc, needle)
+
+
 def test_recording_twice_is_refused(models, converter):
     built = models("llava")
     with pytest.raises(vlm_builder.BuildError, match="already recorded") as exc:

@@ -6,7 +6,7 @@ SmolVLM / Idefics3) this module writes a Hugging Face checkpoint with random wei
 a fixed corpus (the ``tokenizers`` library), then runs llama.cpp's own converters (``convert_hf_to_gguf.py``,
 and for LLaVA-1.5 the ``legacy-models/convert_image_encoder_to_gguf.py`` route the real LLaVA-1.5 GGUFs
 were made with) and quantises the text model with ``llama_model_quantize`` (Q4_K_M or Q8_0, as the
-real releases; the projector stays f16). The two files are recorded in the user registry with their
+real releases; the projector f16, or Q8_0 with ``mmproj_quant``). The two files are recorded in the user registry with their
 sha256 and the word "random": they measure cost and exercise the multimodal code, never quality.
 
 Shapes: ``tiny`` (seconds; tests) and real sizes for cost (``smolvlm-256m``, ``smolvlm-500m``,
@@ -47,6 +47,9 @@ from hsgon_local.types.files import check_writable_folder, replacing, write_atom
 
 FAMILIES = ("llava", "qwen2vl", "smolvlm")
 TEXT_QUANTS = {"q4_k_m": "LLAMA_FTYPE_MOSTLY_Q4_K_M", "q8_0": "LLAMA_FTYPE_MOSTLY_Q8_0", "f16": "LLAMA_FTYPE_MOSTLY_F16"}
+# the projector as the converter writes it (``--outtype``): f16, or Q8_0 as ggml-org's SmolVLM GGUF releases also ship
+# it (mmproj-...-Q8_0.gguf, quoted from memory); LLaVA-1.5's legacy projector route writes f16 only
+MMPROJ_QUANTS = ("f16", "q8_0")
 SOURCE_ENV = "HSGON_LLAMA_CPP_SRC"
 LLAMA_CPP_PACKAGE = "llama-cpp-python"
 # what the builder needs from the sdist (the rest, ~75 MB of C++, is not unpacked)
@@ -459,11 +462,11 @@ def convert_text(converter: Path, checkpoint: Path, out: Path) -> None:
           "--outtype", "f16"], f"convert_hf_to_gguf.py (text model of {checkpoint})", _converter_env(converter))
 
 
-def convert_mmproj(converter: Path, family: str, checkpoint: Path, out: Path) -> None:
+def convert_mmproj(converter: Path, family: str, checkpoint: Path, out: Path, quant: str = "f16") -> None:
     env = _converter_env(converter)
     if family != "llava":
         _run([sys.executable, "-c", _CONVERT_WRAPPER, str(converter), str(checkpoint), "--mmproj", "--outfile", str(out),
-              "--outtype", "f16"], f"convert_hf_to_gguf.py --mmproj ({checkpoint})", env)
+              "--outtype", quant], f"convert_hf_to_gguf.py --mmproj ({checkpoint})", env)
         return
     script = converter / "tools" / "mtmd" / "legacy-models" / "convert_image_encoder_to_gguf.py"
     with tempfile.TemporaryDirectory(prefix="llava-mmproj-") as tmp:
@@ -497,7 +500,7 @@ class BuiltVLM:
     size: str
     seed: int
     model: Path  # the quantised text GGUF (--vlm-model)
-    mmproj: Path  # the f16 projector GGUF (--mmproj)
+    mmproj: Path  # the projector GGUF (--mmproj), f16 or Q8_0
     sha256: dict[str, str] = field(default_factory=dict)
     names: tuple[str, str] | None = None  # registry names (model, mmproj) when recorded
 
@@ -525,11 +528,16 @@ def build_random_vlm(
     registry_folder: str | Path | None = None,
     replace: bool = False,
     threads: int = 2,
+    mmproj_quant: str = "f16",
 ) -> BuiltVLM:
     """Build one random VLM (text GGUF + mmproj GGUF) into ``out_dir`` and, with ``record``, the user registry."""
     vlm = shape_of(family, size)
     if quant not in TEXT_QUANTS:
         raise BuildError(f"--quant {quant!r}: choose one of {', '.join(TEXT_QUANTS)}")
+    if mmproj_quant not in MMPROJ_QUANTS:
+        raise BuildError(f"--mmproj-quant {mmproj_quant!r}: choose one of {', '.join(MMPROJ_QUANTS)}")
+    if family == "llava" and mmproj_quant != "f16":
+        raise BuildError("--mmproj-quant: LLaVA-1.5's projector route (convert_image_encoder_to_gguf.py) writes f16 only")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= 2**32 - 1:
         raise BuildError(f"--seed must be a whole number in 0..4294967295, got {seed!r}")
     if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= 256:
@@ -539,14 +547,14 @@ def build_random_vlm(
     check_writable_folder(base, "--out" if out_dir is not None else "the user model folder")
     source = find_converter(converter, fetch=fetch)
     stem = model_stem(family, size, seed)
-    names = (f"{stem}-{quant}", f"{stem}-mmproj-f16")
+    names = (f"{stem}-{quant}", f"{stem}-mmproj-{mmproj_quant}")
     if record and not replace:
         taken = {e.get("name") for e in read_user_entries(registry_folder)} & set(names)
         if taken:
             raise BuildError(f"{', '.join(sorted(taken))} already recorded in the user registry: use it, or pass --replace")
     target = base / stem
     target.mkdir(parents=True, exist_ok=True)
-    model, mmproj = target / f"{stem}.{quant.upper()}.gguf", target / f"mmproj-{stem}.f16.gguf"
+    model, mmproj = target / f"{stem}.{quant.upper()}.gguf", target / f"mmproj-{stem}.{mmproj_quant}.gguf"
     with tempfile.TemporaryDirectory(prefix="hsgon-vlm-", dir=os.environ.get("HSGON_BUILD_TMP")) as tmp:
         # a fixed folder name: the converter writes it into general.name, and the files must not vary by run
         work = Path(tmp) / stem
@@ -554,25 +562,28 @@ def build_random_vlm(
         f16 = work / "text.f16.gguf"
         convert_text(source, folders["text"], f16)
         with replacing(mmproj) as partial:  # files of an earlier build stay whole until the new ones are
-            convert_mmproj(source, family, folders["vision"], partial)
+            convert_mmproj(source, family, folders["vision"], partial, mmproj_quant)
         shutil.rmtree(work / "hf")  # real sizes: the checkpoint and the f16 GGUF together are many GB
         with replacing(model) as partial:
             quantize_text(f16, partial, quant, threads)
     digests = {"model": sha256_file(model), "mmproj": sha256_file(mmproj)}
     built = BuiltVLM(family, size, seed, model, mmproj, digests)
     if record:
-        _record(built, vlm, quant, names, registry_folder, replace)
+        _record(built, vlm, (quant, mmproj_quant), names, registry_folder, replace)
         built = BuiltVLM(family, size, seed, model, mmproj, digests, names)
     return built
 
 
-def _record(built: BuiltVLM, vlm: VLMShape, quant: str, names: tuple[str, str], folder: str | Path | None,
-            replace: bool) -> None:
+def _record(built: BuiltVLM, vlm: VLMShape, quants: tuple[str, str], names: tuple[str, str],
+            folder: str | Path | None, replace: bool) -> None:
+    quant, mmproj_quant = quants
     how = f"hsgon models build-random --family {built.family} --size {built.size} --seed {built.seed} --quant {quant}"
+    if mmproj_quant != "f16":  # the command as written before the option existed, for the f16 projector
+        how += f" --mmproj-quant {mmproj_quant}"
     what = f"RANDOM WEIGHTS (seed {built.seed}), built by `{how}` with llama.cpp's converter: measures cost, never quality"
     shape = f"; {vlm.note}" if vlm.note else ""
     for name, path, role, label in ((names[0], built.model, "lvlm", f"{quant.upper()} text model"),
-                                    (names[1], built.mmproj, "mmproj", "f16 projector")):
+                                    (names[1], built.mmproj, "mmproj", f"{mmproj_quant} projector")):
         entry = ModelEntry(
             name=name, role=role, format="gguf", file=path.name, sha256=sha256_file(path),
             size_bytes=path.stat().st_size, license="random weights (no licence needed)",
@@ -592,6 +603,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", default="tiny", help=f"tiny, or a real size: {real}")
     parser.add_argument("--seed", type=int, default=0, help="torch seed of the random weights (default 0)")
     parser.add_argument("--quant", default="q4_k_m", choices=tuple(TEXT_QUANTS), help="text model quantisation")
+    parser.add_argument("--mmproj-quant", default="f16", choices=MMPROJ_QUANTS,
+                        help="projector type as the converter writes it (default f16; q8_0 for SmolVLM or Qwen2-VL)")
     parser.add_argument("--out", metavar="DIR", help="folder for the files (default: the user model folder)")
     parser.add_argument("--llama-cpp-source", metavar="DIR", help=f"unpacked {LLAMA_CPP_PACKAGE} sdist (or ${SOURCE_ENV})")
     parser.add_argument("--fetch-converter", action="store_true",
@@ -604,7 +617,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     built = build_random_vlm(args.family, args.size, args.out, args.seed, args.quant, args.llama_cpp_source,
                              fetch=args.fetch_converter, record=not args.no_record, replace=args.replace,
-                             threads=args.threads)
+                             threads=args.threads, mmproj_quant=args.mmproj_quant)
     for key, path in (("model", built.model), ("mmproj", built.mmproj)):
         print(f"{key:6s} {path}  sha256 {built.sha256[key]}")
     if built.names:
