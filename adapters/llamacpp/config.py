@@ -161,14 +161,14 @@ class LlamaCppVLMConfig(AdapterConfig):
 
         if self.family not in VLM_FAMILIES:
             raise ConfigError(f"--vlm-family must be one of {', '.join(sorted(VLM_FAMILIES))}, got {self.family!r}")
-        model = resolve_model(self.model, "lvlm", "--vlm-model", "gguf")
-        mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
-        check_vlm_files(str(model), str(mmproj), self.family)  # a wrong pair fails now, not at the first query
-        config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
         if self.views not in VLM_VIEWS:
             raise ConfigError(f"--vlm-views must be one of {', '.join(VLM_VIEWS)}, got {self.views!r}")
         if self.prompt not in VLM_PROMPTS:
             raise ConfigError(f"--vlm-prompt must be one of {', '.join(VLM_PROMPTS)}, got {self.prompt!r}")
+        model = resolve_model(self.model, "lvlm", "--vlm-model", "gguf")
+        mmproj = resolve_model(self.mmproj, "mmproj", "--mmproj", "gguf")
+        check_vlm_files(str(model), str(mmproj), self.family)  # a wrong pair fails now, not at the first query
+        config = LlamaCppConfig(model_path=str(model), n_threads=self.threads, n_ctx=4096, seed=context.seed)
         if self.views != "all":
             check_overview_projector(str(mmproj))
         return LlamaCppWorkspaceLVLM(config, str(mmproj), family=self.family, mode=self.mode,

@@ -320,3 +320,33 @@ def test_overview_only_is_refused_for_a_projector_without_an_overview(tmp_path, 
         vlm_module.check_overview_projector(str(tmp_path / "mmproj.gguf"))
     monkeypatch.setattr(vlm_module, "gguf_metadata", lambda path: {"clip.projector_type": "idefics3"})
     vlm_module.check_overview_projector(str(tmp_path / "mmproj.gguf"))  # SmolVLM's: accepted
+
+
+def test_the_new_config_fields_leave_the_config_as_it_was_at_their_defaults():
+    from hsgon_local.adapters.llamacpp.config import LlamaCppVLMConfig
+
+    data = LlamaCppVLMConfig(model="m.gguf", mmproj="p.gguf").to_dict()
+    assert "views" not in data and "prompt" not in data  # the digest of every earlier configuration is unchanged
+    changed = LlamaCppVLMConfig(model="m.gguf", mmproj="p.gguf", views="overview", prompt="compact").to_dict()
+    assert changed["views"] == "overview" and changed["prompt"] == "compact"
+
+
+@pytest.mark.parametrize(("field", "flag"), [("views", "--vlm-views"), ("prompt", "--vlm-prompt")])
+def test_a_bad_view_or_prompt_is_refused_before_any_file_is_read(field, flag):
+    from hsgon_local.adapters.llamacpp.config import LlamaCppVLMConfig
+
+    from hsgon_local.config.adapter_registry import BuildContext, ConfigError
+
+    config = LlamaCppVLMConfig(model="/nonexistent/m.gguf", mmproj="/nonexistent/p.gguf", **{field: "tiles"})
+    with pytest.raises(ConfigError, match=f"{flag} must be one of"):
+        config.build(BuildContext(seed=0))
+
+
+@pytest.mark.parametrize("flag", ["--vlm-views", "--vlm-prompt"])
+def test_the_command_line_refuses_a_bad_view_or_prompt_in_one_line(flag, capsys):
+    from hsgon_local.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["config", "show", "--perception", "models", "--lvlm", "llamacpp-vlm", flag, "tiles"])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and flag in err and "Traceback" not in err
