@@ -146,6 +146,32 @@ def _mean(values: Sequence[float]) -> float:
     return statistics.fmean(values) if values else 0.0
 
 
+def _findings(by: dict[tuple[str, str], ModeRun], settings: Sequence[str]) -> list[str]:
+    """What the counts say about issue 22's target (batched <= 1/3 of per-object), computed from them."""
+    lines = ["## Against issue 22's target (batched <= 1/3 of the per-object queries)", ""]
+    for setting in settings:
+        per_object, batched = by.get(("per_object", setting)), by.get(("batched", setting))
+        if per_object is None or batched is None:
+            continue
+        queries = [sum(c.queries for c in run.episodes) for run in (per_object, batched)]
+        boxes = sum(c.boxes_asked for c in per_object.episodes)
+        objects = max(1, sum(c.objects for c in per_object.episodes))
+        ratio = queries[1] / max(1, queries[0])
+        lines.append(f"- {setting}: {ratio:.2f} ({'reached' if ratio <= 1 / 3 else 'not reached'}); the cache passes "
+                     f"on {boxes / objects:.1f} boxes per graph object (a box with no depth within the setting's "
+                     "range has no graph object to key it by, so it is asked about on every frame it is seen).")
+    lines += [
+        "",
+        "A frame whose boxes all have their names costs no query, and a frame with new instances asks about those",
+        "alone, in one query (the cache and the batched adapter, as measured above). What is left is one query per",
+        "frame that brings a new instance: the scan's overlapping views bring one into most frames. Fewer queries",
+        "need the naming moved from the frame to the scan position (one query naming the new instances of all its",
+        "views), a change to the agent's order of perceiving and merging, not made here.",
+        "",
+    ]
+    return lines
+
+
 def report(runs: list[ModeRun], specs: Sequence[EpisodeSpec], command: str) -> str:
     by = {(r.mode, r.setting): r for r in runs}
     settings = list(dict.fromkeys(r.setting for r in runs))
@@ -187,6 +213,7 @@ def report(runs: list[ModeRun], specs: Sequence[EpisodeSpec], command: str) -> s
         "over the episodes: the mode's queries over the per-object mode's (both with the instance cache), and over",
         "the detections seen.",
         "",
+        *_findings(by, settings),
         "Episodes: " + ", ".join(s.episode_id or s.scene for s in specs) + ".",
         "",
         "Regenerate: `benchmarks/regenerate.sh lvlm_queries` (about a minute of CPU; the machine's load changes",
