@@ -105,6 +105,8 @@ class LlamaCppLGXConfig(_LlamaCppRankerConfig):
 @register_adapter("llamacpp-likelihood", "ranker")
 @dataclass(frozen=True)
 class LlamaCppLikelihoodConfig(_RoomLevelRankerConfig):
+    prefix_cache: str = "static+longest"  # as the llm ranker's: the fixed instruction kept across episodes
+
     def ranker_class(self) -> type:
         from hsgon_local.adapters.llamacpp.likelihood import LlamaCppLikelihoodRanker
 
