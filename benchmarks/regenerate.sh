@@ -271,16 +271,17 @@ hsgon benchmark episodes --kind house --starts doorway --seed 2025 --scenes benc
   --out benchmarks/episodes_houses_v2.json
 rankers=oracle,random,semantic,nonhier,nearest,vlfm
 hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
-  --rankers $rankers --settings unconstrained --limit 60 --workers 2 --out "$work/unconstrained.jsonl"
+  --rankers $rankers --settings unconstrained --limit 130 --workers 2 --out "$work/unconstrained.jsonl"
 hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
-  --rankers $rankers --settings constrained --constrained-rule radius --limit 40 --workers 2 --out "$work/constrained.jsonl"
+  --rankers $rankers --settings constrained --constrained-rule radius --limit 60 --workers 2 --out "$work/constrained.jsonl"
 for f in unconstrained constrained; do gzip -n -c "$work/$f.jsonl" > benchmarks/reports/houses_v2/$f.jsonl.gz; done"""
 report = 'hsgon benchmark report $RESULTS --primary oracle:random:SR:unconstrained --out "$OUT" > /dev/null'
 
 [houses_v2_seed2026]
 kind = "episodes"
 path = "benchmarks/reports/houses_v2_seed2026"
-results = ["benchmarks/reports/houses_v2_seed2026/seed2026.jsonl.gz"]
+results = ["benchmarks/reports/houses_v2_seed2026/seed2026.jsonl.gz",
+           "benchmarks/reports/houses_v2_seed2026/seed2026_constrained.jsonl.gz"]
 also = ["benchmarks/houses_v2_2026.json.gz", "benchmarks/episodes_houses_v2_2026.json"]
 rerun = """work=$(mktemp -d)
 hsgon scenes compose --rooms 3-4 --count 40 --seed 2026 --out benchmarks/houses_v2_2026.json.gz \
@@ -290,7 +291,10 @@ hsgon benchmark episodes --kind house --starts doorway --seed 2026 --scenes benc
 hsgon benchmark run --episodes benchmarks/episodes_houses_v2_2026.json --scenes benchmarks/houses_v2_2026.json.gz \
   --rankers oracle,random,semantic,nonhier,nearest,vlfm --settings unconstrained --limit 30 --workers 2 \
   --out "$work/seed2026.jsonl"
-gzip -n -c "$work/seed2026.jsonl" > benchmarks/reports/houses_v2_seed2026/seed2026.jsonl.gz"""
+hsgon benchmark run --episodes benchmarks/episodes_houses_v2_2026.json --scenes benchmarks/houses_v2_2026.json.gz \
+  --rankers oracle,random,semantic,nonhier,nearest,vlfm --settings constrained --constrained-rule radius --limit 30 \
+  --workers 2 --out "$work/seed2026_constrained.jsonl"
+for f in seed2026 seed2026_constrained; do gzip -n -c "$work/$f.jsonl" > benchmarks/reports/houses_v2_seed2026/$f.jsonl.gz; done"""
 report = 'hsgon benchmark report $RESULTS --primary oracle:random:SR:unconstrained --out "$OUT" > /dev/null'
 
 [room_layer]
