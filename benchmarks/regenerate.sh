@@ -243,18 +243,22 @@ echo "results and report: $work\""""
 [houses_v2_rooms]
 kind = "episodes"
 path = "benchmarks/reports/houses_v2_rooms"
-results = ["benchmarks/reports/houses_v2_rooms/rooms_on_unconstrained.jsonl.gz",
-           "benchmarks/reports/houses_v2_rooms/rooms_off_unconstrained.jsonl.gz",
-           "benchmarks/reports/houses_v2_rooms/rooms_on_constrained.jsonl.gz",
-           "benchmarks/reports/houses_v2_rooms/rooms_off_constrained.jsonl.gz"]
+results = ["benchmarks/reports/houses_v2_rooms/semantic_on.jsonl.gz",
+           "benchmarks/reports/houses_v2_rooms/semantic_off.jsonl.gz",
+           "benchmarks/reports/houses_v2_rooms/cooccurrence_on.jsonl.gz",
+           "benchmarks/reports/houses_v2_rooms/cooccurrence_off.jsonl.gz"]
 rerun = """work=$(mktemp -d)
-for setting in unconstrained constrained; do  # the first 60 episodes of house set v2 (a declared prefix)
-  rule=(); [ "$setting" = constrained ] && rule=(--constrained-rule radius)
-  run() { hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
-    --limit 60 --workers 1 --settings "$setting" "${rule[@]}" "$@"; }
-  run --rankers semantic,cooccurrence,random --room-prior on --out "$work/rooms_on_$setting.jsonl"
-  run --rankers semantic,cooccurrence --room-weight 0 --out "$work/rooms_off_$setting.jsonl"
-  for f in on off; do gzip -n -c "$work/rooms_${f}_$setting.jsonl" > benchmarks/reports/houses_v2_rooms/rooms_${f}_$setting.jsonl.gz; done
+# The committed files are prefixes of the episode file (README.md): semantic the first SEMANTIC_EPISODES, co-occurrence
+# the first COOC_EPISODES; 330 each is the whole set. Unconstrained only: the house protocol's primary setting.
+semantic=${SEMANTIC_EPISODES:-120}; cooc=${COOC_EPISODES:-60}
+run() { hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
+  --settings unconstrained --workers 2 "$@"; }
+run --rankers semantic,random --limit "$semantic" --out "$work/semantic_on.jsonl"            # room term at weight 1
+run --rankers semantic --room-weight 0 --limit "$semantic" --out "$work/semantic_off.jsonl"  # no room term
+run --rankers cooccurrence --room-prior on --limit "$cooc" --out "$work/cooccurrence_on.jsonl"
+run --rankers cooccurrence --limit "$cooc" --out "$work/cooccurrence_off.jsonl"
+for f in semantic_on semantic_off cooccurrence_on cooccurrence_off; do
+  gzip -n -c "$work/$f.jsonl" > benchmarks/reports/houses_v2_rooms/$f.jsonl.gz
 done"""
 report = """hsgon benchmark report $RESULTS --out "$OUT" \
   --primary "HSG-ON-semantic [config f236fc9c]:HSG-ON-semantic [config a112ba5b]:SR:unconstrained" > /dev/null"""
