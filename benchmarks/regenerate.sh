@@ -250,7 +250,7 @@ results = ["benchmarks/reports/houses_v2_rooms/semantic_on.jsonl.gz",
 rerun = """work=$(mktemp -d)
 # The committed files are prefixes of the episode file (README.md): semantic the first SEMANTIC_EPISODES, co-occurrence
 # the first COOC_EPISODES; 330 each is the whole set. Unconstrained only: the house protocol's primary setting.
-semantic=${SEMANTIC_EPISODES:-120}; cooc=${COOC_EPISODES:-60}
+semantic=${SEMANTIC_EPISODES:-180}; cooc=${COOC_EPISODES:-60}
 run() { hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
   --settings unconstrained --workers 2 "$@"; }
 run --rankers semantic,random --limit "$semantic" --out "$work/semantic_on.jsonl"            # room term at weight 1
