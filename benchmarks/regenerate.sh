@@ -275,7 +275,7 @@ hsgon benchmark episodes --kind house --starts doorway --seed 2025 --scenes benc
   --out benchmarks/episodes_houses_v2.json
 rankers=oracle,random,semantic,nonhier,nearest,vlfm
 hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
-  --rankers $rankers --settings unconstrained --limit 160 --workers 2 --out "$work/unconstrained.jsonl"
+  --rankers $rankers --settings unconstrained --limit 200 --workers 2 --out "$work/unconstrained.jsonl"
 hsgon benchmark run --episodes benchmarks/episodes_houses_v2.json --scenes benchmarks/houses_v2.json.gz \
   --rankers $rankers --settings constrained --constrained-rule radius --limit 60 --workers 2 --out "$work/constrained.jsonl"
 for f in unconstrained constrained; do gzip -n -c "$work/$f.jsonl" > benchmarks/reports/houses_v2/$f.jsonl.gz; done"""
