@@ -25,3 +25,11 @@ def real_frames(size: int) -> list[Observation]:
         rgb = np.asarray(rgb if rgb.size == (size, size) else rgb.resize((size, size), Image.BILINEAR))
         frames.append(Observation(rgb, np.zeros((size, size), np.float32), Pose(0, 0, 0), Intrinsics(size, size, 90.0)))
     return frames
+
+
+def write_report(path: Path, lines: list[str]) -> int:
+    """Write a benchmark's Markdown page (its folder made) and say where; the script's exit status."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines), encoding="utf-8")
+    print(f"wrote {path}")
+    return 0

@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from frames import ROOT, SHARED, real_frames
+from frames import ROOT, SHARED, real_frames, write_report
 from hsgon_local.adapters.onnx.detectors import CenterNetDetector
 from perception_speed import SIZES, held_out_views, matched
 
@@ -96,10 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         "Regenerate: `benchmarks/regenerate.sh int8_variants` (its entry in that script holds the exact command).",
         "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(report), encoding="utf-8")
-    print(f"wrote {args.out}")
-    return 0
+    return write_report(args.out, report)
 
 
 if __name__ == "__main__":

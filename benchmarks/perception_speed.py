@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from frames import ROOT, SHARED, real_frames
+from frames import ROOT, SHARED, real_frames, write_report
 from hsgon_local.adapters.depth.depth_plane import DepthPlaneSegmenter
 from hsgon_local.adapters.depth.support import SupportWorkspaceNamer
 from hsgon_local.adapters.onnx.detectors import CenterNetDetector, NanoDetDetector, YoloOnnxDetector
@@ -277,10 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         "Regenerate: `benchmarks/regenerate.sh perception_speed` (its entry in that script holds the exact commands).",
         "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(report), encoding="utf-8")
-    print(f"wrote {args.out}")
-    return 0
+    return write_report(args.out, report)
 
 
 if __name__ == "__main__":

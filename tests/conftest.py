@@ -70,3 +70,16 @@ def thor() -> None:
         import ai2thor.wsgi_server  # noqa: F401
     except ImportError as exc:
         skip_or_fail(f"ai2thor is not installed ({exc}): pip install 'hsgon-local[ai2thor]'")
+
+
+@pytest.fixture(scope="session")
+def minilm_encoder():
+    """The real MiniLM text encoder (its ONNX file and tokenizer from the installed model package or $HSGON_SHARED)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("tokenizers")
+    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
+
+    try:
+        return MiniLMTextEncoder()
+    except Exception as exc:  # noqa: BLE001 - any missing model file: skip (fail under CI)
+        skip_or_fail(f"MiniLM text encoder not available: {exc}")

@@ -305,15 +305,8 @@ def test_the_llm_dictionary_has_the_room_level_with_two_rooms_and_not_with_one()
 
 
 @pytest.fixture(scope="module")
-def encoder():
-    pytest.importorskip("onnxruntime")
-    pytest.importorskip("tokenizers")
-    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
-
-    try:
-        return MiniLMTextEncoder()
-    except Exception as exc:  # noqa: BLE001 - any missing model file: skip (fail under CI)
-        skip_or_fail(f"MiniLM text encoder not available: {exc}")
+def encoder(minilm_encoder):
+    return minilm_encoder
 
 
 def _oracle_agent(ranker: SemanticRanker):

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import skip_or_fail
 
 from hsgon_local.ranking.rankers import ROOM_NAMES, UNNAMED_ROOM, TextRoomNamer
 from hsgon_local.types.vocabulary import COCO80_CLASSES
@@ -25,15 +24,8 @@ BUILT_ROOMS = {
 
 
 @pytest.fixture(scope="module")
-def encoder():
-    pytest.importorskip("onnxruntime")
-    pytest.importorskip("tokenizers")
-    from hsgon_local.adapters.onnx.minilm import MiniLMTextEncoder
-
-    try:
-        return MiniLMTextEncoder()
-    except Exception as exc:  # noqa: BLE001 - any missing model file: skip (fail under CI)
-        skip_or_fail(f"MiniLM text encoder not available: {exc}")
+def encoder(minilm_encoder):
+    return minilm_encoder
 
 
 def test_built_rooms_are_named_their_type(encoder) -> None:
