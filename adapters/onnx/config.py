@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from hsgon_local.adapters.onnx.session import SPIN_CHOICES
+from hsgon_local.adapters.onnx import SPIN_CHOICES
 
 from hsgon_local.config.adapter_registry import (
     DETECTOR_INPUT_SIZE,

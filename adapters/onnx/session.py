@@ -10,6 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from hsgon_local.adapters.onnx import SPIN_CHOICES
+
 from hsgon_local.types.errors import import_extra
 
 
@@ -17,9 +19,6 @@ def import_onnxruntime(what: str) -> Any:
     return import_extra("onnxruntime", "onnx", what)
 
 
-# How the worker threads of a multi-threaded session wait for work: "off" sleeps at once, "run" spins while a run
-# lasts and sleeps when it ends.
-SPIN_CHOICES = ("off", "run")
 
 
 def open_session(path: Path, threads: int, what: str, load_error: Callable[[str], Exception], spin: str = "off") -> Any:
